@@ -89,7 +89,8 @@ def as_array(
     try:
         arr = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError):
-        raise TypeError(f"{name} must be array-like of real numbers, got {describe(value)}") from None
+        msg = f"{name} must be array-like of real numbers, got {describe(value)}"
+        raise TypeError(msg) from None
     if ndim is not None:
         allowed = (ndim,) if isinstance(ndim, int) else tuple(ndim)
         if arr.ndim not in allowed:
