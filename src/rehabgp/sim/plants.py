@@ -1,0 +1,101 @@
+"""Plants: the true robot that the simulator integrates (torque in, state out).
+
+Every plant applies the unknown dynamics as the generalised force ``M(q) h(t, q, qd)``, so that
+``qdd = M^-1 (tau - C qd - Q) + h``. The state is ``x = [q1, q2, qd1, qd2]``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from rehabgp.robot import kernels as K
+from rehabgp.robot.params import RobotParams
+
+__all__ = ["AnalyticPlant", "Plant"]
+
+METHODS = ("rk4", "euler")
+
+
+class Plant:
+    """Interface of a plant driven by :func:`rehabgp.simulate`.
+
+    Subclasses implement :meth:`advance`. ``params`` are the plant's true physical parameters
+    (they may differ from the controller's nominal model).
+    """
+
+    #: whether the compiled loop can integrate this plant natively (with built-in scenarios)
+    compiled = False
+
+    def __init__(self, params: RobotParams | None = None) -> None:
+        if params is None:
+            params = RobotParams.default()
+        if not isinstance(params, RobotParams):
+            raise TypeError(f"params must be a RobotParams, got {type(params).__name__}")
+        self.params = params
+
+    def advance(self, t: float, x: np.ndarray, tau: np.ndarray, n_steps: int, dt: float,
+                method: str, h) -> np.ndarray:
+        """Integrate ``n_steps`` steps of ``dt`` from time ``t`` with the torque held.
+
+        Parameters
+        ----------
+        t : float
+            Start time in s.
+        x : ndarray, shape (4,)
+            State ``[q1, q2, qd1, qd2]`` at ``t`` (rad, rad/s).
+        tau : ndarray, shape (2,)
+            Joint torque in N m, held constant (zero-order hold).
+        n_steps : int
+            Number of integration steps.
+        dt : float
+            Integration step in s.
+        method : {"rk4", "euler"}
+            Integration scheme.
+        h : callable
+            Unknown dynamics ``h(t, q, qd) -> (2,)`` in rad/s^2.
+
+        Returns
+        -------
+        ndarray, shape (4,)
+            State at ``t + n_steps * dt``.
+        """
+        raise NotImplementedError
+
+    def describe(self) -> dict:
+        """JSON-serialisable description for result metadata."""
+        return {"type": type(self).__name__, "params": self.params.to_dict()}
+
+
+class AnalyticPlant(Plant):
+    """The rigid-body equations of SPEC section 1, integrated by explicit RK4 or Euler.
+
+    With a built-in scenario the simulator runs this plant inside its compiled loop; with a
+    custom Python ``h`` it calls :meth:`advance`, which integrates the same equations in Python.
+    """
+
+    compiled = True
+
+    def __init__(self, params: RobotParams | None = None) -> None:
+        super().__init__(params)
+        self._mv = self.params.packed()
+
+    def advance(self, t, x, tau, n_steps, dt, method, h):
+        mv, t1, t2 = self._mv, float(tau[0]), float(tau[1])
+        state = np.array(x, dtype=float)
+
+        def deriv(ti, s):
+            hh = h(ti, s[:2], s[2:])
+            a = K.acceleration(mv, s[0], s[1], s[2], s[3], t1, t2, hh[0], hh[1])
+            return np.array([s[2], s[3], a[0], a[1]])
+
+        for i in range(n_steps):
+            ti = t + i * dt
+            k1 = deriv(ti, state)
+            if method == "euler":
+                state = state + dt * k1
+                continue
+            k2 = deriv(ti + 0.5 * dt, state + 0.5 * dt * k1)
+            k3 = deriv(ti + 0.5 * dt, state + 0.5 * dt * k2)
+            k4 = deriv(ti + dt, state + dt * k3)
+            state = state + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        return state
