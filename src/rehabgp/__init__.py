@@ -1,7 +1,46 @@
-"""rehabgp: identification and control of rehabilitation robots with unknown dynamics."""
+"""rehabgp: identification and control of rehabilitation robots with unknown dynamics.
 
-from rehabgp.robot import KneeRobot, RobotParams
+Data flows one way: configuration -> :func:`simulate` (plant, estimator, controller, sensor)
+-> :class:`IntegrateAndDump` samples -> :class:`UniversalKriging` -> evaluation -> figures.
+"""
 
 __version__ = "0.1.0"
 
-__all__ = ["KneeRobot", "RobotParams", "__version__"]
+from rehabgp.control import FeedbackLinearization
+from rehabgp.dynamics import SCENARIOS, Scenario, make_scenario
+from rehabgp.estimators import FiniteTimeEstimator, IdentificationSamples, IntegrateAndDump
+from rehabgp.gp import UniversalKriging
+from rehabgp.robot import KneeRobot, RobotParams
+from rehabgp.signals import MultiSine, paper_reference
+from rehabgp.sim import (
+    AnalyticPlant,
+    JointLimits,
+    Plant,
+    Sensor,
+    SimulationDiverged,
+    SimulationResult,
+    simulate,
+)
+
+__all__ = [
+    "SCENARIOS",
+    "AnalyticPlant",
+    "FeedbackLinearization",
+    "FiniteTimeEstimator",
+    "IdentificationSamples",
+    "IntegrateAndDump",
+    "JointLimits",
+    "KneeRobot",
+    "MultiSine",
+    "Plant",
+    "RobotParams",
+    "Scenario",
+    "Sensor",
+    "SimulationDiverged",
+    "SimulationResult",
+    "UniversalKriging",
+    "__version__",
+    "make_scenario",
+    "paper_reference",
+    "simulate",
+]

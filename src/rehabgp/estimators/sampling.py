@@ -1,0 +1,134 @@
+"""Integrate-and-dump sampling of the estimator output for identification (SPEC section 3).
+
+After convergence the estimator output is a switching signal whose local mean is h. A sampler
+averages it over each sampling interval, as a data-acquisition front end would, instead of
+picking instantaneous values. The simulator accumulates the window sums in its compiled loop
+(so memory stays bounded and no tick is missed); :meth:`IntegrateAndDump.samples` then turns
+them into identification data, and :func:`integrate_and_dump` does the same for any sampled
+signal.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from rehabgp._validation import as_array, check_real
+
+__all__ = ["FEATURES", "IdentificationSamples", "IntegrateAndDump", "integrate_and_dump"]
+
+#: feature names and their column in the simulator's sample table
+FEATURES = {"t": 0, "q1": 1, "q2": 2, "qd1": 3, "qd2": 4}
+
+
+@dataclass(frozen=True)
+class IdentificationSamples:
+    """Identification data: window-averaged features, estimator targets and true h.
+
+    Attributes
+    ----------
+    t : ndarray, shape (n,)
+        Window mid-times (mean of the tick times in each window), s.
+    X : ndarray, shape (n, d)
+        Features (averaged measured signals) named by ``features``.
+    Y : ndarray, shape (n, 2)
+        Window averages of the estimator output, rad/s^2 (the GP targets).
+    H : ndarray, shape (n, 2)
+        Window averages of the true h over the same ticks (for evaluation only).
+    features : tuple of str
+    """
+
+    t: np.ndarray
+    X: np.ndarray
+    Y: np.ndarray
+    H: np.ndarray
+    features: tuple
+
+    def __len__(self) -> int:
+        return self.t.shape[0]
+
+
+@dataclass(frozen=True)
+class IntegrateAndDump:
+    """Window-averaging sampler running at ``rate`` Hz inside the simulation loop.
+
+    Parameters
+    ----------
+    rate : float
+        Sampling rate in Hz (> 0); the window ``1 / rate`` must be a whole number of control
+        periods.
+    """
+
+    rate: float = 50.0
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "rate", check_real("rate", self.rate, low=0.0,
+                                                    low_inclusive=False))
+
+    def window_ticks(self, control_dt: float) -> int:
+        """Number of control ticks per window; raises if it is not a whole number."""
+        n = 1.0 / (self.rate * control_dt)
+        ticks = round(n)
+        if ticks < 1 or abs(n - ticks) > 1e-6 * n:
+            raise ValueError(
+                f"sampler rate {self.rate} Hz must divide the control rate "
+                f"{1.0 / control_dt:g} Hz into a whole number of ticks, got {n:g}"
+            )
+        return ticks
+
+    def samples(self, result, discard_before: float | None = None,
+                features=("t", "q1", "q2")) -> IdentificationSamples:
+        """Identification data from a result whose simulation ran this sampler.
+
+        Parameters
+        ----------
+        result : SimulationResult
+            Result of :func:`rehabgp.simulate` with ``sampler=`` set and an estimator.
+        discard_before : float, optional
+            Drop windows that start before this time (s), typically the Lemma-1
+            convergence bound.
+        features : sequence of str
+            Names from ``("t", "q1", "q2", "qd1", "qd2")``.
+        """
+        if result.samples is None:
+            raise ValueError("result has no samples: run simulate(..., sampler=IntegrateAndDump())")
+        if not result.metadata.get("estimator"):
+            raise ValueError("result has no estimator output to sample")
+        cols = []
+        for f in features:
+            if f not in FEATURES:
+                raise ValueError(f"unknown feature {f!r}; known: {list(FEATURES)}")
+            cols.append(FEATURES[f])
+        s = result.samples
+        if discard_before is not None:
+            discard_before = check_real("discard_before", discard_before)
+            half = 0.5 / self.rate
+            s = s[s[:, 0] - half >= discard_before - 1e-12]
+        return IdentificationSamples(t=s[:, 0].copy(), X=s[:, cols].copy(), Y=s[:, 5:7].copy(),
+                                     H=s[:, 7:9].copy(), features=tuple(features))
+
+    def describe(self) -> dict:
+        """JSON-serialisable description for metadata."""
+        return {"type": "IntegrateAndDump", "rate": self.rate}
+
+
+def integrate_and_dump(signal, window: int) -> np.ndarray:
+    """Average consecutive blocks of ``window`` rows of a sampled signal.
+
+    Parameters
+    ----------
+    signal : array_like, shape (n,) or (n, k)
+        Uniformly sampled signal.
+    window : int
+        Rows per block (>= 1); a trailing incomplete block is dropped.
+
+    Returns
+    -------
+    ndarray, shape (n // window,) or (n // window, k)
+    """
+    x = as_array("signal", signal, ndim=(1, 2), allow_nonfinite=True)
+    if isinstance(window, bool) or not isinstance(window, int | np.integer) or window < 1:
+        raise ValueError(f"window must be an integer >= 1, got {window!r}")
+    m = x.shape[0] // window
+    return x[: m * window].reshape(m, window, *x.shape[1:]).mean(axis=1)
