@@ -30,7 +30,7 @@ class Progress:
             return
         frac = min(max(value / self.total, 0.0), 1.0)
         width = 30
-        filled = int(round(frac * width))
+        filled = round(frac * width)
         bar = "#" * filled + "." * (width - filled)
         self.stream.write(f"\r{self.label} [{bar}] {100 * frac:5.1f}%")
         self.stream.flush()

@@ -1,4 +1,4 @@
-"""The simulation entry point: one closed loop with pluggable plant, estimator, controller, sensor."""
+"""The simulation entry point: one closed loop with pluggable plant, estimator, controller."""
 
 from __future__ import annotations
 
