@@ -2,8 +2,8 @@
 
 from rehabgp.sim.plants import AnalyticPlant, Plant
 from rehabgp.sim.result import SimulationDiverged, SimulationResult
+from rehabgp.sim.runner import simulate
 from rehabgp.sim.sensor import JointLimits, Sensor
-from rehabgp.sim.simulate import simulate
 
 __all__ = [
     "AnalyticPlant",
