@@ -16,7 +16,13 @@ import numpy as np
 
 from rehabgp._validation import as_array, check_real
 
-__all__ = ["FEATURES", "IdentificationSamples", "IntegrateAndDump", "integrate_and_dump"]
+__all__ = [
+    "FEATURES",
+    "IdentificationSamples",
+    "IntegrateAndDump",
+    "integrate_and_dump",
+    "moving_average",
+]
 
 #: feature names and their column in the simulator's sample table
 FEATURES = {"t": 0, "q1": 1, "q2": 2, "qd1": 3, "qd2": 4}
@@ -77,40 +83,66 @@ class IntegrateAndDump:
             )
         return ticks
 
-    def samples(self, result, discard_before: float | None = None,
+    def samples(self, result, discard_before: float | str | None = None,
                 features=("t", "q1", "q2")) -> IdentificationSamples:
         """Identification data from a result whose simulation ran this sampler.
 
         Parameters
         ----------
         result : SimulationResult
-            Result of :func:`rehabgp.simulate` with ``sampler=`` set and an estimator.
-        discard_before : float, optional
-            Drop windows that start before this time (s), typically the Lemma-1
-            convergence bound.
+            Result of :func:`rehabgp.simulate` with ``sampler=`` set to a sampler of this rate
+            and an estimator.
+        discard_before : float or "bound", optional
+            Drop windows that start before this time (s, on the clock of ``result.t``).
+            ``"bound"`` drops those that start before the Lemma-1 convergence bound computed
+            from the run's initial error ``result.psi[0]`` and the estimator that ran
+            (``result.t[0] + FiniteTimeEstimator.run_convergence_bound(result)``).
         features : sequence of str
             Names from ``("t", "q1", "q2", "qd1", "qd2")``.
         """
         if result.samples is None:
             raise ValueError("result has no samples: run simulate(..., sampler=IntegrateAndDump())")
-        if not result.metadata.get("estimator"):
+        meta = result.metadata
+        if not meta.get("estimator"):
             raise ValueError("result has no estimator output to sample")
+        ran = (meta.get("sampler") or {}).get("rate")
+        if ran is not None and abs(ran - self.rate) > 1e-9 * self.rate:
+            raise ValueError(f"result was sampled at {ran} Hz, not at this sampler's "
+                             f"{self.rate} Hz")
         cols = []
         for f in features:
             if f not in FEATURES:
                 raise ValueError(f"unknown feature {f!r}; known: {list(FEATURES)}")
             cols.append(FEATURES[f])
         s = result.samples
+        if isinstance(discard_before, str):
+            if discard_before != "bound":
+                raise ValueError(f"discard_before must be a time in s, 'bound' or None, got "
+                                 f"{discard_before!r}")
+            from rehabgp.estimators.fte import FiniteTimeEstimator
+
+            est = FiniteTimeEstimator.of_result(result)
+            discard_before = float(result.t[0]) + est.run_convergence_bound(result)
         if discard_before is not None:
             discard_before = check_real("discard_before", discard_before)
-            half = 0.5 / self.rate
-            s = s[s[:, 0] - half >= discard_before - 1e-12]
+            dtc = meta["control_dt"]
+            # a sample's time is the mean of its ticks' times: the window starts
+            # (ticks - 1) / 2 control periods earlier
+            start = s[:, 0] - 0.5 * (self.window_ticks(dtc) - 1) * dtc
+            s = s[start >= discard_before - 1e-6 * dtc]
         return IdentificationSamples(t=s[:, 0].copy(), X=s[:, cols].copy(), Y=s[:, 5:7].copy(),
                                      H=s[:, 7:9].copy(), features=tuple(features))
 
     def describe(self) -> dict:
         """JSON-serialisable description for metadata."""
         return {"type": "IntegrateAndDump", "rate": self.rate}
+
+
+def _signal_and_window(signal, window) -> tuple[np.ndarray, int]:
+    x = as_array("signal", signal, ndim=(1, 2), allow_nonfinite=True)
+    if isinstance(window, bool) or not isinstance(window, int | np.integer) or window < 1:
+        raise ValueError(f"window must be an integer >= 1, got {window!r}")
+    return x, int(window)
 
 
 def integrate_and_dump(signal, window: int) -> np.ndarray:
@@ -127,8 +159,29 @@ def integrate_and_dump(signal, window: int) -> np.ndarray:
     -------
     ndarray, shape (n // window,) or (n // window, k)
     """
-    x = as_array("signal", signal, ndim=(1, 2), allow_nonfinite=True)
-    if isinstance(window, bool) or not isinstance(window, int | np.integer) or window < 1:
-        raise ValueError(f"window must be an integer >= 1, got {window!r}")
+    x, window = _signal_and_window(signal, window)
     m = x.shape[0] // window
     return x[: m * window].reshape(m, window, *x.shape[1:]).mean(axis=1)
+
+
+def moving_average(signal, window: int) -> np.ndarray:
+    """Sliding mean over ``window`` consecutive rows (the local mean of a switching signal).
+
+    Parameters
+    ----------
+    signal : array_like, shape (n,) or (n, k)
+        Uniformly sampled signal.
+    window : int
+        Rows per mean (>= 1).
+
+    Returns
+    -------
+    ndarray, shape (n - window + 1,) or (n - window + 1, k)
+        Row ``j`` is the mean of rows ``j .. j + window - 1``; empty when ``n < window``.
+    """
+    x, window = _signal_and_window(signal, window)
+    if x.shape[0] < window:
+        return np.zeros((0, *x.shape[1:]))
+    c = np.cumsum(x, axis=0)
+    c = np.concatenate([np.zeros((1, *x.shape[1:])), c], axis=0)
+    return (c[window:] - c[:-window]) / window
