@@ -18,7 +18,10 @@ from rehabgp.gp import UniversalKriging, predict_mean_point, predict_point
 @pytest.fixture(params=["constant", "linear", "quadratic"])
 def fitted(request):
     X, y = design(smooth3d, 60, [-1, 0, 2], [1, 3, 3], seed=31, noise=0.05)
-    Y = np.column_stack([y, np.cos(X[:, 1]) + 10.0])
+    noise = 1e-3 * np.random.default_rng(0).standard_normal(len(y))
+    # both outputs noisy: with noise-free data lambda -> 1e-14, |alpha| ~ 1e5 and the two
+    # summation orders of r^T alpha differ by ~1e-9 (round-off), more than the 1e-10 asked here
+    Y = np.column_stack([y, np.cos(X[:, 1]) + 10.0 + noise])
     model = UniversalKriging(trend=request.param, random_state=0, n_restarts=1).fit(X, Y)
     Xt = design(smooth3d, 20, [-1.2, -0.1, 1.9], [1.2, 3.1, 3.2], seed=32)[0]
     return model, Xt

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 from gp_helpers import branin, dense_reference, design, sine1d, smooth3d
@@ -20,7 +22,11 @@ def fixed_model(theta, lam, trend, normalize=True):
 @pytest.mark.parametrize("trend", TRENDS)
 def test_noise_free_interpolates_with_zero_std(trend):
     X, y = design(branin, 30, [-5, 0], [10, 15], seed=3)
-    model = UniversalKriging(trend=trend, nugget=0.0, random_state=0).fit(X, y)
+    with warnings.catch_warnings():
+        # at the ML optimum K may need the smallest jitter (1e-14); that is warned and allowed
+        warnings.simplefilter("ignore", RuntimeWarning)
+        model = UniversalKriging(trend=trend, nugget=0.0, random_state=0).fit(X, y)
+    assert model.jitter_ <= 1e-12
     mean, std = model.predict(X, return_std=True)
     # K is only moderately conditioned at the ML optimum; 1e-6 of the range is far below any
     # smoothing a nugget would cause (that would be ~1e-2 of the range).

@@ -47,7 +47,7 @@ def test_near_singular_correlation_raises_jitter_step_by_step():
     model = UniversalKriging(theta0=1e-3, nugget=0.0, optimize=False)
     with pytest.warns(RuntimeWarning, match=r"Cholesky factorisation .* failed at lambda=0"):
         model.fit(X, y)
-    assert model.jitter_ in (1e-10, 1e-9, 1e-8, 1e-7, 1e-6, 1e-5, 1e-4, 1e-3, 1e-2)
+    assert model.jitter_ in [10.0**k for k in range(-14, -1)]
     # the recovered model still fits the smooth data (the jitter acts as a tiny nugget, which at
     # this extreme correlation length smooths by ~0.5 % of the range)
     np.testing.assert_allclose(model.predict(X), y, atol=1e-2 * np.ptp(y))

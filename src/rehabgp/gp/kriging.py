@@ -20,6 +20,7 @@ reported in the original units.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import tempfile
@@ -46,8 +47,32 @@ _LOG_2PI_1 = 1.0 + math.log(2.0 * math.pi)
 _DEFAULT_THETA_BOUNDS = (1e-5, 1e3)
 _DEFAULT_THETA0 = 0.5
 _DEFAULT_NUGGET0 = 1e-2
+#: default lower nugget bound: 100 machine epsilons (SMT's fixed nugget); noise-free data have
+#: their likelihood maximum at lambda -> 0, so a larger bound would cap the likelihood
+_DEFAULT_NUGGET_BOUNDS = (100.0 * np.finfo(float).eps, 10.0)
 #: jitter ladder tried (added to the diagonal of K) when the Cholesky factorisation fails
-_JITTERS = (0.0, 1e-10, 1e-9, 1e-8, 1e-7, 1e-6, 1e-5, 1e-4, 1e-3, 1e-2)
+_JITTERS = (0.0, *(10.0**k for k in range(-14, -1)))
+#: below this many samples BLAS runs single-threaded (thread start-up costs more than it saves,
+#: and on a loaded machine OpenBLAS threads can make small factorisations 100x slower)
+_BLAS_SINGLE_THREAD_N = 512
+_blas_controller = None
+
+
+def _blas_threads(n: int):
+    """Context manager limiting BLAS to one thread for small problems (needs threadpoolctl)."""
+    global _blas_controller
+    if n >= _BLAS_SINGLE_THREAD_N:
+        return contextlib.nullcontext()
+    if _blas_controller is None:
+        try:
+            from threadpoolctl import ThreadpoolController
+        except ImportError:  # pragma: no cover - optional dependency
+            _blas_controller = False
+        else:
+            _blas_controller = ThreadpoolController()
+    if _blas_controller is False:  # pragma: no cover
+        return contextlib.nullcontext()
+    return _blas_controller.limit(limits=1, user_api="blas")
 
 
 class _Factor:
@@ -158,8 +183,9 @@ class UniversalKriging:
         The nugget ``lambda`` (noise variance relative to ``sigma2``): estimated by maximum
         likelihood, or fixed. Its value is used as given; if ``R + lambda I`` cannot be
         factorised, jitter is added step by step with a warning (see ``jitter_``).
-    nugget_bounds : (float, float), default (1e-10, 10.0)
-        Bounds on ``lambda`` when it is estimated.
+    nugget_bounds : (float, float), default (2.2e-14, 10.0)
+        Bounds on ``lambda`` when it is estimated. The lower default is 100 machine epsilons:
+        for noise-free data the likelihood keeps growing as ``lambda -> 0``.
     optimize : bool, default True
         Maximise the likelihood. False: use ``theta0`` (and a fixed nugget, or the initial
         nugget 1e-2 when ``nugget="estimate"``) as they are.
@@ -209,7 +235,7 @@ class UniversalKriging:
         theta0=None,
         theta_bounds=None,
         nugget="estimate",
-        nugget_bounds=(1e-10, 10.0),
+        nugget_bounds=_DEFAULT_NUGGET_BOUNDS,
         optimize: bool = True,
         n_restarts: int = 3,
         normalize: bool = True,
@@ -393,11 +419,12 @@ class UniversalKriging:
         self._y_shift, self._y_scale, self._B, self._Ys = y_shift, y_scale, B, Ys
         self._p = p
         omega, lam = np.empty((m, d)), np.empty(m)
-        for j in range(m):
-            omega[j], lam[j] = self._fit_output(Xs, B, Ys[:, j], starts, bounds, estimate, j)
-        self.X_train_, self.y_train_ = X.copy(), Y2.copy()
-        self.n_features_in_, self.n_outputs_ = d, m
-        self._finalize(omega, lam)
+        with _blas_threads(n):
+            for j in range(m):
+                omega[j], lam[j] = self._fit_output(Xs, B, Ys[:, j], starts, bounds, estimate, j)
+            self.X_train_, self.y_train_ = X.copy(), Y2.copy()
+            self.n_features_in_, self.n_outputs_ = d, m
+            self._finalize(omega, lam)
         return self
 
     def _fit_output(self, Xs, B, ys, starts, bounds, estimate, j):
@@ -561,10 +588,11 @@ class UniversalKriging:
         if j >= m:
             raise ValueError(f"output must be < n_outputs_={m}, got {j}")
         omega_s = theta * self._x_scale**2
-        fac = _Factor(self._Xs, self._B, self._Ys[:, j], omega_s, lam)
-        value = fac.loglik() - self._Ys.shape[0] * math.log(self._y_scale[j])
-        if return_gradient:
-            return value, fac.gradient(self._Xs, omega_s)
+        with _blas_threads(self._Xs.shape[0]):
+            fac = _Factor(self._Xs, self._B, self._Ys[:, j], omega_s, lam)
+            value = fac.loglik() - self._Ys.shape[0] * math.log(self._y_scale[j])
+            if return_gradient:
+                return value, fac.gradient(self._Xs, omega_s)
         return value
 
     # ------------------------------------------------------------------ prediction
@@ -611,25 +639,26 @@ class UniversalKriging:
         std = np.empty((ns, m)) if return_std else None
         cov = np.empty((ns, ns, m)) if return_cov else None
         r = np.empty((ns, self._Xs.shape[0]))
-        for j in range(m):
-            corr_cross(Zs, self._Xs, self._omega_s[j], r)
-            mean[:, j] = bst @ self._beta[j] + r @ self._alpha[j]
-            if not (return_std or return_cov):
-                continue
-            V = linalg.solve_triangular(self._chol[j], r.T, lower=True, check_finite=False)
-            W = linalg.solve_triangular(self._gchol[j], self._ft[j].T @ V - bst.T, lower=True,
-                                        check_finite=False)
-            noise = self._lam[j] if include_noise else 0.0
-            s2 = self._sigma2_s[j] * self._y_scale[j] ** 2
-            if return_std:
-                var = 1.0 + noise - np.einsum("ij,ij->j", V, V) + np.einsum("ij,ij->j", W, W)
-                std[:, j] = np.sqrt(np.maximum(var, 0.0) * s2)
-            else:
-                kss = np.empty((ns, ns))
-                corr_matrix(Zs, self._omega_s[j], kss)
-                c = kss - V.T @ V + W.T @ W
-                c.flat[:: ns + 1] += noise
-                cov[:, :, j] = s2 * c
+        with _blas_threads(self._Xs.shape[0]):
+            for j in range(m):
+                corr_cross(Zs, self._Xs, self._omega_s[j], r)
+                mean[:, j] = bst @ self._beta[j] + r @ self._alpha[j]
+                if not (return_std or return_cov):
+                    continue
+                V = linalg.solve_triangular(self._chol[j], r.T, lower=True, check_finite=False)
+                W = linalg.solve_triangular(self._gchol[j], self._ft[j].T @ V - bst.T, lower=True,
+                                            check_finite=False)
+                noise = self._lam[j] if include_noise else 0.0
+                s2 = self._sigma2_s[j] * self._y_scale[j] ** 2
+                if return_std:
+                    var = 1.0 + noise - np.einsum("ij,ij->j", V, V) + np.einsum("ij,ij->j", W, W)
+                    std[:, j] = np.sqrt(np.maximum(var, 0.0) * s2)
+                else:
+                    kss = np.empty((ns, ns))
+                    corr_matrix(Zs, self._omega_s[j], kss)
+                    c = kss - V.T @ V + W.T @ W
+                    c.flat[:: ns + 1] += noise
+                    cov[:, :, j] = s2 * c
         mean = self._y_shift + self._y_scale * mean
         if self._y1d:
             mean = mean[:, 0]
