@@ -83,7 +83,7 @@ class IntegrateAndDump:
             )
         return ticks
 
-    def samples(self, result, discard_before: float | str | None = None,
+    def samples(self, result, discard_before: float | str | None = "bound",
                 features=("t", "q1", "q2")) -> IdentificationSamples:
         """Identification data from a result whose simulation ran this sampler.
 
@@ -92,11 +92,12 @@ class IntegrateAndDump:
         result : SimulationResult
             Result of :func:`rehabgp.simulate` with ``sampler=`` set to a sampler of this rate
             and an estimator.
-        discard_before : float or "bound", optional
+        discard_before : float, "bound" or None
             Drop windows that start before this time (s, on the clock of ``result.t``).
-            ``"bound"`` drops those that start before the Lemma-1 convergence bound computed
-            from the run's initial error ``result.psi[0]`` and the estimator that ran
-            (``result.t[0] + FiniteTimeEstimator.run_convergence_bound(result)``).
+            ``"bound"`` (default) drops those that start before the Lemma-1 convergence bound
+            computed from the run's initial error ``result.psi[0]`` and the estimator that ran
+            (``result.t[0] + FiniteTimeEstimator.run_convergence_bound(result)``), when the
+            estimate has no guarantee yet; ``None`` keeps every window.
         features : sequence of str
             Names from ``("t", "q1", "q2", "qd1", "qd2")``.
         """
