@@ -18,8 +18,12 @@ FL = rg.FeedbackLinearization
 
 
 def run(T, est, dynamics="eq35", control_dt=1e-3, sensor=None, **kw):
-    return rg.simulate(T, 1e-4, dynamics=dynamics, controller=FL(), estimator=est,
-                       control_dt=control_dt, sensor=sensor, **kw)
+    # some runs violate the sliding condition on purpose; these tests check the warning of an
+    # explicit check_sliding_condition call, not one simulate() may issue itself
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", SlidingConditionWarning)
+        return rg.simulate(T, 1e-4, dynamics=dynamics, controller=FL(), estimator=est,
+                           control_dt=control_dt, sensor=sensor, **kw)
 
 
 def no_warning_check(res):
@@ -285,3 +289,16 @@ def test_short_run_is_not_checked():
     res = run(0.1, est)  # shorter than the Lemma-1 bound
     out = no_warning_check(res)
     assert out["checked"] is False and out["satisfied"]
+
+
+def test_decimated_log_uses_the_sampler_or_is_not_checked():
+    est = rg.FiniteTimeEstimator(variant="compensated")
+    full = no_warning_check(run(5.0, est))
+    sampled = no_warning_check(run(5.0, est, log_every=10, sampler=rg.IntegrateAndDump(50.0)))
+    assert sampled["checked"] and sampled["satisfied"]
+    assert sampled["h_l1_max"] == pytest.approx(full["h_l1_max"], abs=full["resolution"])
+    bare = no_warning_check(run(5.0, est, log_every=10))
+    assert bare["checked"] is False
+    res = run(2.0, est, dynamics=h_big, log_every=10, sampler=rg.IntegrateAndDump(50.0))
+    with pytest.warns(SlidingConditionWarning, match=r"nu = 6 rad/s\^2 does not exceed"):
+        check_sliding_condition(res)

@@ -300,9 +300,9 @@ class FiniteTimeEstimator:
 
         ``p_max`` is the largest |p_i| of the nominal model along the logged *measured* state;
         ``h_max`` the largest |local mean of h_hat_i| over ``window`` s after the Lemma-1
-        bound (``nu`` when the run is too short for one window, which is a valid bound under
-        the sliding condition); ``noise`` is 4 standard deviations plus half a quantisation
-        step of the velocity sensor. The true h is not used.
+        bound (``nu`` when there is no such mean, a valid bound under the sliding condition;
+        see :func:`check_sliding_condition`); ``noise`` is 4 standard deviations plus half a
+        quantisation step of the velocity sensor. The true h is not used.
         """
         meta = _require_estimator(result)
         p_max = float(np.max(np.abs(nominal_drift(result))))
@@ -360,15 +360,17 @@ class FiniteTimeEstimator:
 def _local_mean(result, after: float, window: float) -> np.ndarray:
     """Sliding means of h_hat over ``window`` s, for windows starting ``after`` s into the run.
 
-    Uses the full-rate log when every tick was logged; otherwise the sampler's window averages
-    when there are any (a decimated switching signal would alias), else the decimated log.
+    Uses the full-rate log when every tick was logged, otherwise the sampler's window averages;
+    with neither it returns nothing, since the mean of a decimated switching signal aliases.
     Returns shape (m, 2), possibly m = 0.
     """
     meta = result.metadata
     t = result.t - result.t[0]
-    step = meta["control_dt"] * meta.get("log_every", 1)
+    step = meta["control_dt"]
     values = result.h_hat
-    if meta.get("log_every", 1) > 1 and result.samples is not None and len(result.samples):
+    if meta.get("log_every", 1) > 1:
+        if result.samples is None or not len(result.samples):
+            return np.zeros((0, 2))
         rate = meta["sampler"]["rate"]
         step = 1.0 / rate
         t = result.samples[:, 0] - result.t[0] - 0.5 * (1.0 / rate - meta["control_dt"])
@@ -382,7 +384,8 @@ def _local_mean(result, after: float, window: float) -> np.ndarray:
 
 
 def check_sliding_condition(result, estimator: FiniteTimeEstimator | None = None,
-                            window: float = LOCAL_MEAN_WINDOW, warn: bool = True) -> dict:
+                            window: float = LOCAL_MEAN_WINDOW, warn: bool = True,
+                            stacklevel: int = 2) -> dict:
     """Check from a run's own signals that the sliding condition ``nu > ||h||_1`` held.
 
     The true h is unknown on a robot, but after convergence the local mean of h_hat is h: the
@@ -397,7 +400,8 @@ def check_sliding_condition(result, estimator: FiniteTimeEstimator | None = None
     does not stay inside the chatter band from the Lemma-1 bound on (the guarantee is void in
     both cases). Note that the paper's condition is sufficient: the two channels of psi are
     decoupled and each only needs ``nu > |h_i|``, which is also reported. A run too short to
-    hold one window after the bound is not checked (``checked`` is False, no warning).
+    hold one window after the bound is not checked (``checked`` is False, no warning), nor is
+    one logged with ``log_every > 1`` and no sampler.
 
     Parameters
     ----------
@@ -410,6 +414,9 @@ def check_sliding_condition(result, estimator: FiniteTimeEstimator | None = None
         (``resolution`` falls as 1 / window) but smooth fast changes of h.
     warn : bool
         Issue the warning (otherwise only return the numbers).
+    stacklevel : int
+        Passed to :func:`warnings.warn` (3 attributes it to the caller of a function that
+        calls this one, such as :func:`rehabgp.simulate`).
 
     Returns
     -------
@@ -455,5 +462,5 @@ def check_sliding_condition(result, estimator: FiniteTimeEstimator | None = None
                        f"Lemma-1 bound {bound:.3g} s (nu = {est.nu:g}, estimated ||h||_1 = "
                        f"{h_l1:.3g})")
         warnings.warn("sliding condition nu > ||h||_1 fails, the finite-time guarantee is "
-                      "void: " + "; ".join(why), SlidingConditionWarning, stacklevel=2)
+                      "void: " + "; ".join(why), SlidingConditionWarning, stacklevel=stacklevel)
     return out
