@@ -103,7 +103,7 @@ def as_array(
             s is None or s == a for s, a in zip(shape, arr.shape)
         )
         if not ok:
-            want = "(" + ", ".join("n" if s is None else str(s) for s in shape) + ")"
+            want = str(tuple("n" if s is None else s for s in shape)).replace("'", "")
             raise ValueError(f"{name} must have shape {want}, got {arr.shape}")
     if not allow_nonfinite and not np.all(np.isfinite(arr)):
         raise ValueError(f"{name} must contain only finite values (found NaN or inf)")

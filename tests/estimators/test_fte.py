@@ -50,7 +50,7 @@ def no_warning_check(res):
     (dict(p0=5, q0=5), ValueError, r"p0 must be smaller than q0"),
     (dict(variant="fast"), ValueError, r"variant must be one of 'paper', 'compensated'"),
     (dict(boundary_layer=0.0), ValueError, r"boundary_layer must be > 0"),
-    (dict(xi0=[1.0]), ValueError, r"xi0 must have shape \(2\)"),
+    (dict(xi0=[1.0]), ValueError, r"xi0 must have shape \(2,\)"),
 ])
 def test_constructor_validation_names_the_argument(kwargs, exc, match):
     with pytest.raises(exc, match=match):
@@ -63,7 +63,7 @@ def test_method_validation():
         est.chatter_band(0.0)
     with pytest.raises(ValueError, match=r"p_max must be >= 0"):
         est.chatter_band(1e-3, p_max=-1.0)
-    with pytest.raises(ValueError, match=r"psi0 must have shape \(2\)"):
+    with pytest.raises(ValueError, match=r"psi0 must have shape \(2,\)"):
         est.convergence_time_bound([1.0, 2.0, 3.0])
     bare = rg.simulate(0.01, 1e-3)
     for f in (est.observed_convergence_time, check_sliding_condition):

@@ -184,7 +184,7 @@ def test_module_function_reference(tmp_path):
         (dict(dt=0.0), "dt must be > 0.0, got 0.0"),
         (dict(T=1e-4, dt=1e-3), r"T must be >= dt = 0.001, got 0.0001"),
         (dict(dt=float("nan")), "dt must be finite"),
-        (dict(q0=(0.0,)), r"q0 must have shape \(2\), got \(1,\)"),
+        (dict(q0=(0.0,)), r"q0 must have shape \(2,\), got \(1,\)"),
         (dict(qd0=(np.inf, 0.0)), "qd0 must contain only finite values"),
         (dict(dynamics="eq99"), "unknown dynamics 'eq99'; known scenarios: eq35, eq36"),
         (dict(control_dt=1.5e-3), "control_dt must be a whole multiple of dt"),

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from rehabgp._validation import check_choice
 from rehabgp.robot import kernels as K
 from rehabgp.robot.params import RobotParams
 
@@ -80,6 +81,7 @@ class AnalyticPlant(Plant):
         self._mv = self.params.packed()
 
     def advance(self, t, x, tau, n_steps, dt, method, h):
+        method = check_choice("method", method, METHODS)
         mv, t1, t2 = self._mv, float(tau[0]), float(tau[1])
         state = np.array(x, dtype=float)
 

@@ -16,7 +16,7 @@ from rehabgp.control.feedback_linearization import (
     FeedbackLinearization,
 )
 from rehabgp.dynamics.scenarios import Scenario, make_scenario
-from rehabgp.estimators.fte import VARIANT_CODES, FiniteTimeEstimator
+from rehabgp.estimators.fte import VARIANT_CODES, FiniteTimeEstimator, check_sliding_condition
 from rehabgp.estimators.sampling import IntegrateAndDump
 from rehabgp.robot.params import RobotParams
 from rehabgp.signals import paper_reference
@@ -323,4 +323,6 @@ def simulate(
             f"(q = {state[:2].tolist()}, qd = {state[2:].tolist()})",
             t_fail, state, result)
     metadata["status"] = "ok"
+    if estimator is not None:
+        check_sliding_condition(result, estimator, stacklevel=3)
     return result
