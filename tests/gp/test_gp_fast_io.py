@@ -76,7 +76,7 @@ def test_fast_predictor_wrapper(fitted):
         mean, std = fp(z, return_std=True)
         np.testing.assert_allclose(mean, ref_m[i], rtol=0, atol=1e-10)
         np.testing.assert_allclose(std, ref_s[i], rtol=0, atol=1e-10)
-    with pytest.raises(ValueError, match=r"z must have shape \(3\), got \(2,\)"):
+    with pytest.raises(ValueError, match=r"z must have shape \(3,?\), got \(2,\)"):
         fp(Xt[0, :2])
 
 
@@ -214,3 +214,20 @@ def test_load_foreign_and_future_files(fitted, tmp_path):
     with pytest.raises(ValueError, match=r"cannot read"):
         UniversalKriging.load(tmp_path / "text.npz")
     assert zipfile.is_zipfile(path)
+
+
+@pytest.mark.parametrize("d", [1, 2, 4, 5, 7])
+def test_fast_predictor_any_dimension(d):
+    """d <= 4 takes the scalar fast path, larger d the generic loop; both equal predict()."""
+    rng = np.random.default_rng(d)
+    X = rng.uniform(-2.0, 3.0, (40, d))
+    y = np.sin(X).sum(axis=1) + 0.05 * rng.standard_normal(40)
+    model = UniversalKriging(trend="quadratic" if d <= 2 else "linear", random_state=0,
+                             n_restarts=0).fit(X, y)
+    fp = model.fast_predictor()
+    Xt = rng.uniform(-2.0, 3.0, (10, d))
+    ref_m, ref_s = model.predict(Xt, return_std=True)
+    for z, m, s in zip(Xt, ref_m, ref_s):
+        mean, std = fp(z, return_std=True)
+        assert abs(mean - m) < 1e-10 and abs(std - s) < 1e-10
+        assert abs(fp(z) - m) < 1e-10

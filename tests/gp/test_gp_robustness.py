@@ -126,9 +126,9 @@ def test_wrong_shapes(data):
     model = UniversalKriging(optimize=False).fit(X, y)
     with pytest.raises(ValueError, match=r"X must have shape \(n, 3\), got \(4, 2\)"):
         model.predict(X[:4, :2])
-    with pytest.raises(ValueError, match=r"theta must have shape \(3\), got \(2,\)"):
+    with pytest.raises(ValueError, match=r"theta must have shape \(3,?\), got \(2,\)"):
         model.log_likelihood([1.0, 2.0], 0.1)
-    with pytest.raises(ValueError, match=r"theta0 must have shape \(3\)"):
+    with pytest.raises(ValueError, match=r"theta0 must have shape \(3,?\)"):
         UniversalKriging(theta0=[1.0, 1.0]).fit(X, y)
 
 

@@ -24,20 +24,45 @@ __all__ = ["FastPredictor", "predict_mean_point", "predict_point"]
 
 
 @numba.njit(cache=True)
+def _scaled_coord(z, x_shift, x_scale, omega, j, k, d):
+    """(scaled coordinate k, its weight omega[j, k], column to read); weight 0 if k >= d."""
+    if k < d:
+        return (z[k] - x_shift[k]) / x_scale[k], omega[j, k], k
+    return 0.0, 0.0, d - 1
+
+
+@numba.njit(cache=True)
 def _point_mean(z, Xs, x_shift, x_scale, omega, alpha, beta, trend_code, j, r):
     """Scaled-unit mean of output ``j`` at raw point ``z``; fills ``r`` (n,) if it has length n."""
     n, d = Xs.shape
     keep = r.shape[0] == n
     acc = 0.0
-    for i in range(n):
-        s = 0.0
-        for k in range(d):
-            t = (z[k] - x_shift[k]) / x_scale[k] - Xs[i, k]
-            s += omega[j, k] * t * t
-        v = math.exp(-s)
-        if keep:
-            r[i] = v
-        acc += alpha[j, i] * v
+    if d <= 4:
+        # fast path: the scaled query held in scalars (no per-sample divisions, no buffer);
+        # missing dimensions get weight 0 and re-read column d - 1
+        z0, w0, c0 = _scaled_coord(z, x_shift, x_scale, omega, j, 0, d)
+        z1, w1, c1 = _scaled_coord(z, x_shift, x_scale, omega, j, 1, d)
+        z2, w2, c2 = _scaled_coord(z, x_shift, x_scale, omega, j, 2, d)
+        z3, w3, c3 = _scaled_coord(z, x_shift, x_scale, omega, j, 3, d)
+        for i in range(n):
+            t0 = z0 - Xs[i, c0]
+            t1 = z1 - Xs[i, c1]
+            t2 = z2 - Xs[i, c2]
+            t3 = z3 - Xs[i, c3]
+            v = math.exp(-(w0 * t0 * t0 + w1 * t1 * t1 + w2 * t2 * t2 + w3 * t3 * t3))
+            if keep:
+                r[i] = v
+            acc += alpha[j, i] * v
+    else:
+        for i in range(n):
+            s = 0.0
+            for k in range(d):
+                t = (z[k] - x_shift[k]) / x_scale[k] - Xs[i, k]
+                s += omega[j, k] * t * t
+            v = math.exp(-s)
+            if keep:
+                r[i] = v
+            acc += alpha[j, i] * v
     # trend b(zs)^T beta, column order as rehabgp.gp._core.polynomial_basis
     acc += beta[j, 0]
     if trend_code >= 1:

@@ -52,16 +52,17 @@ _DEFAULT_NUGGET0 = 1e-2
 _DEFAULT_NUGGET_BOUNDS = (100.0 * np.finfo(float).eps, 10.0)
 #: jitter ladder tried (added to the diagonal of K) when the Cholesky factorisation fails
 _JITTERS = (0.0, *(10.0**k for k in range(-14, -1)))
-#: below this many samples BLAS runs single-threaded (thread start-up costs more than it saves,
-#: and on a loaded machine OpenBLAS threads can make small factorisations 100x slower)
-_BLAS_SINGLE_THREAD_N = 512
+#: BLAS threads used inside fit/predict/log_likelihood (None: leave the library default). On a
+#: shared 2-core machine OpenBLAS's threads made a 1000-point Cholesky 50-100x slower than one
+#: thread (measured), and a second thread gains at most ~1.7x when the cores are idle.
+BLAS_THREADS: int | None = 1
 _blas_controller = None
 
 
-def _blas_threads(n: int):
-    """Context manager limiting BLAS to one thread for small problems (needs threadpoolctl)."""
+def _blas_threads():
+    """Context manager limiting BLAS to ``BLAS_THREADS`` threads (needs threadpoolctl)."""
     global _blas_controller
-    if n >= _BLAS_SINGLE_THREAD_N:
+    if BLAS_THREADS is None:
         return contextlib.nullcontext()
     if _blas_controller is None:
         try:
@@ -72,7 +73,7 @@ def _blas_threads(n: int):
             _blas_controller = ThreadpoolController()
     if _blas_controller is False:  # pragma: no cover
         return contextlib.nullcontext()
-    return _blas_controller.limit(limits=1, user_api="blas")
+    return _blas_controller.limit(limits=BLAS_THREADS, user_api="blas")
 
 
 class _Factor:
@@ -226,6 +227,9 @@ class UniversalKriging:
     output) on the shared inputs. Degenerate outputs (``sigma2_hat`` numerically zero at the
     initial hyperparameters, e.g. constant targets) are not optimised: they keep the initial
     hyperparameters, get ``sigma2_ = 0`` (predictive std 0) and a :class:`RuntimeWarning`.
+
+    BLAS runs single-threaded inside the model's methods (``rehabgp.gp.kriging.BLAS_THREADS``;
+    set it to None to keep the library default), see the comment there.
     """
 
     def __init__(
@@ -419,7 +423,7 @@ class UniversalKriging:
         self._y_shift, self._y_scale, self._B, self._Ys = y_shift, y_scale, B, Ys
         self._p = p
         omega, lam = np.empty((m, d)), np.empty(m)
-        with _blas_threads(n):
+        with _blas_threads():
             for j in range(m):
                 omega[j], lam[j] = self._fit_output(Xs, B, Ys[:, j], starts, bounds, estimate, j)
             self.X_train_, self.y_train_ = X.copy(), Y2.copy()
@@ -588,7 +592,7 @@ class UniversalKriging:
         if j >= m:
             raise ValueError(f"output must be < n_outputs_={m}, got {j}")
         omega_s = theta * self._x_scale**2
-        with _blas_threads(self._Xs.shape[0]):
+        with _blas_threads():
             fac = _Factor(self._Xs, self._B, self._Ys[:, j], omega_s, lam)
             value = fac.loglik() - self._Ys.shape[0] * math.log(self._y_scale[j])
             if return_gradient:
@@ -639,7 +643,7 @@ class UniversalKriging:
         std = np.empty((ns, m)) if return_std else None
         cov = np.empty((ns, ns, m)) if return_cov else None
         r = np.empty((ns, self._Xs.shape[0]))
-        with _blas_threads(self._Xs.shape[0]):
+        with _blas_threads():
             for j in range(m):
                 corr_cross(Zs, self._Xs, self._omega_s[j], r)
                 mean[:, j] = bst @ self._beta[j] + r @ self._alpha[j]
