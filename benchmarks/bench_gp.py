@@ -28,6 +28,8 @@ The last line printed is ``fit_speedup_vs_sklearn_n1000=<x> predict_us_n1000=<us
 from __future__ import annotations
 
 import argparse
+import contextlib
+import io
 import time
 import warnings
 
@@ -82,7 +84,9 @@ class _SMT:
         self.sm = KRG(poly="constant", corr="squar_exp", eval_noise=True, n_start=STARTS,
                       print_global=False, seed=0)
         self.sm.set_training_values(X, y)
-        with warnings.catch_warnings():
+        # SMT prints every failed Cholesky with the full eigenvalue list (and computes it, which
+        # is part of its fit time); keep it off the report
+        with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()):
             warnings.simplefilter("ignore")
             self.sm.train()
 

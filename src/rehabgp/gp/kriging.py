@@ -724,7 +724,15 @@ class UniversalKriging:
         """Save the fitted model to ``path`` (npz, exactly that name), atomically.
 
         The file holds a format name and version, the constructor arguments, the training data,
-        the scaling and the fitted hyperparameters; the factorisations are recomputed on load.
+        the scaling and the fitted hyperparameters; the factorisations are recomputed on load
+        (and the stored log-likelihood re-checked). A ``numpy.random.Generator`` random_state is
+        stored as None. The file is written to a temporary file in the same folder, then moved
+        into place with ``os.replace``.
+
+        Parameters
+        ----------
+        path : str or os.PathLike
+            Destination (no extension is added).
 
         Raises
         ------
@@ -772,6 +780,15 @@ class UniversalKriging:
     @classmethod
     def load(cls, path) -> UniversalKriging:
         """Load a model written by :meth:`save`.
+
+        Parameters
+        ----------
+        path : str or os.PathLike
+
+        Returns
+        -------
+        model : UniversalKriging
+            Fitted; predictions identical to the saved model's.
 
         Raises
         ------
