@@ -1,0 +1,72 @@
+"""Evaluation metrics of identification and tracking (issue 5's definitions)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from rehabgp._validation import as_array
+
+__all__ = ["identification_metrics", "tracking_metrics"]
+
+
+def identification_metrics(y_true, mean, std, y_train) -> list[dict]:
+    """Per-output accuracy and calibration of a probabilistic prediction on a test set.
+
+    Parameters
+    ----------
+    y_true : array_like, shape (n, m)
+        True values (the window-averaged true h on the test windows), rad/s^2.
+    mean, std : array_like, shape (n, m)
+        Predictive mean and standard deviation of the latent function.
+    y_train : array_like, shape (k, m)
+        Training targets; the trivial model N(mean, var) of MSLL is fitted on them.
+
+    Returns
+    -------
+    list of dict
+        For each output: ``rmse``; ``nrmse`` (RMSE over the range of ``y_true``); ``r2``;
+        ``coverage95`` (fraction of ``y_true`` inside mean +- 1.96 std); ``msll`` (mean
+        standardised log loss: the Gaussian negative log predictive density minus that of the
+        trivial model, Rasmussen & Williams eq. 2.34; negative is better than trivial).
+    """
+    y = as_array("y_true", y_true, ndim=2)
+    mu = as_array("mean", mean, shape=y.shape)
+    sd = as_array("std", std, shape=y.shape)
+    ytr = as_array("y_train", y_train, ndim=2)
+    out = []
+    for j in range(y.shape[1]):
+        err = y[:, j] - mu[:, j]
+        rmse = float(np.sqrt(np.mean(err**2)))
+        span = float(np.ptp(y[:, j]))
+        ss_tot = float(np.sum((y[:, j] - y[:, j].mean()) ** 2))
+        var = np.maximum(sd[:, j] ** 2, 1e-300)
+        nlpd = 0.5 * np.log(2 * np.pi * var) + err**2 / (2 * var)
+        m0, v0 = ytr[:, j].mean(), max(ytr[:, j].var(), 1e-300)
+        nlpd0 = 0.5 * np.log(2 * np.pi * v0) + (y[:, j] - m0) ** 2 / (2 * v0)
+        out.append({
+            "rmse": rmse,
+            "nrmse": rmse / span if span > 0 else float("nan"),
+            "r2": 1.0 - float(np.sum(err**2)) / ss_tot if ss_tot > 0 else float("nan"),
+            "coverage95": float(np.mean(np.abs(err) <= 1.96 * sd[:, j])),
+            "msll": float(np.mean(nlpd - nlpd0)),
+        })
+    return out
+
+
+def tracking_metrics(t, q, q_ref, tau, start: float) -> dict:
+    """RMS tracking error after ``start``, peak torque and torque roughness, per joint.
+
+    Roughness is the RMS of the torque's change from one logged control step to the next
+    (N m per step), over the same interval.
+    """
+    t = as_array("t", t, ndim=1)
+    late = t >= start
+    if late.sum() < 2:
+        raise ValueError(f"start = {start} s leaves fewer than 2 samples of a {t[-1]:.3g} s run")
+    e = as_array("q", q, ndim=2)[late] - as_array("q_ref", q_ref, ndim=2)[late]
+    tau = as_array("tau", tau, ndim=2)[late]
+    return {
+        "rms_error": np.sqrt(np.mean(e**2, axis=0)).tolist(),
+        "max_abs_torque": np.abs(tau).max(axis=0).tolist(),
+        "torque_roughness": np.sqrt(np.mean(np.diff(tau, axis=0) ** 2, axis=0)).tolist(),
+    }
