@@ -101,6 +101,18 @@ def _check_value(where: str, section: str, key: str, value, default):
     return value
 
 
+def _check_table(where: str, name: str, table, allowed: tuple) -> None:
+    """An optional sub-table whose keys must come from ``allowed``."""
+    if table is None:
+        return
+    if not isinstance(table, dict):
+        raise ConfigError(f"{where}: [{name}] must be a table of {', '.join(allowed)}")
+    unknown = sorted(set(table) - set(allowed))
+    if unknown:
+        raise ConfigError(f"{where}: [{name}] unknown key(s) {unknown}; "
+                          f"allowed: {', '.join(allowed)}")
+
+
 def _check_special(where: str, cfg: dict) -> None:
     """Keys whose rules do not follow from the type of their default."""
     nug = cfg["gp"]["nugget"]
@@ -127,25 +139,10 @@ def _check_special(where: str, cfg: dict) -> None:
         raise ConfigError(f"{where}: [identification] test_fraction must be in (0, 1), "
                           f"got {frac!r}")
     for section in ("robot", "plant"):
-        params = cfg[section]["params"]
-        if params is None:
-            continue
-        if not isinstance(params, dict):
-            raise ConfigError(f"{where}: [{section}.params] must be a table of "
-                              f"{', '.join(_PARAM_KEYS)}")
-        unknown = sorted(set(params) - set(_PARAM_KEYS))
-        if unknown:
-            raise ConfigError(f"{where}: [{section}.params] unknown key(s) {unknown}; "
-                              f"allowed: {', '.join(_PARAM_KEYS)}")
+        _check_table(where, f"{section}.params", cfg[section]["params"], _PARAM_KEYS)
     ref = cfg["controller"]["reference"]
+    _check_table(where, "controller.reference", ref, _REFERENCE_KEYS)
     if ref is not None:
-        if not isinstance(ref, dict):
-            raise ConfigError(f"{where}: [controller.reference] must be a table of "
-                              f"{', '.join(_REFERENCE_KEYS)}")
-        unknown = sorted(set(ref) - set(_REFERENCE_KEYS))
-        if unknown:
-            raise ConfigError(f"{where}: [controller.reference] unknown key(s) {unknown}; "
-                              f"allowed: {', '.join(_REFERENCE_KEYS)}")
         if "amplitude" not in ref or "omega" not in ref:
             raise ConfigError(f"{where}: [controller.reference] needs amplitude and omega")
     if "gp" in cfg["control"]["compensations"] and \

@@ -16,6 +16,7 @@ import numpy as np
 from rehabgp.control import FeedbackLinearization
 from rehabgp.dynamics import make_scenario
 from rehabgp.estimators import FiniteTimeEstimator, IdentificationSamples, IntegrateAndDump
+from rehabgp.experiments.config import ConfigError
 from rehabgp.experiments.metrics import identification_metrics, tracking_metrics
 from rehabgp.gp import UniversalKriging
 from rehabgp.robot import RobotParams
@@ -60,7 +61,18 @@ def _params(section: dict, base: RobotParams | None = None) -> RobotParams:
 
 
 def build_setup(cfg: dict) -> Setup:
-    """Build the robot, plant, dynamics, estimator and sensor of a validated configuration."""
+    """Build the robot, plant, dynamics, estimator and sensor of a validated configuration.
+
+    A value that passes the schema but not the constructors (a negative mass, an even p0, an
+    unknown scenario option) raises :class:`ConfigError` naming the file.
+    """
+    try:
+        return _build_setup(cfg)
+    except (ValueError, TypeError) as exc:
+        raise ConfigError(f"{cfg.get('_source', '<config>')}: {exc}") from None
+
+
+def _build_setup(cfg: dict) -> Setup:
     params = _params(cfg["robot"])
     true_params = _params(cfg["plant"], params)
     if cfg["plant"]["mass_scale"] != 1.0:

@@ -31,11 +31,7 @@ class KneeRobot:
     """
 
     def __init__(self, params: RobotParams | None = None) -> None:
-        if params is None:
-            params = RobotParams.default()
-        if not isinstance(params, RobotParams):
-            raise TypeError(f"params must be a RobotParams, got {type(params).__name__}")
-        self.params = params
+        self.params = params = RobotParams.coerce(params)
         self._mv = params.packed()
 
     def __repr__(self) -> str:

@@ -109,6 +109,15 @@ class RobotParams:
             g=g,
         )
 
+    @classmethod
+    def coerce(cls, value, name: str = "params") -> RobotParams:
+        """``value`` itself if it is a RobotParams, the default preset if it is None."""
+        if value is None:
+            return cls.default()
+        if not isinstance(value, cls):
+            raise TypeError(f"{name} must be a RobotParams, got {type(value).__name__}")
+        return value
+
     def replace(self, **changes: float) -> RobotParams:
         """Return a validated copy with some fields changed."""
         unknown = set(changes) - {f.name for f in dataclasses.fields(self)}

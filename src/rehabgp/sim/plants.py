@@ -28,11 +28,7 @@ class Plant:
     compiled = False
 
     def __init__(self, params: RobotParams | None = None) -> None:
-        if params is None:
-            params = RobotParams.default()
-        if not isinstance(params, RobotParams):
-            raise TypeError(f"params must be a RobotParams, got {type(params).__name__}")
-        self.params = params
+        self.params = params = RobotParams.coerce(params)
 
     def advance(self, t: float, x: np.ndarray, tau: np.ndarray, n_steps: int, dt: float,
                 method: str, h) -> np.ndarray:

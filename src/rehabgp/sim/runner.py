@@ -172,12 +172,9 @@ def simulate(
     q0 = as_array("q0", q0, shape=(2,))
     qd0 = as_array("qd0", qd0, shape=(2,))
 
-    params = RobotParams.default() if params is None else params
-    if not isinstance(params, RobotParams):
-        raise TypeError(f"params must be a RobotParams, got {describe(params)}")
-    true_params = params if true_params is None else true_params
-    if not isinstance(true_params, RobotParams):
-        raise TypeError(f"true_params must be a RobotParams, got {describe(true_params)}")
+    params = RobotParams.coerce(params)
+    true_params = params if true_params is None else RobotParams.coerce(true_params,
+                                                                          "true_params")
     plant = _resolve_plant(plant, true_params)
     h = make_scenario(dynamics, plant.params, **(dynamics_options or {}))
 
