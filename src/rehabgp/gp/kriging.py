@@ -32,6 +32,7 @@ from numbers import Integral
 import numpy as np
 from scipy import linalg, optimize
 from scipy.linalg import lapack
+from threadpoolctl import ThreadpoolController
 
 from .._validation import as_array, check_int, check_real, describe
 from ._core import TREND_CODES, corr_cross, corr_matrix, grad_log_omega, polynomial_basis
@@ -60,19 +61,12 @@ _blas_controller = None
 
 
 def _blas_threads():
-    """Context manager limiting BLAS to ``BLAS_THREADS`` threads (needs threadpoolctl)."""
+    """Context manager limiting BLAS to ``BLAS_THREADS`` threads."""
     global _blas_controller
     if BLAS_THREADS is None:
         return contextlib.nullcontext()
     if _blas_controller is None:
-        try:
-            from threadpoolctl import ThreadpoolController
-        except ImportError:  # pragma: no cover - optional dependency
-            _blas_controller = False
-        else:
-            _blas_controller = ThreadpoolController()
-    if _blas_controller is False:  # pragma: no cover
-        return contextlib.nullcontext()
+        _blas_controller = ThreadpoolController()
     return _blas_controller.limit(limits=BLAS_THREADS, user_api="blas")
 
 
