@@ -111,8 +111,6 @@ def test_non_positive_numbers_are_rejected_by_the_parser(tmp_path, capsys, optio
     assert not (tmp_path / "x").exists()  # rejected before anything is written
 
 
-@pytest.mark.xfail(strict=True, reason="argparse prints its multi-line usage before the error "
-                   "line; the CLI contract is one line per error")
 def test_parser_errors_are_one_line(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["simulate", "--out", str(tmp_path / "x"), "--dt", "-1"])
@@ -138,7 +136,7 @@ def test_diverging_run_exits_1_with_one_line(tmp_path, capsys):
     line = _one_line(capsys.readouterr().err)
     assert line.startswith("rehabgp: run failed: simulation diverged at t = ")
     assert "joint limits" in line
-    assert not any(out.iterdir())  # no outputs of a failed run
+    assert not out.exists() or not any(out.iterdir())  # no outputs of a failed run
 
 
 def test_simulate_help_mentions_every_option(capsys):

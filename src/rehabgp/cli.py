@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import warnings
 from pathlib import Path
 
 __all__ = ["main"]
@@ -23,13 +24,17 @@ class CliError(Exception):
 
 
 def _prepare_out(out: str, force: bool) -> Path:
+    """Check the output folder; it is created only when the first output is written."""
     path = Path(out)
     if path.exists() and not path.is_dir():
         raise CliError(f"--out {out} exists and is not a folder")
     if path.is_dir() and any(path.iterdir()) and not force:
         raise CliError(f"--out {out} already holds files; pass --force to replace them")
-    path.mkdir(parents=True, exist_ok=True)
     return path
+
+
+def _one_line_warning(message, category, filename, lineno, file=None, line=None):
+    print(f"rehabgp: warning: {message}", file=sys.stderr)
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
@@ -82,11 +87,18 @@ def _positive_float(text: str) -> float:
     return value
 
 
+class _Parser(argparse.ArgumentParser):
+    """An argument parser whose errors are one line (no usage block), exit code 2."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of the ``rehabgp`` command."""
     from rehabgp import SCENARIOS, __version__
 
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="rehabgp",
         description="Identification and control of a 2-DoF knee rehabilitation robot with "
         "unknown dynamics (finite-time estimator + universal-kriging GP).",
@@ -98,7 +110,7 @@ def build_parser() -> argparse.ArgumentParser:
     common.add_argument("--out", required=True, metavar="DIR",
                         help="output folder (created if missing)")
     common.add_argument("--force", action="store_true",
-                        help="replace the contents of a non-empty output folder")
+                        help="write into a non-empty output folder, replacing earlier outputs")
     common.add_argument("--quiet", action="store_true",
                         help="no progress bar and no summary on the terminal")
 
@@ -165,20 +177,22 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     from rehabgp import SimulationDiverged
 
-    try:
-        return args.func(args)
-    except CliError as exc:
-        print(f"rehabgp: error: {exc}", file=sys.stderr)
-        return exc.code
-    except SimulationDiverged as exc:
-        print(f"rehabgp: run failed: {exc}", file=sys.stderr)
-        return 1
-    except (ValueError, TypeError) as exc:
-        print(f"rehabgp: error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("rehabgp: interrupted", file=sys.stderr)
-        return 130
+    with warnings.catch_warnings():
+        warnings.showwarning = _one_line_warning
+        try:
+            return args.func(args)
+        except CliError as exc:
+            print(f"rehabgp: error: {exc}", file=sys.stderr)
+            return exc.code
+        except SimulationDiverged as exc:
+            print(f"rehabgp: run failed: {exc}", file=sys.stderr)
+            return 1
+        except (ValueError, TypeError) as exc:
+            print(f"rehabgp: error: {exc}", file=sys.stderr)
+            return 2
+        except KeyboardInterrupt:
+            print("rehabgp: interrupted", file=sys.stderr)
+            return 130
 
 
 if __name__ == "__main__":

@@ -227,8 +227,6 @@ def test_bad_option_names_and_types_name_the_scenario(name, options):
         make_scenario(name, P, **options)
 
 
-@pytest.mark.xfail(strict=True, reason="make_scenario wraps only TypeError: a bad option value "
-                   "raises a ValueError that does not name the scenario")
 @pytest.mark.parametrize(("name", "options"), [
     ("friction", {"viscous": (-1.0, 0.0)}),
     ("friction", {"smoothing": -0.1}),

@@ -238,7 +238,7 @@ def make_scenario(spec, params: RobotParams, base_dir=None, **options):
             raise ValueError(f"unknown dynamics {spec!r}; known scenarios: {known}")
         try:
             return factory(params, **options)
-        except TypeError as exc:
+        except (TypeError, ValueError) as exc:
             raise ValueError(f"bad options for scenario {spec!r}: {exc}") from None
     if callable(spec):
         if options:
