@@ -1,0 +1,201 @@
+"""Reproduction of the paper's examples with the shipped configurations (issue 5 targets),
+the outputs they write, determinism, and rerunning into an existing folder."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from rehabgp._io import load_container
+from rehabgp.cli import main
+from rehabgp.experiments import load_config, reproduce, run_experiment
+from rehabgp.experiments.runner import example_config_path
+
+pytestmark = pytest.mark.slow
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+OUTPUT_KEYS = {"rmse", "nrmse", "r2", "coverage95", "msll"}
+COMPENSATIONS = ("none", "fte", "gp", "oracle")
+
+
+@pytest.fixture(scope="module")
+def repro(tmp_path_factory):
+    """Run all three examples once; returns (root folder, metrics by example)."""
+    root = tmp_path_factory.mktemp("reproduce")
+    metrics = reproduce("all", root, quiet=True, print_summary=False)
+    return root, metrics
+
+
+def _strict_json(path: Path) -> dict:
+    def no_constant(name):
+        raise ValueError(f"{path}: non-finite {name} in JSON")
+    return json.loads(path.read_text(), parse_constant=no_constant)
+
+
+def _is_png(path: Path) -> bool:
+    with open(path, "rb") as fh:
+        return fh.read(8) == PNG_MAGIC
+
+
+def _without_timing(obj):
+    if isinstance(obj, dict):
+        return {k: _without_timing(v) for k, v in obj.items() if not k.endswith("_seconds")}
+    if isinstance(obj, list):
+        return [_without_timing(v) for v in obj]
+    return obj
+
+
+def test_reproduce_returns_metrics_written_to_disk(repro):
+    root, metrics = repro
+    assert set(metrics) == {"example1", "example2", "example3"}
+    for name, m in metrics.items():
+        assert _strict_json(root / name / "metrics.json") == m
+        assert m["experiment"] == name
+
+
+@pytest.mark.parametrize("name", ["example1", "example2"])
+def test_identification_metrics_schema(repro, name):
+    root, _ = repro
+    m = _strict_json(root / name / "metrics.json")
+    ident = m["identification"]
+    assert len(ident["outputs"]) == 2
+    for o in ident["outputs"]:
+        assert set(o) >= OUTPUT_KEYS
+        assert all(isinstance(o[k], float) for k in OUTPUT_KEYS)
+    assert isinstance(ident["n_train"], int) and isinstance(ident["n_test"], int)
+    assert ident["n_train"] > 0 and ident["n_test"] > 0
+    assert ident["fit_seconds"] > 0
+    est = m["estimator"]
+    assert set(est) >= {"convergence_time_bound", "convergence_time_observed", "sample_rmse"}
+    assert len(est["sample_rmse"]) == 2
+    # Lemma 1: the estimator has converged by the bound
+    assert est["convergence_time_observed"] is not None
+    assert 0 <= est["convergence_time_observed"] <= est["convergence_time_bound"]
+    # test_fraction = 0.3 of the samples kept after the bound
+    n = ident["n_train"] + ident["n_test"]
+    assert n == est["n_samples"]
+    assert ident["n_test"] == round(0.3 * n)
+
+
+def test_example1_targets(repro):
+    _, metrics = repro
+    for o in metrics["example1"]["identification"]["outputs"]:
+        assert o["nrmse"] <= 0.05
+        assert 0.85 <= o["coverage95"] <= 1.0
+
+
+def test_example2_targets(repro):
+    _, metrics = repro
+    for o in metrics["example2"]["identification"]["outputs"]:
+        assert o["nrmse"] <= 0.15
+
+
+def test_example3_control_schema_and_targets(repro):
+    root, _ = repro
+    c = _strict_json(root / "example3" / "metrics.json")["control"]
+    for key in ("rms_error", "max_abs_torque", "torque_roughness"):
+        assert set(c[key]) == set(COMPENSATIONS)
+        for comp in COMPENSATIONS:
+            assert len(c[key][comp]) == 2
+            assert all(isinstance(v, float) and v >= 0 for v in c[key][comp])
+    err, rough = c["rms_error"], c["torque_roughness"]
+    for j in range(2):
+        assert err["gp"][j] <= 0.25 * err["none"][j]
+        assert rough["gp"][j] < 0.1 * rough["fte"][j]
+
+
+@pytest.mark.parametrize("name, figures", [
+    ("example1", ["identification.png", "torques.png"]),
+    ("example2", ["identification.png", "torques.png"]),
+    ("example3", ["joint1.png", "joint2.png", "torques.png",
+                  "identification/identification.png", "identification/torques.png"]),
+])
+def test_figures_are_png(repro, name, figures):
+    root, _ = repro
+    for fig in figures:
+        path = root / name / fig
+        assert path.is_file(), path
+        assert _is_png(path), path
+
+
+@pytest.mark.parametrize("name", ["example1", "example2", "example3"])
+def test_data_npz_loadable(repro, name):
+    root, metrics = repro
+    meta, arrays = load_container(root / name / "data.npz", "rehabgp.experiment", 1)
+    assert meta == metrics[name]
+    n = meta["estimator"]["n_samples"]
+    assert arrays["samples_X"].shape == (n, 3)
+    assert arrays["samples_Y"].shape == arrays["samples_H"].shape == (n, 2)
+    train, test = arrays["train"], arrays["test"]
+    assert train.size == meta["identification"]["n_train"]
+    assert test.size == meta["identification"]["n_test"]
+    assert np.intersect1d(train, test).size == 0
+    assert arrays["test_mean"].shape == arrays["test_std"].shape == (test.size, 2)
+    if name == "example3":
+        for comp in COMPENSATIONS:
+            t = arrays[f"control_{comp}_t"]
+            assert arrays[f"control_{comp}_q"].shape == (t.size, 2)
+            assert arrays[f"control_{comp}_tau"].shape == (t.size, 2)
+
+
+def test_config_json_is_the_full_configuration(repro):
+    root, _ = repro
+    written = _strict_json(root / "example3" / "config.json")
+    expected = {k: v for k, v in load_config(example_config_path("example3")).items()
+                if not k.startswith("_")}
+    assert written == expected
+
+
+def test_determinism_same_config_same_arrays(tmp_path):
+    cfg = load_config(example_config_path("example1"))
+    m1 = run_experiment(cfg, tmp_path / "a", quiet=True, print_summary=False)
+    m2 = run_experiment(cfg, tmp_path / "b", quiet=True, print_summary=False)
+    meta1, arr1 = load_container(tmp_path / "a" / "data.npz", "rehabgp.experiment", 1)
+    meta2, arr2 = load_container(tmp_path / "b" / "data.npz", "rehabgp.experiment", 1)
+    assert set(arr1) == set(arr2)
+    for key in arr1:
+        assert arr1[key].dtype == arr2[key].dtype, key
+        assert np.array_equal(arr1[key], arr2[key]), key
+    assert _without_timing(m1) == _without_timing(m2)
+    assert _without_timing(meta1) == _without_timing(meta2)
+    assert _without_timing(_strict_json(tmp_path / "a" / "metrics.json")) == \
+        _without_timing(_strict_json(tmp_path / "b" / "metrics.json"))
+
+
+def test_cli_reproduce_refuses_earlier_run_and_replaces_it_with_force(repro, tmp_path, capsys):
+    root, metrics = repro
+    out = tmp_path / "out"
+    shutil.copytree(root / "example1", out / "example1")
+    (out / "example1" / "metrics.json").write_text("{}\n")  # an "earlier", different run
+    (out / "example1" / "stale.png").write_bytes(PNG_MAGIC)
+    before = sorted(p.relative_to(out) for p in out.rglob("*"))
+
+    assert main(["reproduce", "example1", "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 1 and err[0].startswith("rehabgp: error: ") and "--force" in err[0]
+    assert sorted(p.relative_to(out) for p in out.rglob("*")) == before
+    assert (out / "example1" / "metrics.json").read_text() == "{}\n"
+
+    assert main(["reproduce", "example1", "--out", str(out), "--quiet", "--force"]) == 0
+    assert capsys.readouterr().err == ""
+    assert not (out / "example1" / "stale.png").exists()
+    fresh = _strict_json(out / "example1" / "metrics.json")
+    assert _without_timing(fresh) == _without_timing(metrics["example1"])
+
+
+def test_cli_reproduce_subprocess_refusal(repro):
+    import subprocess
+
+    root, _ = repro
+    proc = subprocess.run([str(Path(sys.executable).with_name("rehabgp")), "reproduce",
+                           "example1", "--out", str(root), "--quiet"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2
+    assert len(proc.stderr.splitlines()) == 1
+    assert "Traceback" not in proc.stderr
+    assert "--force" in proc.stderr
