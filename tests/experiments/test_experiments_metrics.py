@@ -93,8 +93,6 @@ def test_identification_metrics_bad_shapes(name, args):
         identification_metrics(*args)
 
 
-@pytest.mark.xfail(strict=True, reason="identification_metrics does not check that y_train "
-                   "has as many outputs as y_true (IndexError instead of ValueError)")
 def test_identification_metrics_y_train_output_count():
     z = np.zeros((4, 2))
     with pytest.raises(ValueError, match="y_train"):
@@ -116,8 +114,6 @@ def test_tracking_metrics_bad_ndim(name, args):
         tracking_metrics(*args, start=0.0)
 
 
-@pytest.mark.xfail(strict=True, reason="tracking_metrics does not check the lengths of q, q_ref "
-                   "and tau against t nor q_ref against q (IndexError / unnamed broadcast error)")
 @pytest.mark.parametrize("name, args", [
     ("q", (_T, _Q[:4], _Q, _Q)),
     ("q_ref", (_T, _Q, _Q[:4], _Q)),

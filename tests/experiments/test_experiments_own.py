@@ -201,9 +201,6 @@ def test_rerun_with_force_replaces_metrics(control_only_run, tmp_path):
     assert not any(k.startswith("control_") for k in arrays)
 
 
-@pytest.mark.xfail(strict=True, reason="run_experiment writes over an earlier run without "
-                   "removing its outputs: with --force the control figures of the earlier run "
-                   "(joint1.png, joint2.png) stay next to the new identification-only outputs")
 def test_rerun_with_force_leaves_no_outputs_of_the_earlier_run(control_only_run, tmp_path):
     out = _force_ident_only_over(control_only_run[1], tmp_path)
     assert _files(out) == {"metrics.json", "data.npz", "config.json", "gp.npz",

@@ -32,7 +32,7 @@ def identification_metrics(y_true, mean, std, y_train) -> list[dict]:
     y = as_array("y_true", y_true, ndim=2)
     mu = as_array("mean", mean, shape=y.shape)
     sd = as_array("std", std, shape=y.shape)
-    ytr = as_array("y_train", y_train, ndim=2)
+    ytr = as_array("y_train", y_train, shape=(None, y.shape[1]))
     out = []
     for j in range(y.shape[1]):
         err = y[:, j] - mu[:, j]
@@ -60,11 +60,14 @@ def tracking_metrics(t, q, q_ref, tau, start: float) -> dict:
     (N m per step), over the same interval.
     """
     t = as_array("t", t, ndim=1)
+    q = as_array("q", q, shape=(t.size, None))
+    q_ref = as_array("q_ref", q_ref, shape=q.shape)
+    tau = as_array("tau", tau, shape=(t.size, None))
     late = t >= start
     if late.sum() < 2:
         raise ValueError(f"start = {start} s leaves fewer than 2 samples of a {t[-1]:.3g} s run")
-    e = as_array("q", q, ndim=2)[late] - as_array("q_ref", q_ref, ndim=2)[late]
-    tau = as_array("tau", tau, ndim=2)[late]
+    e = q[late] - q_ref[late]
+    tau = tau[late]
     return {
         "rms_error": np.sqrt(np.mean(e**2, axis=0)).tolist(),
         "max_abs_torque": np.abs(tau).max(axis=0).tolist(),

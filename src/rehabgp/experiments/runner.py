@@ -21,6 +21,10 @@ __all__ = ["EXAMPLES", "example_config_path", "reproduce", "run_experiment"]
 
 EXAMPLES = ("example1", "example2", "example3")
 
+#: what :func:`run_experiment` writes into its folder (removed first, so no earlier run mixes in)
+OUTPUTS = ("metrics.json", "data.npz", "config.json", "gp.npz", "identification.png",
+           "torques.png", "joint1.png", "joint2.png", "identification")
+
 
 def example_config_path(name: str) -> Path:
     """Path of a shipped example configuration (``example1`` .. ``example3``)."""
@@ -59,9 +63,15 @@ def run_experiment(cfg: dict, out: str | Path, quiet: bool = False,
     metrics.
     """
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    started = time.perf_counter()
     setup = build_setup(cfg)
+    out.mkdir(parents=True, exist_ok=True)
+    for name in OUTPUTS:
+        stale = out / name
+        if stale.is_dir() and not stale.is_symlink():
+            shutil.rmtree(stale)
+        else:
+            stale.unlink(missing_ok=True)
+    started = time.perf_counter()
     tasks = cfg["experiment"]["tasks"]
     title = cfg["experiment"]["name"]
     progress = not quiet
