@@ -5,7 +5,7 @@ linearisation (k1 = 30, k2 = 10, eq. 37 reference) with the eq. 35 unknown dynam
 integration steps per second for each configuration side by side in the same run:
 
 - compiled loop, controller at 1 kHz and at every step (10 kHz), with and without the finite-time
-  estimator in the loop;
+  estimator in the loop, logging every control tick unless the row says otherwise;
 - the same analytic plant through the Python loop (a custom Python callable h forces it);
 - the MuJoCo plant (RK4, same controller) stepped from the Python loop: the baseline.
 
@@ -49,13 +49,17 @@ def main() -> None:
     def python_h(t, q, qd):
         return scen(t, q, qd)
 
+    # log_every is in control ticks: "log @ 1 kHz" keeps one row per millisecond
     rows = [
         ("compiled, FL @ 1 kHz", dict(controller=fl, control_dt=1e-3), args.T),
         ("compiled, FL + FTE @ 1 kHz", dict(controller=fl, estimator=fte, control_dt=1e-3),
          args.T),
-        ("compiled, FL @ 10 kHz", dict(controller=fl, control_dt=DT), args.T),
-        ("compiled, FL + FTE @ 10 kHz", dict(controller=fl, estimator=fte, control_dt=DT),
-         args.T),
+        ("compiled, FL @ 10 kHz, log @ 1 kHz",
+         dict(controller=fl, control_dt=DT, log_every=10), args.T),
+        ("compiled, FL + FTE @ 10 kHz, log @ 1 kHz",
+         dict(controller=fl, estimator=fte, control_dt=DT, log_every=10), args.T),
+        ("compiled, FL + FTE @ 10 kHz, log @ 10 kHz",
+         dict(controller=fl, estimator=fte, control_dt=DT), args.T),
         ("python loop, custom h, FL @ 1 kHz", dict(controller=fl, control_dt=1e-3,
                                                    dynamics=python_h), min(args.T, 1.0)),
     ]
