@@ -204,8 +204,8 @@ def test_registry_names():
         s = make_scenario(name, P)
         assert isinstance(s, Scenario)
         assert s.name == name
-        assert s.describe()["name"] == name
-        json.dumps(s.describe())
+        assert s.to_dict()["name"] == name
+        json.dumps(s.to_dict())
 
 
 def test_unknown_name_lists_the_known_names():
@@ -359,10 +359,10 @@ def test_callable_passes_through_unchanged():
         make_scenario(my_h, P, scale=1.0)
 
 
-def test_describe_records_options_and_round_trips():
+def test_to_dict_records_options_and_round_trips():
     hf = make_scenario("human_force", P, offset=(1.0, -2.0), amplitude=(3.0, 4.0),
                        omega=(0.5, 0.25), phase=(0.0, 1.0))
-    d = hf.describe()
+    d = hf.to_dict()
     json.dumps(d)
     assert d["name"] == "human_force"
     assert d["options"]["offset"] == [1.0, -2.0]
@@ -371,14 +371,14 @@ def test_describe_records_options_and_round_trips():
     assert d["options"]["phase"] == [[0.0], [1.0]]
 
     fr = make_scenario("friction", P, viscous=(0.1, 0.2), coulomb=(0.3, 0.4), smoothing=0.0)
-    assert fr.describe() == {"name": "friction", "options": {
+    assert fr.to_dict() == {"name": "friction", "options": {
         "viscous": [0.1, 0.2], "coulomb": [0.3, 0.4], "smoothing": 0.0}}
-    assert make_scenario("friction", P).describe()["options"] == {
+    assert make_scenario("friction", P).to_dict()["options"] == {
         "viscous": [0.5, 0.3], "coulomb": [0.4, 0.2], "smoothing": 0.01}
 
     # the description rebuilds the same scenario
     for s in (hf, fr, make_scenario("human_force", P)):
-        d = json.loads(json.dumps(s.describe()))
+        d = json.loads(json.dumps(s.to_dict()))
         again = make_scenario(d["name"], P, **d["options"])
         np.testing.assert_array_equal(again.coeffs, s.coeffs)
         assert again.code == s.code

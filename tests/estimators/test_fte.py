@@ -41,13 +41,14 @@ def no_warning_check(res):
     (dict(nu=0.0), ValueError, r"nu must be > 0"),
     (dict(nu=math.nan), ValueError, r"nu must be finite"),
     (dict(eps=-5.0), ValueError, r"eps must be > 0"),
-    (dict(p0=2, q0=5), ValueError, r"p0 must be an odd positive integer, got 2"),
-    (dict(p0=3, q0=4), ValueError, r"q0 must be an odd positive integer, got 4"),
-    (dict(p0=0), ValueError, r"p0 must be >= 1"),
-    (dict(p0=3.0), TypeError, r"p0 must be an integer"),
-    (dict(p0=True), TypeError, r"p0 must be an integer"),
-    (dict(p0=5, q0=3), ValueError, r"p0 must be smaller than q0, got p0=5, q0=3"),
-    (dict(p0=5, q0=5), ValueError, r"p0 must be smaller than q0"),
+    (dict(power=(2, 5)), ValueError, r"power\[0\] \(p0\) must be an odd positive integer, got 2"),
+    (dict(power=(3, 4)), ValueError, r"power\[1\] \(q0\) must be an odd positive integer, got 4"),
+    (dict(power=(0, 5)), ValueError, r"power\[0\] \(p0\) must be >= 1"),
+    (dict(power=(3.0, 5)), TypeError, r"power\[0\] \(p0\) must be an integer"),
+    (dict(power=(True, 5)), TypeError, r"power\[0\] \(p0\) must be an integer"),
+    (dict(power=(5, 3)), ValueError, r"power must have p0 < q0, got power=\(5, 3\)"),
+    (dict(power=(5, 5)), ValueError, r"power must have p0 < q0"),
+    (dict(power=3), TypeError, r"power must be a pair"),
     (dict(variant="fast"), ValueError, r"variant must be one of 'paper', 'compensated'"),
     (dict(boundary_layer=0.0), ValueError, r"boundary_layer must be > 0"),
     (dict(xi0=[1.0]), ValueError, r"xi0 must have shape \(2,\)"),
@@ -78,11 +79,11 @@ def test_method_validation():
         est.observed_convergence_time(res, band=-1.0)
 
 
-def test_describe_round_trip():
-    est = rg.FiniteTimeEstimator(kd=10, nu=3, eps=2, p0=1, q0=3, variant="compensated",
+def test_to_dict_round_trip():
+    est = rg.FiniteTimeEstimator(kd=10, nu=3, eps=2, power=(1, 3), variant="compensated",
                                  boundary_layer=0.01, xi0=[0.5, -0.5])
-    back = rg.FiniteTimeEstimator.from_dict(est.describe())
-    assert back.describe() == est.describe()
+    back = rg.FiniteTimeEstimator.from_dict(est.to_dict())
+    assert back.to_dict() == est.to_dict()
 
 
 # --- the output law -------------------------------------------------------------------------
@@ -114,7 +115,7 @@ def test_output_is_eq20(state, xi, variant, delta):
 # --- Lemma 1 --------------------------------------------------------------------------------
 
 def test_lemma1_constants_and_closed_form():
-    est = rg.FiniteTimeEstimator(kd=20, eps=5, p0=3, q0=5)
+    est = rg.FiniteTimeEstimator(kd=20, eps=5, power=(3, 5))
     a, b, c = est.lyapunov_constants
     assert (a, c) == (40.0, 0.8) and b == pytest.approx(2**0.8 * 5)
     assert est.convergence_time_bound([0.0, 0.0]) == 0.0
@@ -166,8 +167,8 @@ def test_psi_enters_the_band_before_the_lemma1_bound(psi0, variant, scenario, fo
 # --- chatter band ---------------------------------------------------------------------------
 
 def test_chatter_band_formula():
-    est = rg.FiniteTimeEstimator(kd=20, nu=6, eps=5, p0=3, q0=5)
-    comp = rg.FiniteTimeEstimator(kd=20, nu=6, eps=5, p0=3, q0=5, variant="compensated")
+    est = rg.FiniteTimeEstimator(kd=20, nu=6, eps=5, power=(3, 5))
+    comp = rg.FiniteTimeEstimator(kd=20, nu=6, eps=5, power=(3, 5), variant="compensated")
     frac = (1e-3 * 5) ** 2.5
     assert est.chatter_band(1e-3, 30.0, 1.0) == pytest.approx(
         BAND_MARGIN * (1e-3 * (6 + 60 + 1) + frac))

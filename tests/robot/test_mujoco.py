@@ -297,14 +297,14 @@ def test_mujoco_plant_is_stateless_between_calls():
     )
 
 
-def test_mujoco_plant_interface_and_describe():
+def test_mujoco_plant_interface_and_to_dict():
     p = PARAM_SETS["small_subject"]
     plant = MujocoPlant(p, integrator="euler")
     assert isinstance(plant, Plant) and MujocoPlant.compiled is False
     assert plant.model.opt.integrator == mujoco.mjtIntegrator.mjINT_EULER
     assert MujocoPlant().model.opt.integrator == mujoco.mjtIntegrator.mjINT_RK4
     assert MujocoPlant().params == RobotParams.default()
-    d = plant.describe()
+    d = plant.to_dict()
     assert d["type"] == "MujocoPlant" and d["integrator"] == "euler"
     assert d["params"] == p.to_dict()
     np.testing.assert_allclose(plant.model.body_mass[1:], [p.m1, p.m2])

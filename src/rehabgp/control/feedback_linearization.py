@@ -84,7 +84,7 @@ class FeedbackLinearization:
                 raise ValueError(f"gp must have 2 outputs, got {arrays[3].shape[0]}")
         self.gp = gp
 
-    def describe(self) -> dict:
+    def to_dict(self) -> dict:
         """JSON-serialisable description for metadata."""
         return {
             "type": "FeedbackLinearization", "k1": self.k1, "k2": self.k2,

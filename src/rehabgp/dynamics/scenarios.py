@@ -73,7 +73,7 @@ class Scenario:
         """The same scenario bound to another plant's parameters."""
         return make_scenario(self.name, params, **self.options)
 
-    def describe(self) -> dict:
+    def to_dict(self) -> dict:
         """JSON-serialisable description for metadata."""
         return {"name": self.name, "options": _jsonable(self.options)}
 

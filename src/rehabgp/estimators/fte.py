@@ -127,7 +127,7 @@ class FiniteTimeEstimator:
     (Lemma 1). It runs at the controller rate on the *measured* state, integrated by explicit
     Euler, as it would on the robot's computer.
 
-    Default gains (``kd=20, nu=6, eps=5, p0=3, q0=5``), chosen for the paper's examples on the
+    Default gains (``kd=20, nu=6, eps=5, power=(3, 5)``), chosen for the paper's examples on the
     default robot at a 1 kHz estimator rate:
 
     * ``nu = 6`` rad/s^2: the sliding condition needs ``nu > sup ||h||_1``. Along the paper's
@@ -149,8 +149,10 @@ class FiniteTimeEstimator:
         Switching gain in rad/s^2 (> 0); must exceed sup ||h||_1 for the guarantee.
     eps : float
         Gain of the fractional-power term (> 0).
-    p0, q0 : int
-        Odd positive integers with ``p0 < q0``; the fractional power is ``p0 / q0``.
+    power : pair of int
+        ``(p0, q0)``, odd positive integers with ``p0 < q0``; the fractional power is
+        ``p0 / q0`` (the paper's symbols; one argument so that ``q0`` does not collide with the
+        initial joint angles of :func:`rehabgp.simulate`).
     variant : {"paper", "compensated"}
         ``"paper"`` is eqs. 19-20 exactly. ``"compensated"`` adds the known drift ``+p`` to
         ``xi'`` so the ``|p| sign(psi)`` term and the ``-p`` in ``hhat`` drop out; its output
@@ -162,19 +164,22 @@ class FiniteTimeEstimator:
         Initial estimator state in rad/s; by default the first measured velocity (psi0 = 0).
     """
 
-    def __init__(self, kd: float = 20.0, nu: float = 6.0, eps: float = 5.0, p0: int = 3,
-                 q0: int = 5, variant: str = "paper", boundary_layer: float | None = None,
+    def __init__(self, kd: float = 20.0, nu: float = 6.0, eps: float = 5.0, power=(3, 5),
+                 variant: str = "paper", boundary_layer: float | None = None,
                  xi0=None) -> None:
         self.kd = check_real("kd", kd, low=0.0, low_inclusive=False)
         self.nu = check_real("nu", nu, low=0.0, low_inclusive=False)
         self.eps = check_real("eps", eps, low=0.0, low_inclusive=False)
-        self.p0 = check_int("p0", p0, low=1)
-        self.q0 = check_int("q0", q0, low=1)
-        for name, v in (("p0", self.p0), ("q0", self.q0)):
+        if not isinstance(power, tuple | list) or len(power) != 2:
+            raise TypeError(f"power must be a pair (p0, q0) of odd integers, got {power!r}")
+        p0 = check_int("power[0] (p0)", power[0], low=1)
+        q0 = check_int("power[1] (q0)", power[1], low=1)
+        for name, v in (("power[0] (p0)", p0), ("power[1] (q0)", q0)):
             if v % 2 == 0:
                 raise ValueError(f"{name} must be an odd positive integer, got {v}")
-        if self.p0 >= self.q0:
-            raise ValueError(f"p0 must be smaller than q0, got p0={self.p0}, q0={self.q0}")
+        if p0 >= q0:
+            raise ValueError(f"power must have p0 < q0, got power=({p0}, {q0})")
+        self.power = (p0, q0)
         self.variant = check_choice("variant", variant, VARIANTS)
         if boundary_layer is not None:
             boundary_layer = check_real("boundary_layer", boundary_layer, low=0.0,
@@ -184,7 +189,7 @@ class FiniteTimeEstimator:
 
     @classmethod
     def from_dict(cls, data: dict) -> FiniteTimeEstimator:
-        """Inverse of :meth:`describe` (for example ``result.metadata["estimator"]``)."""
+        """Inverse of :meth:`to_dict` (for example ``result.metadata["estimator"]``)."""
         if not isinstance(data, dict):
             raise TypeError(f"estimator data must be a dict, got {type(data).__name__}")
         return cls(**data)
@@ -197,12 +202,13 @@ class FiniteTimeEstimator:
     @property
     def exponent(self) -> float:
         """Fractional power p0 / q0."""
-        return self.p0 / self.q0
+        return self.power[0] / self.power[1]
 
     @property
     def lyapunov_constants(self) -> tuple[float, float, float]:
         """``(a, b, c)`` of ``V' <= -a V - b V^c`` (eqs. 23-27): a = 2 kd, b = 2^c eps."""
-        c = (self.p0 + self.q0) / (2.0 * self.q0)
+        p0, q0 = self.power
+        c = (p0 + q0) / (2.0 * q0)
         return 2.0 * self.kd, 2.0**c * self.eps, c
 
     def convergence_time_bound(self, psi0) -> float:
@@ -341,16 +347,16 @@ class FiniteTimeEstimator:
             return math.inf
         return float(t[last + 1] - t[0])
 
-    def describe(self) -> dict:
+    def to_dict(self) -> dict:
         """JSON-serialisable description for metadata."""
         return {
-            "kd": self.kd, "nu": self.nu, "eps": self.eps, "p0": self.p0, "q0": self.q0,
+            "kd": self.kd, "nu": self.nu, "eps": self.eps, "power": list(self.power),
             "variant": self.variant, "boundary_layer": self.boundary_layer,
             "xi0": None if self.xi0 is None else self.xi0.tolist(),
         }
 
     def __repr__(self) -> str:
-        d = self.describe()
+        d = self.to_dict()
         return "FiniteTimeEstimator(" + ", ".join(f"{k}={v!r}" for k, v in d.items()) + ")"
 
     def _initial_state(self, qd_measured: np.ndarray) -> np.ndarray:

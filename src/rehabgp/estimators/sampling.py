@@ -134,7 +134,7 @@ class IntegrateAndDump:
         return IdentificationSamples(t=s[:, 0].copy(), X=s[:, cols].copy(), Y=s[:, 5:7].copy(),
                                      H=s[:, 7:9].copy(), features=tuple(features))
 
-    def describe(self) -> dict:
+    def to_dict(self) -> dict:
         """JSON-serialisable description for metadata."""
         return {"type": "IntegrateAndDump", "rate": self.rate}
 

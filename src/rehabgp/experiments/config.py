@@ -29,7 +29,7 @@ DEFAULTS: dict[str, dict] = {
     "simulation": {"dt": 1e-4, "control_dt": 1e-4, "method": "rk4", "q0": [0.0, 0.0],
                    "qd0": [0.0, 0.0], "torque_limit": None},
     "sensor": {"noise_q": 0.0, "noise_qd": 0.0, "resolution_q": 0.0, "resolution_qd": 0.0},
-    "estimator": {"kd": 20.0, "nu": 6.0, "eps": 5.0, "p0": 3, "q0": 5, "variant": "paper",
+    "estimator": {"kd": 20.0, "nu": 6.0, "eps": 5.0, "power": [3, 5], "variant": "paper",
                   "boundary_layer": None, "xi0": None},
     "identification": {"T": 40.0, "excitation": "tracking", "sample_rate": 10.0,
                        "features": ["t", "q1", "q2"], "split": "random",

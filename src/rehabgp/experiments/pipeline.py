@@ -63,7 +63,7 @@ def _params(section: dict, base: RobotParams | None = None) -> RobotParams:
 def build_setup(cfg: dict) -> Setup:
     """Build the robot, plant, dynamics, estimator and sensor of a validated configuration.
 
-    A value that passes the schema but not the constructors (a negative mass, an even p0, an
+    A value that passes the schema but not the constructors (a negative mass, an even power, an
     unknown scenario option) raises :class:`ConfigError` naming the file.
     """
     try:
@@ -81,8 +81,8 @@ def _build_setup(cfg: dict) -> Setup:
     dynamics = make_scenario(cfg["dynamics"]["name"], true_params,
                              base_dir=cfg.get("_base_dir"), **cfg["dynamics"]["options"])
     est = cfg["estimator"]
-    estimator = FiniteTimeEstimator(kd=est["kd"], nu=est["nu"], eps=est["eps"], p0=est["p0"],
-                                    q0=est["q0"], variant=est["variant"],
+    estimator = FiniteTimeEstimator(kd=est["kd"], nu=est["nu"], eps=est["eps"],
+                                    power=tuple(est["power"]), variant=est["variant"],
                                     boundary_layer=est["boundary_layer"], xi0=est["xi0"])
     sensor = Sensor(**cfg["sensor"])
     ref_cfg = cfg["controller"]["reference"]

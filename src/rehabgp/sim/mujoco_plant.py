@@ -129,9 +129,9 @@ class MujocoPlant(Plant):
             mj.mj_step(m, d)
         return np.concatenate([d.qpos, d.qvel]).astype(float)
 
-    def describe(self) -> dict:
+    def to_dict(self) -> dict:
         """JSON-serialisable description: type, parameters and integrator."""
-        out = super().describe()
+        out = super().to_dict()
         out["integrator"] = self.integrator
         out["engine"] = f"mujoco {self._mujoco.__version__}"
         return out

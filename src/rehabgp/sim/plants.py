@@ -58,7 +58,7 @@ class Plant:
         """
         raise NotImplementedError
 
-    def describe(self) -> dict:
+    def to_dict(self) -> dict:
         """JSON-serialisable description for result metadata."""
         return {"type": type(self).__name__, "params": self.params.to_dict()}
 

@@ -207,7 +207,7 @@ def simulate(
         if not (joint_limits.q_min[i] <= q0[i] <= joint_limits.q_max[i]) or \
                 abs(qd0[i]) > joint_limits.qd_max[i]:
             raise ValueError(f"initial state q0={q0.tolist()}, qd0={qd0.tolist()} is outside "
-                             f"the joint limits {joint_limits.describe()}")
+                             f"the joint limits {joint_limits.to_dict()}")
 
     # --- pack the configuration for the kernels ---
     ic = np.zeros(L.IC_SIZE, dtype=np.int64)
@@ -266,13 +266,13 @@ def simulate(
         "T": T, "dt": dt, "control_dt": control_dt, "t0": t0, "n_ticks": n_ticks,
         "method": method, "log_every": log_every, "seed": seed,
         "q0": q0.tolist(), "qd0": qd0.tolist(),
-        "params": params.to_dict(), "plant": plant.describe(),
-        "dynamics": h.describe() if isinstance(h, Scenario) else
+        "params": params.to_dict(), "plant": plant.to_dict(),
+        "dynamics": h.to_dict() if isinstance(h, Scenario) else
         {"name": getattr(dynamics, "__name__", str(dynamics)), "callable": True},
-        "controller": controller.describe() if controller is not None else None,
-        "estimator": estimator.describe() if estimator is not None else None,
-        "sensor": sensor.describe(), "sampler": sampler.describe() if sampler else None,
-        "torque_limit": tau_max.tolist(), "joint_limits": joint_limits.describe(),
+        "controller": controller.to_dict() if controller is not None else None,
+        "estimator": estimator.to_dict() if estimator is not None else None,
+        "sensor": sensor.to_dict(), "sampler": sampler.to_dict() if sampler else None,
+        "torque_limit": tau_max.tolist(), "joint_limits": joint_limits.to_dict(),
         "loop": "compiled" if compiled else "python",
     }
 
@@ -313,7 +313,7 @@ def simulate(
         t_fail = t0 + ist[L.IS_TICK] * control_dt
         state = st[L.ST_X:L.ST_X + 4].copy()
         why = ("the state became non-finite" if status == L.STATUS_NONFINITE
-               else f"the state left the joint limits {joint_limits.describe()}")
+               else f"the state left the joint limits {joint_limits.to_dict()}")
         metadata["status"] = "diverged"
         raise SimulationDiverged(
             f"simulation diverged at t = {t_fail:.6g} s: {why} "

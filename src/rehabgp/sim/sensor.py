@@ -60,7 +60,7 @@ class Sensor:
         """Quantisation steps ``[q1, q2, qd1, qd2]``."""
         return np.array(self.resolution_q + self.resolution_qd)
 
-    def describe(self) -> dict:
+    def to_dict(self) -> dict:
         """JSON-serialisable description for metadata."""
         return {k: list(getattr(self, k)) for k in
                 ("noise_q", "noise_qd", "resolution_q", "resolution_qd")}
@@ -96,6 +96,6 @@ class JointLimits:
                     f"q_min[{i}] must be < q_max[{i}], got {self.q_min[i]} and {self.q_max[i]}"
                 )
 
-    def describe(self) -> dict:
+    def to_dict(self) -> dict:
         """JSON-serialisable description for metadata."""
         return {k: list(getattr(self, k)) for k in ("q_min", "q_max", "qd_max")}
