@@ -327,7 +327,7 @@ def test_with_params_rebinds_lengths():
     longer = P.replace(l1=P.l1 + 0.1)
     h0 = make_scenario("eq35", P)
     h1 = h0.with_params(longer)
-    assert h1.params is longer and h0.params is P
+    assert h1.plant_params is longer and h0.plant_params is P
     t, q = 0.8, np.array([0.5, -0.3])
     f1 = math.sin(t) + 1.0
     # only Jp's l1 terms change: delta h = 0.1 * [-s1, -c1] * f1
@@ -381,7 +381,7 @@ def test_to_dict_records_options_and_round_trips():
         d = json.loads(json.dumps(s.to_dict()))
         again = make_scenario(d["name"], P, **d["options"])
         np.testing.assert_array_equal(again.coeffs, s.coeffs)
-        assert again.code == s.code
+        assert again.kernel is s.kernel
 
 
 def test_simulate_records_the_scenario_bound_to_the_true_plant():

@@ -12,7 +12,8 @@ from hypothesis import strategies as st
 
 import rehabgp as rg
 from rehabgp.estimators import SlidingConditionWarning, check_sliding_condition
-from rehabgp.estimators.fte import BAND_MARGIN, VARIANT_CODES, fte_output, nominal_drift
+from rehabgp.estimators.diagnostics import nominal_drift
+from rehabgp.estimators.fte import BAND_MARGIN, VARIANT_CODES, fte_output
 
 FL = rg.FeedbackLinearization
 

@@ -7,9 +7,9 @@ import pytest
 
 import rehabgp as rg
 from rehabgp.estimators import integrate_and_dump, moving_average
-from rehabgp.estimators.fte import nominal_drift
+from rehabgp.estimators.diagnostics import nominal_drift
 from rehabgp.robot import kernels as K
-from rehabgp.sim import loop as L
+from rehabgp.sim import layout as L
 
 FL = rg.FeedbackLinearization
 
@@ -31,7 +31,7 @@ def test_compiled_sampler_equals_integrate_and_dump_of_the_log(dynamics):
     res = run(1.0, dynamics=dynamics, sensor=rg.Sensor(noise_qd=1e-3, noise_q=1e-4),
               est=rg.FiniteTimeEstimator(xi0=[1.0, -1.0]))
     ticks = rg.IntegrateAndDump(50.0).window_ticks(1e-3)
-    ref = integrate_and_dump(res.log[:, list(L._SAMPLE_SOURCE)], ticks)
+    ref = integrate_and_dump(res.log[:, list(L.SAMPLE_SOURCE)], ticks)
     assert res.samples.shape == ref.shape == (50, 9)
     np.testing.assert_allclose(res.samples, ref, rtol=1e-12, atol=1e-12)
 
@@ -128,7 +128,7 @@ def test_window_error_identity_is_exact_to_second_order():
         r = window_remainder_bound(res)
         starts = np.arange(len(r)) * 20
         dpsi = (res.psi[starts + 20] - res.psi[starts]) / 0.02
-        err = res.samples[: len(r), 5:7] - res.samples[: len(r), 7:9]
+        err = res.sample_h_hat[: len(r)] - res.sample_h[: len(r)]
         assert np.all(np.abs(err - dpsi) <= r * (1 + 1e-6) + 1e-9)
         assert np.abs(err - dpsi).max() < 0.05 * np.abs(err).max()
 

@@ -18,9 +18,11 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from numba import njit
 
 from rehabgp import KneeRobot, RobotParams
 from rehabgp.robot import kernels as K
+from rehabgp.sim.integrators import INTEGRATORS, make_integrator
 
 EPS = np.finfo(float).eps
 
@@ -262,7 +264,6 @@ def test_forward_dynamics_adds_h_and_drift(q, qd, tau, h):
 
 P_DEFAULT = RobotParams.default()
 MV = P_DEFAULT.packed()
-HC = np.zeros(1)
 # Energy scale: the range of V is at most 2 g (theta4 + theta5), so g (theta4 + theta5) ~ 44 J is
 # the natural unit for relative energy errors.
 E_SCALE = P_DEFAULT.g * (MV[3] + MV[4])
@@ -271,16 +272,23 @@ E_SCALE = P_DEFAULT.g * (MV[3] + MV[4])
 X_LARGE = (math.pi / 2 - 0.1, 0.0, 0.0, 0.0)
 
 
+@njit
+def _free(t, q1, q2, qd1, qd2, tau1, tau2, mv):
+    a1, a2 = K.acceleration(mv, q1, q2, qd1, qd2, tau1, tau2, 0.0, 0.0)
+    return qd1, qd2, a1, a2
+
+
 def _energy(s) -> float:
     return K.kinetic_energy(MV, s[1], s[2], s[3]) + K.potential_energy(MV, s[0], s[1])
 
 
-def _free_motion_drift(step, x0, dt: float, T: float) -> tuple[float, float]:
+def _free_motion_drift(method, x0, dt: float, T: float) -> tuple[float, float]:
     """Largest |E(t) - E(0)| over a free (tau = 0, h = 0) motion, and the largest joint rate."""
+    step = make_integrator(method).kernels()["step"]
     s, e0 = tuple(x0), _energy(x0)
     worst, rate_max = 0.0, 0.0
     for i in range(round(T / dt)):
-        s = step(MV, K.H_ZERO, HC, i * dt, dt, *s, 0.0, 0.0)
+        s = step(_free, i * dt, dt, *s, 0.0, 0.0, MV)
         worst = max(worst, abs(_energy(s) - e0))
         rate_max = max(rate_max, abs(s[2]), abs(s[3]))
     return worst, rate_max
@@ -288,8 +296,8 @@ def _free_motion_drift(step, x0, dt: float, T: float) -> tuple[float, float]:
 
 def test_rk4_energy_drift_is_fourth_order_and_small():
     T = 5.0
-    d1, w = _free_motion_drift(K.rk4_step, X_LARGE, 1e-3, T)
-    d2, _ = _free_motion_drift(K.rk4_step, X_LARGE, 5e-4, T)
+    d1, w = _free_motion_drift("rk4", X_LARGE, 1e-3, T)
+    d2, _ = _free_motion_drift("rk4", X_LARGE, 5e-4, T)
     # Global RK4 error is C dt^4, so halving dt divides the drift by 2^4 = 16 in the asymptotic
     # range; allow for the O(dt^5) remainder (which would push the ratio towards 32) and noise.
     assert 11.0 < d1 / d2 < 24.0, (d1, d2)
@@ -306,27 +314,49 @@ def test_rk4_energy_drift_is_fourth_order_and_small():
 def test_rk4_energy_drift_two_joint_swing():
     # Moderate swing with both joints moving; drift must also be tiny and fourth order.
     x0 = (0.5, 1.5, 3.0, -4.0)
-    d1, _ = _free_motion_drift(K.rk4_step, x0, 2e-3, 2.0)
-    d2, _ = _free_motion_drift(K.rk4_step, x0, 1e-3, 2.0)
+    d1, _ = _free_motion_drift("rk4", x0, 2e-3, 2.0)
+    d2, _ = _free_motion_drift("rk4", x0, 1e-3, 2.0)
     assert 11.0 < d1 / d2 < 24.0, (d1, d2)
     assert d2 / E_SCALE < 1e-7
 
 
 def test_euler_energy_drift_is_first_order():
     T = 1.0
-    d1, _ = _free_motion_drift(K.euler_step, X_LARGE, 1e-4, T)
-    d2, _ = _free_motion_drift(K.euler_step, X_LARGE, 5e-5, T)
+    d1, _ = _free_motion_drift("euler", X_LARGE, 1e-4, T)
+    d2, _ = _free_motion_drift("euler", X_LARGE, 5e-5, T)
     # Explicit Euler's global error is C dt: halving dt halves the drift.
     assert 1.8 < d1 / d2 < 2.2, (d1, d2)
     # Its drift is orders of magnitude above RK4's at a 10x smaller step.
     assert d1 / E_SCALE > 1e-4
 
 
+@pytest.mark.parametrize("name", sorted(INTEGRATORS))
+def test_every_integrator_has_its_declared_order(name):
+    """Generic check of each registered scheme against its declared ``order``: the global error
+    at T of a free swing against a fine RK4 reference falls by 2^order when dt is halved."""
+    integ = INTEGRATORS[name]()
+    step = integ.kernels()["step"]
+    x0, T = (0.5, 1.5, 3.0, -4.0), 0.4
+    ref_step = INTEGRATORS["rk4"]().kernels()["step"]
+
+    def run(st, dt):
+        s = x0
+        for i in range(round(T / dt)):
+            s = st(_free, i * dt, dt, *s, 0.3, -0.2, MV)
+        return np.array(s)
+
+    ref = run(ref_step, 1e-5)
+    e1 = np.abs(run(step, 4e-3) - ref).max()
+    e2 = np.abs(run(step, 2e-3) - ref).max()
+    order = math.log2(e1 / e2)
+    assert abs(order - integ.order) < 0.35, (name, order, integ.order)
+
+
 def test_rk4_step_matches_state_derivative_for_tiny_step():
     s = (0.3, -0.4, 1.0, 2.0)
     dt = 1e-7
-    new = np.array(K.rk4_step(MV, K.H_ZERO, HC, 0.0, dt, *s, 1.0, -2.0))
-    deriv = np.array(K.state_derivative(MV, K.H_ZERO, HC, 0.0, *s, 1.0, -2.0))
+    new = np.array(make_integrator("rk4").kernels()["step"](_free, 0.0, dt, *s, 1.0, -2.0, MV))
+    deriv = np.array(_free(0.0, *s, 1.0, -2.0, MV))
     np.testing.assert_allclose((new - np.array(s)) / dt, deriv, rtol=1e-6, atol=1e-6)
 
 

@@ -20,7 +20,7 @@ import pytest
 mujoco = pytest.importorskip("mujoco")
 
 import rehabgp as rg  # noqa: E402
-from rehabgp.estimators.fte import SlidingConditionWarning  # noqa: E402
+from rehabgp.estimators import SlidingConditionWarning  # noqa: E402
 from rehabgp.sim.mujoco_plant import MujocoPlant  # noqa: E402
 
 T = 3.0

@@ -188,7 +188,7 @@ def test_module_function_reference(tmp_path):
         (dict(qd0=(np.inf, 0.0)), "qd0 must contain only finite values"),
         (dict(dynamics="eq99"), "unknown dynamics 'eq99'; known scenarios: eq35, eq36"),
         (dict(control_dt=1.5e-3), "control_dt must be a whole multiple of dt"),
-        (dict(method="rk45"), "method must be one of 'rk4', 'euler', got 'rk45'"),
+        (dict(method="rk45"), "method must be one of 'rk4', 'euler' or an Integrator, got 'rk45'"),
         (dict(log_every=0), "log_every must be >= 1, got 0"),
         (dict(sampler=rg.IntegrateAndDump()), "a sampler needs an estimator"),
         (dict(torque_limit=-1.0), r"torque_limit must be > 0"),
@@ -204,7 +204,7 @@ def test_bad_input_names_the_argument(kwargs, match):
 
 
 def test_bad_types_raise_type_error():
-    with pytest.raises(TypeError, match="controller must be a FeedbackLinearization"):
+    with pytest.raises(TypeError, match="controller must be a Controller"):
         rg.simulate(0.1, 1e-3, controller="pid")
     with pytest.raises(TypeError, match="dynamics must be a scenario name"):
         rg.simulate(0.1, 1e-3, dynamics=3)

@@ -2,21 +2,25 @@
 
 from __future__ import annotations
 
+import numpy as np
 from numba import njit
 
-from rehabgp._validation import check_choice, check_real
+from rehabgp._validation import check_real, describe
+from rehabgp.control.compensation import (
+    GP_FEATURES,
+    GPCompensation,
+    NoCompensation,
+    make_compensation,
+)
 from rehabgp.robot import kernels as K
 from rehabgp.signals import MultiSine, paper_reference
+from rehabgp.sim.components import Controller
 
-__all__ = ["COMPENSATIONS", "FeedbackLinearization"]
-
-COMPENSATIONS = ("none", "fte", "gp", "oracle")
-COMPENSATION_CODES = {name: i for i, name in enumerate(COMPENSATIONS)}
-GP_FEATURES = ("t", "q1", "q2", "qd1", "qd2")
+__all__ = ["GP_FEATURES", "FeedbackLinearization", "ZeroTorque"]
 
 
-@njit(cache=True)
-def fl_torque(mv, ref, k1, k2, t, q1, q2, qd1, qd2, comp1, comp2):
+@njit(cache=True, error_model="numpy")
+def fl_torque(mv, ref, k1, k2, t, q1, q2, qd1, qd2, comp1, comp2):  # pragma: no cover
     """``tau = M (u - p - hhat)`` with ``u = qdd_d - k1 (q - q_d) - k2 (qd - qd_d)``.
 
     Since ``-M p = C qd + Q`` this is ``M (u - hhat) + C qd + Q``, evaluated on the nominal model
@@ -31,7 +35,18 @@ def fl_torque(mv, ref, k1, k2, t, q1, q2, qd1, qd2, comp1, comp2):
     return m1 + b1, m2 + b2
 
 
-class FeedbackLinearization:
+@njit(cache=True, error_model="numpy")
+def _fl_kernel(t, y, c, mv, p, s):  # pragma: no cover - compiled
+    # p = [k1, k2, reference coefficients...]
+    return fl_torque(mv, p[2:], p[0], p[1], t, y[0], y[1], y[2], y[3], c[0], c[1])
+
+
+@njit(cache=True, error_model="numpy")
+def _zero_kernel(t, y, c, mv, p, s):  # pragma: no cover - compiled
+    return 0.0, 0.0
+
+
+class FeedbackLinearization(Controller):
     """Tracking controller ``tau = M(q) (u - p(x) - hhat)`` on the nominal model (SPEC section 6).
 
     With a perfect ``hhat`` the closed loop is ``e'' + k2 e' + k1 e = 0`` for the tracking error
@@ -43,10 +58,10 @@ class FeedbackLinearization:
         Position and velocity gains in 1/s^2 and 1/s (> 0); the paper uses 30 and 10.
     reference : MultiSine, optional
         Desired trajectory q_d(t) in rad; the paper's eq. 37 by default.
-    compensation : {"none", "fte", "gp", "oracle"}
-        Source of ``hhat``: none (0), the finite-time estimator's raw output (needs an
-        estimator in the simulation), the GP mean at the current time and measured state (needs
-        ``gp``), or the true h (an oracle, for reference only).
+    compensation : {"none", "fte", "gp", "oracle"} or Compensation
+        Source of ``hhat``: none (0), the estimator's raw output (needs an estimator in the
+        simulation), the GP mean at the current time and measured state (needs ``gp``), the true
+        h (an oracle, for reference only), or any :class:`Compensation` component.
     gp : UniversalKriging, optional
         Fitted two-output GP whose inputs are ``gp_features``; used when compensation is "gp".
     gp_features : sequence of str
@@ -55,43 +70,48 @@ class FeedbackLinearization:
     """
 
     def __init__(self, k1: float = 30.0, k2: float = 10.0, reference: MultiSine | None = None,
-                 compensation: str = "none", gp=None, gp_features=("t", "q1", "q2")) -> None:
+                 compensation="none", gp=None, gp_features=("t", "q1", "q2")) -> None:
         self.k1 = check_real("k1", k1, low=0.0, low_inclusive=False)
         self.k2 = check_real("k2", k2, low=0.0, low_inclusive=False)
         if reference is None:
             reference = paper_reference()
         if not isinstance(reference, MultiSine):
-            raise TypeError(f"reference must be a MultiSine, got {type(reference).__name__}")
+            raise TypeError(f"reference must be a MultiSine, got {describe(reference)}")
         self.reference = reference
-        self.compensation = check_choice("compensation", compensation, COMPENSATIONS)
-        features = tuple(gp_features)
-        for f in features:
-            check_choice("gp_features entry", f, GP_FEATURES)
-        if not features or len(set(features)) != len(features):
-            raise ValueError(f"gp_features must be distinct names, got {features}")
-        self.gp_features = features
-        if self.compensation == "gp":
-            if gp is None:
-                raise ValueError("compensation='gp' needs a fitted gp")
-            arrays = gp.compiled_arrays()
-            d = arrays[0].shape[1]
-            if d != len(features):
-                raise ValueError(
-                    f"gp was trained on {d} input(s) but gp_features has {len(features)}: "
-                    f"{features}"
-                )
-            if arrays[3].shape[0] != 2:
-                raise ValueError(f"gp must have 2 outputs, got {arrays[3].shape[0]}")
-        self.gp = gp
+        self.compensation = make_compensation(compensation, gp, gp_features)
+        self.gp_features = (self.compensation.features
+                            if isinstance(self.compensation, GPCompensation)
+                            else tuple(gp_features))
+
+    @property
+    def gp(self):
+        """The GP of a "gp" compensation, else None."""
+        return getattr(self.compensation, "gp", None)
+
+    def kernels(self):
+        return {"torque": _fl_kernel}
+
+    def params(self, ctx=None) -> np.ndarray:
+        return np.concatenate([[self.k1, self.k2], self.reference.coeffs()])
 
     def to_dict(self) -> dict:
         """JSON-serialisable description for metadata."""
         return {
             "type": "FeedbackLinearization", "k1": self.k1, "k2": self.k2,
-            "reference": self.reference.to_dict(), "compensation": self.compensation,
+            "reference": self.reference.to_dict(), "compensation": self.compensation.name,
             "gp_features": list(self.gp_features),
         }
 
     def __repr__(self) -> str:
         return (f"FeedbackLinearization(k1={self.k1}, k2={self.k2}, "
-                f"compensation={self.compensation!r})")
+                f"compensation={self.compensation.name!r})")
+
+
+class ZeroTorque(Controller):
+    """No control: ``tau = 0`` (the default of :func:`rehabgp.simulate`)."""
+
+    def __init__(self) -> None:
+        self.compensation = NoCompensation()
+
+    def kernels(self):
+        return {"torque": _zero_kernel}

@@ -1,8 +1,10 @@
-"""Unknown-dynamics scenarios: the term h that the nominal model does not contain."""
+"""Unknown dynamics: the term h that the nominal model does not contain."""
 
 from rehabgp.dynamics.scenarios import (
     SCENARIOS,
+    PythonDynamicsWarning,
     Scenario,
+    UserDynamics,
     eq35,
     eq36,
     friction,
@@ -14,7 +16,9 @@ from rehabgp.dynamics.scenarios import (
 
 __all__ = [
     "SCENARIOS",
+    "PythonDynamicsWarning",
     "Scenario",
+    "UserDynamics",
     "eq35",
     "eq36",
     "friction",

@@ -1,29 +1,37 @@
-"""Named unknown-dynamics scenarios h(t, q, qd) (SPEC section 2).
+"""Named unknown-dynamics scenarios h(t, q, qd) (SPEC section 2) and user dynamics.
 
 A scenario is the acceleration-level term ``h`` in ``qdd = M^-1 (tau - C qd - Q) + h`` that the
-nominal model does not contain. Built-in scenarios are :class:`Scenario` objects bound to the
-*true* plant's parameters; the compiled simulation loop evaluates them natively. Any Python
-callable ``h(t, q, qd) -> (2,)`` works too (the simulator then runs its Python loop).
+nominal model does not contain. Every compiled h is a :class:`~rehabgp.sim.components.Dynamics`
+component: the built-in scenarios are :class:`Scenario` objects bound to the *true* plant's
+parameters, and a user's ``numba.njit`` function ``h(t, q, qd) -> (2,)`` becomes a
+:class:`UserDynamics`; both run in the compiled loop. A plain Python callable works too, through
+the Python loop.
 """
 
 from __future__ import annotations
 
+import functools
 import importlib
 import importlib.util
 import sys
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
+from numba import njit
 
 from rehabgp._validation import as_array, check_real, describe
-from rehabgp.robot import kernels as K
+from rehabgp.dynamics import kernels as HK
 from rehabgp.robot.params import RobotParams
 from rehabgp.signals import MultiSine
+from rehabgp.sim.components import Dynamics, is_kernel, no_update_dynamics
 
 __all__ = [
     "SCENARIOS",
+    "PythonDynamicsWarning",
     "Scenario",
+    "UserDynamics",
     "eq35",
     "eq36",
     "friction",
@@ -34,16 +42,28 @@ __all__ = [
 ]
 
 
-class Scenario:
+class PythonDynamicsWarning(UserWarning):
+    """Unknown dynamics given as a plain Python function: the run uses the slow Python loop."""
+
+
+def _evaluate(kernel, t, q, qd, p, s) -> np.ndarray:
+    q = as_array("q", q, shape=(2,))
+    qd = as_array("qd", qd, shape=(2,))
+    t = check_real("t", t)
+    return np.array(kernel(t, np.concatenate([q, qd]), p, s), dtype=float)
+
+
+class Scenario(Dynamics):
     """A built-in unknown-dynamics scenario, callable as ``h(t, q, qd) -> ndarray (2,)``.
 
     Parameters
     ----------
     name : str
         Registry name.
-    code : int
-        Kernel code (``rehabgp.robot.kernels.H_*``).
-    coeffs : ndarray
+    kernel : numba function
+        Its ``h(t, x, p, s) -> (h1, h2)`` kernel, with ``p = [params.packed(), *coeffs]``
+        (see :mod:`rehabgp.dynamics.kernels`).
+    coeffs : array_like
         Scenario coefficients in the kernel's layout.
     params : RobotParams
         Parameters of the true plant (lengths, masses) that the scenario uses.
@@ -51,27 +71,30 @@ class Scenario:
         The options it was built with (recorded in result metadata).
     """
 
-    def __init__(self, name: str, code: int, coeffs, params: RobotParams, options: dict) -> None:
+    def __init__(self, name: str, kernel, coeffs, params: RobotParams, options: dict) -> None:
+        if not is_kernel(kernel):
+            raise TypeError(f"kernel must be a numba.njit function h(t, x, p, s), got "
+                            f"{describe(kernel)}")
         self.name = name
-        self.code = int(code)
+        self.kernel = kernel
         self.coeffs = np.ascontiguousarray(coeffs, dtype=np.float64).reshape(-1)
-        if self.coeffs.size == 0:
-            self.coeffs = np.zeros(1)
-        self.params = params
+        self.plant_params = RobotParams.coerce(params)
         self.options = options
-        self._mv = params.packed()
+        self._p = np.concatenate([self.plant_params.packed(), self.coeffs])
+
+    def kernels(self):
+        return {"h": self.kernel, "update": no_update_dynamics}
+
+    def params(self, ctx=None) -> np.ndarray:
+        return self._p.copy()
 
     def __call__(self, t, q, qd) -> np.ndarray:
         """Evaluate h at time ``t`` (s), joint angles ``q`` (rad) and rates ``qd`` (rad/s)."""
-        q = as_array("q", q, shape=(2,))
-        qd = as_array("qd", qd, shape=(2,))
-        t = check_real("t", t)
-        h = K.unknown_dynamics(self.code, self.coeffs, self._mv, t, q[0], q[1], qd[0], qd[1])
-        return np.array(h)
+        return _evaluate(self.kernel, t, q, qd, self._p, np.zeros(1))
 
     def with_params(self, params: RobotParams) -> Scenario:
         """The same scenario bound to another plant's parameters."""
-        return make_scenario(self.name, params, **self.options)
+        return Scenario(self.name, self.kernel, self.coeffs, params, self.options)
 
     def to_dict(self) -> dict:
         """JSON-serialisable description for metadata."""
@@ -79,6 +102,80 @@ class Scenario:
 
     def __repr__(self) -> str:
         return f"Scenario({self.name!r}, options={self.options})"
+
+
+@functools.cache
+def _adapter(fn, with_params: bool):
+    """The ``h(t, x, p, s)`` kernel that calls a user's ``fn(t, q, qd[, p])``.
+
+    The slices are views (no copy); ``fn`` may return an array or a 2-tuple.
+    """
+    if with_params:
+        @njit
+        def h(t, x, p, s):  # pragma: no cover - compiled
+            r = fn(t, x[0:2], x[2:4], p)
+            return float(r[0]), float(r[1])
+    else:
+        @njit
+        def h(t, x, p, s):  # pragma: no cover - compiled
+            r = fn(t, x[0:2], x[2:4])
+            return float(r[0]), float(r[1])
+    return h
+
+
+class UserDynamics(Dynamics):
+    """A user's compiled unknown dynamics, run in the compiled loop.
+
+    Parameters
+    ----------
+    fn : numba function
+        ``h(t, q, qd) -> array (2,)`` (or a 2-tuple) in rad/s^2, decorated with
+        ``@numba.njit``; with ``params`` given, ``h(t, q, qd, p)``.
+    params : array_like, optional
+        Coefficients bound to the run without editing code: passed as ``p`` (float64 array).
+        A factory that closes over its coefficients works as well; the closure values are part
+        of the compiled loop's cache key.
+    name : str, optional
+        Name recorded in metadata; the function's name by default.
+
+    Examples
+    --------
+    >>> import numba, numpy as np
+    >>> @numba.njit
+    ... def viscous(t, q, qd, p):
+    ...     return -p * qd
+    >>> h = UserDynamics(viscous, params=[0.8, 0.4])
+    """
+
+    def __init__(self, fn, params=None, name: str | None = None) -> None:
+        if not is_kernel(fn):
+            raise TypeError(f"fn must be a numba.njit function h(t, q, qd), got {describe(fn)}; "
+                            f"a plain Python callable runs through the Python loop instead")
+        self.fn = fn
+        self.p = None if params is None else as_array("params", params, ndim=1)
+        self.name = name or getattr(fn, "__name__", "user")
+        self._kernel = _adapter(fn, self.p is not None)
+
+    def kernels(self):
+        return {"h": self._kernel, "update": no_update_dynamics}
+
+    def params(self, ctx=None) -> np.ndarray:
+        return np.zeros(1) if self.p is None else self.p.copy()
+
+    def __call__(self, t, q, qd) -> np.ndarray:
+        """Evaluate h from Python (the same compiled function the loop calls)."""
+        return _evaluate(self._kernel, t, q, qd, self.params(), np.zeros(1))
+
+    def with_params(self, params: RobotParams) -> UserDynamics:
+        """Itself: a user's h does not depend on the plant's parameters."""
+        return self
+
+    def to_dict(self) -> dict:
+        return {"name": self.name, "callable": True, "compiled": True,
+                "params": None if self.p is None else self.p.tolist()}
+
+    def __repr__(self) -> str:
+        return f"UserDynamics({self.name!r})"
 
 
 def _jsonable(obj):
@@ -91,7 +188,7 @@ def _jsonable(obj):
 
 def zero(params: RobotParams) -> Scenario:
     """No unknown dynamics: h = 0."""
-    return Scenario("zero", K.H_ZERO, [], params, {})
+    return Scenario("zero", HK.zero_h, [], params, {})
 
 
 def eq35(params: RobotParams) -> Scenario:
@@ -99,7 +196,7 @@ def eq35(params: RobotParams) -> Scenario:
 
     ``Jp`` is the Jacobian exactly as printed in eq. 6 (SPEC section 2), with the plant's l1, l2.
     """
-    return Scenario("eq35", K.H_EQ35, [], params, {})
+    return Scenario("eq35", HK.eq35_h, [], params, {})
 
 
 def eq36(params: RobotParams) -> Scenario:
@@ -107,7 +204,7 @@ def eq36(params: RobotParams) -> Scenario:
 
     ``h = Jp(q) [sign(sin t - cos 2t + 1), sign(2 cos t + 0.5)]^T`` with the printed Jacobian.
     """
-    return Scenario("eq36", K.H_EQ36, [], params, {})
+    return Scenario("eq36", HK.eq36_h, [], params, {})
 
 
 def human_force(
@@ -123,7 +220,7 @@ def human_force(
     defaults are a leg pushing down with about 20 N plus slow voluntary oscillations.
     """
     force = MultiSine(amplitude=amplitude, omega=omega, phase=phase, offset=offset)
-    return Scenario("human_force", K.H_HUMAN_FORCE, force.coeffs(), params, force.to_dict())
+    return Scenario("human_force", HK.human_force_h, force.coeffs(), params, force.to_dict())
 
 
 def friction(
@@ -149,7 +246,7 @@ def friction(
         raise ValueError(f"viscous and coulomb must be >= 0, got {b.tolist()}, {fc.tolist()}")
     vs = check_real("smoothing", smoothing, low=0.0)
     options = {"viscous": b.tolist(), "coulomb": fc.tolist(), "smoothing": vs}
-    return Scenario("friction", K.H_FRICTION, [*b, *fc, vs], params, options)
+    return Scenario("friction", HK.friction_h, [*b, *fc, vs], params, options)
 
 
 SCENARIOS: dict[str, Callable[..., Scenario]] = {
@@ -209,9 +306,12 @@ def make_scenario(spec, params: RobotParams, base_dir=None, **options):
 
     Parameters
     ----------
-    spec : str, Scenario or callable
+    spec : str, Dynamics or callable
         A registry name (see ``SCENARIOS``), a ``"module:function"`` reference, a
-        :class:`Scenario` (rebound to ``params``) or a callable ``h(t, q, qd) -> (2,)``.
+        :class:`Scenario` (rebound to ``params``), any other
+        :class:`~rehabgp.sim.components.Dynamics` component, or a callable
+        ``h(t, q, qd) -> (2,)``: a ``numba.njit`` one becomes a :class:`UserDynamics` (compiled
+        loop), a plain Python one is returned as it is (Python loop, with a one-time warning).
     params : RobotParams
         True plant parameters used by the built-in scenarios.
     base_dir : path, optional
@@ -221,17 +321,21 @@ def make_scenario(spec, params: RobotParams, base_dir=None, **options):
 
     Returns
     -------
-    Scenario or callable
+    Dynamics or callable
     """
-    if isinstance(spec, Scenario):
+    if isinstance(spec, Scenario | UserDynamics):
         if options:
-            raise ValueError("options cannot be given together with a Scenario object")
+            raise ValueError(f"options cannot be given together with a {type(spec).__name__}")
         return spec.with_params(params)
+    if isinstance(spec, Dynamics):
+        if options:
+            raise ValueError("options cannot be given together with a Dynamics object")
+        return spec
     if isinstance(spec, str):
         if ":" in spec:
             if options:
                 raise ValueError(f"options are not accepted for a callable reference {spec!r}")
-            return resolve_reference(spec, base_dir)
+            return make_scenario(resolve_reference(spec, base_dir), params)
         factory = SCENARIOS.get(spec)
         if factory is None:
             known = ", ".join(sorted(SCENARIOS))
@@ -243,8 +347,26 @@ def make_scenario(spec, params: RobotParams, base_dir=None, **options):
     if callable(spec):
         if options:
             raise ValueError("options cannot be given together with a callable")
+        if is_kernel(spec):
+            return UserDynamics(spec)
+        _warn_python(spec)
         return spec
     raise TypeError(
         f"dynamics must be a scenario name, 'module:function', a Scenario or a callable, "
         f"got {describe(spec)}"
     )
+
+
+_WARNED: set = set()
+
+
+def _warn_python(fn) -> None:
+    """Warn once per function that a plain Python h runs the slow Python loop."""
+    key = getattr(fn, "__qualname__", None) or repr(fn)
+    if key in _WARNED:
+        return
+    _WARNED.add(key)
+    warnings.warn(f"dynamics {key!r} is a plain Python function, so the simulation runs its "
+                  f"Python loop (about 100x slower than compiled); decorate it with "
+                  f"@numba.njit (signature h(t, q, qd) -> array of 2) to run it compiled",
+                  PythonDynamicsWarning, stacklevel=3)

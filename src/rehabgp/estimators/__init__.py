@@ -1,10 +1,7 @@
 """Estimators of the unknown dynamics and the sampler that turns their output into data."""
 
-from rehabgp.estimators.fte import (
-    FiniteTimeEstimator,
-    SlidingConditionWarning,
-    check_sliding_condition,
-)
+from rehabgp.estimators.diagnostics import SlidingConditionWarning, check_sliding_condition
+from rehabgp.estimators.fte import FiniteTimeEstimator
 from rehabgp.estimators.sampling import (
     IdentificationSamples,
     IntegrateAndDump,

@@ -1,37 +1,27 @@
 """Finite-time estimator of the unknown dynamics (paper eqs. 18-27, SPEC section 3).
 
-Besides the estimator itself this module answers the questions a user of a run has to ask
-before trusting its output: when did psi converge (:meth:`FiniteTimeEstimator.observed_
-convergence_time`, against the Lemma-1 bound :meth:`FiniteTimeEstimator.convergence_time_bound`),
-how far does the discretised estimator chatter (:meth:`FiniteTimeEstimator.chatter_band`), and
-does the run satisfy the sliding condition ``nu > ||h||_1`` on which the guarantee rests
-(:func:`check_sliding_condition`). None of them looks at the true h: they use only what the
-robot's computer has, the measured state, the nominal model and the estimator output.
+The estimator is a :class:`~rehabgp.sim.components.Estimator` component: its compiled kernels
+run in the simulation loop; its theory (the Lyapunov constants, the Lemma-1 bound, the discrete
+chatter band) is here, and the checks of a run built on it are in
+:mod:`rehabgp.estimators.diagnostics`.
 """
 
 from __future__ import annotations
 
 import math
-import warnings
 
 import numpy as np
 from numba import njit
 
 from rehabgp._validation import as_array, check_choice, check_int, check_real
-from rehabgp.estimators.sampling import moving_average
+from rehabgp.estimators import diagnostics as D
 from rehabgp.robot import kernels as K
+from rehabgp.sim.components import Estimator
 
-__all__ = ["FiniteTimeEstimator", "SlidingConditionWarning", "check_sliding_condition"]
+__all__ = ["FiniteTimeEstimator"]
 
 VARIANTS = ("paper", "compensated")
 VARIANT_CODES = {"paper": 0, "compensated": 1}
-
-#: default length in s of the local mean of h_hat used to estimate h from a run (see
-#: :func:`check_sliding_condition`)
-LOCAL_MEAN_WINDOW = 0.2
-
-#: number of noise standard deviations taken as the bound on one noise sample
-NOISE_SIGMAS = 4.0
 
 #: relative allowance of the chatter band for the second-order effects its first-order
 #: derivation leaves out (variation of p, M^-1 tau and h within one tick, and the error of an
@@ -39,11 +29,7 @@ NOISE_SIGMAS = 4.0
 BAND_MARGIN = 1.1
 
 
-class SlidingConditionWarning(RuntimeWarning):
-    """The run does not satisfy ``nu > ||h||_1`` or psi did not converge: no guarantee."""
-
-
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _switch(psi, delta):
     """sign(psi), or sat(psi / delta) inside a boundary layer of width delta > 0."""
     if delta > 0.0:
@@ -52,7 +38,7 @@ def _switch(psi, delta):
     return 1.0 if psi > 0.0 else (-1.0 if psi < 0.0 else 0.0)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _channel(psi, p, kd, nu, eps, expo, delta, variant):
     s = _switch(psi, delta)
     frac = math.copysign(abs(psi) ** expo, psi)
@@ -62,7 +48,7 @@ def _channel(psi, p, kd, nu, eps, expo, delta, variant):
     return base
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def fte_output(mv, xi1, xi2, q1, q2, qd1, qd2, kd, nu, eps, expo, delta, variant):
     """Estimator output at one instant.
 
@@ -77,44 +63,24 @@ def fte_output(mv, xi1, xi2, q1, q2, qd1, qd2, kd, nu, eps, expo, delta, variant
     return h1, h2, psi1, psi2, p1, p2
 
 
-@njit(cache=True)
-def _drift_rows(mv, y):
-    out = np.empty((y.shape[0], 2))
-    for k in range(y.shape[0]):
-        out[k, 0], out[k, 1] = K.drift(mv, y[k, 0], y[k, 1], y[k, 2], y[k, 3])
-    return out
+@njit(cache=True, error_model="numpy")
+def _output_kernel(t, y, mv, p, s, out):  # pragma: no cover - compiled
+    # p = [kd, nu, eps, exponent, delta, variant]; s = [xi1, xi2, p1, p2] (p kept for update)
+    h1, h2, ps1, ps2, p1, p2 = fte_output(mv, s[0], s[1], y[0], y[1], y[2], y[3], p[0], p[1],
+                                          p[2], p[3], p[4], int(p[5]))
+    out[0], out[1], out[2], out[3] = h1, h2, ps1, ps2
+    s[2], s[3] = p1, p2
 
 
-def nominal_drift(result) -> np.ndarray:
-    """Nominal drift ``p = M^-1 (-C qd - Q)`` along the *measured* state of a run, shape (n, 2).
-
-    This is the ``p`` the estimator used at each logged tick (the nominal model of
-    ``result.metadata["params"]``), in rad/s^2.
-    """
-    from rehabgp.robot.params import RobotParams
-
-    mv = RobotParams.from_dict(result.metadata["params"]).packed()
-    return _drift_rows(mv, np.ascontiguousarray(result.y))
+@njit(cache=True, error_model="numpy")
+def _update_kernel(t, y, tau, mv, p, s, out, dtc):  # pragma: no cover - compiled
+    # xi' = hhat + p + M^-1 tau for both variants, explicit Euler at the control rate
+    m1, m2 = K.solve_mass(mv, y[1], tau[0], tau[1])
+    s[0] += dtc * (out[0] + s[2] + m1)
+    s[1] += dtc * (out[1] + s[3] + m2)
 
 
-def _require_estimator(result) -> dict:
-    meta = getattr(result, "metadata", None)
-    if not isinstance(meta, dict) or not meta.get("estimator"):
-        raise ValueError("result has no estimator output: run simulate(..., estimator=...)")
-    if len(result) == 0:
-        raise ValueError("result has no logged ticks")
-    return meta
-
-
-def _noise_bound(meta: dict) -> float:
-    """Bound on one sample of the velocity measurement error: 4 sigma plus half a step."""
-    sensor = meta.get("sensor") or {}
-    std = np.asarray(sensor.get("noise_qd", (0.0, 0.0)), dtype=float)
-    res = np.asarray(sensor.get("resolution_qd", (0.0, 0.0)), dtype=float)
-    return float(np.max(NOISE_SIGMAS * std + 0.5 * res))
-
-
-class FiniteTimeEstimator:
+class FiniteTimeEstimator(Estimator):
     """Finite-time estimator of the unknown dynamics h (paper eqs. 19-20).
 
     With ``psi = xi - qd`` the estimator state error,
@@ -192,12 +158,51 @@ class FiniteTimeEstimator:
         """Inverse of :meth:`to_dict` (for example ``result.metadata["estimator"]``)."""
         if not isinstance(data, dict):
             raise TypeError(f"estimator data must be a dict, got {type(data).__name__}")
+        data = {k: v for k, v in data.items() if k != "type"}
+        if isinstance(data.get("power"), list):
+            data["power"] = tuple(data["power"])
         return cls(**data)
 
     @classmethod
     def of_result(cls, result) -> FiniteTimeEstimator:
         """The estimator that ran in ``result`` (from its metadata)."""
-        return cls.from_dict(_require_estimator(result)["estimator"])
+        est = result.estimator
+        if not isinstance(est, cls):
+            raise ValueError(f"result was not run with a {cls.__name__}, got "
+                             f"{type(est).__name__}")
+        return est
+
+    # --- component interface ---------------------------------------------------------------
+    def kernels(self):
+        return {"output": _output_kernel, "update": _update_kernel}
+
+    def params(self, ctx=None) -> np.ndarray:
+        return np.array([self.kd, self.nu, self.eps, self.exponent,
+                         self.boundary_layer or 0.0, VARIANT_CODES[self.variant]])
+
+    def state_size(self) -> int:
+        return 4
+
+    def initial_state(self, ctx) -> np.ndarray:
+        # xi0 defaults to the first (noise-free) velocity, so that psi0 = 0
+        xi = ctx.x0[2:] if self.xi0 is None else self.xi0
+        return np.array([xi[0], xi[1], 0.0, 0.0])
+
+    def convergence_bound(self, result) -> float:
+        """Lemma-1 bound for a run, from its first logged error ``result.psi[0]``, in s."""
+        return self.run_convergence_bound(result)
+
+    def diagnose(self, result, warn: bool = True, stacklevel: int = 2) -> dict:
+        """The sliding-condition check of the run (:func:`check_sliding_condition`)."""
+        return D.check_sliding_condition(result, self, warn=warn, stacklevel=stacklevel + 1)
+
+    def run_chatter_band(self, result, window: float = D.LOCAL_MEAN_WINDOW) -> float:
+        """:func:`rehabgp.estimators.diagnostics.run_chatter_band` of a run of this estimator."""
+        return D.run_chatter_band(self, result, window)
+
+    def observed_convergence_time(self, result, band: float | None = None) -> float:
+        """:func:`rehabgp.estimators.diagnostics.observed_convergence_time` of a run."""
+        return D.observed_convergence_time(self, result, band)
 
     @property
     def exponent(self) -> float:
@@ -236,7 +241,7 @@ class FiniteTimeEstimator:
 
         Measured from the start of the run (``result.t[0]``).
         """
-        _require_estimator(result)
+        D.require_estimator(result)
         return self.convergence_time_bound(result.psi[0])
 
     def chatter_band(self, control_dt: float, p_max: float = 0.0, h_max: float = 0.0,
@@ -301,55 +306,10 @@ class FiniteTimeEstimator:
             band = max(band, self.boundary_layer + dtc * (s * p_max + h_max))
         return BAND_MARGIN * band + 2.0 * noise
 
-    def run_chatter_band(self, result, window: float = LOCAL_MEAN_WINDOW) -> float:
-        """The :meth:`chatter_band` of a run, from what the robot's computer knows.
-
-        ``p_max`` is the largest |p_i| of the nominal model along the logged *measured* state;
-        ``h_max`` the largest |local mean of h_hat_i| over ``window`` s after the Lemma-1
-        bound (``nu`` when there is no such mean, a valid bound under the sliding condition;
-        see :func:`check_sliding_condition`); ``noise`` is 4 standard deviations plus half a
-        quantisation step of the velocity sensor. The true h is not used.
-        """
-        meta = _require_estimator(result)
-        p_max = float(np.max(np.abs(nominal_drift(result))))
-        hbar = _local_mean(result, self.run_convergence_bound(result), window)
-        h_max = float(np.max(np.abs(hbar))) if hbar.shape[0] else self.nu
-        return self.chatter_band(meta["control_dt"], p_max, h_max, _noise_bound(meta))
-
-    def observed_convergence_time(self, result, band: float | None = None) -> float:
-        """Time from the start of the run after which ``max_i |psi_i|`` stays inside the band.
-
-        Parameters
-        ----------
-        result : SimulationResult
-            A run of this estimator (psi logged; with ``log_every > 1`` only logged ticks
-            are seen).
-        band : float, optional
-            Band half-width in rad/s; :meth:`run_chatter_band` by default.
-
-        Returns
-        -------
-        float
-            ``t_k - t_0`` for the first logged tick ``k`` from which every logged ``|psi_i|`` is
-            ``<= band`` (0 if that holds from the start), directly comparable with
-            :meth:`convergence_time_bound`; ``inf`` if psi is outside the band at the last
-            logged tick (never converged, or left the band again).
-        """
-        _require_estimator(result)
-        band = self.run_chatter_band(result) if band is None else check_real(
-            "band", band, low=0.0, allow_inf=True)
-        outside = np.flatnonzero(np.max(np.abs(result.psi), axis=1) > band)
-        t = result.t
-        if outside.size == 0:
-            return 0.0
-        last = int(outside[-1])
-        if last == t.shape[0] - 1:
-            return math.inf
-        return float(t[last + 1] - t[0])
-
     def to_dict(self) -> dict:
         """JSON-serialisable description for metadata."""
         return {
+            "type": "FiniteTimeEstimator",
             "kd": self.kd, "nu": self.nu, "eps": self.eps, "power": list(self.power),
             "variant": self.variant, "boundary_layer": self.boundary_layer,
             "xi0": None if self.xi0 is None else self.xi0.tolist(),
@@ -358,115 +318,3 @@ class FiniteTimeEstimator:
     def __repr__(self) -> str:
         d = self.to_dict()
         return "FiniteTimeEstimator(" + ", ".join(f"{k}={v!r}" for k, v in d.items()) + ")"
-
-    def _initial_state(self, qd_measured: np.ndarray) -> np.ndarray:
-        return np.array(qd_measured if self.xi0 is None else self.xi0, dtype=float)
-
-
-def _local_mean(result, after: float, window: float) -> np.ndarray:
-    """Sliding means of h_hat over ``window`` s, for windows starting ``after`` s into the run.
-
-    Uses the full-rate log when every tick was logged, otherwise the sampler's window averages;
-    with neither it returns nothing, since the mean of a decimated switching signal aliases.
-    Returns shape (m, 2), possibly m = 0.
-    """
-    meta = result.metadata
-    t = result.t - result.t[0]
-    step = meta["control_dt"]
-    values = result.h_hat
-    if meta.get("log_every", 1) > 1:
-        if result.samples is None or not len(result.samples):
-            return np.zeros((0, 2))
-        rate = meta["sampler"]["rate"]
-        step = 1.0 / rate
-        t = result.samples[:, 0] - result.t[0] - 0.5 * (1.0 / rate - meta["control_dt"])
-        values = result.samples[:, 5:7]
-    n_win = max(1, round(window / step))
-    keep = t >= after - 1e-9 * step
-    values = values[keep]
-    if values.shape[0] < n_win:
-        return np.zeros((0, 2))
-    return moving_average(values, n_win)
-
-
-def check_sliding_condition(result, estimator: FiniteTimeEstimator | None = None,
-                            window: float = LOCAL_MEAN_WINDOW, warn: bool = True,
-                            stacklevel: int = 2) -> dict:
-    """Check from a run's own signals that the sliding condition ``nu > ||h||_1`` held.
-
-    The true h is unknown on a robot, but after convergence the local mean of h_hat is h: the
-    mean of ``h_hat - h = psi'`` over a window of length ``Tw`` is ``(psi(end) - psi(start))
-    / Tw``, at most ``2 band / Tw`` in size (``resolution`` below). So sup ||h||_1 is estimated
-    as the largest ``|m_1| + |m_2|`` of the sliding means ``m`` of h_hat over ``window`` s,
-    taken after the Lemma-1 bound. The local mean stays close to h even when the condition
-    fails, because the linear term ``-kd psi`` then absorbs the excess at a constant offset of
-    psi.
-
-    A :class:`SlidingConditionWarning` is issued when the estimate reaches ``nu`` or when psi
-    does not stay inside the chatter band from the Lemma-1 bound on (the guarantee is void in
-    both cases). Note that the paper's condition is sufficient: the two channels of psi are
-    decoupled and each only needs ``nu > |h_i|``, which is also reported. A run too short to
-    hold one window after the bound is not checked (``checked`` is False, no warning), nor is
-    one logged with ``log_every > 1`` and no sampler.
-
-    Parameters
-    ----------
-    result : SimulationResult
-        A run with an estimator.
-    estimator : FiniteTimeEstimator, optional
-        The estimator that ran; rebuilt from ``result.metadata`` when omitted.
-    window : float
-        Length of the local mean in s (> 0). Longer windows average the chatter better
-        (``resolution`` falls as 1 / window) but smooth fast changes of h.
-    warn : bool
-        Issue the warning (otherwise only return the numbers).
-    stacklevel : int
-        Passed to :func:`warnings.warn` (3 attributes it to the caller of a function that
-        calls this one, such as :func:`rehabgp.simulate`).
-
-    Returns
-    -------
-    dict
-        ``checked``, ``satisfied``, ``converged``, ``nu``, ``h_l1_max`` (estimated sup
-        ||h||_1), ``h_abs_max`` (per channel), ``resolution`` (bound on the error of each local
-        mean, rad/s^2), ``window``, ``bound`` (Lemma-1 time, s), ``band`` (rad/s) and
-        ``observed_time`` (s, inf if psi did not settle), with times from the start of the run.
-    """
-    meta = _require_estimator(result)
-    est = FiniteTimeEstimator.of_result(result) if estimator is None else estimator
-    if not isinstance(est, FiniteTimeEstimator):
-        raise TypeError(f"estimator must be a FiniteTimeEstimator, got {type(est).__name__}")
-    window = check_real("window", window, low=0.0, low_inclusive=False)
-    bound = est.run_convergence_bound(result)
-    hbar = _local_mean(result, bound, window)
-    out = {"checked": hbar.shape[0] > 0, "nu": est.nu, "window": window, "bound": bound}
-    p_max = float(np.max(np.abs(nominal_drift(result))))
-    if not out["checked"]:
-        out.update(satisfied=True, converged=math.nan, h_l1_max=math.nan,
-                   h_abs_max=[math.nan, math.nan], resolution=math.nan,
-                   band=est.chatter_band(meta["control_dt"], p_max, est.nu, _noise_bound(meta)),
-                   observed_time=math.nan)
-        return out
-    h_abs = np.max(np.abs(hbar), axis=0)
-    h_l1 = float(np.max(np.sum(np.abs(hbar), axis=1)))
-    band = est.chatter_band(meta["control_dt"], p_max, float(np.max(h_abs)), _noise_bound(meta))
-    t_obs = est.observed_convergence_time(result, band)
-    tick = meta["control_dt"] * meta.get("log_every", 1)
-    converged = bool(t_obs <= bound + tick * (1.0 + 1e-9))
-    out.update(h_l1_max=h_l1, h_abs_max=h_abs.tolist(), resolution=2.0 * band / window,
-               band=band, observed_time=t_obs, converged=converged,
-               satisfied=bool(h_l1 < est.nu and converged))
-    if warn and not out["satisfied"]:
-        why = []
-        if h_l1 >= est.nu:
-            why.append(f"nu = {est.nu:g} rad/s^2 does not exceed the estimated sup ||h||_1 = "
-                       f"{h_l1:.3g} rad/s^2 (local mean of h_hat over {window:g} s, "
-                       f"+/- {out['resolution']:.2g})")
-        if not converged:
-            when = "never settled" if math.isinf(t_obs) else f"settled only at {t_obs:.3g} s"
-            why.append(f"psi {when} inside the chatter band +/- {band:.3g} rad/s, after the "
-                       f"Lemma-1 bound {bound:.3g} s (nu = {est.nu:g}, estimated ||h||_1 = "
-                       f"{h_l1:.3g})")
-        warnings.warn("sliding condition nu > ||h||_1 fails, the finite-time guarantee is "
-                      "void: " + "; ".join(why), SlidingConditionWarning, stacklevel=stacklevel)
-    return out

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from rehabgp._validation import as_array, check_real
+from rehabgp.sim.layout import SAMPLE_COLUMNS, SAMPLE_H, SAMPLE_HHAT, SAMPLE_T
 
 __all__ = [
     "FEATURES",
@@ -25,7 +26,8 @@ __all__ = [
 ]
 
 #: feature names and their column in the simulator's sample table
-FEATURES = {"t": 0, "q1": 1, "q2": 2, "qd1": 3, "qd2": 4}
+FEATURES = {name: SAMPLE_COLUMNS.index(col) for name, col in
+            (("t", "t"), ("q1", "y_q1"), ("q2", "y_q2"), ("qd1", "y_qd1"), ("qd2", "y_qd2"))}
 
 
 @dataclass(frozen=True)
@@ -96,17 +98,16 @@ class IntegrateAndDump:
             Drop windows that start before this time (s, on the clock of ``result.t``).
             ``"bound"`` (default) drops those that start before the Lemma-1 convergence bound
             computed from the run's initial error ``result.psi[0]`` and the estimator that ran
-            (``result.t[0] + FiniteTimeEstimator.run_convergence_bound(result)``), when the
+            (``result.t[0] + result.estimator.convergence_bound(result)``), when the
             estimate has no guarantee yet; ``None`` keeps every window.
         features : sequence of str
             Names from ``("t", "q1", "q2", "qd1", "qd2")``.
         """
         if result.samples is None:
             raise ValueError("result has no samples: run simulate(..., sampler=IntegrateAndDump())")
-        meta = result.metadata
-        if not meta.get("estimator"):
+        if result.estimator is None:
             raise ValueError("result has no estimator output to sample")
-        ran = (meta.get("sampler") or {}).get("rate")
+        ran = result.sampler_rate
         if ran is not None and abs(ran - self.rate) > 1e-9 * self.rate:
             raise ValueError(f"result was sampled at {ran} Hz, not at this sampler's "
                              f"{self.rate} Hz")
@@ -120,19 +121,17 @@ class IntegrateAndDump:
             if discard_before != "bound":
                 raise ValueError(f"discard_before must be a time in s, 'bound' or None, got "
                                  f"{discard_before!r}")
-            from rehabgp.estimators.fte import FiniteTimeEstimator
-
-            est = FiniteTimeEstimator.of_result(result)
-            discard_before = float(result.t[0]) + est.run_convergence_bound(result)
+            discard_before = float(result.t[0]) + result.estimator.convergence_bound(result)
         if discard_before is not None:
             discard_before = check_real("discard_before", discard_before)
-            dtc = meta["control_dt"]
+            dtc = result.control_dt
             # a sample's time is the mean of its ticks' times: the window starts
             # (ticks - 1) / 2 control periods earlier
-            start = s[:, 0] - 0.5 * (self.window_ticks(dtc) - 1) * dtc
+            start = s[:, SAMPLE_T] - 0.5 * (self.window_ticks(dtc) - 1) * dtc
             s = s[start >= discard_before - 1e-6 * dtc]
-        return IdentificationSamples(t=s[:, 0].copy(), X=s[:, cols].copy(), Y=s[:, 5:7].copy(),
-                                     H=s[:, 7:9].copy(), features=tuple(features))
+        return IdentificationSamples(t=s[:, SAMPLE_T].copy(), X=s[:, cols].copy(),
+                                     Y=s[:, SAMPLE_HHAT].copy(), H=s[:, SAMPLE_H].copy(),
+                                     features=tuple(features))
 
     def to_dict(self) -> dict:
         """JSON-serialisable description for metadata."""

@@ -167,8 +167,8 @@ def run_identification(cfg: dict, setup: Setup | None = None,
             "raw_chatter_rms": _raw_chatter(result, bound),
             "n_samples": len(samples),
         },
-        "simulation": {"wall_seconds": result.metadata["wall_seconds"],
-                       "n_saturated_ticks": result.metadata["n_saturated_ticks"]},
+        "simulation": {"wall_seconds": result.wall_seconds,
+                       "n_saturated_ticks": result.n_saturated_ticks},
     }
     return IdentificationOutcome(result, samples, train, test, gp, mean, std, metrics)
 

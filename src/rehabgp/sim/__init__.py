@@ -1,16 +1,31 @@
-"""Simulation: plants, sensor, the compiled closed loop and its result object."""
+"""Simulation: components, plants, sensor, the compiled closed loop and its result object.
 
-from rehabgp.sim.plants import AnalyticPlant, Plant
-from rehabgp.sim.result import SimulationDiverged, SimulationResult
-from rehabgp.sim.runner import simulate
-from rehabgp.sim.sensor import JointLimits, Sensor
+The submodules are imported on first use (PEP 562), so that the component interfaces
+(:mod:`rehabgp.sim.components`) can be imported by every module that defines a component
+without importing the simulator that composes them.
+"""
 
-__all__ = [
-    "AnalyticPlant",
-    "JointLimits",
-    "Plant",
-    "Sensor",
-    "SimulationDiverged",
-    "SimulationResult",
-    "simulate",
-]
+import importlib
+
+_EXPORTS = {
+    "AnalyticPlant": "rehabgp.sim.plants",
+    "Plant": "rehabgp.sim.plants",
+    "JointLimits": "rehabgp.sim.sensor",
+    "Sensor": "rehabgp.sim.sensor",
+    "SimulationDiverged": "rehabgp.sim.result",
+    "SimulationResult": "rehabgp.sim.result",
+    "simulate": "rehabgp.sim.runner",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name):
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'rehabgp.sim' has no attribute {name!r}")
+    return getattr(importlib.import_module(module), name)
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_EXPORTS))

@@ -11,24 +11,28 @@ import numpy as np
 from rehabgp._validation import check_choice
 from rehabgp.robot import kernels as K
 from rehabgp.robot.params import RobotParams
+from rehabgp.sim.integrators import INTEGRATORS
 
 __all__ = ["AnalyticPlant", "Plant"]
 
-METHODS = ("rk4", "euler")
+METHODS = tuple(INTEGRATORS)
 
 
 class Plant:
     """Interface of a plant driven by :func:`rehabgp.simulate`.
 
-    Subclasses implement :meth:`advance`. ``params`` are the plant's true physical parameters
-    (they may differ from the controller's nominal model).
+    Subclasses implement :meth:`advance`, which the Python driver calls once per control tick.
+    A plant declares with :meth:`compiled_integration` whether the compiled loop may integrate
+    it natively instead (only the analytic rigid-body equations can be). ``params`` are the
+    plant's true physical parameters (they may differ from the controller's nominal model).
     """
-
-    #: whether the compiled loop can integrate this plant natively (with built-in scenarios)
-    compiled = False
 
     def __init__(self, params: RobotParams | None = None) -> None:
         self.params = params = RobotParams.coerce(params)
+
+    def compiled_integration(self) -> bool:
+        """Whether the compiled loop may integrate this plant itself (not calling advance)."""
+        return False
 
     def advance(self, t: float, x: np.ndarray, tau: np.ndarray, n_steps: int, dt: float,
                 method: str, h) -> np.ndarray:
@@ -66,15 +70,17 @@ class Plant:
 class AnalyticPlant(Plant):
     """The rigid-body equations of SPEC section 1, integrated by explicit RK4 or Euler.
 
-    With a built-in scenario the simulator runs this plant inside its compiled loop; with a
+    With compiled dynamics the simulator integrates this plant inside its compiled loop; with a
     custom Python ``h`` it calls :meth:`advance`, which integrates the same equations in Python.
+    A subclass that overrides :meth:`advance` is always stepped through it.
     """
-
-    compiled = True
 
     def __init__(self, params: RobotParams | None = None) -> None:
         super().__init__(params)
         self._mv = self.params.packed()
+
+    def compiled_integration(self) -> bool:
+        return type(self).advance is AnalyticPlant.advance
 
     def advance(self, t, x, tau, n_steps, dt, method, h):
         method = check_choice("method", method, METHODS)

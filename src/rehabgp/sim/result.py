@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from rehabgp._io import atomic_write, load_container, save_container
-from rehabgp.sim import loop as L
+from rehabgp.sim import layout as L
 
 __all__ = ["SimulationDiverged", "SimulationResult"]
 
@@ -82,14 +82,96 @@ class SimulationResult:
         return self.log[:, L.L_HHAT:L.L_HHAT + 2] if self.metadata.get("estimator") else None
 
     @property
+    def aux(self) -> np.ndarray | None:
+        """The estimator's diagnostic output (the FTE's psi), shape (n, 2); None without one."""
+        return self.log[:, L.L_AUX:L.L_AUX + 2] if self.metadata.get("estimator") else None
+
+    @property
     def psi(self) -> np.ndarray | None:
-        """Estimator error xi - qd_measured, shape (n, 2), rad/s; None without an estimator."""
-        return self.log[:, L.L_PSI:L.L_PSI + 2] if self.metadata.get("estimator") else None
+        """FTE error xi - qd_measured, shape (n, 2), rad/s (:attr:`aux`); None without one."""
+        return self.aux
 
     @property
     def saturated(self) -> np.ndarray:
-        """Whether the torque limit clipped the command at each logged tick, shape (n,)."""
+        """Whether the supervisor (the torque limit) changed the command at each logged tick."""
         return self.log[:, L.L_SAT] > 0.0
+
+    # --- sample views --------------------------------------------------------------------
+    def _sample_cols(self, cols) -> np.ndarray | None:
+        return None if self.samples is None else self.samples[:, cols]
+
+    @property
+    def sample_t(self) -> np.ndarray | None:
+        """Mid-time of each integrate-and-dump window, shape (m,), s; None without a sampler."""
+        return self._sample_cols(L.SAMPLE_T)
+
+    @property
+    def sample_y(self) -> np.ndarray | None:
+        """Window means of the measured state, shape (m, 4)."""
+        return self._sample_cols(L.SAMPLE_Y)
+
+    @property
+    def sample_h_hat(self) -> np.ndarray | None:
+        """Window means of the estimator output, shape (m, 2), rad/s^2."""
+        return self._sample_cols(L.SAMPLE_HHAT)
+
+    @property
+    def sample_h(self) -> np.ndarray | None:
+        """Window means of the true h over the same ticks, shape (m, 2), rad/s^2."""
+        return self._sample_cols(L.SAMPLE_H)
+
+    # --- typed metadata --------------------------------------------------------------------
+    @property
+    def control_dt(self) -> float:
+        """Controller and estimator period, s."""
+        return float(self.metadata["control_dt"])
+
+    @property
+    def log_every(self) -> int:
+        """Logged every this many control ticks."""
+        return int(self.metadata.get("log_every", 1))
+
+    @property
+    def status(self) -> str | None:
+        """``"ok"`` or ``"diverged"``."""
+        return self.metadata.get("status")
+
+    @property
+    def nominal_params(self):
+        """The nominal model the controller and the estimator used (RobotParams)."""
+        from rehabgp.robot.params import RobotParams
+
+        return RobotParams.from_dict(self.metadata["params"])
+
+    @property
+    def estimator(self):
+        """The estimator that ran, rebuilt from the metadata; None when none ran."""
+        data = self.metadata.get("estimator")
+        if not data:
+            return None
+        from rehabgp.sim.components import estimator_from_dict
+
+        return estimator_from_dict(data)
+
+    @property
+    def sensor_info(self) -> dict:
+        """The sensor's noise and resolution (``Sensor.to_dict``)."""
+        return self.metadata.get("sensor") or {}
+
+    @property
+    def sampler_rate(self) -> float | None:
+        """Rate of the integrate-and-dump sampler in Hz; None without one."""
+        return (self.metadata.get("sampler") or {}).get("rate")
+
+    @property
+    def wall_seconds(self) -> float:
+        """Wall-clock time of the run, s."""
+        return float(self.metadata.get("wall_seconds", float("nan")))
+
+    @property
+    def n_saturated_ticks(self) -> int:
+        """Control ticks at which the supervisor changed the command."""
+        return int(self.metadata.get("n_saturated_ticks", 0))
 
     def __len__(self) -> int:
         return self.log.shape[0]

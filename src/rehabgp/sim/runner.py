@@ -1,4 +1,4 @@
-"""The simulation entry point: one closed loop with pluggable plant, estimator, controller."""
+"""The simulation entry point: one closed loop composed of pluggable compiled components."""
 
 from __future__ import annotations
 
@@ -9,21 +9,27 @@ import numpy as np
 
 from rehabgp import __version__
 from rehabgp._progress import Progress
-from rehabgp._validation import as_array, check_choice, check_int, check_real, describe
-from rehabgp.control.feedback_linearization import (
-    COMPENSATION_CODES,
-    GP_FEATURES,
-    FeedbackLinearization,
-)
-from rehabgp.dynamics.scenarios import Scenario, make_scenario
-from rehabgp.estimators.fte import VARIANT_CODES, FiniteTimeEstimator, check_sliding_condition
+from rehabgp._validation import as_array, check_int, check_real, describe
+from rehabgp.control import ZeroTorque
+from rehabgp.dynamics.scenarios import make_scenario, zero
 from rehabgp.estimators.sampling import IntegrateAndDump
 from rehabgp.robot.params import RobotParams
-from rehabgp.signals import paper_reference
 from rehabgp.sim import loop as L
-from rehabgp.sim.plants import METHODS, AnalyticPlant, Plant
+from rehabgp.sim.components import (
+    Controller,
+    Dynamics,
+    Estimator,
+    LoopContext,
+    NoEstimator,
+    Supervisor,
+)
+from rehabgp.sim.compose import compose_loop
+from rehabgp.sim.integrators import make_integrator
+from rehabgp.sim.plants import AnalyticPlant, Plant
 from rehabgp.sim.result import SimulationDiverged, SimulationResult
 from rehabgp.sim.sensor import JointLimits, Sensor
+from rehabgp.sim.supervisors import TorqueLimit
+from rehabgp.sim.workspace import LoopModel, new_data
 
 __all__ = ["simulate"]
 
@@ -44,27 +50,35 @@ def _resolve_plant(plant, true_params: RobotParams) -> Plant:
 
 
 def _checked_h(h):
-    """Wrap a user callable so that a wrong shape or a non-finite value fails clearly."""
+    """Wrap a user callable so that a wrong shape, a non-finite value or an exception fails
+    clearly, naming the function and the time."""
+    name = getattr(h, "__qualname__", repr(h))
 
     def wrapped(t, q, qd):
-        out = np.asarray(h(t, q, qd), dtype=float)
+        try:
+            out = np.asarray(h(t, q, qd), dtype=float)
+        except Exception as exc:
+            raise ValueError(f"dynamics {name!r} raised {type(exc).__name__} at t = {t:.6g} s: "
+                             f"{exc}") from exc
         if out.shape != (2,):
-            raise ValueError(f"dynamics callable must return shape (2,), got {out.shape}")
+            raise ValueError(f"dynamics {name!r} must return shape (2,), got {out.shape} at "
+                             f"t = {t:.6g} s")
         if not np.all(np.isfinite(out)):
-            raise ValueError(f"dynamics callable returned a non-finite value {out} at t={t}")
+            raise ValueError(f"dynamics {name!r} returned a non-finite value {out} at "
+                             f"t = {t:.6g} s")
         return out
 
     return wrapped
 
 
-def _gp_arrays(controller):
-    if controller is not None and controller.compensation == "gp":
-        arrays = controller.gp.compiled_arrays()
-        feat = np.array([GP_FEATURES.index(f) for f in controller.gp_features], dtype=np.int64)
-        return arrays, feat
-    dummy = (np.zeros((1, 1)), np.zeros(1), np.ones(1), np.zeros((2, 1)), np.zeros((2, 1)),
-             np.zeros((2, 1)), 0, np.zeros(2), np.ones(2))
-    return dummy, np.zeros(1, dtype=np.int64)
+def _kernel_h(dyn: Dynamics, p, s):
+    """A Python ``h(t, q, qd)`` evaluating a compiled dynamics kernel (for Python plants)."""
+    kernel = dyn.checked_kernels()["h"]
+
+    def h(t, q, qd):
+        return np.array(kernel(t, np.concatenate([q, qd]), p, s))
+
+    return h
 
 
 def simulate(
@@ -76,17 +90,18 @@ def simulate(
     plant=None,
     dynamics="zero",
     dynamics_options: dict | None = None,
-    controller: FeedbackLinearization | None = None,
-    estimator: FiniteTimeEstimator | None = None,
+    controller: Controller | None = None,
+    estimator: Estimator | None = None,
     sensor: Sensor | None = None,
     sampler: IntegrateAndDump | None = None,
     control_dt: float | None = None,
     torque_limit=None,
+    supervisor: Supervisor | None = None,
     joint_limits: JointLimits | None = None,
     q0=(0.0, 0.0),
     qd0=(0.0, 0.0),
     t0: float = 0.0,
-    method: str = "rk4",
+    method="rk4",
     log_every: int = 1,
     seed: int = 0,
     progress: bool = False,
@@ -95,8 +110,12 @@ def simulate(
 
     The controller and estimator run every ``control_dt`` on the measured state and hold their
     torque (zero-order hold) while the plant integrates ``control_dt / dt`` steps of ``dt``.
-    With the analytic plant and a built-in scenario the whole loop runs compiled; a custom
-    ``dynamics`` callable or another plant runs the same kernels from a Python loop.
+    Every part of the loop is a component (:mod:`rehabgp.sim.components`) with compiled
+    kernels; with the analytic plant and compiled dynamics (a built-in scenario, a
+    :class:`~rehabgp.dynamics.UserDynamics` or any ``numba.njit`` ``h(t, q, qd)``) the whole loop
+    runs compiled (``metadata["loop"] == "compiled"``); a plain Python ``h`` or a plant that
+    must be stepped from Python (MuJoCo, a ``Plant`` with its own ``advance``) runs the same
+    compiled per-tick function from a Python loop.
 
     Parameters
     ----------
@@ -110,15 +129,18 @@ def simulate(
         Parameters of the true plant (model mismatch); ``params`` when omitted.
     plant : {"analytic", "mujoco"} or Plant, optional
         The plant that is integrated; the analytic plant by default.
-    dynamics : str, Scenario or callable
+    dynamics : str, Dynamics or callable
         Unknown dynamics h: a scenario name (``rehabgp.dynamics.SCENARIOS``), a
-        ``"module:function"`` reference or a callable ``h(t, q, qd) -> (2,)`` in rad/s^2.
+        ``"module:function"`` reference, a :class:`~rehabgp.sim.components.Dynamics`
+        component, or a callable ``h(t, q, qd) -> (2,)`` in rad/s^2 (compiled when it is a
+        ``numba.njit`` function, else through the Python loop with a one-time warning).
     dynamics_options : dict, optional
         Options of a named scenario.
-    controller : FeedbackLinearization, optional
-        Torque law; zero torque when omitted.
-    estimator : FiniteTimeEstimator, optional
-        Finite-time estimator run on the measured state.
+    controller : Controller, optional
+        Torque law (for example :class:`FeedbackLinearization`); zero torque when omitted.
+    estimator : Estimator, optional
+        Estimator of h run on the measured state (for example :class:`FiniteTimeEstimator`);
+        its :meth:`~rehabgp.sim.components.Estimator.diagnose` checks the run afterwards.
     sensor : Sensor, optional
         Noise and quantisation of the measurement; perfect sensing when omitted.
     sampler : IntegrateAndDump, optional
@@ -126,15 +148,19 @@ def simulate(
     control_dt : float, optional
         Controller and estimator period in s, a whole multiple of ``dt``; ``dt`` by default.
     torque_limit : float or array_like (2,), optional
-        Symmetric actuator limit in N m (> 0); saturated ticks are logged.
+        Symmetric actuator limit in N m (> 0); saturated ticks are logged. Shorthand for
+        ``supervisor=TorqueLimit(torque_limit)``.
+    supervisor : Supervisor, optional
+        Last stage before the actuator; :class:`~rehabgp.sim.supervisors.TorqueLimit` by
+        default.
     joint_limits : JointLimits, optional
         Safety envelope; the run stops with :class:`SimulationDiverged` outside it.
     q0, qd0 : array_like, shape (2,)
         Initial joint angles (rad) and rates (rad/s).
     t0 : float
         Initial time in s.
-    method : {"rk4", "euler"}
-        Integration scheme.
+    method : {"rk4", "euler"} or Integrator
+        Integration scheme of the analytic plant (:mod:`rehabgp.sim.integrators`).
     log_every : int
         Record every ``log_every``-th control tick (>= 1) to bound memory on long runs.
     seed : int
@@ -166,7 +192,7 @@ def simulate(
     n_ticks = math.floor(T / control_dt + 1e-9)
     if n_ticks < 1:
         raise ValueError(f"T must be >= control_dt = {control_dt}, got {T}")
-    method = check_choice("method", method, METHODS)
+    integrator = make_integrator(method)
     log_every = check_int("log_every", log_every, low=1)
     seed = check_int("seed", seed, low=0)
     q0 = as_array("q0", q0, shape=(2,))
@@ -178,12 +204,16 @@ def simulate(
     plant = _resolve_plant(plant, true_params)
     h = make_scenario(dynamics, plant.params, **(dynamics_options or {}))
 
-    if controller is not None and not isinstance(controller, FeedbackLinearization):
-        raise TypeError(f"controller must be a FeedbackLinearization, got {describe(controller)}")
-    if estimator is not None and not isinstance(estimator, FiniteTimeEstimator):
-        raise TypeError(f"estimator must be a FiniteTimeEstimator, got {describe(estimator)}")
-    if controller is not None and controller.compensation == "fte" and estimator is None:
-        raise ValueError("controller compensation 'fte' needs an estimator")
+    if controller is not None and not isinstance(controller, Controller):
+        raise TypeError(f"controller must be a Controller (for example FeedbackLinearization), "
+                        f"got {describe(controller)}")
+    if estimator is not None and not isinstance(estimator, Estimator):
+        raise TypeError(f"estimator must be an Estimator (for example FiniteTimeEstimator), "
+                        f"got {describe(estimator)}")
+    ctrl = ZeroTorque() if controller is None else controller
+    if ctrl.compensation.needs_estimator and estimator is None:
+        raise ValueError(f"controller compensation {ctrl.compensation.name!r} needs an "
+                         f"estimator")
     sensor = Sensor() if sensor is None else sensor
     if not isinstance(sensor, Sensor):
         raise TypeError(f"sensor must be a Sensor, got {describe(sensor)}")
@@ -194,13 +224,12 @@ def simulate(
         raise TypeError(f"sampler must be an IntegrateAndDump, got {describe(sampler)}")
     if sampler is not None and estimator is None:
         raise ValueError("a sampler needs an estimator whose output it averages")
-    if torque_limit is None:
-        tau_max = np.full(2, np.inf)
-    else:
-        tau_max = np.broadcast_to(as_array("torque_limit", torque_limit, ndim=(0, 1)),
-                                  (2,)).astype(float)
-        if np.any(tau_max <= 0):
-            raise ValueError(f"torque_limit must be > 0, got {tau_max.tolist()}")
+    if supervisor is None:
+        supervisor = TorqueLimit(torque_limit)
+    elif torque_limit is not None:
+        raise ValueError("give torque_limit or a supervisor, not both")
+    elif not isinstance(supervisor, Supervisor):
+        raise TypeError(f"supervisor must be a Supervisor, got {describe(supervisor)}")
 
     x0 = np.concatenate([q0, qd0])
     for i in range(2):
@@ -209,109 +238,84 @@ def simulate(
             raise ValueError(f"initial state q0={q0.tolist()}, qd0={qd0.tolist()} is outside "
                              f"the joint limits {joint_limits.to_dict()}")
 
-    # --- pack the configuration for the kernels ---
-    ic = np.zeros(L.IC_SIZE, dtype=np.int64)
-    fc = np.zeros(L.FC_SIZE)
-    ic[L.IC_METHOD] = 1 if method == "rk4" else 0
-    ic[L.IC_NSUB] = nsub
-    ic[L.IC_LOG_EVERY] = log_every
-    fc[L.FC_DT], fc[L.FC_T0] = dt, t0
-    fc[L.FC_TAUMAX:L.FC_TAUMAX + 2] = tau_max
-    fc[L.FC_QMIN:L.FC_QMIN + 2] = joint_limits.q_min
-    fc[L.FC_QMAX:L.FC_QMAX + 2] = joint_limits.q_max
-    fc[L.FC_QDMAX:L.FC_QDMAX + 2] = joint_limits.qd_max
-    fc[L.FC_STD:L.FC_STD + 4] = sensor.std()
-    fc[L.FC_RES:L.FC_RES + 4] = sensor.resolution()
-    ic[L.IC_NOISE] = 1 if sensor.noisy else 0
-    ref = paper_reference().coeffs()
-    if controller is not None:
-        ic[L.IC_CTRL] = 1
-        ic[L.IC_COMP] = COMPENSATION_CODES[controller.compensation]
-        fc[L.FC_K1], fc[L.FC_K2] = controller.k1, controller.k2
-        ref = controller.reference.coeffs()
-    (Xs, xs, xsc, om, al, be, trend, ys, ysc), gp_feat = _gp_arrays(controller)
-    ic[L.IC_TREND] = trend
-    gp_z, gp_out = np.zeros(max(1, gp_feat.shape[0])), np.zeros(2)
+    compiled = plant.compiled_integration() and isinstance(h, Dynamics)
+    components = {
+        "dynamics": h if isinstance(h, Dynamics) else zero(plant.params),
+        "estimator": NoEstimator() if estimator is None else estimator,
+        "compensation": ctrl.compensation, "controller": ctrl, "supervisor": supervisor,
+        "integrator": integrator,
+    }
+    ctx = LoopContext(params, plant.params, dt, control_dt, t0, x0)
+    p = {kind: comp.params(ctx) for kind, comp in components.items()}
+    states = {kind: np.array(comp.initial_state(ctx), dtype=float)
+              for kind, comp in components.items()}
+    mod = compose_loop(components)
 
-    st = np.zeros(L.ST_SIZE)
-    ist = np.zeros(L.IS_SIZE, dtype=np.int64)
-    st[L.ST_X:L.ST_X + 4] = x0
-    if estimator is not None:
-        ic[L.IC_EST] = 1
-        ic[L.IC_VARIANT] = VARIANT_CODES[estimator.variant]
-        fc[L.FC_KD], fc[L.FC_NU], fc[L.FC_EPS] = estimator.kd, estimator.nu, estimator.eps
-        fc[L.FC_EXPO] = estimator.exponent
-        fc[L.FC_DELTA] = estimator.boundary_layer or 0.0
-        # the first measurement is noise-free only if the sensor is; xi0 defaults to it
-        st[L.ST_XI:L.ST_XI + 2] = estimator._initial_state(qd0)
-    n_samples = 0
-    if sampler is not None:
-        ic[L.IC_SAMPLE_EVERY] = sampler.window_ticks(control_dt)
-        n_samples = n_ticks // ic[L.IC_SAMPLE_EVERY]
-
-    log = np.zeros((-(-n_ticks // log_every), L.LOG_SIZE))
-    samples = np.zeros((n_samples, L.SAMPLE_SIZE))
-    row = np.zeros(L.LOG_SIZE)
-    mv_nom, mv_true = params.packed(), plant.params.packed()
+    sample_every = sampler.window_ticks(control_dt) if sampler is not None else 0
+    n_samples = n_ticks // sample_every if sample_every else 0
+    m = LoopModel(
+        dt=dt, t0=t0, nsub=nsub, log_every=log_every, sample_every=sample_every,
+        noisy=sensor.noisy, mv_nom=params.packed(), mv_true=plant.params.packed(),
+        noise_std=sensor.std(), resolution=sensor.resolution(),
+        q_min=np.array(joint_limits.q_min), q_max=np.array(joint_limits.q_max),
+        qd_max=np.array(joint_limits.qd_max))
+    d = new_data(x0, states, -(-n_ticks // log_every), n_samples)
     rng = np.random.default_rng(seed)
-    compiled = plant.compiled and isinstance(h, Scenario)
-    if compiled:
-        ic[L.IC_HCODE] = h.code
-        hc = h.coeffs
-    else:
-        h_fn = h if isinstance(h, Scenario) else _checked_h(h)
+    args = (p["estimator"], p["compensation"], p["controller"], p["supervisor"])
+    if not compiled:
+        h_fn = (_kernel_h(h, p["dynamics"], d.dyn_s) if isinstance(h, Dynamics)
+                else _checked_h(h))
 
     metadata = {
         "rehabgp_version": __version__,
         "T": T, "dt": dt, "control_dt": control_dt, "t0": t0, "n_ticks": n_ticks,
-        "method": method, "log_every": log_every, "seed": seed,
+        "method": integrator.name, "log_every": log_every, "seed": seed,
         "q0": q0.tolist(), "qd0": qd0.tolist(),
         "params": params.to_dict(), "plant": plant.to_dict(),
-        "dynamics": h.to_dict() if isinstance(h, Scenario) else
+        "dynamics": h.to_dict() if isinstance(h, Dynamics) else
         {"name": getattr(dynamics, "__name__", str(dynamics)), "callable": True},
         "controller": controller.to_dict() if controller is not None else None,
         "estimator": estimator.to_dict() if estimator is not None else None,
         "sensor": sensor.to_dict(), "sampler": sampler.to_dict() if sampler else None,
-        "torque_limit": tau_max.tolist(), "joint_limits": joint_limits.to_dict(),
-        "loop": "compiled" if compiled else "python",
+        "supervisor": supervisor.to_dict(), "integrator": integrator.to_dict(),
+        "torque_limit": getattr(supervisor, "tau_max", np.full(2, np.inf)).tolist(),
+        "joint_limits": joint_limits.to_dict(),
+        "loop": "compiled" if compiled else "python", "loop_key": mod.key,
     }
 
     bar = Progress(total=n_ticks * control_dt, enabled=progress, label="simulate")
     started = time.perf_counter()
     status = L.STATUS_OK
     done = 0
+    count = d.count[0]
     while done < n_ticks and status == L.STATUS_OK:
         n = min(CHUNK_TICKS, n_ticks - done)
         noise = rng.standard_normal((n, 4)) if sensor.noisy else np.zeros((1, 4))
         if compiled:
-            status = L.run_chunk(n, st, ist, ic, fc, noise, mv_true, hc, mv_nom, ref, gp_feat,
-                                 gp_z, gp_out, Xs, xs, xsc, om, al, be, ys, ysc, row, log,
-                                 samples)
+            status = mod.run_chunk(n, m, d, noise, p["dynamics"], *args)
         else:
             for k in range(n):
-                t = t0 + ist[L.IS_TICK] * control_dt
-                x = st[L.ST_X:L.ST_X + 4]
-                h1, h2 = h_fn(t, x[:2].copy(), x[2:].copy())
-                zrow = noise[k] if sensor.noisy else noise[0]
-                tau = L.control_tick(t, st, ic, fc, zrow, h1, h2, mv_nom, ref, gp_feat, gp_z,
-                                     gp_out, Xs, xs, xsc, om, al, be, ys, ysc, row)
-                L.record_tick(row, st, ist, ic, log, samples)
-                st[L.ST_X:L.ST_X + 4] = plant.advance(t, x.copy(), np.array(tau), nsub, dt,
-                                                     method, h_fn)
-                status = L.check_state(st, fc)
+                t = mod.tick_time(m, d)
+                x = d.x.copy()
+                h1, h2 = h_fn(t, x[:2], x[2:])
+                tau = mod.control_tick(t, m, d, noise[k] if sensor.noisy else noise[0], h1, h2,
+                                       *args)
+                mod.advance_dynamics(t, m, d, p["dynamics"])
+                d.x[:] = plant.advance(t, x, np.array(tau), nsub, dt, integrator.name, h_fn)
+                status = mod.check_state(m, d)
                 if status != L.STATUS_OK:
                     break
-        done = int(ist[L.IS_TICK])
+        done = int(count["tick"])
         bar.update(done * control_dt)
     bar.close()
     metadata["wall_seconds"] = time.perf_counter() - started
-    metadata["n_saturated_ticks"] = int(ist[L.IS_SAT])
+    metadata["n_saturated_ticks"] = int(count["sat"])
 
-    result = SimulationResult(log[: ist[L.IS_REC]].copy(),
-                              samples[: ist[L.IS_SAMP]].copy() if sampler else None, metadata)
+    result = SimulationResult(d.log[: count["rec"]].copy(),
+                              d.samples[: count["samp"]].copy() if sampler else None, metadata)
     if status != L.STATUS_OK:
-        t_fail = t0 + ist[L.IS_TICK] * control_dt
-        state = st[L.ST_X:L.ST_X + 4].copy()
+        t_fail = t0 + int(count["tick"]) * nsub * dt
+        state = d.x.copy()
         why = ("the state became non-finite" if status == L.STATUS_NONFINITE
                else f"the state left the joint limits {joint_limits.to_dict()}")
         metadata["status"] = "diverged"
@@ -321,5 +325,5 @@ def simulate(
             t_fail, state, result)
     metadata["status"] = "ok"
     if estimator is not None:
-        check_sliding_condition(result, estimator, stacklevel=3)
+        estimator.diagnose(result, stacklevel=3)
     return result

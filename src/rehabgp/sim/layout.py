@@ -1,0 +1,55 @@
+"""Column layout of the simulation log and of the integrate-and-dump samples.
+
+The names are the single definition; every index the loop or a reader uses is derived from them
+here, so :class:`~rehabgp.sim.result.SimulationResult` can offer named accessors and no module
+slices columns by number.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["COUNTERS", "LOG_COLUMNS", "SAMPLE_COLUMNS", "SAMPLE_SOURCE"]
+
+#: one row per logged control tick, at the tick's time before the plant advances
+LOG_COLUMNS = (
+    "t", "q1", "q2", "qd1", "qd2", "y_q1", "y_q2", "y_qd1", "y_qd2", "tau1", "tau2",
+    "tau_cmd1", "tau_cmd2", "h1", "h2", "h_hat1", "h_hat2", "psi1", "psi2", "saturated",
+)
+#: integrate-and-dump window averages
+SAMPLE_COLUMNS = ("t", "y_q1", "y_q2", "y_qd1", "y_qd2", "h_hat1", "h_hat2", "h1", "h2")
+
+
+def _at(columns, first: str, n: int = 1):
+    i = columns.index(first)
+    return i if n == 1 else slice(i, i + n)
+
+
+# log indices used by the compiled loop (ints and slices are compile-time constants there)
+L_T = _at(LOG_COLUMNS, "t")
+L_X = _at(LOG_COLUMNS, "q1")
+L_Y = _at(LOG_COLUMNS, "y_q1")
+L_TAU = _at(LOG_COLUMNS, "tau1")
+L_TAU_CMD = _at(LOG_COLUMNS, "tau_cmd1")
+L_H = _at(LOG_COLUMNS, "h1")
+L_HHAT = _at(LOG_COLUMNS, "h_hat1")
+L_AUX = _at(LOG_COLUMNS, "psi1")
+L_SAT = _at(LOG_COLUMNS, "saturated")
+LOG_SIZE = len(LOG_COLUMNS)
+
+#: log column averaged into each sample column, in order
+SAMPLE_SOURCE = tuple(LOG_COLUMNS.index(c) for c in SAMPLE_COLUMNS)
+SAMPLE_SIZE = len(SAMPLE_COLUMNS)
+SAMPLE_T = _at(SAMPLE_COLUMNS, "t")
+SAMPLE_Y = _at(SAMPLE_COLUMNS, "y_q1", 4)
+SAMPLE_HHAT = _at(SAMPLE_COLUMNS, "h_hat1", 2)
+SAMPLE_H = _at(SAMPLE_COLUMNS, "h1", 2)
+
+#: counters of the loop workspace (a numpy record, fields by name in compiled code)
+COUNTERS = np.dtype([
+    ("tick", np.int64),  # control ticks done
+    ("rec", np.int64),  # log rows written
+    ("samp", np.int64),  # samples written
+    ("acc_n", np.int64),  # ticks in the current sampling window
+    ("sat", np.int64),  # ticks at which the supervisor intervened
+], align=True)
