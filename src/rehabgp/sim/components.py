@@ -11,7 +11,8 @@ estimator       ``FiniteTimeEstimator``      ``output(t, y, mv, p, s, out)``,
                                              ``update(t, y, tau, mv, p, s, out, dtc)``
 compensation    none, fte, gp, oracle        ``value(t, y, est, h, p, s, out)``
 controller      ``FeedbackLinearization``    ``torque(t, y, c, mv, p, s) -> (tau1, tau2)``
-supervisor      ``TorqueLimit``              ``filter(t, y, tc1, tc2, p, s) -> (tau1, tau2, flag)``
+supervisor      ``TorqueLimit``              ``filter(t, y, tc1, tc2, est, c, p, s)
+                                             -> (tau1, tau2, flag)``
 integrator      ``RK4``, ``Euler``           ``step(f, t, dt, q1, q2, qd1, qd2, tau1, tau2, a)``
 ==============  ===========================  ================================================
 
@@ -218,8 +219,11 @@ class Controller(Component):
 class Supervisor(Component):
     """Last stage before the actuator: limits, soft stops.
 
-    Kernel: ``filter(t, y, tc1, tc2, p, s) -> (tau1, tau2, flag)``; ``flag`` is 0 when the
-    command passes unchanged and a positive code of the intervention otherwise.
+    Kernel: ``filter(t, y, tc1, tc2, est, c, p, s) -> (tau1, tau2, flag)``: ``tc`` the
+    controller's command, ``est`` the estimator's and ``c`` the compensation's ``out`` (so a
+    supervisor can stop on a non-finite estimate or an unsure GP); ``flag`` is 0 when the command
+    passes unchanged and a positive code of the intervention otherwise, logged per tick in the
+    ``flag`` column.
     """
 
     kind = "supervisor"

@@ -14,7 +14,7 @@ __all__ = ["COUNTERS", "LOG_COLUMNS", "SAMPLE_COLUMNS", "SAMPLE_SOURCE"]
 #: one row per logged control tick, at the tick's time before the plant advances
 LOG_COLUMNS = (
     "t", "q1", "q2", "qd1", "qd2", "y_q1", "y_q2", "y_qd1", "y_qd2", "tau1", "tau2",
-    "tau_cmd1", "tau_cmd2", "h1", "h2", "h_hat1", "h_hat2", "psi1", "psi2", "saturated",
+    "tau_cmd1", "tau_cmd2", "h1", "h2", "h_hat1", "h_hat2", "psi1", "psi2", "flag",
 )
 #: integrate-and-dump window averages
 SAMPLE_COLUMNS = ("t", "y_q1", "y_q2", "y_qd1", "y_qd2", "h_hat1", "h_hat2", "h1", "h2")
@@ -34,7 +34,7 @@ L_TAU_CMD = _at(LOG_COLUMNS, "tau_cmd1")
 L_H = _at(LOG_COLUMNS, "h1")
 L_HHAT = _at(LOG_COLUMNS, "h_hat1")
 L_AUX = _at(LOG_COLUMNS, "psi1")
-L_SAT = _at(LOG_COLUMNS, "saturated")
+L_FLAG = _at(LOG_COLUMNS, "flag")  # supervisor intervention code, 0 = none
 LOG_SIZE = len(LOG_COLUMNS)
 
 #: log column averaged into each sample column, in order
@@ -51,5 +51,5 @@ COUNTERS = np.dtype([
     ("rec", np.int64),  # log rows written
     ("samp", np.int64),  # samples written
     ("acc_n", np.int64),  # ticks in the current sampling window
-    ("sat", np.int64),  # ticks at which the supervisor intervened
+    ("sat", np.int64),  # ticks at which the supervisor intervened (flag != 0)
 ], align=True)

@@ -28,7 +28,7 @@ from rehabgp.sim.layout import (
     L_AUX,
     L_H,
     L_HHAT,
-    L_SAT,
+    L_FLAG,
     L_T,
     L_TAU,
     L_TAU_CMD,
@@ -45,7 +45,7 @@ est_output = None  # output(t, y, mv, p, s, out)
 est_update = None  # update(t, y, tau, mv, p, s, out, dtc)
 comp_value = None  # value(t, y, est, h, p, s, out)
 ctrl_torque = None  # torque(t, y, c, mv, p, s) -> (tau1, tau2)
-sup_filter = None  # filter(t, y, tc1, tc2, p, s) -> (tau1, tau2, flag)
+sup_filter = None  # filter(t, y, tc1, tc2, est, c, p, s) -> (tau1, tau2, flag)
 integ_step = None  # step(f, t, dt, q1, q2, qd1, qd2, tau1, tau2, a) -> state
 
 KERNEL_SLOTS = {
@@ -97,7 +97,7 @@ def advance_dynamics(t, m, d, dyn_p):  # pragma: no cover - compiled
 def _record(m, d):  # pragma: no cover - compiled
     c = d.count[0]
     row = d.row
-    if row[L_SAT] > 0.0:
+    if row[L_FLAG] != 0.0:
         c.sat += 1
     if c.tick % m.log_every == 0 and c.rec < d.log.shape[0]:
         d.log[c.rec, :] = row
@@ -140,10 +140,10 @@ def control_tick(t, m, d, z, h1, h2, est_p, comp_p, ctrl_p, sup_p):  # pragma: n
     row[L_HHAT], row[L_HHAT + 1], row[L_AUX], row[L_AUX + 1] = eo[0], eo[1], eo[2], eo[3]
     comp_value(t, y, eo, d.h, comp_p, d.comp_s, d.comp_out)
     tc1, tc2 = ctrl_torque(t, y, d.comp_out, m.mv_nom, ctrl_p, d.ctrl_s)
-    tau1, tau2, flag = sup_filter(t, y, tc1, tc2, sup_p, d.sup_s)
+    tau1, tau2, flag = sup_filter(t, y, tc1, tc2, eo, d.comp_out, sup_p, d.sup_s)
     d.tau[0], d.tau[1] = tau1, tau2
     row[L_TAU], row[L_TAU + 1], row[L_TAU_CMD], row[L_TAU_CMD + 1] = tau1, tau2, tc1, tc2
-    row[L_SAT] = 1.0 if flag != 0 else 0.0
+    row[L_FLAG] = flag
     est_update(t, y, d.tau, m.mv_nom, est_p, d.est_s, eo, m.nsub * m.dt)
     _record(m, d)
     return tau1, tau2

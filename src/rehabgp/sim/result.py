@@ -92,9 +92,14 @@ class SimulationResult:
         return self.aux
 
     @property
+    def flag(self) -> np.ndarray:
+        """Supervisor intervention code at each logged tick, shape (n,) int (0: none)."""
+        return self.log[:, L.L_FLAG].astype(np.int64)
+
+    @property
     def saturated(self) -> np.ndarray:
         """Whether the supervisor (the torque limit) changed the command at each logged tick."""
-        return self.log[:, L.L_SAT] > 0.0
+        return self.log[:, L.L_FLAG] != 0.0
 
     # --- sample views --------------------------------------------------------------------
     def _sample_cols(self, cols) -> np.ndarray | None:

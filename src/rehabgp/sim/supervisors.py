@@ -15,7 +15,7 @@ FLAG_SATURATED = 1
 
 
 @njit(cache=True, error_model="numpy")
-def torque_limit_filter(t, y, tc1, tc2, p, s):  # pragma: no cover - compiled
+def torque_limit_filter(t, y, tc1, tc2, est, c, p, s):  # pragma: no cover - compiled
     """Clip each joint's command to ``[-p[i], p[i]]``."""
     tau1 = min(max(tc1, -p[0]), p[0])
     tau2 = min(max(tc2, -p[1]), p[1])
