@@ -297,7 +297,7 @@ def test_reference_runs_in_simulate(user_dir):
 
 
 @pytest.mark.parametrize(("ref", "match"), [
-    ("no_such_module_xyz:h", "could not import module 'no_such_module_xyz'"),
+    ("no_such_module_xyz:h", "imports the Python module 'no_such_module_xyz' by name"),
     ("user_h.py:nope", "has no callable named 'nope'"),
     ("user_h.py:CONSTANT", "has no callable named 'CONSTANT'"),
     ("broken.py:h", "could not import .*broken.py: boom at import"),

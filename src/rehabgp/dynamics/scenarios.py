@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from rehabgp._errors import UserCodeError
 from rehabgp._validation import as_array, check_real, describe
 from rehabgp.robot import kernels as K
 from rehabgp.robot.params import RobotParams
@@ -161,43 +162,106 @@ SCENARIOS: dict[str, Callable[..., Scenario]] = {
 }
 
 
-def resolve_reference(ref: str, base_dir: str | Path | None = None) -> Callable:
-    """Import ``"package.module:function"``, or ``"file.py:function"`` relative to ``base_dir``.
+def _is_own_module(name: str) -> bool:
+    return name == "rehabgp" or name.startswith("rehabgp.")
+
+
+def _reference_file(mod_name: str, base_dir) -> Path | None:
+    """The file a reference names: ``"x.py"`` or ``"sub/x.py"``, or ``"pkg.mod"`` when
+    ``base_dir/pkg/mod.py`` exists; ``None`` for a module to import by name."""
+    if mod_name.endswith(".py"):
+        path = Path(mod_name)
+        return path if path.is_absolute() else Path(base_dir or ".") / path
+    if base_dir is not None:
+        path = Path(base_dir) / (mod_name.replace(".", "/") + ".py")
+        if path.is_file():
+            return path
+    return None
+
+
+def _exec_file(path: Path, ref: str):
+    if not path.is_file():
+        raise ValueError(f"{ref!r}: no such file {path}")
+    spec = importlib.util.spec_from_file_location(f"_rehabgp_user_{path.stem}", path)
+    module = importlib.util.module_from_spec(spec)
+    try:
+        spec.loader.exec_module(module)
+    except Exception as exc:
+        raise UserCodeError(f"could not import {path}: {exc} ({type(exc).__name__} raised "
+                            f"by user code)", function=ref) from exc
+    return module
+
+
+def _import_module(mod_name: str, ref: str, base_dir):
+    added = base_dir is not None and str(base_dir) not in sys.path
+    if added:
+        sys.path.insert(0, str(base_dir))
+    try:
+        return importlib.import_module(mod_name)
+    except ImportError as exc:
+        raise ValueError(f"could not import module {mod_name!r} of {ref!r}: {exc}") from exc
+    except Exception as exc:
+        raise UserCodeError(f"could not import module {mod_name!r} of {ref!r}: {exc} "
+                            f"({type(exc).__name__} raised by user code)", function=ref) from exc
+    finally:
+        if added:
+            sys.path.remove(str(base_dir))
+
+
+def resolve_reference(ref: str, base_dir: str | Path | None = None, *,
+                      allow_outside: bool = False, allow_import: bool | None = None) -> Callable:
+    """Load the function of ``"file.py:function"`` or ``"package.module:function"``.
+
+    Resolving a reference **runs code**: the file or module is executed as on import. Where the
+    reference comes from a configuration file (``base_dir`` given), the code must live inside
+    that file's folder tree unless the caller opts in.
+
+    Parameters
+    ----------
+    ref : str
+        ``"file.py:function"`` (a path relative to ``base_dir``, or ``"sub/file.py"``),
+        ``"module:function"`` with ``base_dir/module.py`` (dots name subfolders), or
+        ``"package.module:function"`` imported by name.
+    base_dir : path, optional
+        Folder of the configuration the reference was read from; relative files resolve
+        against it (against the working folder when omitted).
+    allow_outside : bool
+        Allow a file outside ``base_dir``'s tree (``"../x.py"``, an absolute path, a symlink
+        leading out). Refused by default; ignored when ``base_dir`` is omitted.
+    allow_import : bool, optional
+        Allow importing a module by name from ``sys.path`` (modules of rehabgp itself are always
+        allowed). By default allowed when ``base_dir`` is omitted (a reference written in
+        Python code, as before) and refused when it is given (a reference read from a file).
 
     Raises
     ------
     ValueError
-        If the reference is malformed, the module cannot be imported or the attribute is not
-        callable.
+        If the reference is malformed, refused by the rules above, the file or module is missing,
+        or the attribute is not callable.
+    UserCodeError
+        If executing the file or module raises (a ``ValueError`` subclass).
     """
-    if not isinstance(ref, str) or ref.count(":") != 1:
+    if not isinstance(ref, str) or ref.count(":") != 1 or not all(ref.split(":")):
         raise ValueError(f"a callable reference must look like 'module:function', got {ref!r}")
     mod_name, attr = ref.split(":")
-    module = None
-    candidates = []
-    if base_dir is not None:
-        base = Path(base_dir)
-        candidates = [base / mod_name, base / (mod_name.replace(".", "/") + ".py")]
-    for path in candidates:
-        if path.suffix == ".py" and path.is_file():
-            spec = importlib.util.spec_from_file_location(f"_rehabgp_user_{path.stem}", path)
-            module = importlib.util.module_from_spec(spec)
-            try:
-                spec.loader.exec_module(module)
-            except Exception as exc:
-                raise ValueError(f"could not import {path}: {exc}") from exc
-            break
-    if module is None:
-        added = base_dir is not None and str(base_dir) not in sys.path
-        if added:
-            sys.path.insert(0, str(base_dir))
-        try:
-            module = importlib.import_module(mod_name)
-        except ImportError as exc:
-            raise ValueError(f"could not import module {mod_name!r} of {ref!r}: {exc}") from exc
-        finally:
-            if added:
-                sys.path.remove(str(base_dir))
+    if allow_import is None:
+        allow_import = base_dir is None
+    path = _reference_file(mod_name, base_dir)
+    if path is not None:
+        if base_dir is not None and not allow_outside:
+            base = Path(base_dir).resolve()
+            if Path(mod_name).is_absolute() or not path.resolve().is_relative_to(base):
+                raise ValueError(
+                    f"{ref!r} names code outside the configuration's folder {base}; running "
+                    f"it needs --allow-code-outside-config (allow_outside=True)")
+        module = _exec_file(path, ref)
+    else:
+        if not (allow_import or _is_own_module(mod_name)):
+            raise ValueError(
+                f"{ref!r} imports the Python module {mod_name!r} by name (no file "
+                f"{mod_name.replace('.', '/')}.py next to the configuration); running it needs "
+                f"--allow-import (allow_import=True)")
+        module = _import_module(mod_name, ref, base_dir)
     fn = getattr(module, attr, None)
     if not callable(fn):
         raise ValueError(f"{ref!r}: module {mod_name!r} has no callable named {attr!r}")

@@ -1,0 +1,26 @@
+"""Exception types shared by the library and the CLI's error contract (see ``rehabgp.cli``)."""
+
+from __future__ import annotations
+
+__all__ = ["OutputError", "UserCodeError"]
+
+
+class UserCodeError(ValueError):
+    """Code named by the user (``"file.py:function"``, ``"module:function"``) failed.
+
+    Raised when importing it raises, or when the function raises or returns something unusable
+    during a run; the message names the function and, where known, the simulated time. A
+    ``ValueError`` for backwards compatibility; the CLI reports it with exit code 3.
+    """
+
+    def __init__(self, message: str, function: str | None = None,
+                 time: float | None = None) -> None:
+        super().__init__(message)
+        self.function = function
+        self.time = time
+
+
+class OutputError(ValueError):
+    """An output folder cannot be used: not a folder, not writable, already holding a run
+    (without ``force``), holding a file rehabgp did not write where an output goes, or locked
+    by another run."""
