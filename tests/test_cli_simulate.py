@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 import rehabgp as rg
+from rehabgp._outputs import MANIFEST
 from rehabgp.cli import build_parser, main
 
 FAST = ["--T", "0.5", "--dt", "1e-3", "--control-dt", "1e-3"]
@@ -36,7 +37,7 @@ def first_run(tmp_path_factory):
 
 
 def test_simulate_writes_result_csv_and_figure(first_run):
-    assert sorted(p.name for p in first_run.iterdir()) == sorted(OUTPUTS)
+    assert sorted(p.name for p in first_run.iterdir()) == sorted([*OUTPUTS, MANIFEST])
     res = rg.SimulationResult.load(first_run / "result.npz")
     assert len(res) == 500
     np.testing.assert_allclose(res.t, np.arange(500) * 1e-3, rtol=0, atol=1e-12)
@@ -128,10 +129,11 @@ def test_invalid_values_found_by_the_library_exit_2_with_one_line(tmp_path, caps
 
 def test_diverging_run_exits_1_with_one_line(tmp_path, capsys):
     # a 0.3 s zero-order hold makes the sampled feedback linearisation (k1 = 30, k2 = 10)
-    # unstable: the joints leave the default safety envelope within a few seconds
+    # unstable: the joints leave the default safety envelope within a few seconds (without
+    # the estimator, whose kd dt = 6 would be refused up front)
     out = tmp_path / "div"
     code = main(["simulate", "--T", "20", "--dt", "0.01", "--control-dt", "0.3", "--out",
-                 str(out), "--quiet"])
+                 str(out), "--quiet", "--no-estimator"])
     assert code == 1
     line = _one_line(capsys.readouterr().err)
     assert line.startswith("rehabgp: run failed: simulation diverged at t = ")
@@ -146,7 +148,8 @@ def test_simulate_help_mentions_every_option(capsys):
     text = capsys.readouterr().out
     expected = {"--out", "--force", "--quiet", "--dynamics", "--T", "--dt", "--control-dt",
                 "--method", "--controller", "--compensation", "--no-estimator", "--noise-q",
-                "--noise-qd", "--torque-limit", "--log-every", "--seed", "--help"}
+                "--noise-qd", "--torque-limit", "--log-every", "--seed", "--help", "--debug",
+                "--max-steps", "--max-log-bytes"}
     sim = next(a for a in build_parser()._subparsers._group_actions[0].choices.values()
                if a.prog.endswith("simulate"))
     declared = {s for a in sim._actions for s in a.option_strings if s.startswith("--")}
@@ -170,5 +173,5 @@ def test_console_script_version_and_one_line_error(tmp_path):
     bad = subprocess.run([str(CONSOLE_SCRIPT), "simulate", "--T", "0.01", "--noise-q", "-1",
                           "--out", str(out)], capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2
-    assert _one_line(bad.stderr) == "rehabgp: error: noise_q[0] must be >= 0.0, got -1.0"
+    assert _one_line(bad.stderr) == "rehabgp: error: --noise-q must be >= 0.0, got -1.0"
     assert bad.stdout == ""

@@ -8,7 +8,8 @@ deep inside a numerical kernel or silently producing NaN.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+import re
+from collections.abc import Mapping, Sequence
 from numbers import Integral, Real
 
 import numpy as np
@@ -19,6 +20,7 @@ __all__ = [
     "check_int",
     "check_real",
     "describe",
+    "keyed_message",
 ]
 
 
@@ -108,3 +110,16 @@ def as_array(
     if not allow_nonfinite and not np.all(np.isfinite(arr)):
         raise ValueError(f"{name} must contain only finite values (found NaN or inf)")
     return arr
+
+
+def keyed_message(message: str, names: Mapping[str, str], prefix: str = "") -> str:
+    """Rewrite a constructor's message in the user's terms.
+
+    The argument name the message starts with (``"k1 must be > 0.0, got -30.0"``) is replaced by
+    how the user wrote it (``names["k1"]``, e.g. ``"k1"`` after a ``prefix`` of ``"[controller] "``
+    or ``"--noise-q"``); a message that starts with no known name just gets the prefix.
+    """
+    for arg in sorted(names, key=len, reverse=True):
+        if re.match(rf"{re.escape(arg)}(?!\w)", message):
+            return f"{prefix}{names[arg]}{message[len(arg):]}"
+    return f"{prefix}{message}"

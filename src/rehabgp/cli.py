@@ -1,80 +1,136 @@
 """Command-line interface: a thin layer over the public API.
 
 ``rehabgp simulate`` runs one closed loop; ``rehabgp reproduce`` the paper's examples;
-``rehabgp run CONFIG.toml`` an experiment described in a file. Errors print one line and exit
-non-zero (2 for invalid input, 1 for a run that failed).
+``rehabgp run CONFIG.toml`` an experiment described in a file.
+
+Every command has two phases. The validation phase checks the whole call (options, the
+configuration, the objects built from it, the output folder) and writes nothing; the run phase
+writes into a temporary folder that replaces the outputs only when it has finished.
+
+Exit codes (the error contract): 0 success; 1 a run that failed for a physical reason (the
+simulation diverged); 2 invalid input or configuration, or an output folder that cannot be
+used; 3 an internal or environment error (out of memory, a system error, an exception raised in
+user code, anything unexpected); 130 interrupted (Ctrl-C). Errors are one line on stderr; the
+traceback is printed too with ``--debug`` or ``REHABGP_DEBUG=1``.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
+import traceback
 import warnings
-from pathlib import Path
 
-__all__ = ["main"]
+__all__ = ["EXIT_FAILED", "EXIT_INPUT", "EXIT_INTERNAL", "EXIT_INTERRUPTED", "build_parser",
+           "main"]
+
+EXIT_FAILED, EXIT_INPUT, EXIT_INTERNAL, EXIT_INTERRUPTED = 1, 2, 3, 130
+
+#: the one place where ``rehabgp simulate`` departs from ``rehabgp.simulate``'s defaults
+CLI_OVERRIDES = {
+    "T": 20.0,          # simulate() has no default duration
+    "dynamics": "eq35",  # simulate()'s "zero" shows nothing to identify; eq. 35 is the paper's
+}
+
+#: simulate options -> (constructor, argument) whose default they take
+SIMULATE_DEFAULTS = {
+    "dt": ("simulate", "dt"), "control_dt": ("simulate", "control_dt"),
+    "method": ("simulate", "method"), "torque_limit": ("simulate", "torque_limit"),
+    "log_every": ("simulate", "log_every"), "seed": ("simulate", "seed"),
+    "noise_q": ("Sensor", "noise_q"), "noise_qd": ("Sensor", "noise_qd"),
+    "compensation": ("FeedbackLinearization", "compensation"),
+}
+
+SIMULATE_OUTPUTS = ("result.npz", "result.csv", "states.png")
 
 
-class CliError(Exception):
-    """An error reported as one line, with an exit code."""
-
-    def __init__(self, message: str, code: int = 2) -> None:
-        super().__init__(message)
-        self.code = code
-
-
-def _prepare_out(out: str, force: bool) -> Path:
-    """Check the output folder; it is created only when the first output is written."""
-    path = Path(out)
-    if path.exists() and not path.is_dir():
-        raise CliError(f"--out {out} exists and is not a folder")
-    if path.is_dir() and any(path.iterdir()) and not force:
-        raise CliError(f"--out {out} already holds files; pass --force to replace them")
-    return path
+class CliError(ValueError):
+    """An invalid command line, reported as one line with exit code 2."""
 
 
 def _one_line_warning(message, category, filename, lineno, file=None, line=None):
     print(f"rehabgp: warning: {message}", file=sys.stderr)
 
 
-def _cmd_simulate(args: argparse.Namespace) -> int:
-    import rehabgp as rg
+def _limits(args) -> dict:
+    return {"max_steps": args.max_steps, "max_log_bytes": args.max_log_bytes}
 
-    out = _prepare_out(args.out, args.force)
+
+def _plan_simulate(args: argparse.Namespace):
+    """Validation phase of ``simulate``; returns the run phase."""
+    import numpy as np
+
+    import rehabgp as rg
+    from rehabgp._outputs import check_output, output_transaction
+    from rehabgp._preflight import (
+        MAX_LOG_BYTES,
+        MAX_STEPS,
+        check_budget,
+        check_estimator_step,
+        ticks,
+    )
+    from rehabgp._validation import check_int, keyed_message
+
+    names = {"T": "--T", "dt": "--dt", "control_dt": "--control-dt", "kd": "the estimator's kd",
+             "nu": "the estimator's nu"}
+    check_int("--log-every", args.log_every, low=1)
+    check_int("--seed", args.seed, low=0)
+    steps, n_ticks = ticks(args.T, args.dt, args.control_dt, names)
+    check_budget([(f"--T {args.T!r} at --dt {args.dt!r}", steps, n_ticks, args.log_every)],
+                 {"max_steps": "--max-steps", "max_log_bytes": "--max-log-bytes"},
+                 args.max_steps or MAX_STEPS, args.max_log_bytes or MAX_LOG_BYTES)
+    control_dt = args.dt if args.control_dt is None else args.control_dt
     estimator = rg.FiniteTimeEstimator() if args.estimator else None
+    if estimator is not None:
+        check_estimator_step(estimator.kd, estimator.nu, control_dt, names,
+                             float(np.min(rg.JointLimits().qd_max)))
+    elif args.compensation == "fte":
+        raise CliError("--compensation fte needs the estimator (drop --no-estimator)")
     controller = None if args.controller == "none" else rg.FeedbackLinearization(
         compensation=args.compensation)
-    sensor = rg.Sensor(noise_q=args.noise_q, noise_qd=args.noise_qd)
-    result = rg.simulate(
-        args.T, args.dt, dynamics=args.dynamics, controller=controller, estimator=estimator,
-        sensor=sensor, control_dt=args.control_dt, torque_limit=args.torque_limit,
-        log_every=args.log_every, seed=args.seed, method=args.method,
-        progress=not args.quiet,
-    )
-    result.save(out / "result.npz")
-    result.to_csv(out / "result.csv")
-    result.plot(out / "states.png")
-    if not args.quiet:
-        print(f"simulated {args.T} s of {args.dynamics!r} in {result.metadata['wall_seconds']:.2f}"
-              f" s; wrote {out / 'result.npz'}, result.csv and states.png")
-    return 0
+    try:
+        sensor = rg.Sensor(noise_q=args.noise_q, noise_qd=args.noise_qd)
+    except (ValueError, TypeError) as exc:
+        options = {f"{k}{i}": f"--{k.replace('_', '-')}" for k in ("noise_q", "noise_qd")
+                   for i in ("", "[0]", "[1]")}
+        raise CliError(keyed_message(str(exc), options)) from None
+    out = check_output(args.out, args.force, SIMULATE_OUTPUTS)
+
+    def run() -> None:
+        with output_transaction(out, args.force, SIMULATE_OUTPUTS) as staging:
+            result = rg.simulate(
+                args.T, args.dt, dynamics=args.dynamics, controller=controller,
+                estimator=estimator, sensor=sensor, control_dt=args.control_dt,
+                torque_limit=args.torque_limit, log_every=args.log_every, seed=args.seed,
+                method=args.method, progress=not args.quiet)
+            result.save(staging / "result.npz")
+            result.to_csv(staging / "result.csv")
+            result.plot(staging / "states.png")
+        if not args.quiet:
+            print(f"simulated {args.T} s of {args.dynamics!r} in "
+                  f"{result.metadata['wall_seconds']:.2f} s; wrote {out / 'result.npz'}, "
+                  f"result.csv and states.png")
+
+    return run
 
 
-def _cmd_reproduce(args: argparse.Namespace) -> int:
-    from rehabgp.experiments import reproduce
+def _plan_reproduce(args: argparse.Namespace):
+    from rehabgp.experiments.runner import plan_reproduce
 
-    out = _prepare_out(args.out, args.force)
-    reproduce(args.example, out, quiet=args.quiet, print_summary=not args.quiet)
-    return 0
+    plan = plan_reproduce(args.example, args.out, force=args.force, **_limits(args))
+    return lambda: plan.run(quiet=args.quiet, print_summary=not args.quiet)
 
 
-def _cmd_run(args: argparse.Namespace) -> int:
-    from rehabgp.experiments import load_config, run_experiment
+def _plan_run(args: argparse.Namespace):
+    from rehabgp.experiments import load_config
+    from rehabgp.experiments.runner import plan_experiment
 
     config = load_config(args.config)
-    out = _prepare_out(args.out, args.force)
-    run_experiment(config, out, quiet=args.quiet, print_summary=not args.quiet)
-    return 0
+    plan = plan_experiment(config, args.out, force=args.force,
+                           allow_outside=args.allow_code_outside_config,
+                           allow_import=args.allow_import, **_limits(args))
+    return lambda: plan.run(quiet=args.quiet, print_summary=not args.quiet)
 
 
 def _positive_float(text: str) -> float:
@@ -94,25 +150,52 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
+def _default(name: str):
+    """Default of a ``simulate`` option: the constructor's (see SIMULATE_DEFAULTS)."""
+    import rehabgp as rg
+    from rehabgp._defaults import argument_default
+
+    if name in CLI_OVERRIDES:
+        return CLI_OVERRIDES[name]
+    owner, arg = SIMULATE_DEFAULTS[name]
+    return argument_default(getattr(rg, owner), arg)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of the ``rehabgp`` command."""
     from rehabgp import SCENARIOS, __version__
+    from rehabgp._preflight import MAX_LOG_BYTES, MAX_STEPS
+    from rehabgp.control.feedback_linearization import COMPENSATIONS
+    from rehabgp.sim.plants import METHODS
 
     parser = _Parser(
         prog="rehabgp",
         description="Identification and control of a 2-DoF knee rehabilitation robot with "
-        "unknown dynamics (finite-time estimator + universal-kriging GP).",
+        "unknown dynamics (finite-time estimator + universal-kriging GP). Exit codes: 0 ok, "
+        "1 the run failed (diverged), 2 invalid input, 3 internal or environment error, "
+        "130 interrupted.",
     )
     parser.add_argument("--version", action="version", version=f"rehabgp {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("--out", required=True, metavar="DIR",
-                        help="output folder (created if missing)")
+                        help="output folder (created if missing; written only when the run "
+                        "has finished)")
     common.add_argument("--force", action="store_true",
-                        help="write into a non-empty output folder, replacing earlier outputs")
+                        help="replace the outputs of an earlier run in DIR (only files rehabgp "
+                        "wrote there; other files are kept)")
     common.add_argument("--quiet", action="store_true",
                         help="no progress bar and no summary on the terminal")
+    common.add_argument("--debug", action="store_true",
+                        help="print the traceback of an error (also REHABGP_DEBUG=1)")
+    common.add_argument("--max-steps", type=_positive_float, default=None, metavar="N",
+                        help=f"cap on the integration steps T / dt of one simulation "
+                        f"(default {MAX_STEPS:.0e}, or [limits] max_steps)")
+    common.add_argument("--max-log-bytes", type=_positive_float, default=None, metavar="B",
+                        help=f"cap on the memory of the simulation logs, ticks / log_every x "
+                        f"20 x 8 B (default {MAX_LOG_BYTES // 2**30} GiB, or [limits] "
+                        f"max_log_bytes)")
 
     sim = sub.add_parser(
         "simulate", parents=[common],
@@ -121,79 +204,122 @@ def build_parser() -> argparse.ArgumentParser:
         "dynamics scenario; writes DIR/result.npz (lossless), DIR/result.csv and "
         "DIR/states.png (q, qd and tau over time).",
     )
-    sim.add_argument("--dynamics", default="eq35", choices=sorted(SCENARIOS),
+    sim.add_argument("--dynamics", default=_default("dynamics"), choices=sorted(SCENARIOS),
                      help="unknown dynamics scenario (default: eq35, the paper's eq. 35)")
-    sim.add_argument("--T", type=_positive_float, default=20.0,
-                     help="simulated duration in s (default 20)")
-    sim.add_argument("--dt", type=_positive_float, default=1e-4,
-                     help="integration step in s (default 1e-4)")
-    sim.add_argument("--control-dt", type=_positive_float, default=1e-3,
-                     help="controller/estimator period in s, a multiple of --dt (default 1e-3)")
-    sim.add_argument("--method", choices=("rk4", "euler"), default="rk4",
-                     help="integration scheme (default rk4)")
+    sim.add_argument("--T", type=_positive_float, default=_default("T"),
+                     help=f"simulated duration in s (default {_default('T'):g})")
+    sim.add_argument("--dt", type=_positive_float, default=_default("dt"),
+                     help=f"integration step in s (default {_default('dt'):g})")
+    sim.add_argument("--control-dt", type=_positive_float, default=_default("control_dt"),
+                     help="controller/estimator period in s, a multiple of --dt (default: "
+                     "--dt)")
+    sim.add_argument("--method", choices=METHODS, default=_default("method"),
+                     help=f"integration scheme (default {_default('method')})")
     sim.add_argument("--controller", choices=("fl", "none"), default="fl",
                      help="fl: feedback linearisation tracking eq. 37; none: zero torque")
-    sim.add_argument("--compensation", choices=("none", "fte", "oracle"), default="none",
-                     help="compensation term of the controller (default none)")
+    sim.add_argument("--compensation", choices=tuple(c for c in COMPENSATIONS if c != "gp"),
+                     default=_default("compensation"),
+                     help=f"compensation term of the controller (default "
+                     f"{_default('compensation')})")
     sim.add_argument("--no-estimator", dest="estimator", action="store_false",
                      help="do not run the finite-time estimator")
-    sim.add_argument("--noise-q", type=float, default=0.0,
+    sim.add_argument("--noise-q", type=float, default=_default("noise_q"),
                      help="standard deviation of the angle noise in rad (default 0)")
-    sim.add_argument("--noise-qd", type=float, default=0.0,
+    sim.add_argument("--noise-qd", type=float, default=_default("noise_qd"),
                      help="standard deviation of the rate noise in rad/s (default 0)")
-    sim.add_argument("--torque-limit", type=_positive_float, default=None,
+    sim.add_argument("--torque-limit", type=_positive_float, default=_default("torque_limit"),
                      help="symmetric actuator torque limit in N m (default none)")
-    sim.add_argument("--log-every", type=int, default=1,
-                     help="log every N-th control tick (default 1)")
-    sim.add_argument("--seed", type=int, default=0, help="seed of the sensor noise (default 0)")
-    sim.set_defaults(func=_cmd_simulate)
+    sim.add_argument("--log-every", type=int, default=_default("log_every"),
+                     help=f"log every N-th control tick (default {_default('log_every')})")
+    sim.add_argument("--seed", type=int, default=_default("seed"),
+                     help=f"seed of the sensor noise (default {_default('seed')})")
+    sim.set_defaults(plan=_plan_simulate)
 
     rep = sub.add_parser(
         "reproduce", parents=[common],
         help="reproduce the paper's examples (figures, data and metrics.json)",
         description="Run the paper's examples from their shipped configurations: example1 "
         "(continuous dynamics, eq. 35), example2 (discontinuous, eq. 36), example3 (control "
-        "with the identified model), or all. Writes DIR/<example>/ with metrics.json, the "
-        "data (npz) and PNG figures, and prints a summary table.",
+        "with the identified model), or all. Writes DIR/<example>/ with metrics.json, "
+        "timing.json, the data (npz) and PNG figures, and prints a summary table.",
     )
     rep.add_argument("example", choices=("example1", "example2", "example3", "all"),
                      help="which example to run")
-    rep.set_defaults(func=_cmd_reproduce)
+    rep.set_defaults(plan=_plan_reproduce)
 
     run = sub.add_parser(
         "run", parents=[common],
         help="run an identification and/or control experiment described in a TOML file",
         description="Run the experiment of a TOML configuration (schema in the README) and "
-        "write the same outputs as 'reproduce'.",
+        "write the same outputs as 'reproduce'. A configuration may name Python code "
+        "([dynamics] name = \"file.py:function\"): running it runs that code.",
     )
     run.add_argument("config", help="path of the TOML configuration")
-    run.set_defaults(func=_cmd_run)
+    run.add_argument("--allow-code-outside-config", action="store_true",
+                     help="allow [dynamics] code outside the configuration's folder tree "
+                     "('../x.py', absolute paths)")
+    run.add_argument("--allow-import", action="store_true",
+                     help="allow [dynamics] code imported by module name from the Python path")
+    run.set_defaults(plan=_plan_run)
     return parser
 
 
+def _report(exc: BaseException, debug: bool, validating: bool) -> int:
+    """Print one line for ``exc`` (and its traceback if ``debug``); return the exit code."""
+    from rehabgp import SimulationDiverged
+    from rehabgp._errors import OutputError, UserCodeError
+    from rehabgp.experiments.config import ConfigError
+
+    if debug and not isinstance(exc, KeyboardInterrupt):
+        traceback.print_exception(exc, file=sys.stderr)
+    hint = "rerun with --debug for the traceback"
+    if isinstance(exc, KeyboardInterrupt):
+        line, code = ("interrupted; nothing was written (an earlier run in --out is intact)",
+                      EXIT_INTERRUPTED)
+    elif isinstance(exc, SimulationDiverged):
+        line, code = f"run failed: {exc}", EXIT_FAILED
+    elif isinstance(exc, UserCodeError):
+        line, code = f"error in user code: {exc} ({hint})", EXIT_INTERNAL
+    elif isinstance(exc, ConfigError | OutputError | CliError) or (
+            validating and isinstance(exc, ValueError | TypeError)):
+        line, code = f"error: {exc}", EXIT_INPUT
+    elif isinstance(exc, MemoryError):
+        line, code = (f"out of memory{': ' + str(exc) if str(exc) else ''} (shorten T, raise "
+                      f"log_every or lower --max-log-bytes)", EXIT_INTERNAL)
+    elif isinstance(exc, OSError):
+        line, code = (f"system error: {exc} (check the path, its permissions and the free "
+                      f"space)", EXIT_INTERNAL)
+    elif isinstance(exc, OverflowError):
+        line, code = f"numerical overflow: {exc} ({hint})", EXIT_INTERNAL
+    else:
+        line, code = (f"internal error: {type(exc).__name__}: {exc} ({hint}, and please "
+                      f"report it)", EXIT_INTERNAL)
+    print(f"rehabgp: {' '.join(line.split())}", file=sys.stderr)
+    return code
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of the ``rehabgp`` console script."""
+    """Entry point of the ``rehabgp`` console script; returns the exit code."""
     parser = build_parser()
     args = parser.parse_args(argv)
-    from rehabgp import SimulationDiverged
-
+    debug = args.debug or os.environ.get("REHABGP_DEBUG", "") not in ("", "0")
     with warnings.catch_warnings():
         warnings.showwarning = _one_line_warning
         try:
-            return args.func(args)
-        except CliError as exc:
-            print(f"rehabgp: error: {exc}", file=sys.stderr)
-            return exc.code
-        except SimulationDiverged as exc:
-            print(f"rehabgp: run failed: {exc}", file=sys.stderr)
-            return 1
-        except (ValueError, TypeError) as exc:
-            print(f"rehabgp: error: {exc}", file=sys.stderr)
-            return 2
-        except KeyboardInterrupt:
-            print("rehabgp: interrupted", file=sys.stderr)
-            return 130
+            run = args.plan(args)
+        except Exception as exc:
+            return _report(exc, debug, validating=True)
+        except KeyboardInterrupt as exc:
+            return _report(exc, debug, validating=True)
+        try:
+            run()
+        except Exception as exc:
+            return _report(exc, debug, validating=False)
+        except KeyboardInterrupt as exc:
+            return _report(exc, debug, validating=False)
+    return 0
 
 
 if __name__ == "__main__":
     sys.exit(main())
+

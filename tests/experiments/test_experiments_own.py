@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from rehabgp._io import load_container
+from rehabgp._outputs import MANIFEST
 from rehabgp.cli import main
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -145,8 +146,8 @@ def test_forecast_split_tests_on_the_last_windows(own_run):
 def test_control_only_without_gp(control_only_run):
     code, out = control_only_run
     assert code == 0
-    assert _files(out) == {"metrics.json", "data.npz", "config.json", "joint1.png",
-                           "joint2.png", "torques.png"}
+    assert _files(out) == {"metrics.json", "timing.json", "data.npz", "config.json",
+                           "joint1.png", "joint2.png", "torques.png", MANIFEST}
     metrics = json.loads((out / "metrics.json").read_text())
     assert "identification" not in metrics
     c = metrics["control"]
@@ -203,5 +204,5 @@ def test_rerun_with_force_replaces_metrics(control_only_run, tmp_path):
 
 def test_rerun_with_force_leaves_no_outputs_of_the_earlier_run(control_only_run, tmp_path):
     out = _force_ident_only_over(control_only_run[1], tmp_path)
-    assert _files(out) == {"metrics.json", "data.npz", "config.json", "gp.npz",
-                           "identification.png", "torques.png"}
+    assert _files(out) == {"metrics.json", "timing.json", "data.npz", "config.json", "gp.npz",
+                           "identification.png", "torques.png", MANIFEST}

@@ -8,78 +8,186 @@ was found. The schema is documented in the README ("Configuration").
 from __future__ import annotations
 
 import copy
+import inspect
 import math
 import tomllib
 from pathlib import Path
 
-__all__ = ["DEFAULTS", "ConfigError", "load_config", "validate_config"]
+from rehabgp._defaults import argument_default
+from rehabgp._preflight import MAX_LOG_BYTES, MAX_STEPS
+from rehabgp.control.feedback_linearization import COMPENSATIONS, FeedbackLinearization
+from rehabgp.estimators.fte import VARIANTS, FiniteTimeEstimator
+from rehabgp.estimators.sampling import FEATURES, IntegrateAndDump
+from rehabgp.gp import UniversalKriging
+from rehabgp.gp._core import TREND_CODES
+from rehabgp.robot import RobotParams
+from rehabgp.signals import MultiSine
+from rehabgp.sim import Sensor, simulate
+from rehabgp.sim.plants import METHODS
+
+__all__ = ["CONSTRUCTOR_ARGS", "DEFAULTS", "EXPERIMENT_OVERRIDES", "ConfigError", "load_config",
+           "validate_config"]
 
 
 class ConfigError(ValueError):
     """An invalid experiment configuration."""
 
 
-# section -> key -> default; None marks "optional, no default" (numbers or lists)
-DEFAULTS: dict[str, dict] = {
-    "experiment": {"name": "experiment", "description": "", "seed": 0,
+#: marks a default that is the default of a constructor argument (see CONSTRUCTOR_ARGS)
+_FROM_CONSTRUCTOR = object()
+
+#: (section, key) -> (constructor, argument): the default is that argument's default, so that
+#: the configuration, the API and the CLI cannot disagree
+CONSTRUCTOR_ARGS: dict[tuple[str, str], tuple] = {
+    ("experiment", "seed"): (simulate, "seed"),
+    ("dynamics", "name"): (simulate, "dynamics"),
+    **{("simulation", k): (simulate, k)
+       for k in ("dt", "control_dt", "method", "q0", "qd0", "torque_limit")},
+    **{("sensor", k): (Sensor, k)
+       for k in ("noise_q", "noise_qd", "resolution_q", "resolution_qd")},
+    **{("estimator", k): (FiniteTimeEstimator, k)
+       for k in ("kd", "nu", "eps", "power", "variant", "boundary_layer", "xi0")},
+    ("identification", "sample_rate"): (IntegrateAndDump, "rate"),
+    ("identification", "features"): (IntegrateAndDump.samples, "features"),
+    ("identification", "log_every"): (simulate, "log_every"),
+    **{("gp", k): (UniversalKriging, k)
+       for k in ("trend", "nugget", "n_restarts", "normalize", "theta_bounds")},
+    **{("controller", k): (FeedbackLinearization, k) for k in ("k1", "k2", "reference")},
+}
+
+#: the one place where an experiment deliberately departs from a constructor default
+EXPERIMENT_OVERRIDES: dict[tuple[str, str], object] = {
+    # an experiment identifies something: the paper's eq. 35 rather than simulate's h = 0
+    ("dynamics", "name"): "eq35",
+    # 0.1 s integrate-and-dump windows: the averaged estimator error falls with the window
+    # length, and the paper's 40 s runs still give ~400 samples (IntegrateAndDump's 50 Hz
+    # suits short runs of the API)
+    ("identification", "sample_rate"): 10.0,
+    # the identification run logs every 10th tick: 40 s at 10 kHz logged every tick is 64 MB,
+    # and the samples are accumulated in the loop at the full rate anyway
+    ("identification", "log_every"): 10,
+}
+
+_C = _FROM_CONSTRUCTOR
+# section -> key -> default, in the documented order; None marks "optional, no default"
+_SCHEMA: dict[str, dict] = {
+    "experiment": {"name": "experiment", "description": "", "seed": _C,
                    "tasks": ["identification"]},
     "robot": {"preset": "default", "params": None},
     "plant": {"type": "analytic", "mass_scale": 1.0, "params": None},
-    "dynamics": {"name": "eq35", "options": {}},
-    "simulation": {"dt": 1e-4, "control_dt": 1e-4, "method": "rk4", "q0": [0.0, 0.0],
-                   "qd0": [0.0, 0.0], "torque_limit": None},
-    "sensor": {"noise_q": 0.0, "noise_qd": 0.0, "resolution_q": 0.0, "resolution_qd": 0.0},
-    "estimator": {"kd": 20.0, "nu": 6.0, "eps": 5.0, "power": [3, 5], "variant": "paper",
-                  "boundary_layer": None, "xi0": None},
-    "identification": {"T": 40.0, "excitation": "tracking", "sample_rate": 10.0,
-                       "features": ["t", "q1", "q2"], "split": "random",
-                       "test_fraction": 0.3, "log_every": 10},
-    "gp": {"trend": "constant", "nugget": "estimate", "n_restarts": 2, "normalize": True,
-           "theta_bounds": None},
-    "controller": {"k1": 30.0, "k2": 10.0, "reference": None},
-    "control": {"T": 10.0, "compensations": ["none", "fte", "gp", "oracle"],
-                "metric_start": 2.0},
+    "dynamics": {"name": _C, "options": {}},
+    "simulation": {k: _C for k in ("dt", "control_dt", "method", "q0", "qd0", "torque_limit")},
+    "sensor": {k: _C for k in ("noise_q", "noise_qd", "resolution_q", "resolution_qd")},
+    "estimator": {k: _C for k in ("kd", "nu", "eps", "power", "variant", "boundary_layer",
+                                  "xi0")},
+    "identification": {"T": 40.0, "excitation": "tracking", "sample_rate": _C,
+                       "features": _C, "split": "random", "test_fraction": 0.3,
+                       "log_every": _C},
+    "gp": {k: _C for k in ("trend", "nugget", "n_restarts", "normalize", "theta_bounds")},
+    "controller": {"k1": _C, "k2": _C, "reference": _C},
+    "control": {"T": 10.0, "compensations": list(COMPENSATIONS), "metric_start": 2.0},
+    "limits": {"max_steps": MAX_STEPS, "max_log_bytes": MAX_LOG_BYTES},
 }
 
+
+def _defaults() -> dict[str, dict]:
+    out: dict[str, dict] = {}
+    for section, keys in _SCHEMA.items():
+        out[section] = {}
+        for key, value in keys.items():
+            if (section, key) in EXPERIMENT_OVERRIDES:
+                value = EXPERIMENT_OVERRIDES[section, key]
+            elif value is _FROM_CONSTRUCTOR:
+                value = argument_default(*CONSTRUCTOR_ARGS[section, key])
+            out[section][key] = value
+    return out
+
+
+#: section -> key -> default (None: optional, no default); derived, never restated
+DEFAULTS: dict[str, dict] = _defaults()
+
+#: allowed values, from the components' own constants
 CHOICES = {
     ("experiment", "tasks"): ("identification", "control"),
     ("robot", "preset"): ("default",),
-    ("plant", "type"): ("analytic", "mujoco"),
-    ("simulation", "method"): ("rk4", "euler"),
-    ("estimator", "variant"): ("paper", "compensated"),
+    ("plant", "type"): ("analytic", "mujoco"),  # what simulate(plant=...) accepts by name
+    ("simulation", "method"): METHODS,
+    ("estimator", "variant"): VARIANTS,
     ("identification", "excitation"): ("tracking", "multisine"),
-    ("identification", "features"): ("t", "q1", "q2", "qd1", "qd2"),
+    ("identification", "features"): tuple(FEATURES),
     ("identification", "split"): ("random", "forecast"),
-    ("gp", "trend"): ("constant", "linear", "quadratic"),
-    ("control", "compensations"): ("none", "fte", "gp", "oracle"),
+    ("gp", "trend"): tuple(TREND_CODES),
+    ("control", "compensations"): COMPENSATIONS,
 }
 
-_REFERENCE_KEYS = ("amplitude", "omega", "phase", "offset")
-_PARAM_KEYS = ("m1", "m2", "l1", "l2", "lc1", "lc2", "I1", "I2", "g")
+#: keys whose accepted values do not follow from the type of their default
+KINDS = {
+    ("simulation", "control_dt"): "positive",
+    ("simulation", "torque_limit"): "number or pair",
+    **{("sensor", k): "number or pair"
+       for k in ("noise_q", "noise_qd", "resolution_q", "resolution_qd")},
+    ("estimator", "boundary_layer"): "positive",
+    ("estimator", "xi0"): "pair",
+    ("gp", "nugget"): "nugget",
+    ("gp", "theta_bounds"): "pair",
+    ("limits", "max_steps"): "positive",
+    ("limits", "max_log_bytes"): "positive",
+    ("robot", "params"): "table",
+    ("plant", "params"): "table",
+    ("controller", "reference"): "table",
+}
+#: keys of [controller.reference] and of [robot.params] / [plant.params], from the classes
+_REFERENCE_KEYS = tuple(inspect.signature(MultiSine).parameters)
+_PARAM_KEYS = tuple(RobotParams.default().to_dict())
 
 
 def _kind(value) -> str:
     return type(value).__name__
 
 
+def _is_number(v) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool)
+
+
+def _is_pair(v) -> bool:
+    return isinstance(v, list) and len(v) == 2 and all(_is_number(x) for x in v)
+
+
+# kind -> (test, what the message says is expected)
+_KIND_RULES = {
+    "positive": (lambda v: _is_number(v) and math.isfinite(v) and v > 0, "a finite number > 0"),
+    "pair": (lambda v: _is_pair(v) and all(math.isfinite(x) for x in v), "a list of 2 numbers"),
+    "number or pair": (lambda v: (_is_number(v) and math.isfinite(v)) or (
+        _is_pair(v) and all(math.isfinite(x) for x in v)), "a number or a list of 2 numbers"),
+    "nugget": (lambda v: v == "estimate" or (_is_number(v) and math.isfinite(v) and v >= 0),
+               "'estimate' or a number >= 0"),
+    "table": (lambda v: isinstance(v, dict), "a table"),
+}
+
+
 def _check_value(where: str, section: str, key: str, value, default):
-    """Check the type of one value against its default (numbers are interchangeable)."""
+    """Check the type of one value against its kind or its default (numbers interchangeable)."""
     def fail(expected: str):
         raise ConfigError(f"{where}: [{section}] {key} must be {expected}, got "
                           f"{value!r} ({_kind(value)})")
 
     allowed = CHOICES.get((section, key))
-    if isinstance(default, bool):
+    kind = KINDS.get((section, key))
+    if kind is not None:
+        test, expected = _KIND_RULES[kind]
+        if not test(value):
+            fail(expected)
+    elif isinstance(default, bool):
         if not isinstance(value, bool):
             fail("true or false")
     elif isinstance(default, int | float):
-        if isinstance(value, bool) or not isinstance(value, int | float):
+        if not _is_number(value):
             fail("a number")
         if isinstance(default, int) and not isinstance(value, int):
             fail("an integer")
         if not math.isfinite(value):
             fail("a finite number")
-    elif isinstance(default, str) and not (section == "gp" and key == "nugget"):
+    elif isinstance(default, str):
         if not isinstance(value, str):
             fail("a string")
         if allowed is not None and value not in allowed:
@@ -93,7 +201,7 @@ def _check_value(where: str, section: str, key: str, value, default):
             fail("a list of " + ", ".join(repr(a) for a in allowed) + f" (unknown: {bad})")
     elif isinstance(default, list):
         if not isinstance(value, list) or len(value) != len(default) or not all(
-                isinstance(v, int | float) and not isinstance(v, bool) for v in value):
+                _is_number(v) and math.isfinite(v) for v in value):
             fail(f"a list of {len(default)} numbers")
     elif isinstance(default, dict):
         if not isinstance(value, dict):
@@ -105,8 +213,6 @@ def _check_table(where: str, name: str, table, allowed: tuple) -> None:
     """An optional sub-table whose keys must come from ``allowed``."""
     if table is None:
         return
-    if not isinstance(table, dict):
-        raise ConfigError(f"{where}: [{name}] must be a table of {', '.join(allowed)}")
     unknown = sorted(set(table) - set(allowed))
     if unknown:
         raise ConfigError(f"{where}: [{name}] unknown key(s) {unknown}; "
@@ -114,26 +220,7 @@ def _check_table(where: str, name: str, table, allowed: tuple) -> None:
 
 
 def _check_special(where: str, cfg: dict) -> None:
-    """Keys whose rules do not follow from the type of their default."""
-    nug = cfg["gp"]["nugget"]
-    if not (nug == "estimate" or (isinstance(nug, int | float) and not isinstance(nug, bool)
-                                   and nug >= 0)):
-        raise ConfigError(f"{where}: [gp] nugget must be 'estimate' or a number >= 0, got {nug!r}")
-    for section, key, size in (("simulation", "torque_limit", 2), ("gp", "theta_bounds", 2),
-                               ("estimator", "xi0", 2)):
-        v = cfg[section][key]
-        if v is None:
-            continue
-        ok = isinstance(v, list) and len(v) == size and all(
-            isinstance(x, int | float) and not isinstance(x, bool) for x in v)
-        if section == "simulation" and isinstance(v, int | float) and not isinstance(v, bool):
-            ok = True
-        if not ok:
-            raise ConfigError(f"{where}: [{section}] {key} must be a list of {size} numbers"
-                              f"{' or a number' if section == 'simulation' else ''}, got {v!r}")
-    bl = cfg["estimator"]["boundary_layer"]
-    if bl is not None and (not isinstance(bl, int | float) or isinstance(bl, bool) or bl <= 0):
-        raise ConfigError(f"{where}: [estimator] boundary_layer must be a number > 0, got {bl!r}")
+    """Rules across keys that the schema of single values cannot express."""
     frac = cfg["identification"]["test_fraction"]
     if not 0 < frac < 1:
         raise ConfigError(f"{where}: [identification] test_fraction must be in (0, 1), "
@@ -183,9 +270,7 @@ def validate_config(data: dict, where: str = "<config>", base_dir: str | Path = 
             raise ConfigError(f"{where}: [{section}] unknown key(s) {bad}; allowed: "
                               f"{', '.join(DEFAULTS[section])}")
         for key, value in values.items():
-            default = DEFAULTS[section][key]
-            if default is not None:
-                _check_value(where, section, key, value, default)
+            _check_value(where, section, key, value, DEFAULTS[section][key])
             cfg[section][key] = value
     _check_special(where, cfg)
     cfg["_source"] = str(where)

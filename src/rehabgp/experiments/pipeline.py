@@ -14,13 +14,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from rehabgp.control import FeedbackLinearization
-from rehabgp.dynamics import make_scenario
 from rehabgp.estimators import FiniteTimeEstimator, IdentificationSamples, IntegrateAndDump
-from rehabgp.experiments.config import ConfigError
 from rehabgp.experiments.metrics import identification_metrics, tracking_metrics
 from rehabgp.gp import UniversalKriging
 from rehabgp.robot import RobotParams
-from rehabgp.signals import MultiSine, paper_reference
+from rehabgp.signals import MultiSine
 from rehabgp.sim import Sensor, SimulationResult, simulate
 
 __all__ = [
@@ -51,48 +49,16 @@ class Setup:
     sim_kwargs: dict = field(default_factory=dict)
 
 
-def _params(section: dict, base: RobotParams | None = None) -> RobotParams:
-    base = RobotParams.default() if base is None else base
-    params = section.get("params")
-    if params:
-        full = {**base.to_dict(), **params}
-        return RobotParams.from_dict(full)
-    return base
-
-
 def build_setup(cfg: dict) -> Setup:
     """Build the robot, plant, dynamics, estimator and sensor of a validated configuration.
 
-    A value that passes the schema but not the constructors (a negative mass, an even power, an
-    unknown scenario option) raises :class:`ConfigError` naming the file.
+    This is :func:`rehabgp.experiments.preflight.check_experiment`: a value that passes the
+    schema but not the constructors or the checks across keys raises :class:`ConfigError`
+    naming the file and the key.
     """
-    try:
-        return _build_setup(cfg)
-    except (ValueError, TypeError) as exc:
-        raise ConfigError(f"{cfg.get('_source', '<config>')}: {exc}") from None
+    from rehabgp.experiments.preflight import check_experiment
 
-
-def _build_setup(cfg: dict) -> Setup:
-    params = _params(cfg["robot"])
-    true_params = _params(cfg["plant"], params)
-    if cfg["plant"]["mass_scale"] != 1.0:
-        true_params = true_params.scaled(cfg["plant"]["mass_scale"])
-    plant = cfg["plant"]["type"]
-    dynamics = make_scenario(cfg["dynamics"]["name"], true_params,
-                             base_dir=cfg.get("_base_dir"), **cfg["dynamics"]["options"])
-    est = cfg["estimator"]
-    estimator = FiniteTimeEstimator(kd=est["kd"], nu=est["nu"], eps=est["eps"],
-                                    power=tuple(est["power"]), variant=est["variant"],
-                                    boundary_layer=est["boundary_layer"], xi0=est["xi0"])
-    sensor = Sensor(**cfg["sensor"])
-    ref_cfg = cfg["controller"]["reference"]
-    reference = paper_reference() if ref_cfg is None else MultiSine(**ref_cfg)
-    sim = cfg["simulation"]
-    sim_kwargs = dict(dt=sim["dt"], control_dt=sim["control_dt"], method=sim["method"],
-                      q0=sim["q0"], qd0=sim["qd0"], torque_limit=sim["torque_limit"],
-                      params=params, true_params=true_params, plant=plant, dynamics=dynamics,
-                      sensor=sensor, seed=cfg["experiment"]["seed"])
-    return Setup(params, true_params, plant, dynamics, estimator, sensor, reference, sim_kwargs)
+    return check_experiment(cfg)
 
 
 def split_samples(n: int, test_fraction: float, kind: str, seed: int):
@@ -121,6 +87,8 @@ class IdentificationOutcome:
     mean: np.ndarray
     std: np.ndarray
     metrics: dict
+    #: wall-clock durations, kept apart so that ``metrics`` is the same on every run
+    timing: dict = field(default_factory=dict)
 
 
 def run_identification(cfg: dict, setup: Setup | None = None,
@@ -155,7 +123,7 @@ def run_identification(cfg: dict, setup: Setup | None = None,
         "identification": {
             "outputs": outputs,
             "n_train": int(train.size), "n_test": int(test.size),
-            "fit_seconds": fit_seconds, "split": ident["split"],
+            "split": ident["split"],
             "features": list(ident["features"]),
             "theta": np.asarray(gp.theta_).tolist(), "nugget": np.asarray(gp.nugget_).tolist(),
         },
@@ -167,10 +135,11 @@ def run_identification(cfg: dict, setup: Setup | None = None,
             "raw_chatter_rms": _raw_chatter(result, bound),
             "n_samples": len(samples),
         },
-        "simulation": {"wall_seconds": result.metadata["wall_seconds"],
-                       "n_saturated_ticks": result.metadata["n_saturated_ticks"]},
+        "simulation": {"n_saturated_ticks": result.metadata["n_saturated_ticks"]},
     }
-    return IdentificationOutcome(result, samples, train, test, gp, mean, std, metrics)
+    timing = {"fit_seconds": fit_seconds,
+              "simulation_wall_seconds": result.metadata["wall_seconds"]}
+    return IdentificationOutcome(result, samples, train, test, gp, mean, std, metrics, timing)
 
 
 def _finite_or_none(x: float):

@@ -3,27 +3,27 @@
 from __future__ import annotations
 
 import json
-import shutil
+import math
 import sys
 import time
+from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 
 import numpy as np
 
 from rehabgp import __version__
-from rehabgp._io import atomic_write, save_container
+from rehabgp._io import atomic_write, rewrite_npz_deterministic, save_container
+from rehabgp._outputs import check_output, output_transaction
 from rehabgp.experiments.config import load_config
 from rehabgp.experiments.figures import control_figures, identification_figures
-from rehabgp.experiments.pipeline import build_setup, run_control, run_identification
+from rehabgp.experiments.pipeline import run_control, run_identification
+from rehabgp.experiments.preflight import check_experiment
 
-__all__ = ["EXAMPLES", "example_config_path", "reproduce", "run_experiment"]
+__all__ = ["EXAMPLES", "ExperimentPlan", "example_config_path", "plan_experiment",
+           "plan_reproduce", "planned_outputs", "reproduce", "run_experiment"]
 
 EXAMPLES = ("example1", "example2", "example3")
-
-#: what :func:`run_experiment` writes into its folder (removed first, so no earlier run mixes in)
-OUTPUTS = ("metrics.json", "data.npz", "config.json", "gp.npz", "identification.png",
-           "torques.png", "joint1.png", "joint2.png", "identification")
 
 
 def example_config_path(name: str) -> Path:
@@ -31,6 +31,21 @@ def example_config_path(name: str) -> Path:
     if name not in EXAMPLES:
         raise ValueError(f"unknown example {name!r}; known: {', '.join(EXAMPLES)}")
     return Path(str(resources.files("rehabgp.experiments") / "configs" / f"{name}.toml"))
+
+
+def planned_outputs(cfg: dict) -> list[str]:
+    """The files :func:`run_experiment` writes for ``cfg``, relative to its folder."""
+    tasks = cfg["experiment"]["tasks"]
+    files = ["metrics.json", "timing.json", "data.npz", "config.json", "torques.png"]
+    if "identification" in tasks:
+        files.append("gp.npz")
+    if "control" in tasks:
+        files += ["joint1.png", "joint2.png"]
+        if "identification" in tasks:
+            files += ["identification/identification.png", "identification/torques.png"]
+    else:
+        files.append("identification.png")
+    return files
 
 
 def _write_json(path: Path, data: dict) -> None:
@@ -54,44 +69,123 @@ def _decimate(res, every: int) -> dict:
             "tau": res.tau[::every], "h": res.h[::every], "h_hat": res.h_hat[::every]}
 
 
+@dataclass
+class ExperimentPlan:
+    """Configurations that passed every check, and where their outputs go.
+
+    Made by :func:`plan_experiment` or :func:`plan_reproduce` (the validation phase: nothing
+    has run or been written); :meth:`run` is the run phase.
+    """
+
+    out: Path
+    force: bool
+    #: (name, configuration, setup, subfolder or "" for the output folder itself)
+    entries: list = field(default_factory=list)
+    scope: list | None = None
+
+    def planned(self) -> list[str]:
+        """Every output file, relative to :attr:`out`."""
+        return [str(Path(sub) / f) for _, cfg, _, sub in self.entries
+                for f in planned_outputs(cfg)]
+
+    def run(self, quiet: bool = False, print_summary: bool = True) -> dict:
+        """Run every entry into a temporary folder and move the outputs into :attr:`out` when
+        all have finished; returns the metrics by name. A failure leaves :attr:`out` as it
+        was."""
+        results, timing = {}, {}
+        started = time.perf_counter()
+        with output_transaction(self.out, self.force, self.planned(), self.scope) as staging:
+            for name, cfg, setup, sub in self.entries:
+                if not quiet and sub:
+                    print(f"running {name} ...", file=sys.stderr, flush=True)
+                results[name], timing[name] = _write_experiment(cfg, setup, staging / sub,
+                                                                quiet)
+        if print_summary:
+            print(summary_table(results, timing))
+            if len(self.entries) > 1 or self.entries[0][3]:
+                print(f"total {time.perf_counter() - started:.1f} s; outputs in {self.out}")
+        return results
+
+
+def plan_experiment(cfg: dict, out: str | Path, *, force: bool = False,
+                    allow_outside: bool = False, allow_import: bool = False,
+                    max_steps: float | None = None,
+                    max_log_bytes: float | None = None) -> ExperimentPlan:
+    """Check a validated configuration and its output folder completely (nothing is written).
+
+    Raises :class:`ConfigError`, :class:`rehabgp._errors.OutputError` or, for user code that
+    fails when loaded, :class:`rehabgp._errors.UserCodeError`.
+    """
+    setup = check_experiment(cfg, allow_outside=allow_outside, allow_import=allow_import,
+                             max_steps=max_steps, max_log_bytes=max_log_bytes)
+    plan = ExperimentPlan(Path(out), force, [(cfg["experiment"]["name"], cfg, setup, "")])
+    check_output(plan.out, force, plan.planned())
+    return plan
+
+
+def plan_reproduce(example: str, out: str | Path, *, force: bool = False,
+                   max_steps: float | None = None,
+                   max_log_bytes: float | None = None) -> ExperimentPlan:
+    """:func:`plan_experiment` for the paper's examples (or ``"all"``), into ``out/<example>/``.
+
+    Only the named examples' earlier outputs are replaced; another example's stay.
+    """
+    names = EXAMPLES if example == "all" else (example,)
+    for name in names:
+        example_config_path(name)
+    plan = ExperimentPlan(Path(out), force, scope=list(names))
+    for name in names:
+        cfg = load_config(example_config_path(name))
+        setup = check_experiment(cfg, max_steps=max_steps, max_log_bytes=max_log_bytes)
+        plan.entries.append((name, cfg, setup, name))
+    check_output(plan.out, force, plan.planned())
+    return plan
+
+
 def run_experiment(cfg: dict, out: str | Path, quiet: bool = False,
-                   print_summary: bool = True) -> dict:
+                   print_summary: bool = True, **options) -> dict:
     """Run the tasks of a validated configuration and write its outputs into ``out``.
 
-    Writes ``metrics.json``, ``data.npz`` (samples, split, predictions, decimated time series),
-    ``config.json`` (the complete configuration with defaults) and PNG figures; returns the
-    metrics.
+    Writes ``metrics.json`` (deterministic: the same configuration gives the same bytes),
+    ``timing.json`` (wall-clock durations), ``data.npz`` (samples, split, predictions,
+    decimated time series), ``gp.npz``, ``config.json`` (the complete configuration with
+    defaults) and PNG figures; returns the metrics. ``options`` are those of
+    :func:`plan_experiment` (``force``, ``allow_outside``, ``allow_import``, ``max_steps``,
+    ``max_log_bytes``); a folder that already holds files needs ``force=True``.
     """
-    out = Path(out)
-    setup = build_setup(cfg)
+    plan = plan_experiment(cfg, out, **options)
+    return plan.run(quiet=quiet, print_summary=print_summary)[cfg["experiment"]["name"]]
+
+
+def _write_experiment(cfg: dict, setup, out: Path, quiet: bool) -> tuple[dict, dict]:
+    """Run one configuration and write its outputs into the (temporary) folder ``out``;
+    returns ``(metrics, timing)``."""
     out.mkdir(parents=True, exist_ok=True)
-    for name in OUTPUTS:
-        stale = out / name
-        if stale.is_dir() and not stale.is_symlink():
-            shutil.rmtree(stale)
-        else:
-            stale.unlink(missing_ok=True)
     started = time.perf_counter()
     tasks = cfg["experiment"]["tasks"]
     title = cfg["experiment"]["name"]
     progress = not quiet
     metrics: dict = {"experiment": title, "rehabgp_version": __version__,
                      "seed": cfg["experiment"]["seed"]}
+    timing: dict = {}
     arrays: dict = {}
     ident = None
     if "identification" in tasks:
         ident = run_identification(cfg, setup, progress=progress)
         metrics.update(ident.metrics)
+        timing.update(ident.timing)
         s = ident.samples
         arrays.update({"samples_t": s.t, "samples_X": s.X, "samples_Y": s.Y, "samples_H": s.H,
                        "train": ident.train, "test": ident.test, "test_mean": ident.mean,
                        "test_std": ident.std})
         arrays.update({f"ident_{k}": v for k, v in _decimate(ident.result, 10).items()})
         ident.gp.save(out / "gp.npz")
+        # UniversalKriging.save stamps the zip with the current time and mode 0600
+        rewrite_npz_deterministic(out / "gp.npz")
     if "control" in tasks:
         control = run_control(cfg, ident.gp if ident else None, setup, progress=progress)
         metrics.update(control.metrics)
-        every = max(1, round(1e-3 / cfg["simulation"]["control_dt"]))
+        every = max(1, round(1e-3 / setup.sim_kwargs["control_dt"]))
         for comp, res in control.results.items():
             arrays.update({f"control_{comp}_{k}": v for k, v in _decimate(res, every).items()})
     if ident is not None and "control" not in tasks:
@@ -101,25 +195,26 @@ def run_experiment(cfg: dict, out: str | Path, quiet: bool = False,
         control_figures(control, out, title, compare=compare)
         if ident is not None:
             identification_figures(ident, out / "identification", title)
-    metrics["wall_seconds"] = time.perf_counter() - started
+    timing["wall_seconds"] = time.perf_counter() - started
     metrics = _json_safe(metrics)
     save_container(out / "data.npz", "rehabgp.experiment", 1, metrics, arrays)
     _write_json(out / "config.json", {k: v for k, v in cfg.items() if not k.startswith("_")})
     _write_json(out / "metrics.json", metrics)
-    if print_summary:
-        print(summary_table({title: metrics}))
-    return metrics
+    _write_json(out / "timing.json", _json_safe(timing))
+    return metrics, timing
 
 
-def summary_table(all_metrics: dict) -> str:
-    """Plain-text table of the headline numbers of one or more experiments."""
+def summary_table(all_metrics: dict, timing: dict | None = None) -> str:
+    """Plain-text table of the headline numbers of one or more experiments (``timing``: the
+    contents of their ``timing.json`` by name, for the fit times)."""
     lines = []
     for name, m in all_metrics.items():
+        fit = (timing or {}).get(name, {}).get("fit_seconds", math.nan)
         if "identification" in m:
             e = m["estimator"]
             lines.append(f"{name}: identification  n_train={m['identification']['n_train']} "
                          f"n_test={m['identification']['n_test']} "
-                         f"fit={m['identification']['fit_seconds']:.2f}s  "
+                         f"fit={fit:.2f}s  "
                          f"FTE bound={e['convergence_time_bound']:.3f}s "
                          f"observed={_fmt(e['convergence_time_observed'])}s")
             lines.append(f"  {'output':8s}{'RMSE':>10s}{'NRMSE':>9s}{'R2':>8s}{'cov95':>8s}"
@@ -145,27 +240,12 @@ def _fmt(x) -> str:
 
 
 def reproduce(example: str, out: str | Path, quiet: bool = False,
-              print_summary: bool = True) -> dict:
+              print_summary: bool = True, **options) -> dict:
     """Reproduce one of the paper's examples (or ``"all"``) into ``out/<example>/``.
 
     Each example is :func:`run_experiment` on its shipped configuration
-    (:func:`example_config_path`). Returns the metrics by example.
+    (:func:`example_config_path`); ``options`` are those of :func:`plan_reproduce`
+    (``force``, ``max_steps``, ``max_log_bytes``). Returns the metrics by example.
     """
-    names = EXAMPLES if example == "all" else (example,)
-    for name in names:
-        example_config_path(name)
-    out = Path(out)
-    results = {}
-    started = time.perf_counter()
-    for name in names:
-        cfg = load_config(example_config_path(name))
-        target = out / name
-        if target.exists():
-            shutil.rmtree(target)
-        if not quiet:
-            print(f"running {name} ...", file=sys.stderr, flush=True)
-        results[name] = run_experiment(cfg, target, quiet=quiet, print_summary=False)
-    if print_summary:
-        print(summary_table(results))
-        print(f"total {time.perf_counter() - started:.1f} s; outputs in {out}")
-    return results
+    return plan_reproduce(example, out, **options).run(quiet=quiet,
+                                                       print_summary=print_summary)

@@ -1,0 +1,242 @@
+"""The validation phase of an experiment: everything is built and checked before anything runs.
+
+:func:`check_experiment` builds the robot, plant, dynamics, estimator, sensor, reference,
+controller, sampler and GP of a schema-valid configuration, and checks what only the
+combination decides: the discretisation (``control_dt`` a whole multiple of ``dt``, the
+sampler's windows a whole number of control ticks, the estimator's explicit-Euler limit), the
+size of the runs against the step and memory caps, and that enough samples remain for the
+split. A constructor's error is reported with the file and the ``[section] key`` it came from.
+"""
+
+from __future__ import annotations
+
+import functools
+import importlib.util
+import math
+
+import numpy as np
+
+from rehabgp._errors import UserCodeError
+from rehabgp._preflight import check_budget, check_estimator_step, ticks
+from rehabgp._validation import as_array, check_int, keyed_message
+from rehabgp.control import FeedbackLinearization
+from rehabgp.dynamics import make_scenario, resolve_reference
+from rehabgp.estimators import FiniteTimeEstimator, IntegrateAndDump
+from rehabgp.experiments.config import _PARAM_KEYS, ConfigError
+from rehabgp.gp import UniversalKriging
+from rehabgp.robot import RobotParams
+from rehabgp.signals import MultiSine, paper_reference
+from rehabgp.sim import JointLimits, Sensor
+
+__all__ = ["check_experiment", "guard_user_function"]
+
+def _build(where: str, section: str, factory, args: dict[str, str] | None = None, **kwargs):
+    """``factory(**kwargs)``; a ValueError or TypeError becomes a ConfigError naming the key."""
+    args = {k: k for k in kwargs} if args is None else args
+    try:
+        return factory(**kwargs)
+    except UserCodeError:
+        raise
+    except (ValueError, TypeError) as exc:
+        raise ConfigError(f"{where}: {keyed_message(str(exc), args, f'[{section}] ')}") from None
+
+
+def guard_user_function(fn, ref: str):
+    """Wrap a user's ``h(t, q, qd)`` so that its failures name it and the simulated time.
+
+    An exception raised by ``fn`` or a result that is not two numbers becomes a
+    :class:`UserCodeError` (the CLI's exit code 3).
+    """
+
+    @functools.wraps(fn)
+    def h(t, q, qd):
+        try:
+            out = np.asarray(fn(t, q, qd), dtype=np.float64)
+        except Exception as exc:
+            raise UserCodeError(f"the dynamics function {ref} raised {type(exc).__name__}: "
+                                f"{exc} (at t = {float(t):.6g} s)", function=ref,
+                                time=float(t)) from exc
+        if out.shape != (2,):
+            raise UserCodeError(f"the dynamics function {ref} returned shape {out.shape} at "
+                                f"t = {float(t):.6g} s; it must return 2 numbers (rad/s^2)",
+                                function=ref, time=float(t))
+        return out
+
+    return h
+
+
+def _params(where: str, section: str, base: RobotParams | None) -> RobotParams:
+    base = RobotParams.default() if base is None else base
+    if not section.get("params"):
+        return base
+    return _build(where, "params", RobotParams.from_dict,
+                  {"data": "params", **{k: k for k in _PARAM_KEYS}},
+                  data={**base.to_dict(), **section["params"]})
+
+
+def _dynamics(where: str, cfg: dict, true_params: RobotParams, allow_outside: bool,
+              allow_import: bool):
+    name, options = cfg["dynamics"]["name"], cfg["dynamics"]["options"]
+    q0 = np.asarray(cfg["simulation"]["q0"], float)
+    qd0 = np.asarray(cfg["simulation"]["qd0"], float)
+    if ":" not in name:
+        return _build(where, "dynamics", make_scenario,
+                      {"spec": "name", "bad options": "options"}, spec=name,
+                      params=true_params, **options)
+    if options:
+        raise ConfigError(f"{where}: [dynamics] options are not accepted for code "
+                          f"(name = {name!r}); give the function its own defaults")
+    try:
+        fn = resolve_reference(name, cfg.get("_base_dir"), allow_outside=allow_outside,
+                               allow_import=allow_import)
+    except UserCodeError:
+        raise
+    except ValueError as exc:
+        raise ConfigError(f"{where}: [dynamics] name = {name!r}: {exc}") from None
+    h = guard_user_function(fn, name)
+    h(0.0, q0, qd0)  # fails now, naming the function, rather than after a long run
+    return h
+
+
+def _names(section_T: str) -> dict:
+    return {"T": f"[{section_T}] T", "dt": "[simulation] dt",
+            "control_dt": "[simulation] control_dt", "kd": "[estimator] kd",
+            "nu": "[estimator] nu"}
+
+
+def check_experiment(cfg: dict, *, allow_outside: bool = False, allow_import: bool = False,
+                     max_steps: float | None = None, max_log_bytes: float | None = None):
+    """Build and check every object of a schema-valid configuration; nothing is run or written.
+
+    Parameters
+    ----------
+    cfg : dict
+        From :func:`rehabgp.experiments.load_config` / ``validate_config``.
+    allow_outside, allow_import : bool
+        Passed to :func:`rehabgp.dynamics.resolve_reference` for ``[dynamics] name`` code.
+    max_steps, max_log_bytes : float, optional
+        Caps overriding ``[limits]``.
+
+    Returns
+    -------
+    Setup
+        The objects the pipeline needs (``rehabgp.experiments.pipeline.Setup``).
+
+    Raises
+    ------
+    ConfigError
+        Naming the file and the ``[section] key``, the expected value and the value found.
+    UserCodeError
+        If user code named by the configuration fails when loaded or first called.
+    """
+    from rehabgp.experiments.pipeline import Setup
+
+    where = cfg.get("_source", "<config>")
+    sim, ident, ctl = cfg["simulation"], cfg["identification"], cfg["control"]
+    seed = _build(where, "experiment", check_int, {"seed": "seed"}, name="seed",
+                  value=cfg["experiment"]["seed"], low=0)
+    params = _params(where, cfg["robot"], None)
+    true_params = _params(where, cfg["plant"], params)
+    if cfg["plant"]["mass_scale"] != 1.0:
+        true_params = _build(where, "plant", true_params.scaled, {"factor": "mass_scale"},
+                             factor=cfg["plant"]["mass_scale"])
+    if cfg["plant"]["type"] == "mujoco" and importlib.util.find_spec("mujoco") is None:
+        raise ConfigError(f"{where}: [plant] type = 'mujoco' needs the mujoco package "
+                          f"(pip install 'rehabgp[mujoco]')")
+
+    limits = JointLimits()
+    for key in ("q0", "qd0"):
+        _build(where, "simulation", as_array, {key: key}, name=key, value=sim[key], shape=(2,))
+    for i in range(2):
+        if not (limits.q_min[i] <= sim["q0"][i] <= limits.q_max[i]) or \
+                abs(sim["qd0"][i]) > limits.qd_max[i]:
+            raise ConfigError(f"{where}: [simulation] q0 = {sim['q0']}, qd0 = {sim['qd0']} is "
+                              f"outside the joint limits {limits.to_dict()}")
+    tl = sim["torque_limit"]
+    if tl is not None and np.any(np.asarray(tl, float) <= 0):
+        raise ConfigError(f"{where}: [simulation] torque_limit must be > 0, got {tl!r}")
+
+    est = cfg["estimator"]
+    estimator = _build(where, "estimator", FiniteTimeEstimator, kd=est["kd"], nu=est["nu"],
+                       eps=est["eps"], power=tuple(est["power"]), variant=est["variant"],
+                       boundary_layer=est["boundary_layer"], xi0=est["xi0"])
+    sensor = _build(where, "sensor", Sensor, **cfg["sensor"])
+    ref_cfg = cfg["controller"]["reference"]
+    reference = paper_reference() if ref_cfg is None else _build(
+        where, "controller.reference", MultiSine, **ref_cfg)
+    c = cfg["controller"]
+    _build(where, "controller", FeedbackLinearization, {"k1": "k1", "k2": "k2"}, k1=c["k1"],
+           k2=c["k2"], reference=reference)
+    g = cfg["gp"]
+    gp = _build(where, "gp", UniversalKriging, trend=g["trend"], nugget=g["nugget"],
+                n_restarts=g["n_restarts"], normalize=g["normalize"],
+                theta_bounds=None if g["theta_bounds"] is None else tuple(g["theta_bounds"]),
+                random_state=seed)
+    check_hyper = getattr(gp, "_check_hyper", None)  # UniversalKriging checks at fit time
+    if check_hyper is not None:
+        _build(where, "gp", check_hyper, {k: k for k in g})
+
+    # discretisation and size of each run
+    tasks = cfg["experiment"]["tasks"]
+    runs, control_dt = [], sim["control_dt"]
+    step_names = {"max_steps": "[limits] max_steps or --max-steps",
+                  "max_log_bytes": "[limits] max_log_bytes or --max-log-bytes"}
+    for task, section, T, every, count in (
+            ("identification", "identification", ident["T"], ident["log_every"], 1),
+            ("control", "control", ctl["T"], 1, len(ctl["compensations"]))):
+        if task not in tasks:
+            continue
+        names = _names(section)
+        try:
+            steps, n_ticks = ticks(T, sim["dt"], control_dt, names)
+        except (ValueError, TypeError) as exc:
+            raise ConfigError(f"{where}: {exc}") from None
+        what = f"[{section}] T = {T!r} at [simulation] dt = {sim['dt']!r}"
+        runs += [(what, steps, n_ticks, every)] * count
+        if task == "identification":
+            ident_ticks = n_ticks
+    control_dt = sim["dt"] if control_dt is None else control_dt
+    try:
+        check_budget(runs, step_names,
+                     cfg["limits"]["max_steps"] if max_steps is None else max_steps,
+                     cfg["limits"]["max_log_bytes"] if max_log_bytes is None else max_log_bytes)
+        check_estimator_step(estimator.kd, estimator.nu, control_dt, _names("simulation"),
+                             float(np.min(limits.qd_max)))
+    except ValueError as exc:
+        raise ConfigError(f"{where}: {exc}") from None
+
+    if "identification" in tasks:
+        sampler = _build(where, "identification", IntegrateAndDump, {"rate": "sample_rate"},
+                         rate=ident["sample_rate"])
+        window = _build(where, "identification", sampler.window_ticks,
+                        {"sampler rate": "sample_rate"}, control_dt=control_dt)
+        _check_sample_count(where, cfg, estimator, ident_ticks // window)
+    if "control" in tasks and not ctl["metric_start"] < ctl["T"]:
+        raise ConfigError(f"{where}: [control] metric_start must be < [control] T = "
+                          f"{ctl['T']!r}, got {ctl['metric_start']!r}")
+
+    dynamics = _dynamics(where, cfg, true_params, allow_outside, allow_import)
+    sim_kwargs = dict(dt=sim["dt"], control_dt=control_dt, method=sim["method"],
+                      q0=sim["q0"], qd0=sim["qd0"], torque_limit=sim["torque_limit"],
+                      params=params, true_params=true_params, plant=cfg["plant"]["type"],
+                      dynamics=dynamics, sensor=sensor, seed=seed)
+    return Setup(params, true_params, cfg["plant"]["type"], dynamics, estimator, sensor,
+                 reference, sim_kwargs)
+
+
+def _check_sample_count(where: str, cfg: dict, estimator: FiniteTimeEstimator,
+                        n_windows: int) -> None:
+    """Enough windows must remain after the Lemma-1 bound for the train/test split."""
+    ident = cfg["identification"]
+    xi0 = estimator.xi0
+    psi0 = np.zeros(2) if xi0 is None else xi0 - np.asarray(cfg["simulation"]["qd0"], float)
+    bound = estimator.convergence_time_bound(psi0)
+    # one window of margin: the bound of the run uses the first *measured* rate
+    n = n_windows - math.ceil(bound * ident["sample_rate"]) - 1
+    n_test = max(1, round(ident["test_fraction"] * n))
+    if n - n_test < 2:
+        raise ConfigError(
+            f"{where}: [identification] T = {ident['T']!r} at sample_rate = "
+            f"{ident['sample_rate']!r} Hz leaves about {max(n, 0)} sample(s) after the "
+            f"estimator's convergence bound ({bound:.3g} s), too few to train on after "
+            f"test_fraction = {ident['test_fraction']!r}; lengthen T or raise sample_rate")
