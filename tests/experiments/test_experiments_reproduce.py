@@ -3,6 +3,7 @@ the outputs they write, determinism, and rerunning into an existing folder."""
 
 from __future__ import annotations
 
+import hashlib
 import json
 import shutil
 import sys
@@ -37,17 +38,13 @@ def _strict_json(path: Path) -> dict:
     return json.loads(path.read_text(), parse_constant=no_constant)
 
 
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
 def _is_png(path: Path) -> bool:
     with open(path, "rb") as fh:
         return fh.read(8) == PNG_MAGIC
-
-
-def _without_timing(obj):
-    if isinstance(obj, dict):
-        return {k: _without_timing(v) for k, v in obj.items() if not k.endswith("_seconds")}
-    if isinstance(obj, list):
-        return [_without_timing(v) for v in obj]
-    return obj
 
 
 def test_reproduce_returns_metrics_written_to_disk(repro):
@@ -69,7 +66,9 @@ def test_identification_metrics_schema(repro, name):
         assert all(isinstance(o[k], float) for k in OUTPUT_KEYS)
     assert isinstance(ident["n_train"], int) and isinstance(ident["n_test"], int)
     assert ident["n_train"] > 0 and ident["n_test"] > 0
-    assert ident["fit_seconds"] > 0
+    assert "fit_seconds" not in ident  # wall-clock time lives in timing.json
+    timing = _strict_json(root / name / "timing.json")
+    assert timing["fit_seconds"] > 0 and timing["wall_seconds"] > timing["fit_seconds"]
     est = m["estimator"]
     assert set(est) >= {"convergence_time_bound", "convergence_time_observed", "sample_rmse"}
     assert len(est["sample_rmse"]) == 2
@@ -161,18 +160,19 @@ def test_determinism_same_config_same_arrays(tmp_path):
     for key in arr1:
         assert arr1[key].dtype == arr2[key].dtype, key
         assert np.array_equal(arr1[key], arr2[key]), key
-    assert _without_timing(m1) == _without_timing(m2)
-    assert _without_timing(meta1) == _without_timing(meta2)
-    assert _without_timing(_strict_json(tmp_path / "a" / "metrics.json")) == \
-        _without_timing(_strict_json(tmp_path / "b" / "metrics.json"))
+    assert m1 == m2 and meta1 == meta2
+    for name in ("metrics.json", "data.npz", "gp.npz"):  # byte-identical, wall clock apart
+        assert _sha256(tmp_path / "a" / name) == _sha256(tmp_path / "b" / name), name
 
 
 def test_cli_reproduce_refuses_earlier_run_and_replaces_it_with_force(repro, tmp_path, capsys):
     root, metrics = repro
     out = tmp_path / "out"
-    shutil.copytree(root / "example1", out / "example1")
+    assert main(["reproduce", "example1", "--out", str(out), "--quiet"]) == 0
     (out / "example1" / "metrics.json").write_text("{}\n")  # an "earlier", different run
-    (out / "example1" / "stale.png").write_bytes(PNG_MAGIC)
+    (out / "example1" / "notes.txt").write_text("mine")  # the user's own files and folder
+    (out / "example1" / "analysis").mkdir()
+    (out / "example1" / "analysis" / "fig.png").write_bytes(PNG_MAGIC)
     before = sorted(p.relative_to(out) for p in out.rglob("*"))
 
     assert main(["reproduce", "example1", "--out", str(out), "--quiet"]) == 2
@@ -183,9 +183,33 @@ def test_cli_reproduce_refuses_earlier_run_and_replaces_it_with_force(repro, tmp
 
     assert main(["reproduce", "example1", "--out", str(out), "--quiet", "--force"]) == 0
     assert capsys.readouterr().err == ""
-    assert not (out / "example1" / "stale.png").exists()
+    assert sorted(p.relative_to(out) for p in out.rglob("*")) == before  # same files
+    assert (out / "example1" / "notes.txt").read_text() == "mine"
+    assert (out / "example1" / "analysis" / "fig.png").read_bytes() == PNG_MAGIC
     fresh = _strict_json(out / "example1" / "metrics.json")
-    assert _without_timing(fresh) == _without_timing(metrics["example1"])
+    assert fresh == metrics["example1"]
+
+
+def test_reproduce_one_example_keeps_the_others(repro, tmp_path):
+    root, _ = repro
+    out = tmp_path / "out"
+    assert main(["reproduce", "example2", "--out", str(out), "--quiet"]) == 0
+    earlier = (out / "example2" / "metrics.json").read_bytes()
+    assert main(["reproduce", "example1", "--out", str(out), "--quiet", "--force"]) == 0
+    assert (out / "example2" / "metrics.json").read_bytes() == earlier
+    assert (out / "example1" / "metrics.json").read_bytes() == \
+        (root / "example1" / "metrics.json").read_bytes()
+
+
+def test_outputs_of_a_folder_without_manifest_are_not_overwritten(repro, tmp_path, capsys):
+    root, _ = repro
+    out = tmp_path / "out"
+    shutil.copytree(root / "example1", out / "example1")  # no manifest: not known as rehabgp's
+    before = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    assert main(["reproduce", "example1", "--out", str(out), "--quiet", "--force"]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 1 and "was not written by rehabgp" in err[0]
+    assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == before
 
 
 def test_cli_reproduce_subprocess_refusal(repro):
