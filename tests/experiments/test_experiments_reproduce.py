@@ -166,7 +166,7 @@ def test_determinism_same_config_same_arrays(tmp_path):
 
 
 def test_cli_reproduce_refuses_earlier_run_and_replaces_it_with_force(repro, tmp_path, capsys):
-    root, metrics = repro
+    _, metrics = repro
     out = tmp_path / "out"
     assert main(["reproduce", "example1", "--out", str(out), "--quiet"]) == 0
     (out / "example1" / "metrics.json").write_text("{}\n")  # an "earlier", different run
