@@ -152,13 +152,17 @@ class _Parser(argparse.ArgumentParser):
 
 def _default(name: str):
     """Default of a ``simulate`` option: the constructor's (see SIMULATE_DEFAULTS)."""
-    import rehabgp as rg
     from rehabgp._defaults import argument_default
+    from rehabgp.control.feedback_linearization import FeedbackLinearization
+    from rehabgp.sim.runner import simulate
+    from rehabgp.sim.sensor import Sensor
 
     if name in CLI_OVERRIDES:
         return CLI_OVERRIDES[name]
+    owners = {"simulate": simulate, "Sensor": Sensor,
+              "FeedbackLinearization": FeedbackLinearization}
     owner, arg = SIMULATE_DEFAULTS[name]
-    return argument_default(getattr(rg, owner), arg)
+    return argument_default(owners[owner], arg)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,113 @@
+"""One source of defaults: the README's complete configuration equals ``DEFAULTS``, every
+default that maps to a constructor argument is that argument's default, the allowed values are
+the modules' constants, and the CLI takes its defaults from the same constructors."""
+
+from __future__ import annotations
+
+import re
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from rehabgp import SCENARIOS
+from rehabgp._defaults import argument_default
+from rehabgp.cli import CLI_OVERRIDES, SIMULATE_DEFAULTS, build_parser
+from rehabgp.control.feedback_linearization import COMPENSATIONS, FeedbackLinearization
+from rehabgp.estimators.fte import VARIANTS
+from rehabgp.estimators.sampling import FEATURES
+from rehabgp.experiments import load_config, validate_config
+from rehabgp.experiments.config import (
+    CHOICES,
+    CONSTRUCTOR_ARGS,
+    DEFAULTS,
+    EXPERIMENT_OVERRIDES,
+)
+from rehabgp.experiments.runner import EXAMPLES, example_config_path
+from rehabgp.gp._core import TREND_CODES
+from rehabgp.sim import Sensor, simulate
+from rehabgp.sim.plants import METHODS
+
+README = Path(__file__).parents[2] / "README.md"
+
+
+def _readme_config() -> str:
+    text = README.read_text()
+    section = text[text.index("## Configuration"):]
+    return re.search(r"```toml\n(.*?)```", section, re.S).group(1)
+
+
+def test_readme_complete_example_equals_defaults():
+    block = _readme_config()
+    documented = tomllib.loads(block)
+    expected = {s: {k: v for k, v in keys.items() if v is not None}
+                for s, keys in DEFAULTS.items()}
+    assert documented == expected
+    # keys without a default are shown commented out, in their section
+    for section, keys in DEFAULTS.items():
+        body = block.split(f"[{section}]", 1)[1]
+        for key, value in keys.items():
+            if value is None:
+                assert re.search(rf"^# (\[{section}\.)?{key}\b", body, re.M), (section, key)
+
+
+def test_constructor_defaults_are_not_restated():
+    for (section, key), (fn, arg) in CONSTRUCTOR_ARGS.items():
+        default = argument_default(fn, arg)
+        if (section, key) in EXPERIMENT_OVERRIDES:
+            # an override is there because it differs; a stale one would hide a change
+            assert DEFAULTS[section][key] != default, (section, key)
+        else:
+            assert DEFAULTS[section][key] == default, (section, key)
+    # every override documents an existing key
+    for section, key in EXPERIMENT_OVERRIDES:
+        assert key in DEFAULTS[section]
+
+
+def test_choices_are_the_modules_constants():
+    assert CHOICES["simulation", "method"] == METHODS
+    assert CHOICES["estimator", "variant"] == VARIANTS
+    assert CHOICES["control", "compensations"] == COMPENSATIONS
+    assert set(CHOICES["gp", "trend"]) == set(TREND_CODES)
+    assert set(CHOICES["identification", "features"]) == set(FEATURES)
+    assert DEFAULTS["control"]["compensations"] == list(COMPENSATIONS)
+
+
+def _simulate_parser():
+    sub = build_parser()._subparsers._group_actions[0].choices
+    return sub["simulate"]
+
+
+def test_cli_defaults_come_from_the_constructors():
+    owners = {"simulate": simulate, "Sensor": Sensor,
+              "FeedbackLinearization": FeedbackLinearization}
+    actions = {a.dest: a for a in _simulate_parser()._actions}
+    for dest, (owner, arg) in SIMULATE_DEFAULTS.items():
+        assert actions[dest].default == argument_default(owners[owner], arg), dest
+    for dest, value in CLI_OVERRIDES.items():
+        assert actions[dest].default == value
+    assert tuple(actions["method"].choices) == METHODS
+    assert tuple(actions["compensation"].choices) == tuple(c for c in COMPENSATIONS
+                                                           if c != "gp")
+    assert sorted(actions["dynamics"].choices) == sorted(SCENARIOS)
+    # the config's [simulation] defaults and the CLI's agree where both exist
+    for key in ("dt", "control_dt", "method", "torque_limit", "seed"):
+        section = "experiment" if key == "seed" else "simulation"
+        assert actions[key].default == DEFAULTS[section][key], key
+
+
+@pytest.mark.parametrize("name", EXAMPLES)
+def test_shipped_examples_do_not_lean_on_changed_defaults(name):
+    """The examples spell out every value whose default is derived or overridden, so that
+    deriving the defaults cannot change their metrics."""
+    cfg = load_config(example_config_path(name))
+    text = example_config_path(name).read_text()
+    for key in ("n_restarts", "sample_rate", "control_dt", "dt", "kd", "nu", "eps", "power",
+                "trend", "nugget", "normalize", "k1", "k2"):
+        assert re.search(rf"^{key} = ", text, re.M), (name, key)
+    assert cfg["gp"]["n_restarts"] == 2 and cfg["identification"]["sample_rate"] == 10.0
+
+
+def test_empty_configuration_is_the_defaults():
+    cfg = validate_config({})
+    assert {k: v for k, v in cfg.items() if not k.startswith("_")} == DEFAULTS
