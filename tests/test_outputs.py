@@ -5,6 +5,7 @@ earlier one intact, a second run on the same folder fails fast, and modes follow
 from __future__ import annotations
 
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -257,3 +258,20 @@ def test_manifest_is_written_last_and_lists_only_our_files(tmp_path):
     assert "extra.txt" not in read_manifest(out)["files"]
     assert MANIFEST not in read_manifest(out)["files"]
     assert (out / "extra.txt").read_text() == "mine"
+
+
+@pytest.mark.slow
+def test_sigterm_mid_run_cleans_up_like_ctrl_c(tmp_path, experiment):
+    out = tmp_path / "out"
+    env = {**os.environ, "PYTHONPATH": SRC, "REHABGP_TEST_SLEEP": "30"}
+    proc = subprocess.Popen([sys.executable, "-m", "rehabgp.cli", "run", str(experiment),
+                             "--out", str(out), "--quiet"], env=env, stderr=subprocess.PIPE,
+                            text=True)
+    deadline = time.monotonic() + 60
+    while not (tmp_path / ".out.lock").exists() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    time.sleep(0.5)  # inside the sleeping user function
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=60) == 130
+    assert _one_line(proc.stderr.read()).startswith("rehabgp: interrupted")
+    assert not out.exists() and _siblings(out) == []

@@ -223,9 +223,9 @@ def output_transaction(out: str | Path, force: bool, planned: Iterable[str] = ()
     On an exception (Ctrl-C included) the temporary folder is removed and ``out`` is untouched.
     Temporary folders of killed runs on the same ``out`` are removed when the lock is taken.
     """
-    out = Path(out)
+    out = Path(os.path.abspath(out))  # "--out ." has a name, and a parent to stage in
     planned = list(planned)
-    parent = out.absolute().parent
+    parent = out.parent
     parent.mkdir(parents=True, exist_ok=True)
     lock = _Lock(parent / f".{out.name}.lock", out)
     lock.acquire()

@@ -10,15 +10,17 @@ writes into a temporary folder that replaces the outputs only when it has finish
 Exit codes (the error contract): 0 success; 1 a run that failed for a physical reason (the
 simulation diverged); 2 invalid input or configuration, or an output folder that cannot be
 used; 3 an internal or environment error (out of memory, a system error, an exception raised in
-user code, anything unexpected); 130 interrupted (Ctrl-C). Errors are one line on stderr; the
-traceback is printed too with ``--debug`` or ``REHABGP_DEBUG=1``.
+user code, anything unexpected); 130 interrupted (Ctrl-C or SIGTERM). Errors are one line on
+stderr; the traceback is printed too with ``--debug`` or ``REHABGP_DEBUG=1``.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import signal
 import sys
+import threading
 import traceback
 import warnings
 
@@ -302,26 +304,34 @@ def _report(exc: BaseException, debug: bool, validating: bool) -> int:
     return code
 
 
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``rehabgp`` console script; returns the exit code."""
     parser = build_parser()
     args = parser.parse_args(argv)
     debug = args.debug or os.environ.get("REHABGP_DEBUG", "") not in ("", "0")
-    with warnings.catch_warnings():
-        warnings.showwarning = _one_line_warning
-        try:
-            run = args.plan(args)
-        except Exception as exc:
-            return _report(exc, debug, validating=True)
-        except KeyboardInterrupt as exc:
-            return _report(exc, debug, validating=True)
-        try:
-            run()
-        except Exception as exc:
-            return _report(exc, debug, validating=False)
-        except KeyboardInterrupt as exc:
-            return _report(exc, debug, validating=False)
-    return 0
+    main_thread = threading.current_thread() is threading.main_thread()
+    # a SIGTERM (kill, a job scheduler) cleans up like Ctrl-C instead of leaving the temporary
+    # folder behind
+    previous = signal.signal(signal.SIGTERM, _interrupt) if main_thread else None
+    try:
+        with warnings.catch_warnings():
+            warnings.showwarning = _one_line_warning
+            try:
+                run = args.plan(args)
+            except (Exception, KeyboardInterrupt) as exc:
+                return _report(exc, debug, validating=True)
+            try:
+                run()
+            except (Exception, KeyboardInterrupt) as exc:
+                return _report(exc, debug, validating=False)
+        return 0
+    finally:
+        if main_thread:
+            signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":
