@@ -171,7 +171,7 @@ def build_parser() -> argparse.ArgumentParser:
     """The argument parser of the ``rehabgp`` command."""
     from rehabgp import SCENARIOS, __version__
     from rehabgp._preflight import MAX_LOG_BYTES, MAX_STEPS
-    from rehabgp.control.feedback_linearization import COMPENSATIONS
+    from rehabgp.control import COMPENSATIONS
     from rehabgp.sim.plants import METHODS
 
     parser = _Parser(

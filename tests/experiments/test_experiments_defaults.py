@@ -13,7 +13,7 @@ import pytest
 from rehabgp import SCENARIOS
 from rehabgp._defaults import argument_default
 from rehabgp.cli import CLI_OVERRIDES, SIMULATE_DEFAULTS, build_parser
-from rehabgp.control.feedback_linearization import COMPENSATIONS, FeedbackLinearization
+from rehabgp.control import COMPENSATIONS, FeedbackLinearization
 from rehabgp.estimators.fte import VARIANTS
 from rehabgp.estimators.sampling import FEATURES
 from rehabgp.experiments import load_config, validate_config
@@ -67,7 +67,7 @@ def test_constructor_defaults_are_not_restated():
 def test_choices_are_the_modules_constants():
     assert CHOICES["simulation", "method"] == METHODS
     assert CHOICES["estimator", "variant"] == VARIANTS
-    assert CHOICES["control", "compensations"] == COMPENSATIONS
+    assert CHOICES["control", "compensations"] == tuple(COMPENSATIONS)
     assert set(CHOICES["gp", "trend"]) == set(TREND_CODES)
     assert set(CHOICES["identification", "features"]) == set(FEATURES)
     assert DEFAULTS["control"]["compensations"] == list(COMPENSATIONS)

@@ -15,7 +15,7 @@ from pathlib import Path
 
 from rehabgp._defaults import argument_default
 from rehabgp._preflight import MAX_LOG_BYTES, MAX_STEPS
-from rehabgp.control.feedback_linearization import COMPENSATIONS, FeedbackLinearization
+from rehabgp.control import COMPENSATIONS, FeedbackLinearization
 from rehabgp.estimators.fte import VARIANTS, FiniteTimeEstimator
 from rehabgp.estimators.sampling import FEATURES, IntegrateAndDump
 from rehabgp.gp import UniversalKriging
@@ -117,7 +117,7 @@ CHOICES = {
     ("identification", "features"): tuple(FEATURES),
     ("identification", "split"): ("random", "forecast"),
     ("gp", "trend"): tuple(TREND_CODES),
-    ("control", "compensations"): COMPENSATIONS,
+    ("control", "compensations"): tuple(COMPENSATIONS),
 }
 
 #: keys whose accepted values do not follow from the type of their default

@@ -26,9 +26,9 @@ from numba import njit
 from rehabgp.robot import kernels as K
 from rehabgp.sim.layout import (
     L_AUX,
+    L_FLAG,
     L_H,
     L_HHAT,
-    L_FLAG,
     L_T,
     L_TAU,
     L_TAU_CMD,
