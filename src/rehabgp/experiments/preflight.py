@@ -27,6 +27,7 @@ from rehabgp.gp import UniversalKriging
 from rehabgp.robot import RobotParams
 from rehabgp.signals import MultiSine, paper_reference
 from rehabgp.sim import JointLimits, Sensor
+from rehabgp.sim.components import is_kernel
 
 __all__ = ["check_experiment", "guard_user_function"]
 
@@ -93,8 +94,16 @@ def _dynamics(where: str, cfg: dict, true_params: RobotParams, allow_outside: bo
         raise
     except ValueError as exc:
         raise ConfigError(f"{where}: [dynamics] name = {name!r}: {exc}") from None
-    h = guard_user_function(fn, name)
-    h(0.0, q0, qd0)  # fails now, naming the function, rather than after a long run
+    # a compiled function runs in the compiled loop; a Python one is guarded so that its
+    # failures name it and the simulated time
+    h = make_scenario(fn, true_params) if is_kernel(fn) else guard_user_function(fn, name)
+    try:
+        h(0.0, q0, qd0)  # fails now, naming the function, rather than after a long run
+    except UserCodeError:
+        raise
+    except Exception as exc:
+        raise UserCodeError(f"the dynamics function {name} raised {type(exc).__name__}: {exc} "
+                            f"(at t = 0 s)", function=name, time=0.0) from exc
     return h
 
 

@@ -44,6 +44,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 from numba import njit
+from numba.core.dispatcher import Dispatcher
 
 from rehabgp._validation import describe
 from rehabgp.robot.params import RobotParams
@@ -65,7 +66,7 @@ __all__ = [
 
 def is_kernel(fn) -> bool:
     """Whether ``fn`` is a numba-compiled function (a CPU dispatcher) the loop can call."""
-    return hasattr(fn, "py_func") and hasattr(fn, "targetoptions")
+    return isinstance(fn, Dispatcher)
 
 
 @dataclass(frozen=True)
