@@ -106,7 +106,7 @@ def test_a_scenario_with_a_user_kernel_runs_compiled():
     r = rg.simulate(dynamics=sc, **KW)
     assert r.metadata["loop"] == "compiled"
     np.testing.assert_allclose(r.h[4], [-0.5 * r.qd[4, 0], 0.25], rtol=1e-12)
-    with pytest.raises(TypeError, match="kernel must be a numba.njit function"):
+    with pytest.raises(TypeError, match=r"kernel must be a numba\.njit function"):
         rg.Scenario("mine", 99, [], P, {})
 
 
@@ -241,7 +241,7 @@ def test_component_kernels_are_checked():
         rg.simulate(0.01, 1e-3, controller=Bad())
     with pytest.raises(TypeError, match=r"\['torque'\] must be a numba.njit function"):
         rg.simulate(0.01, 1e-3, controller=NotCompiled())
-    with pytest.raises(TypeError, match="fn must be a numba.njit function"):
+    with pytest.raises(TypeError, match=r"fn must be a numba\.njit function"):
         UserDynamics(python_h)
 
 
@@ -291,10 +291,13 @@ def test_a_second_process_loads_the_composed_loop_from_the_disk_cache(tmp_path):
     code = textwrap.dedent("""
         import rehabgp as rg
         from rehabgp.sim import compose
-        r = rg.simulate(0.01, 1e-4, dynamics="friction", controller=rg.FeedbackLinearization(k1=31.0),
-                        estimator=rg.FiniteTimeEstimator(variant="compensated"), control_dt=1e-3)
+        r = rg.simulate(0.01, 1e-4, dynamics="friction",
+                        controller=rg.FeedbackLinearization(k1=31.0),
+                        estimator=rg.FiniteTimeEstimator(variant="compensated"),
+                        control_dt=1e-3)
         mod = compose._MODULES[r.metadata["loop_key"]]
-        print(sum(mod.run_chunk.stats.cache_hits.values()), sum(mod.run_chunk.stats.cache_misses.values()))
+        stats = mod.run_chunk.stats
+        print(sum(stats.cache_hits.values()), sum(stats.cache_misses.values()))
         """)
     env = {"REHABGP_CACHE_DIR": str(tmp_path), "PATH": "/usr/bin:/bin"}
     runs = [subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
