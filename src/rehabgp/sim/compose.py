@@ -121,8 +121,9 @@ def _bindings(components: dict[str, Component]) -> dict[str, object]:
 def compose_loop(components: dict[str, Component]) -> ModuleType:
     """The loop module specialised for ``components`` (kind -> component).
 
-    The module has ``run_chunk``, ``control_tick``, ``tick_time``, ``true_h``,
-    ``advance_dynamics`` and ``check_state`` (see :mod:`rehabgp.sim.loop`).
+    The module has ``run_chunk`` and the Python driver's entry points ``py_tick_time``,
+    ``py_control_tick``, ``py_advance_dynamics`` and ``py_check_state`` (see
+    :mod:`rehabgp.sim.loop`).
     """
     bindings = _bindings(components)
     source = inspect.getsource(template)

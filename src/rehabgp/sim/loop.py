@@ -13,6 +13,11 @@ into a generated module for each combination of kernels, binds them there, and n
 and caches that module on disk, so every combination (a user's included) is specialised and
 inlined like a built-in, and a second process loads it from the cache.
 
+The per-tick functions are inlined at numba's IR level (``inline="always"``): the loop then
+reads the workspace fields once instead of taking a reference count on every field at every
+call, which more than doubles the throughput; the Python driver calls cached ``py_*`` entry
+points that inline the same functions.
+
 Data follows Pinocchio's split: ``m`` is the constant :class:`~rehabgp.sim.workspace.LoopModel`
 of the run and ``d`` the mutable :class:`~rehabgp.sim.workspace.LoopData` workspace.
 """
@@ -58,14 +63,14 @@ KERNEL_SLOTS = {
 STATUS_OK, STATUS_NONFINITE, STATUS_LIMIT = 0, 1, 2
 
 
-@njit(cache=True, error_model="numpy")
+@njit(inline="always", error_model="numpy")
 def _measure(x, std, res, z):  # pragma: no cover - compiled
     # z is a standard normal draw (ignored when std is zero)
     y = x + std * z
     return math.floor(y / res + 0.5) * res if res > 0.0 else y
 
 
-@njit(cache=True, error_model="numpy")
+@njit(inline="always", error_model="numpy")
 def tick_time(m, d):  # pragma: no cover - compiled
     """Time of the next control tick: the one place where time stamps are computed."""
     return m.t0 + d.count[0].tick * m.nsub * m.dt
@@ -81,19 +86,13 @@ def deriv(t, q1, q2, qd1, qd2, tau1, tau2, a):  # pragma: no cover - compiled
     return qd1, qd2, a1, a2
 
 
-@njit(cache=True, error_model="numpy")
-def true_h(t, d, dyn_p):  # pragma: no cover - compiled
-    """The unknown dynamics at the current true state."""
-    return dyn_h(t, d.x, dyn_p, d.dyn_s)
-
-
-@njit(cache=True, error_model="numpy")
+@njit(inline="always", error_model="numpy")
 def advance_dynamics(t, m, d, dyn_p):  # pragma: no cover - compiled
     """The dynamics' once-per-tick update (memory such as fatigue or a reflex delay)."""
     dyn_update(t, d.x, dyn_p, d.dyn_s, m.nsub * m.dt)
 
 
-@njit(cache=True, error_model="numpy")
+@njit(inline="always", error_model="numpy")
 def _record(m, d):  # pragma: no cover - compiled
     c = d.count[0]
     row = d.row
@@ -119,7 +118,7 @@ def _record(m, d):  # pragma: no cover - compiled
     c.tick += 1
 
 
-@njit(cache=True, error_model="numpy")
+@njit(inline="always", error_model="numpy")
 def control_tick(t, m, d, z, h1, h2, est_p, comp_p, ctrl_p, sup_p):  # pragma: no cover
     """One control tick at time ``t`` with the true unknown dynamics ``(h1, h2)`` at ``t``.
 
@@ -149,7 +148,7 @@ def control_tick(t, m, d, z, h1, h2, est_p, comp_p, ctrl_p, sup_p):  # pragma: n
     return tau1, tau2
 
 
-@njit(cache=True, error_model="numpy")
+@njit(inline="always", error_model="numpy")
 def check_state(m, d):  # pragma: no cover - compiled
     """Status of the true state: ok, non-finite, or outside the joint limits."""
     x = d.x
@@ -161,6 +160,31 @@ def check_state(m, d):  # pragma: no cover - compiled
         if q < m.q_min[i] or q > m.q_max[i] or abs(qd) > m.qd_max[i]:
             return STATUS_LIMIT
     return STATUS_OK
+
+
+# --- entry points of the Python driver: cached, each inlining the one implementation above --
+@njit(cache=True, error_model="numpy")
+def py_tick_time(m, d):  # pragma: no cover - compiled
+    """:func:`tick_time` for the Python driver."""
+    return tick_time(m, d)
+
+
+@njit(cache=True, error_model="numpy")
+def py_control_tick(t, m, d, z, h1, h2, est_p, comp_p, ctrl_p, sup_p):  # pragma: no cover
+    """:func:`control_tick` for the Python driver."""
+    return control_tick(t, m, d, z, h1, h2, est_p, comp_p, ctrl_p, sup_p)
+
+
+@njit(cache=True, error_model="numpy")
+def py_advance_dynamics(t, m, d, dyn_p):  # pragma: no cover - compiled
+    """:func:`advance_dynamics` for the Python driver."""
+    advance_dynamics(t, m, d, dyn_p)
+
+
+@njit(cache=True, error_model="numpy")
+def py_check_state(m, d):  # pragma: no cover - compiled
+    """:func:`check_state` for the Python driver."""
+    return check_state(m, d)
 
 
 @njit(cache=True, error_model="numpy")

@@ -295,14 +295,14 @@ def simulate(
             status = mod.run_chunk(n, m, d, noise, p["dynamics"], *args)
         else:
             for k in range(n):
-                t = mod.tick_time(m, d)
+                t = mod.py_tick_time(m, d)
                 x = d.x.copy()
                 h1, h2 = h_fn(t, x[:2], x[2:])
-                tau = mod.control_tick(t, m, d, noise[k] if sensor.noisy else noise[0], h1, h2,
+                tau = mod.py_control_tick(t, m, d, noise[k] if sensor.noisy else noise[0], h1, h2,
                                        *args)
-                mod.advance_dynamics(t, m, d, p["dynamics"])
+                mod.py_advance_dynamics(t, m, d, p["dynamics"])
                 d.x[:] = plant.advance(t, x, np.array(tau), nsub, dt, integrator.name, h_fn)
-                status = mod.check_state(m, d)
+                status = mod.py_check_state(m, d)
                 if status != L.STATUS_OK:
                     break
         done = int(count["tick"])
