@@ -28,9 +28,9 @@ smt_models = pytest.importorskip("smt.surrogate_models")
 P = {"constant": 1, "linear": 4, "quadratic": 10}
 
 
-def smt_fixed(X, y, theta, lam, trend):
+def smt_fixed(X, y, omega, lam, trend):
     sc = X.std(axis=0, ddof=1)
-    sm = smt_models.KRG(theta0=list(theta * sc**2), hyper_opt="NoOp", nugget=lam,
+    sm = smt_models.KRG(theta0=list(omega * sc**2), hyper_opt="NoOp", nugget=lam,
                         corr="squar_exp", poly=trend, print_global=False)
     sm.set_training_values(X, y)
     with warnings.catch_warnings():
@@ -50,9 +50,9 @@ def fixed_data():
 # ----------------------------------------------------------------------------- fixed hyper: SMT
 @pytest.mark.parametrize("trend", ["constant", "linear", "quadratic"])
 def test_fixed_hyperparameters_mean_equals_smt(fixed_data, trend):
-    X, y, Xt, theta, lam = fixed_data
-    ours = UniversalKriging(trend=trend, theta0=theta, nugget=lam, optimize=False).fit(X, y)
-    sm = smt_fixed(X, y, theta, lam, trend)
+    X, y, Xt, omega, lam = fixed_data
+    ours = UniversalKriging(trend=trend, omega0=omega, nugget=lam, optimize=False).fit(X, y)
+    sm = smt_fixed(X, y, omega, lam, trend)
     # Both are O(n^3) Cholesky routes on the same K (cond ~ 1e4): round-off ~1e-13 of the data
     # scale; 1e-9 relative leaves margin without hiding any modelling difference (a trend or
     # scaling mistake shows up at 1e-3 or more).
@@ -62,9 +62,9 @@ def test_fixed_hyperparameters_mean_equals_smt(fixed_data, trend):
 
 
 def test_fixed_hyperparameters_variance_equals_smt_constant_trend(fixed_data):
-    X, y, Xt, theta, lam = fixed_data
-    ours = UniversalKriging(theta0=theta, nugget=lam, optimize=False).fit(X, y)
-    sm = smt_fixed(X, y, theta, lam, "constant")
+    X, y, Xt, omega, lam = fixed_data
+    ours = UniversalKriging(omega0=omega, nugget=lam, optimize=False).fit(X, y)
+    sm = smt_fixed(X, y, omega, lam, "constant")
     _, std = ours.predict(Xt, return_std=True)
     np.testing.assert_allclose(std**2, sm.predict_variances(Xt)[:, 0], rtol=1e-8)
 
@@ -76,9 +76,9 @@ def test_fixed_hyperparameters_variance_equals_smt_constant_trend(fixed_data):
 )
 @pytest.mark.parametrize("trend", ["linear", "quadratic"])
 def test_fixed_hyperparameters_variance_equals_smt_polynomial_trend(fixed_data, trend):
-    X, y, Xt, theta, lam = fixed_data
-    ours = UniversalKriging(trend=trend, theta0=theta, nugget=lam, optimize=False).fit(X, y)
-    sm = smt_fixed(X, y, theta, lam, trend)
+    X, y, Xt, omega, lam = fixed_data
+    ours = UniversalKriging(trend=trend, omega0=omega, nugget=lam, optimize=False).fit(X, y)
+    sm = smt_fixed(X, y, omega, lam, trend)
     _, std = ours.predict(Xt, return_std=True)
     np.testing.assert_allclose(std**2, sm.predict_variances(Xt)[:, 0], rtol=1e-8)
 
@@ -87,17 +87,17 @@ def test_fixed_hyperparameters_variance_equals_smt_polynomial_trend(fixed_data, 
 def test_fixed_hyperparameters_equal_sklearn_simple_kriging_part(fixed_data):
     """sklearn on ``y - mu_hat`` with kernel ``sigma2 RBF`` and ``alpha = sigma2 lambda`` is the
     simple-kriging part of eqs. 11-12; universal kriging adds ``sigma2 u u^T / (1^T K^-1 1)``."""
-    X, y, Xt, theta, lam = fixed_data
-    ours = UniversalKriging(theta0=theta, nugget=lam, optimize=False).fit(X, y)
+    X, y, Xt, omega, lam = fixed_data
+    ours = UniversalKriging(omega0=omega, nugget=lam, optimize=False).fit(X, y)
     s2, mu = ours.sigma2_, ours.mu_[0]
-    kern = kernels.ConstantKernel(s2, "fixed") * kernels.RBF(1.0 / np.sqrt(2.0 * theta), "fixed")
+    kern = kernels.ConstantKernel(s2, "fixed") * kernels.RBF(1.0 / np.sqrt(2.0 * omega), "fixed")
     gpr = sklearn_gp.GaussianProcessRegressor(kern, alpha=s2 * lam, optimizer=None,
                                               normalize_y=False).fit(X, y - mu)
     m_sk, c_sk = gpr.predict(Xt, return_cov=True)
     m, c = ours.predict(Xt, return_cov=True)
     # trend-uncertainty term, straight from eq. 12 with B = 1
-    K = np.exp(-(((X[:, None] - X[None]) ** 2) * theta).sum(-1)) + lam * np.eye(len(X))
-    r = np.exp(-(((X[:, None] - Xt[None]) ** 2) * theta).sum(-1))
+    K = np.exp(-(((X[:, None] - X[None]) ** 2) * omega).sum(-1)) + lam * np.eye(len(X))
+    r = np.exp(-(((X[:, None] - Xt[None]) ** 2) * omega).sum(-1))
     u = np.ones(len(X)) @ np.linalg.solve(K, r) - 1.0
     extra = s2 * np.outer(u, u) / np.sum(np.linalg.inv(K))
     # same K, different Cholesky routes and sklearn's own y scaling: 1e-9 relative (see above)

@@ -12,7 +12,14 @@ from gp_helpers import design, smooth3d
 from numba.core.runtime import _nrt_python as nrt
 from numba.core.runtime import rtsys
 
-from rehabgp.gp import UniversalKriging, predict_mean_point, predict_point
+from rehabgp._io import FormatError, load_container, save_container
+from rehabgp.gp import (
+    UniversalKriging,
+    point_mean,
+    point_mean_std,
+    point_workspace,
+    predict_mean_point,
+)
 
 
 @pytest.fixture(params=["constant", "linear", "quadratic"])
@@ -41,7 +48,7 @@ def test_compiled_arrays_layout(fitted):
     for a in arrs:
         if not isinstance(a, int):
             assert a.dtype == np.float64 and a.flags.c_contiguous
-    np.testing.assert_allclose(omega / x_scale**2, model.theta_, rtol=1e-14)
+    np.testing.assert_allclose(omega / x_scale**2, model.omega_, rtol=1e-14)
 
 
 def test_predict_mean_point_equals_predict(fitted):
@@ -55,16 +62,17 @@ def test_predict_mean_point_equals_predict(fitted):
 
 
 @pytest.mark.parametrize("noise", [False, True])
-def test_predict_point_equals_predict(fitted, noise):
+def test_point_mean_std_equals_predict(fitted, noise):
     model, Xt = fitted
-    arrs, sarrs = model.compiled_arrays(), model.compiled_std_arrays()
-    n, p = arrs[0].shape[0], arrs[5].shape[1]
-    r, u, mo, so = np.empty(n), np.empty(p), np.empty(2), np.empty(2)
+    pm = model.point_model(include_noise=noise)
+    work, mo, so = point_workspace(pm), np.empty(2), np.empty(2)
     ref_m, ref_s = model.predict(Xt, return_std=True, include_noise=noise)
     for i, z in enumerate(Xt):
-        predict_point(z, *arrs, *sarrs, noise, r, u, mo, so)
-        np.testing.assert_allclose(mo, ref_m[i], rtol=0, atol=1e-10)
-        np.testing.assert_allclose(so, ref_s[i], rtol=0, atol=1e-10)
+        point_mean_std(pm, z, work, mo, so)
+        np.testing.assert_allclose(mo, ref_m[i], rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(so, ref_s[i], rtol=1e-10, atol=1e-12)
+        point_mean(pm, z, work, mo)
+        np.testing.assert_allclose(mo, ref_m[i], rtol=1e-10, atol=1e-12)
 
 
 def test_fast_predictor_wrapper(fitted):
@@ -91,40 +99,36 @@ def test_fast_predictor_single_output_returns_floats():
 
 
 @numba.njit
-def _loop(Z, Xs, x_shift, x_scale, omega, alpha, beta, code, y_shift, y_scale, out, res):
+def _loop(Z, pm, work, mo, res):
     for i in range(Z.shape[0]):
-        predict_mean_point(Z[i], Xs, x_shift, x_scale, omega, alpha, beta, code, y_shift,
-                           y_scale, out)
-        res[i] = out[0]
+        point_mean(pm, Z[i], work, mo)
+        res[i] = mo[0]
 
 
 @numba.njit
-def _loop_std(Z, Xs, x_shift, x_scale, omega, alpha, beta, code, y_shift, y_scale, chol, ft,
-              gchol, sigma2, nugget, r, u, mo, so, res):
+def _loop_std(Z, pm, work, mo, so, res):
     for i in range(Z.shape[0]):
-        predict_point(Z[i], Xs, x_shift, x_scale, omega, alpha, beta, code, y_shift, y_scale,
-                      chol, ft, gchol, sigma2, nugget, False, r, u, mo, so)
+        point_mean_std(pm, Z[i], work, mo, so)
         res[i] = so[1]
 
 
 def test_callable_from_numba_without_allocation(fitted):
     model, Xt = fitted
-    arrs, sarrs = model.compiled_arrays(), model.compiled_std_arrays()
-    n, p = arrs[0].shape[0], arrs[5].shape[1]
-    out, res = np.empty(2), np.empty(len(Xt))
-    bufs = (np.empty(n), np.empty(p), np.empty(2), np.empty(2))
-    _loop(Xt, *arrs, out, res)  # compile
-    _loop_std(Xt, *arrs, *sarrs, *bufs, res)
-    np.testing.assert_allclose(res, model.predict(Xt, return_std=True)[1][:, 1], atol=1e-10)
-    _loop(Xt, *arrs, out, res)
-    np.testing.assert_allclose(res, model.predict(Xt)[:, 0], atol=1e-10)
+    pm = model.point_model()
+    work, mo, so, res = point_workspace(pm), np.empty(2), np.empty(2), np.empty(len(Xt))
+    _loop(Xt, pm, work, mo, res)  # compile
+    _loop_std(Xt, pm, work, mo, so, res)
+    np.testing.assert_allclose(res, model.predict(Xt, return_std=True)[1][:, 1], rtol=1e-10,
+                               atol=1e-12)
+    _loop(Xt, pm, work, mo, res)
+    np.testing.assert_allclose(res, model.predict(Xt)[:, 0], rtol=1e-10)
 
     # Passing arrays from Python into numba costs a fixed number of NRT allocations per call;
     # a loop over 1 point and over 20 points must cost the same, i.e. none per prediction.
     def cost(Z):
         before = rtsys.get_allocation_stats().alloc
-        _loop(Z, *arrs, out, res)
-        _loop_std(Z, *arrs, *sarrs, *bufs, res)
+        _loop(Z, pm, work, mo, res)
+        _loop_std(Z, pm, work, mo, so, res)
         return rtsys.get_allocation_stats().alloc - before
 
     nrt.memsys_enable_stats()
@@ -154,24 +158,24 @@ def test_save_load_roundtrip(fitted, tmp_path):
     assert sorted(os.listdir(tmp_path)) == ["gp.npz"]  # no temp file left behind
     loaded = UniversalKriging.load(path)
     assert loaded.get_params() == model.get_params()
-    for attr in ("theta_", "nugget_", "mu_", "sigma2_", "log_likelihood_"):
+    for attr in ("omega_", "nugget_", "mu_", "sigma2_", "log_likelihood_"):
         np.testing.assert_array_equal(getattr(loaded, attr), getattr(model, attr))
     m0, s0 = model.predict(Xt, return_std=True)
     m1, s1 = loaded.predict(Xt, return_std=True)
     np.testing.assert_array_equal(m0, m1)
     np.testing.assert_array_equal(s0, s1)
-    for a, b in zip(model.compiled_arrays(), loaded.compiled_arrays()):
+    for a, b in zip(model.point_model(), loaded.point_model()):
         np.testing.assert_array_equal(a, b)
 
 
 def test_save_load_single_output_and_fixed_settings(tmp_path):
     X, y = design(smooth3d, 30, [-1] * 3, [1] * 3, seed=35, noise=0.05)
-    model = UniversalKriging(theta0=[1.0, 2.0, 0.5], theta_bounds=(1e-2, 50.0), nugget=1e-3,
+    model = UniversalKriging(omega0=[1.0, 2.0, 0.5], omega_bounds=(1e-2, 50.0), nugget=1e-3,
                              optimize=False, normalize=False, random_state=3).fit(X, y)
     model.save(tmp_path / "m.npz")
     loaded = UniversalKriging.load(tmp_path / "m.npz")
-    assert loaded.get_params()["theta_bounds"] == (1e-2, 50.0)
-    np.testing.assert_array_equal(loaded.theta0, [1.0, 2.0, 0.5])
+    assert loaded.get_params()["omega_bounds"] == (1e-2, 50.0)
+    np.testing.assert_array_equal(loaded.omega0, [1.0, 2.0, 0.5])
     assert loaded.nugget == 1e-3 and loaded.normalize is False and loaded.random_state == 3
     assert loaded.predict(X[:3]).shape == (3,)
     np.testing.assert_array_equal(loaded.predict(X[:3]), model.predict(X[:3]))
@@ -183,9 +187,9 @@ def test_load_truncated_file(fitted, tmp_path):
     model.save(path)
     raw = path.read_bytes()
     path.write_bytes(raw[: len(raw) // 2])
-    with pytest.raises(ValueError, match=r"cannot read a UniversalKriging model from"):
+    with pytest.raises(FormatError, match=r"corrupt or unreadable file"):
         UniversalKriging.load(path)
-    with pytest.raises(ValueError, match=r"cannot read a UniversalKriging model from"):
+    with pytest.raises(FormatError, match=r"no such file"):
         UniversalKriging.load(tmp_path / "missing.npz")
 
 
@@ -193,27 +197,50 @@ def test_load_foreign_and_future_files(fitted, tmp_path):
     model, _ = fitted
     foreign = tmp_path / "foreign.npz"
     np.savez(foreign, a=np.arange(3))
-    with pytest.raises(ValueError, match=r"is not a valid rehabgp.gp.UniversalKriging file"):
+    with pytest.raises(FormatError, match=r"not a rehabgp file"):
         UniversalKriging.load(foreign)
     path = tmp_path / "gp.npz"
     model.save(path)
-    with np.load(path) as f:
-        data = {k: f[k] for k in f.files}
-    np.savez(tmp_path / "v2.npz", **{**data, "format_version": np.array(99)})
-    with pytest.raises(ValueError, match=r"format_version 99 is not supported"):
-        UniversalKriging.load(tmp_path / "v2.npz")
-    np.savez(tmp_path / "bad.npz", **{**data, "omega_s": data["omega_s"][:, :2]})
-    with pytest.raises(ValueError, match=r"omega_s must have shape \(2, 3\)"):
+    meta, arrays = load_container(path, "rehabgp.gp.UniversalKriging", 2)
+    kind = "rehabgp.gp.UniversalKriging"
+    save_container(tmp_path / "v99.npz", kind, 99, meta, arrays)
+    with pytest.raises(FormatError, match=r"unsupported .* format version 99"):
+        UniversalKriging.load(tmp_path / "v99.npz")
+    save_container(tmp_path / "bad.npz", kind, 2, meta,
+                   {**arrays, "omega_s": arrays["omega_s"][:, :2]})
+    with pytest.raises(FormatError, match=r"omega_s must have shape \(2, 3\)"):
         UniversalKriging.load(tmp_path / "bad.npz")
-    tampered = {**data, "Y": data["Y"] + 1.0}
+    tampered = {**arrays, "Y": arrays["Y"] + 1.0}
     tampered["Y"][0, 0] += 5.0
-    np.savez(tmp_path / "tampered.npz", **tampered)
-    with pytest.raises(ValueError, match=r"stored log-likelihood does not match"):
+    save_container(tmp_path / "tampered.npz", kind, 2, meta, tampered)
+    with pytest.raises(FormatError, match=r"stored log-likelihood does not match"):
         UniversalKriging.load(tmp_path / "tampered.npz")
     (tmp_path / "text.npz").write_text("hello")
-    with pytest.raises(ValueError, match=r"cannot read"):
+    with pytest.raises(FormatError, match=r"corrupt or unreadable"):
         UniversalKriging.load(tmp_path / "text.npz")
     assert zipfile.is_zipfile(path)
+    # parent folders are created as for SimulationResult.save
+    model.save(tmp_path / "a" / "b" / "gp.npz")
+    assert (tmp_path / "a" / "b" / "gp.npz").is_file()
+
+
+def test_load_format_version_1_with_theta_names(fitted, tmp_path):
+    """Files written before the Omega rename (plain npz, theta0/theta_bounds) still load."""
+    model, Xt = fitted
+    rs = model.random_state
+    v1 = {"format": np.array("rehabgp.gp.UniversalKriging"), "format_version": np.array(1),
+          "trend": np.array(model.trend), "theta0": np.array(np.nan),
+          "theta_bounds": np.array([1e-5, 1e3]), "nugget": np.array(-1.0),
+          "nugget_bounds": np.array(model.nugget_bounds), "optimize": np.array(True),
+          "n_restarts": np.array(1), "normalize": np.array(True), "random_state": np.array(rs),
+          "y1d": np.array(False), "X": model.X_train_, "Y": model.y_train_,
+          "x_shift": model._x_shift, "x_scale": model._x_scale, "y_shift": model._y_shift,
+          "y_scale": model._y_scale, "omega_s": model._omega_s,
+          "lam": model._lam - model._jitter, "log_likelihood": model.log_likelihood_}
+    np.savez(tmp_path / "v1.npz", **v1)
+    loaded = UniversalKriging.load(tmp_path / "v1.npz")
+    assert loaded.omega_bounds == (1e-5, 1e3) and loaded.omega0 is None
+    np.testing.assert_array_equal(loaded.predict(Xt), model.predict(Xt))
 
 
 @pytest.mark.parametrize("d", [1, 2, 4, 5, 7])

@@ -13,8 +13,8 @@ from rehabgp.gp import UniversalKriging, polynomial_basis
 TRENDS = ["constant", "linear", "quadratic"]
 
 
-def fixed_model(theta, lam, trend, normalize=True):
-    return UniversalKriging(trend=trend, theta0=theta, nugget=lam, optimize=False,
+def fixed_model(omega, lam, trend, normalize=True):
+    return UniversalKriging(trend=trend, omega0=omega, nugget=lam, optimize=False,
                             normalize=normalize)
 
 
@@ -63,9 +63,9 @@ def test_include_noise_adds_sigma2_lambda():
 def test_gradient_matches_finite_differences(trend):
     X, y = design(smooth3d, 35, [-1] * 3, [1] * 3, seed=7, noise=0.05)
     model = fixed_model([0.7, 1.3, 0.4], 0.05, trend).fit(X, y)
-    theta, lam = np.array([0.8, 2.0, 0.3]), 0.02
-    _, g = model.log_likelihood(theta, lam, return_gradient=True)
-    phi = np.log(np.append(theta, lam))
+    omega, lam = np.array([0.8, 2.0, 0.3]), 0.02
+    _, g = model.log_likelihood(omega, lam, return_gradient=True)
+    phi = np.log(np.append(omega, lam))
     h = 1e-5
     fd = np.empty(4)
     for k in range(4):
@@ -81,7 +81,7 @@ def test_gradient_matches_finite_differences(trend):
 def test_optimum_has_zero_gradient_in_the_interior():
     X, y = design(sine1d, 40, [0], [5], seed=8, noise=0.1)
     model = UniversalKriging(random_state=0).fit(X, y)
-    _, g = model.log_likelihood(model.theta_, model.nugget_, return_gradient=True)
+    _, g = model.log_likelihood(model.omega_, model.nugget_, return_gradient=True)
     assert np.all(np.abs(g) < 1e-3)
 
 
@@ -90,10 +90,10 @@ def test_optimum_has_zero_gradient_in_the_interior():
 @pytest.mark.parametrize("trend", TRENDS)
 def test_fixed_hyperparameters_match_dense_formulas(trend, normalize):
     X, y = design(smooth3d, 30, [-1, 0, 2], [1, 3, 3], seed=9, noise=0.05)
-    theta, lam = np.array([1.1, 0.3, 2.0]), 1e-3
-    model = fixed_model(theta, lam, trend, normalize).fit(X, y)
+    omega, lam = np.array([1.1, 0.3, 2.0]), 1e-3
+    model = fixed_model(omega, lam, trend, normalize).fit(X, y)
     Xt = design(smooth3d, 12, [-1.2, 0, 2], [1.2, 3.2, 3.1], seed=10)[0]
-    mu, s2, ll, mean, cov = dense_reference(X, y, Xt, theta, lam, trend)
+    mu, s2, ll, mean, cov = dense_reference(X, y, Xt, omega, lam, trend)
     m1, c1 = model.predict(Xt, return_cov=True)
     _, sd = model.predict(Xt, return_std=True)
     # cond(K) ~ 1e4 here, so two different O(n^3) routes agree to ~1e-12; 1e-9 leaves margin
@@ -103,8 +103,8 @@ def test_fixed_hyperparameters_match_dense_formulas(trend, normalize):
     np.testing.assert_allclose(model.mu_, mu, rtol=1e-8, atol=1e-8 * np.abs(mu).max())
     np.testing.assert_allclose(model.sigma2_, s2, rtol=1e-9)
     np.testing.assert_allclose(model.log_likelihood_, ll, rtol=1e-10)
-    np.testing.assert_allclose(model.log_likelihood(theta, lam), ll, rtol=1e-10)
-    np.testing.assert_allclose(model.theta_, theta, rtol=1e-14)
+    np.testing.assert_allclose(model.log_likelihood(omega, lam), ll, rtol=1e-10)
+    np.testing.assert_allclose(model.omega_, omega, rtol=1e-14)
     assert model.nugget_ == lam
 
 
@@ -117,7 +117,7 @@ def test_polynomial_basis_column_order():
 
 def test_callable_trend_equals_named_trend():
     X, y = design(smooth3d, 30, [-1] * 3, [1] * 3, seed=11, noise=0.05)
-    kw = dict(theta0=[1.0, 0.5, 0.8], nugget=1e-2, optimize=False)
+    kw = dict(omega0=[1.0, 0.5, 0.8], nugget=1e-2, optimize=False)
     named = UniversalKriging(trend="linear", **kw).fit(X, y)
     call = UniversalKriging(trend=lambda Z: np.column_stack([np.ones(len(Z)), Z]), **kw).fit(X, y)
     Xt = design(smooth3d, 10, [-1] * 3, [1] * 3, seed=12)[0]
@@ -137,13 +137,13 @@ def test_multi_output_equals_separate_fits_and_shapes():
     Xt = X[:7] + 0.05
     mean, std = multi.predict(Xt, return_std=True)
     _, cov = multi.predict(Xt, return_cov=True)
-    assert multi.theta_.shape == (2, 3) and multi.mu_.shape == (2, 4)
+    assert multi.omega_.shape == (2, 3) and multi.mu_.shape == (2, 4)
     assert multi.sigma2_.shape == (2,) and multi.nugget_.shape == (2,)
     assert multi.log_likelihood_.shape == (2,)
     assert mean.shape == (7, 2) and std.shape == (7, 2) and cov.shape == (7, 7, 2)
     for j, yj in enumerate((y1, y2)):
         single = UniversalKriging(trend="linear", random_state=1).fit(X, yj)
-        np.testing.assert_allclose(multi.theta_[j], single.theta_, rtol=1e-10)
+        np.testing.assert_allclose(multi.omega_[j], single.omega_, rtol=1e-10)
         mj, sj = single.predict(Xt, return_std=True)
         np.testing.assert_allclose(mean[:, j], mj, rtol=1e-10, atol=1e-12)
         np.testing.assert_allclose(std[:, j], sj, rtol=1e-8)
@@ -154,7 +154,7 @@ def test_multi_output_equals_separate_fits_and_shapes():
 def test_single_output_shapes():
     X, y = design(sine1d, 20, [0], [3], seed=14)
     model = UniversalKriging(random_state=0).fit(X, y)
-    assert model.theta_.shape == (1,) and model.mu_.shape == (1,)
+    assert model.omega_.shape == (1,) and model.mu_.shape == (1,)
     assert isinstance(model.sigma2_, float) and isinstance(model.nugget_, float)
     m, c = model.predict(X[:4], return_cov=True)
     assert m.shape == (4,) and c.shape == (4, 4)
@@ -170,13 +170,13 @@ def test_reported_quantities_are_in_original_units():
     X, y = design(sine1d, 40, [0], [5], seed=15, noise=0.1)
     a = UniversalKriging(trend="linear", random_state=0, n_restarts=4).fit(X, y)
     b = UniversalKriging(trend="linear", random_state=0, n_restarts=4).fit(10.0 * X, 100.0 * y)
-    np.testing.assert_allclose(b.theta_, a.theta_ / 100.0, rtol=1e-4)
+    np.testing.assert_allclose(b.omega_, a.omega_ / 100.0, rtol=1e-4)
     np.testing.assert_allclose(b.sigma2_, a.sigma2_ * 1e4, rtol=1e-4)
     np.testing.assert_allclose(b.mu_, a.mu_ * [100.0, 10.0], rtol=1e-4)
     np.testing.assert_allclose(b.log_likelihood_, a.log_likelihood_ - 40 * np.log(100), rtol=1e-8)
     c = UniversalKriging(trend="linear", random_state=0, n_restarts=4, normalize=False).fit(X, y)
     np.testing.assert_allclose(c.log_likelihood_, a.log_likelihood_, rtol=1e-6)
-    np.testing.assert_allclose(c.theta_, a.theta_, rtol=1e-3)
+    np.testing.assert_allclose(c.omega_, a.omega_, rtol=1e-3)
 
 
 # ----------------------------------------------------------------------------- trend recovery
@@ -193,7 +193,7 @@ def test_trend_recovery_linear_plus_gp_draw():
     # the GLS estimator's std for these coefficients is ~0.1 (intercept) and ~0.02 (slopes)
     np.testing.assert_allclose(model.mu_, true_mu, atol=0.5)
     np.testing.assert_allclose(model.mu_[1:], true_mu[1:], atol=0.1)
-    np.testing.assert_allclose(model.theta_, omega, rtol=0.5)
+    np.testing.assert_allclose(model.omega_, omega, rtol=0.5)
 
 
 # ----------------------------------------------------------------------------- determinism
@@ -201,7 +201,7 @@ def test_same_random_state_same_theta():
     X, y = design(smooth3d, 50, [-1] * 3, [1] * 3, seed=17, noise=0.1)
     a = UniversalKriging(n_restarts=3, random_state=5).fit(X, y)
     b = UniversalKriging(n_restarts=3, random_state=5).fit(X, y)
-    np.testing.assert_array_equal(a.theta_, b.theta_)
+    np.testing.assert_array_equal(a.omega_, b.omega_)
     assert a.nugget_ == b.nugget_
     np.testing.assert_array_equal(a.predict(X[:5]), b.predict(X[:5]))
 

@@ -21,7 +21,7 @@ def test_duplicate_inputs_with_zero_nugget_jitter_warning(data):
     X = np.vstack([X, X[:5]])
     y = np.concatenate([y, y[:5]])
     with pytest.warns(RuntimeWarning, match=r"added jitter 1e-\d+ .* \(near-\)duplicates"):
-        model = UniversalKriging(nugget=0.0, theta0=1.0, optimize=False).fit(X, y)
+        model = UniversalKriging(nugget=0.0, omega0=1.0, optimize=False).fit(X, y)
     assert 0 < model.jitter_ <= 1e-2 and model.nugget_ == model.jitter_
     mean, std = model.predict(X, return_std=True)
     assert np.all(np.isfinite(mean)) and np.all(np.isfinite(std))
@@ -44,7 +44,7 @@ def test_duplicate_inputs_with_noisy_targets_estimate_the_nugget(data):
 def test_near_singular_correlation_raises_jitter_step_by_step():
     X = np.linspace(0, 1, 40)[:, None]
     y = np.sin(X[:, 0])
-    model = UniversalKriging(theta0=1e-3, nugget=0.0, optimize=False)
+    model = UniversalKriging(omega0=1e-3, nugget=0.0, optimize=False)
     with pytest.warns(RuntimeWarning, match=r"Cholesky factorisation .* failed at lambda=0"):
         model.fit(X, y)
     assert model.jitter_ in [10.0**k for k in range(-14, -1)]
@@ -79,7 +79,7 @@ def test_constant_input_column_is_harmless(data):
     X = X.copy()
     X[:, 1] = 7.0
     model = UniversalKriging(random_state=0).fit(X, y)
-    assert np.all(np.isfinite(model.theta_))
+    assert np.all(np.isfinite(model.omega_))
     assert np.all(np.isfinite(model.predict(X, return_std=True)[1]))
 
 
@@ -126,10 +126,10 @@ def test_wrong_shapes(data):
     model = UniversalKriging(optimize=False).fit(X, y)
     with pytest.raises(ValueError, match=r"X must have shape \(n, 3\), got \(4, 2\)"):
         model.predict(X[:4, :2])
-    with pytest.raises(ValueError, match=r"theta must have shape \(3,?\), got \(2,\)"):
+    with pytest.raises(ValueError, match=r"omega must have shape \(3,?\), got \(2,\)"):
         model.log_likelihood([1.0, 2.0], 0.1)
-    with pytest.raises(ValueError, match=r"theta0 must have shape \(3,?\)"):
-        UniversalKriging(theta0=[1.0, 1.0]).fit(X, y)
+    with pytest.raises(ValueError, match=r"omega0 must have shape \(3,?\)"):
+        UniversalKriging(omega0=[1.0, 1.0]).fit(X, y)
 
 
 @pytest.mark.parametrize(
@@ -138,13 +138,13 @@ def test_wrong_shapes(data):
         ({"trend": "cubic"}, ValueError, r"trend must be one of 'constant', .* or a callable"),
         ({"nugget": "auto"}, ValueError, r"nugget must be 'estimate' or a float >= 0, got 'auto'"),
         ({"nugget": -1.0}, ValueError, r"nugget must be >= 0.0, got -1.0"),
-        ({"theta_bounds": (2.0, 1.0)}, ValueError, r"theta_bounds must satisfy low <= high"),
-        ({"theta_bounds": 3.0}, TypeError, r"theta_bounds must be a pair \(low, high\)"),
-        ({"theta_bounds": (0.0, 1.0)}, ValueError, r"theta_bounds\[0\] must be > 0.0, got 0.0"),
+        ({"omega_bounds": (2.0, 1.0)}, ValueError, r"omega_bounds must satisfy low <= high"),
+        ({"omega_bounds": 3.0}, TypeError, r"omega_bounds must be a pair \(low, high\)"),
+        ({"omega_bounds": (0.0, 1.0)}, ValueError, r"omega_bounds\[0\] must be > 0.0, got 0.0"),
         ({"nugget_bounds": (1e-3, np.inf)}, ValueError, r"nugget_bounds\[1\] must be finite"),
-        ({"theta0": -1.0}, ValueError, r"theta0 must be > 0.0, got -1.0"),
-        ({"theta0": 100.0, "theta_bounds": (1e-2, 10.0)}, ValueError,
-         r"theta0 must lie within theta_bounds"),
+        ({"omega0": -1.0}, ValueError, r"omega0 must be > 0.0, got -1.0"),
+        ({"omega0": 100.0, "omega_bounds": (1e-2, 10.0)}, ValueError,
+         r"omega0 must lie within omega_bounds"),
         ({"n_restarts": -1}, ValueError, r"n_restarts must be >= 0, got -1"),
         ({"n_restarts": 1.5}, TypeError, r"n_restarts must be an integer, got 1.5"),
         ({"optimize": "yes"}, TypeError, r"optimize must be a bool, got 'yes'"),
@@ -196,4 +196,4 @@ def test_refit_on_new_data_replaces_state(data):
     model = UniversalKriging(random_state=0).fit(X, y)
     X1, y1 = design(sine1d, 25, [0], [4], seed=23)
     model.fit(X1, np.column_stack([y1, -y1]))
-    assert model.theta_.shape == (2, 1) and model.predict(X1[:2]).shape == (2, 2)
+    assert model.omega_.shape == (2, 1) and model.predict(X1[:2]).shape == (2, 2)

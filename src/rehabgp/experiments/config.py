@@ -35,7 +35,7 @@ DEFAULTS: dict[str, dict] = {
                        "features": ["t", "q1", "q2"], "split": "random",
                        "test_fraction": 0.3, "log_every": 10},
     "gp": {"trend": "constant", "nugget": "estimate", "n_restarts": 2, "normalize": True,
-           "theta_bounds": None},
+           "omega_bounds": None, "method": "exact", "n_inducing": 200},
     "controller": {"k1": 30.0, "k2": 10.0, "reference": None},
     "control": {"T": 10.0, "compensations": ["none", "fte", "gp", "oracle"],
                 "metric_start": 2.0},
@@ -51,6 +51,7 @@ CHOICES = {
     ("identification", "features"): ("t", "q1", "q2", "qd1", "qd2"),
     ("identification", "split"): ("random", "forecast"),
     ("gp", "trend"): ("constant", "linear", "quadratic"),
+    ("gp", "method"): ("exact", "sparse"),
     ("control", "compensations"): ("none", "fte", "gp", "oracle"),
 }
 
@@ -119,7 +120,7 @@ def _check_special(where: str, cfg: dict) -> None:
     if not (nug == "estimate" or (isinstance(nug, int | float) and not isinstance(nug, bool)
                                    and nug >= 0)):
         raise ConfigError(f"{where}: [gp] nugget must be 'estimate' or a number >= 0, got {nug!r}")
-    for section, key, size in (("simulation", "torque_limit", 2), ("gp", "theta_bounds", 2),
+    for section, key, size in (("simulation", "torque_limit", 2), ("gp", "omega_bounds", 2),
                                ("estimator", "xi0", 2)):
         v = cfg[section][key]
         if v is None:

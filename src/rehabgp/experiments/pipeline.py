@@ -18,7 +18,7 @@ from rehabgp.dynamics import make_scenario
 from rehabgp.estimators import FiniteTimeEstimator, IdentificationSamples, IntegrateAndDump
 from rehabgp.experiments.config import ConfigError
 from rehabgp.experiments.metrics import identification_metrics, tracking_metrics
-from rehabgp.gp import UniversalKriging
+from rehabgp.gp import UniversalKriging, make_gp
 from rehabgp.robot import RobotParams
 from rehabgp.signals import MultiSine, paper_reference
 from rehabgp.sim import Sensor, SimulationResult, simulate
@@ -140,11 +140,10 @@ def run_identification(cfg: dict, setup: Setup | None = None,
     train, test = split_samples(len(samples), ident["test_fraction"], ident["split"],
                                 cfg["experiment"]["seed"])
     g = cfg["gp"]
-    gp = UniversalKriging(trend=g["trend"], nugget=g["nugget"], n_restarts=g["n_restarts"],
-                          normalize=g["normalize"],
-                          theta_bounds=None if g["theta_bounds"] is None
-                          else tuple(g["theta_bounds"]),
-                          random_state=cfg["experiment"]["seed"])
+    gp = make_gp(g["method"], g["n_inducing"], trend=g["trend"], nugget=g["nugget"],
+                 n_restarts=g["n_restarts"], normalize=g["normalize"],
+                 omega_bounds=None if g["omega_bounds"] is None else tuple(g["omega_bounds"]),
+                 random_state=cfg["experiment"]["seed"])
     started = time.perf_counter()
     gp.fit(samples.X[train], samples.Y[train])
     fit_seconds = time.perf_counter() - started
@@ -157,7 +156,7 @@ def run_identification(cfg: dict, setup: Setup | None = None,
             "n_train": int(train.size), "n_test": int(test.size),
             "fit_seconds": fit_seconds, "split": ident["split"],
             "features": list(ident["features"]),
-            "theta": np.asarray(gp.theta_).tolist(), "nugget": np.asarray(gp.nugget_).tolist(),
+            "omega": np.asarray(gp.omega_).tolist(), "nugget": np.asarray(gp.nugget_).tolist(),
         },
         "estimator": {
             "convergence_time_bound": bound,

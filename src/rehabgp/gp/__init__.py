@@ -1,17 +1,28 @@
 """Gaussian-process regression: universal kriging with maximum-likelihood hyperparameters.
 
-:class:`UniversalKriging` implements paper eqs. 7-12 (SPEC section 5); :mod:`rehabgp.gp.fast`
-holds allocation-free single-point predictors callable from numba-compiled loops.
+:class:`UniversalKriging` implements paper eqs. 7-12 (SPEC section 5) exactly;
+:class:`SparseUniversalKriging` approximates it with inducing points for large n; :func:`make_gp`
+builds either from configuration keys. :mod:`rehabgp.gp.point` holds the allocation-free
+compiled point predictors (:class:`PointModel`, :func:`point_mean`, :func:`point_mean_std`)
+callable from numba-compiled loops.
 """
 
-from ._core import polynomial_basis
-from .fast import FastPredictor, predict_mean_point, predict_point
+from .base import MEMORY_LIMIT, FastPredictor
 from .kriging import UniversalKriging
+from .point import PointModel, point_mean, point_mean_std, point_workspace, predict_mean_point
+from .sparse import SparseUniversalKriging, make_gp
+from .trend import polynomial_basis
 
 __all__ = [
+    "MEMORY_LIMIT",
     "FastPredictor",
+    "PointModel",
+    "SparseUniversalKriging",
     "UniversalKriging",
+    "make_gp",
+    "point_mean",
+    "point_mean_std",
+    "point_workspace",
     "polynomial_basis",
     "predict_mean_point",
-    "predict_point",
 ]

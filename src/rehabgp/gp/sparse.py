@@ -1,0 +1,293 @@
+"""Sparse universal kriging for large n: inducing points and Titsias' collapsed bound (SGPR).
+
+With ``m`` inducing points ``Z`` and the Nystrom approximation ``Q = K_fu K_uu^-1 K_uf`` of the
+correlation matrix, the variational bound (Titsias 2009) on the log-likelihood of the model of
+:mod:`rehabgp.gp.kriging` is, in the same parameterisation (``sigma2 (R + lambda I)``)::
+
+    F = log N(y | B mu, sigma2 (Q + lambda I)) - tr(R - Q) / (2 lambda).
+
+The trace penalty does not depend on ``mu`` or ``sigma2``, so both have the same closed forms
+as in the exact model (GLS with ``C = Q + lambda I``); the concentrated bound is maximised over
+``log omega`` and ``log lambda`` with its analytic gradient. Every evaluation costs O(n m^2) via
+``C^-1 = (I - A^T M^-1 A) / lambda`` with ``A = L_u^-1 K_uf`` and ``M = lambda I + A A^T``.
+With ``Z`` = the training inputs the model is the exact one.
+
+Why a separate class rather than ``UniversalKriging(method="sparse")``: its hyperparameters
+(``n_inducing``, ``inducing``), fitted state (``inducing_points_``) and costs differ, and
+streaming updates and ``log_likelihood`` are exact-model features; the two share everything
+else through :class:`rehabgp.gp.base.KrigingBase` and :func:`make_gp` selects either.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import numba
+import numpy as np
+from scipy import linalg
+from scipy.linalg import lapack
+
+from .._validation import as_array, check_choice, check_int
+from .base import DEFAULT_NUGGET_BOUNDS, KrigingBase
+from .factor import _blas_threads, cholesky_corr, loglik
+from .kernels import corr_cross, grad_cross, wsqdist
+from .kriging import UniversalKriging
+
+__all__ = ["SparseUniversalKriging", "make_gp"]
+
+FORMAT_NAME = "rehabgp.gp.SparseUniversalKriging"
+INDUCING = ("kmeans++", "random")
+
+
+@numba.njit(cache=True)
+def _kmeanspp(X, u):  # pragma: no cover - compiled
+    """k-means++ seeding (D^2 sampling) of ``len(u)`` distinct rows; ``u`` uniform in [0, 1)."""
+    n, m = X.shape[0], u.shape[0]
+    ones = np.ones(X.shape[1])
+    dist = np.full(n, np.inf)
+    idx = np.empty(m, dtype=np.int64)
+    idx[0] = min(int(u[0] * n), n - 1)
+    for c in range(1, m):
+        total = 0.0
+        last = X[idx[c - 1]]
+        for i in range(n):
+            dist[i] = min(dist[i], wsqdist(X[i], last, ones))
+            total += dist[i]
+        target, acc, pick = u[c] * total, 0.0, -1
+        for i in range(n):
+            if dist[i] > 0.0:
+                pick = i
+                acc += dist[i]
+                if acc >= target:
+                    break
+        if pick < 0:  # fewer distinct points than m
+            return idx[:c]
+        idx[c] = pick
+    return idx
+
+
+def _tri(L, b, trans=0):
+    return linalg.solve_triangular(L, b, lower=True, trans=trans, check_finite=False)
+
+
+def sgpr(X, B, y, Z, omega, lam, gradient=False, posterior=False):
+    """Collapsed SGPR bound at fixed ``(omega, lambda)`` in scaled units.
+
+    Returns ``(value, grad, post)``: ``grad`` w.r.t. ``[log omega, log lambda]`` (or None),
+    ``post`` a dict of the prediction arrays (or None). Raises ``numpy.linalg.LinAlgError``.
+    """
+    n, m = X.shape[0], Z.shape[0]
+    Kuu = np.empty((m, m))
+    c, jitter = cholesky_corr(Z, omega, 0.0, Kuu)
+    Lm = np.tril(c)
+    Kuf = np.empty((m, n))
+    corr_cross(Z, X, omega, Kuf)
+    A = _tri(Lm, Kuf)
+    M = A @ A.T
+    trQ = float(np.trace(M))
+    M.flat[:: m + 1] += lam
+    Lb, info = lapack.dpotrf(M, lower=1, clean=1)
+    if info != 0:
+        raise np.linalg.LinAlgError("lambda I + A A^T is not positive definite")
+    logdet = (n - m) * math.log(lam) + 2.0 * float(np.sum(np.log(np.diag(Lb))))
+    E = _tri(Lb, A @ B)  # Lb^-1 A B
+    e = _tri(Lb, A @ y)
+    G = linalg.cholesky((B.T @ B - E.T @ E) / lam, lower=True, check_finite=False)
+    beta = linalg.cho_solve((G, True), (B.T @ y - E.T @ e) / lam, check_finite=False)
+    rho = y - B @ beta
+    Ar = A @ rho
+    w = _tri(Lb, Ar)
+    sigma2 = (float(rho @ rho) - float(w @ w)) / lam / n
+    value = loglik(sigma2, logdet, n) - (n - trQ) / (2.0 * lam)
+    grad = post = None
+    if posterior:
+        Minv_Ar = _tri(Lb, w, trans=1)
+        post = {"alpha": _tri(Lm, Minv_Ar, trans=1), "beta": beta, "L1": Lm, "L2": Lb,
+                "Ft": E, "G": G, "sigma2": sigma2, "jitter": jitter}
+    if gradient and np.isfinite(value):
+        a = (rho - A.T @ _tri(Lb, w, trans=1)) / lam  # C^-1 rho
+        Pa = _tri(Lm, A @ a, trans=1)
+        Minv = linalg.cho_solve((Lb, True), np.eye(m), check_finite=False)
+        N = _tri(Lm, np.eye(m) / lam - Minv, trans=1)  # Lm^-T (I / lam - M^-1)
+        T = N @ A
+        T += np.outer(Pa / sigma2, a)
+        Mi = M / lam - 2.0 * np.eye(m) + lam * Minv
+        U = np.outer(Pa, Pa) / sigma2 + _tri(Lm, _tri(Lm, Mi, trans=1).T, trans=1)
+        g = np.zeros(X.shape[1] + 1)
+        grad_cross(Z, X, omega, Kuf, 2.0 * T, g[:-1])
+        grad_cross(Z, Z, omega, _kuu(Z, omega), -U, g[:-1])
+        g[:-1] *= 0.5
+        tr_cinv = (n - m) / lam + float(np.trace(Minv))
+        g[-1] = lam * (0.5 * (float(a @ a) / sigma2 - tr_cinv) + (n - trQ) / (2.0 * lam**2))
+        grad = g
+    return value, grad, post
+
+
+def _kuu(Z, omega):
+    """Correlation matrix of the inducing points (no jitter: the derivative's ``K``)."""
+    out = np.empty((Z.shape[0], Z.shape[0]))
+    corr_cross(Z, Z, omega, out)
+    return out
+
+
+class SparseUniversalKriging(KrigingBase):
+    """Universal kriging with ``n_inducing`` inducing points (variational SGPR, Titsias 2009).
+
+    Same model, trend options and API (``fit``, ``predict(return_std, return_cov,
+    include_noise)``, ``point_model``, ``save``/``load``) as
+    :class:`rehabgp.gp.UniversalKriging`, whose parameters it shares (see there); the
+    hyperparameters maximise the collapsed variational bound, the trend coefficients are the GLS
+    estimate under the approximate covariance ``sigma2 (Q + lambda I)``. A fit costs
+    O(n m^2) per bound evaluation and O(n m) memory; prediction O(m d) (mean) and O(m^2) (std)
+    per point.
+
+    Parameters
+    ----------
+    n_inducing : int, default 200
+        Number of inducing points ``m`` (all training points when ``n <= m``: then the model is
+        the exact one).
+    inducing : {"kmeans++", "random"}, default "kmeans++"
+        Selection of the inducing points among the (scaled) training inputs: k-means++ seeding
+        (spread over the data) or a uniform subset, both seeded by ``random_state``.
+    restart_subsample : int or None, default 2000
+        Starts run on a seeded subsample of this size (same inducing points), the best one is
+        refined on all data (None: all starts on all data).
+
+    Attributes
+    ----------
+    inducing_points_ : ndarray of shape (m, d)
+        Inducing points in original input units.
+    log_likelihood_ : float or ndarray
+        The maximised bound (a lower bound on the exact log-likelihood), original units.
+    Other fitted attributes as :class:`rehabgp.gp.UniversalKriging`.
+    """
+
+    _PARAMS = (*KrigingBase._PARAMS, "n_inducing", "inducing", "restart_subsample")
+    _FORMAT = FORMAT_NAME
+    _sparse = True
+
+    def __init__(self, *, trend="constant", omega0=None, omega_bounds=None, nugget="estimate",
+                 nugget_bounds=DEFAULT_NUGGET_BOUNDS, optimize: bool = True, n_restarts: int = 3,
+                 normalize: bool = True, random_state=None, n_inducing: int = 200,
+                 inducing: str = "kmeans++", restart_subsample: int | None = 2000,
+                 memory_limit: float | None = None) -> None:
+        self.trend = trend
+        self.omega0 = omega0
+        self.omega_bounds = omega_bounds
+        self.nugget = nugget
+        self.nugget_bounds = nugget_bounds
+        self.optimize = optimize
+        self.n_restarts = n_restarts
+        self.normalize = normalize
+        self.random_state = random_state
+        self.n_inducing = n_inducing
+        self.inducing = inducing
+        self.restart_subsample = restart_subsample
+        self.memory_limit = memory_limit
+
+    def _check_hyper(self) -> None:
+        super()._check_hyper()
+        check_int("n_inducing", self.n_inducing, low=1)
+        check_choice("inducing", self.inducing, INDUCING)
+        if self.restart_subsample is not None:
+            check_int("restart_subsample", self.restart_subsample, low=2)
+        if isinstance(self.nugget, int | float) and not isinstance(self.nugget, bool) and \
+                self.nugget <= 0:
+            raise ValueError(f"nugget must be > 0 for the sparse model, got {self.nugget}")
+
+    def fit(self, X, Y) -> SparseUniversalKriging:
+        """Fit the model; see :meth:`rehabgp.gp.UniversalKriging.fit` for arguments and errors."""
+        self._check_hyper()
+        X, Y = self._check_data(X, Y)
+        n = X.shape[0]
+        m_out = 1 if Y.ndim == 1 else Y.shape[1]
+        mi = min(int(self.n_inducing), n)
+        self._check_memory("SparseUniversalKriging.fit", n, 8.0 * (4 * mi * n + 6 * mi * mi)
+                           + 8.0 * m_out * mi * (2 * mi + n))
+        starts, bounds, estimate = self._prepare(X, Y)
+        rng = self._rng
+        if mi >= n:
+            zi = np.arange(n)
+        elif self.inducing == "random":
+            zi = np.sort(rng.choice(n, mi, replace=False))
+        else:
+            zi = np.sort(_kmeanspp(self._Xs, rng.random(mi)))
+        self._Z = np.ascontiguousarray(self._Xs[zi])
+        sub, rs = None, self.restart_subsample
+        if self.optimize and rs is not None and n > rs:
+            sub = np.sort(rng.choice(n, rs, replace=False))
+        omega, lam = np.empty((m_out, X.shape[1])), np.empty(m_out)
+        with _blas_threads():
+            for j in range(m_out):
+                omega[j], lam[j] = self._optimize_output(j, starts, bounds, estimate,
+                                                         self._objective, sub)
+            self._finalize(omega, lam)
+        return self
+
+    def _objective(self, phi, j, idx, estimate, fixed_lam):
+        d = self._Xs.shape[1]
+        X, B, ys = self._Xs, self._B, self._Ys[:, j]
+        if idx is not None:
+            X, B, ys = np.ascontiguousarray(X[idx]), B[idx], ys[idx]
+        lam = float(np.exp(phi[d])) if estimate else fixed_lam
+        try:
+            value, g, _ = sgpr(X, B, ys, self._Z, np.exp(phi[:d]), lam, gradient=True)
+        except np.linalg.LinAlgError:
+            return 1e300, np.zeros(d + 1)
+        if g is None:
+            return 1e300, np.zeros(d + 1)
+        return -value, -g
+
+    def _degenerate(self, j, omega, lam) -> bool:
+        ys = self._Ys[:, j]
+        _, _, post = sgpr(self._Xs, self._B, ys, self._Z, omega, lam, posterior=True)
+        return post["sigma2"] <= 1e-24 * max(float(ys @ ys) / ys.size, 1e-300)
+
+    def _finalize(self, omega_s, lam) -> None:
+        m_out = self._Ys.shape[1]
+        posts, ll = [], np.empty(m_out)
+        for j in range(m_out):
+            try:
+                ll[j], _, post = sgpr(self._Xs, self._B, self._Ys[:, j], self._Z, omega_s[j],
+                                      float(lam[j]), posterior=True)
+            except np.linalg.LinAlgError as exc:
+                raise ValueError(f"output {j}: {exc}; use a larger nugget") from None
+            if post["sigma2"] <= 0.0:
+                ll[j] = math.inf
+            if post["jitter"] > 0.0:
+                warnings.warn(f"output {j}: added jitter {post['jitter']:g} to the inducing "
+                              "points' correlation matrix", RuntimeWarning, stacklevel=3)
+            posts.append(post)
+        self._centers = self._Z
+        arrays = tuple(np.stack([p[k] for p in posts]) for k in ("alpha", "beta", "L1", "L2"))
+        arrays = (*arrays, np.array(lam, dtype=float),
+                  *(np.stack([p[k] for p in posts]) for k in ("Ft", "G")),
+                  np.array([p["sigma2"] for p in posts]))
+        self._set_outputs(np.array(omega_s, dtype=float), np.array(lam, dtype=float),
+                          np.zeros(m_out), ll, arrays)
+        self.inducing_points_ = self._Z * self._x_scale + self._x_shift
+
+    def _extra_arrays(self) -> dict:
+        return {"inducing_s": self._Z}
+
+    def _restore_extra(self, data: dict) -> None:
+        self._Z = np.ascontiguousarray(as_array("inducing_s", data["inducing_s"], ndim=2))
+        if self._Z.shape[1] != self._Xs.shape[1]:
+            raise ValueError(f"inducing_s must have {self._Xs.shape[1]} columns, "
+                             f"got shape {self._Z.shape}")
+
+
+def make_gp(method: str = "exact", n_inducing: int = 200, **common):
+    """A GP selected by name: ``"exact"`` (:class:`UniversalKriging`, ``n_inducing`` ignored)
+    or ``"sparse"`` (:class:`SparseUniversalKriging` with ``n_inducing`` inducing points).
+
+    ``common`` are the constructor arguments both share (trend, omega0, omega_bounds, nugget,
+    nugget_bounds, optimize, n_restarts, normalize, random_state, memory_limit).
+    """
+    method = check_choice("method", method, ("exact", "sparse"))
+    if method == "exact":
+        return UniversalKriging(**common)
+    return SparseUniversalKriging(n_inducing=check_int("n_inducing", n_inducing, low=1),
+                                  **common)
+
