@@ -67,6 +67,8 @@ class KrigingBase:
     _PARAMS: tuple = _COMMON
     _FORMAT = ""
     _FORMAT_VERSION = 2
+    #: L-BFGS-B's relative-reduction stopping tolerance (scipy's default)
+    _FTOL = 2.220446049250313e-09
 
     # ------------------------------------------------------------------ parameters
     def get_params(self) -> dict:
@@ -272,7 +274,8 @@ class KrigingBase:
                 return f, g[:nvar]
 
             return optimize.minimize(fun, x[:nvar], jac=True, method="L-BFGS-B",
-                                     bounds=bounds[:nvar], options={"maxiter": 500})
+                                     bounds=bounds[:nvar],
+                                     options={"maxiter": 500, "ftol": self._FTOL})
 
         best = min((run(x, subsample) for x in starts), key=lambda r: r.fun)
         if subsample is not None:

@@ -21,7 +21,6 @@ else through :class:`rehabgp.gp.base.KrigingBase` and :func:`make_gp` selects ei
 from __future__ import annotations
 
 import math
-import warnings
 
 import numba
 import numpy as np
@@ -30,7 +29,7 @@ from scipy.linalg import lapack
 
 from .._validation import as_array, check_choice, check_int
 from .base import DEFAULT_NUGGET_BOUNDS, KrigingBase
-from .factor import _blas_threads, cholesky_corr, loglik
+from .factor import _blas_threads, cholesky_corr, concentrated, loglik
 from .kernels import corr_cross, grad_cross, wsqdist
 from .kriging import UniversalKriging
 
@@ -79,7 +78,9 @@ def sgpr(X, B, y, Z, omega, lam, gradient=False, posterior=False):
     """
     n, m = X.shape[0], Z.shape[0]
     Kuu = np.empty((m, m))
-    c, jitter = cholesky_corr(Z, omega, 0.0, Kuu)
+    # K_uu of close inducing points is routinely singular to round-off: the smallest jitter of
+    # the ladder that factorises is used silently (it only coarsens the Nystrom approximation)
+    c, _ = cholesky_corr(Z, omega, 0.0, Kuu)
     Lm = np.tril(c)
     Kuf = np.empty((m, n))
     corr_cross(Z, X, omega, Kuf)
@@ -104,7 +105,7 @@ def sgpr(X, B, y, Z, omega, lam, gradient=False, posterior=False):
     if posterior:
         Minv_Ar = _tri(Lb, w, trans=1)
         post = {"alpha": _tri(Lm, Minv_Ar, trans=1), "beta": beta, "L1": Lm, "L2": Lb,
-                "Ft": E, "G": G, "sigma2": sigma2, "jitter": jitter}
+                "Ft": E, "G": G, "sigma2": sigma2}
     if gradient and np.isfinite(value):
         a = (rho - A.T @ _tri(Lb, w, trans=1)) / lam  # C^-1 rho
         Pa = _tri(Lm, A @ a, trans=1)
@@ -150,9 +151,11 @@ class SparseUniversalKriging(KrigingBase):
     inducing : {"kmeans++", "random"}, default "kmeans++"
         Selection of the inducing points among the (scaled) training inputs: k-means++ seeding
         (spread over the data) or a uniform subset, both seeded by ``random_state``.
-    restart_subsample : int or None, default 2000
-        Starts run on a seeded subsample of this size (same inducing points), the best one is
-        refined on all data (None: all starts on all data).
+    restart_subsample : int or None, default 500
+        Every start maximises the EXACT likelihood of a seeded subsample of this size; the best
+        optimum is then refined on the bound of all data (None: all starts on the bound). The
+        exact likelihood has no trace penalty, which on its own pulls omegas towards 0 (a
+        plateau of the bound: measured, an input was dropped from the default start).
 
     Attributes
     ----------
@@ -166,11 +169,14 @@ class SparseUniversalKriging(KrigingBase):
     _PARAMS = (*KrigingBase._PARAMS, "n_inducing", "inducing", "restart_subsample")
     _FORMAT = FORMAT_NAME
     _sparse = True
+    #: the bound is an approximation: a relative change of 1e-7 (~1e-3 nats at n = 10^4) is far
+    #: below its gap to the exact likelihood, and stopping there halves the full-data iterations
+    _FTOL = 1e-7
 
     def __init__(self, *, trend="constant", omega0=None, omega_bounds=None, nugget="estimate",
                  nugget_bounds=DEFAULT_NUGGET_BOUNDS, optimize: bool = True, n_restarts: int = 3,
                  normalize: bool = True, random_state=None, n_inducing: int = 200,
-                 inducing: str = "kmeans++", restart_subsample: int | None = 2000,
+                 inducing: str = "kmeans++", restart_subsample: int | None = 500,
                  memory_limit: float | None = None) -> None:
         self.trend = trend
         self.omega0 = omega0
@@ -217,6 +223,7 @@ class SparseUniversalKriging(KrigingBase):
         sub, rs = None, self.restart_subsample
         if self.optimize and rs is not None and n > rs:
             sub = np.sort(rng.choice(n, rs, replace=False))
+            self._buf = np.empty((rs, rs))
         omega, lam = np.empty((m_out, X.shape[1])), np.empty(m_out)
         with _blas_threads():
             for j in range(m_out):
@@ -232,7 +239,10 @@ class SparseUniversalKriging(KrigingBase):
             X, B, ys = np.ascontiguousarray(X[idx]), B[idx], ys[idx]
         lam = float(np.exp(phi[d])) if estimate else fixed_lam
         try:
-            value, g, _ = sgpr(X, B, ys, self._Z, np.exp(phi[:d]), lam, gradient=True)
+            if idx is None:
+                value, g, _ = sgpr(X, B, ys, self._Z, np.exp(phi[:d]), lam, gradient=True)
+            else:  # the exact likelihood of the subsample (see restart_subsample)
+                value, g = concentrated(X, B, ys, np.exp(phi[:d]), lam, self._buf)
         except np.linalg.LinAlgError:
             return 1e300, np.zeros(d + 1)
         if g is None:
@@ -255,9 +265,6 @@ class SparseUniversalKriging(KrigingBase):
                 raise ValueError(f"output {j}: {exc}; use a larger nugget") from None
             if post["sigma2"] <= 0.0:
                 ll[j] = math.inf
-            if post["jitter"] > 0.0:
-                warnings.warn(f"output {j}: added jitter {post['jitter']:g} to the inducing "
-                              "points' correlation matrix", RuntimeWarning, stacklevel=3)
             posts.append(post)
         self._centers = self._Z
         arrays = tuple(np.stack([p[k] for p in posts]) for k in ("alpha", "beta", "L1", "L2"))
