@@ -1,28 +1,33 @@
-"""Benchmark of rehabgp.gp.UniversalKriging against scikit-learn and SMT (issue 4).
+"""Benchmark of rehabgp.gp against scikit-learn, SMT and GPyTorch (issues 4, 8 and 10).
 
-For n in {250, 500, 1000, 2000}, d = 3 and noisy data (smooth signal + white noise of std 10 % of
-its range, seeded), fit time and test RMSE (against the noise-free signal) side by side, in the
-same run, for
+Every baseline runs in the same process on the same data, with the same number of BLAS (and
+torch) threads (default 1: on a shared 2-core machine OpenBLAS threads slowed every method's
+factorisations 50-100x; rehabgp uses one thread internally, see
+``rehabgp.gp.factor.BLAS_THREADS``).
 
-* rehabgp UniversalKriging (constant trend, nugget estimated, normalize=True),
-* scikit-learn GaussianProcessRegressor(ConstantKernel * RBF(ARD) + WhiteKernel, normalize_y),
-* SMT KRG(constant, squar_exp, eval_noise=True),
-
-all with the same number of optimiser starts and the same number of BLAS threads (default 1:
-on a shared 2-core machine OpenBLAS threads slowed every method's factorisations 50-100x; rehabgp
-uses one thread internally, see ``rehabgp.gp.kriging.BLAS_THREADS``); then the single-point
-prediction latency at n = 1000 of the compiled predictor (from a numba loop and from Python)
-against sklearn's ``predict`` on one point.
+1. Exact fit, d = 3, noisy data (smooth signal + white noise of std 10 % of its range, seeded),
+   n in {250, 500, 1000, 2000, 4000}: fit time and test RMSE (against the noise-free signal) of
+   rehabgp UniversalKriging (constant trend, nugget estimated), scikit-learn
+   GaussianProcessRegressor(C * RBF(ARD) + White, normalize_y), SMT KRG(constant, squar_exp,
+   eval_noise) -- all with 3 optimiser starts -- and GPyTorch's ExactGP (ScaleKernel(RBF ARD),
+   Gaussian likelihood, Adam lr 0.1, 100 iterations, float64, CPU). scikit-learn and GPyTorch
+   are skipped above n = 2000 and SMT above 1000 (minutes per fit; the output says so).
+2. Sparse fit, d = 4, n in {5000, 20000}: rehabgp SparseUniversalKriging (m = 100 k-means++
+   inducing points) against GPyTorch SGPR (InducingPointKernel, the same m, Adam lr 0.1, 100
+   iterations), with rehabgp's exact fit at n = 4000 as the accuracy reference, and the coverage
+   of the 95 % interval of noisy held-out samples.
+3. Streaming: ``update`` with one sample at n = 1000 against a fresh ``optimize=False`` fit.
+4. Single-point latency from a numba loop: exact mean at n = 1000 and sparse mean + std
+   (m = 100, d = 4), against scikit-learn's ``predict`` on one point.
 
 Usage::
 
-    python benchmarks/bench_gp.py            # full run (several minutes on 2 cores)
-    python benchmarks/bench_gp.py --quick    # n in {250, 1000}, no SMT at n = 1000
-    python benchmarks/bench_gp.py --blas-threads 2   # let sklearn/SMT (and rehabgp) use 2
+    python benchmarks/bench_gp.py            # full run (~15 minutes on 2 cores)
+    python benchmarks/bench_gp.py --quick    # n in {250, 1000}; sparse n = 5000 only
 
-The last line printed is ``fit_speedup_vs_sklearn_n1000=<x> predict_us_n1000=<us>``, where
-``predict_us_n1000`` is the mean-only compiled call averaged over 10 000 calls in a numba loop
-(best of 7 such repeats; the median is printed too).
+The last line is ``fit_speedup_vs_sklearn_n1000=.. predict_us_n1000=..
+fit_speedup_vs_sklearn_n2000=.. sparse_fit_s_n20000=.. update_us_n1000=.. predict_std_us=..``
+(latencies: best of 7 repeats of 10 000 calls).
 """
 
 from __future__ import annotations
@@ -37,24 +42,36 @@ import numba
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-import rehabgp.gp.kriging as kriging
-from rehabgp.gp import UniversalKriging, predict_mean_point, predict_point
+import rehabgp.gp.factor as factor
+from rehabgp.gp import (
+    SparseUniversalKriging,
+    UniversalKriging,
+    point_mean,
+    point_mean_std,
+    point_workspace,
+)
 
-D = 3
 STARTS = 3  # optimiser starts for every method (first + 2 restarts)
+M_SPARSE = 100
 
 
-def signal(X):
+def signal3(X):
     return np.sin(2.0 * X[:, 0]) + 0.5 * X[:, 1] ** 2 + np.cos(1.5 * X[:, 2]) * X[:, 0]
 
 
-def make_data(n, seed):
+def signal4(X):
+    return signal3(X) + 0.3 * np.sin(3.0 * X[:, 3])
+
+
+def make_data(n, seed, d=3):
     rng = np.random.default_rng(seed)
-    X = rng.uniform(-1.0, 1.0, (n, D))
-    f = signal(X)
-    y = f + 0.1 * np.ptp(f) * rng.standard_normal(n)
-    Xt = rng.uniform(-1.0, 1.0, (2000, D))
-    return X, y, Xt, signal(Xt)
+    sig = signal3 if d == 3 else signal4
+    X = rng.uniform(-1.0, 1.0, (n, d))
+    f = sig(X)
+    s = 0.1 * np.ptp(f)
+    Xt = rng.uniform(-1.0, 1.0, (2000, d))
+    ft = sig(Xt)
+    return X, f + s * rng.standard_normal(n), Xt, ft, ft + s * rng.standard_normal(2000)
 
 
 def rmse(a, b):
@@ -65,11 +82,16 @@ def fit_ours(X, y):
     return UniversalKriging(n_restarts=STARTS - 1, random_state=0).fit(X, y)
 
 
+def fit_sparse(X, y):
+    return SparseUniversalKriging(n_inducing=M_SPARSE, n_restarts=STARTS - 1,
+                                  random_state=0).fit(X, y)
+
+
 def fit_sklearn(X, y):
     from sklearn.gaussian_process import GaussianProcessRegressor
     from sklearn.gaussian_process.kernels import RBF, ConstantKernel, WhiteKernel
 
-    kern = ConstantKernel() * RBF(np.ones(D)) + WhiteKernel(1e-2)
+    kern = ConstantKernel() * RBF(np.ones(X.shape[1])) + WhiteKernel(1e-2)
     gpr = GaussianProcessRegressor(kern, normalize_y=True, n_restarts_optimizer=STARTS - 1,
                                    random_state=0)
     with warnings.catch_warnings():
@@ -84,14 +106,76 @@ class _SMT:
         self.sm = KRG(poly="constant", corr="squar_exp", eval_noise=True, n_start=STARTS,
                       print_global=False, seed=0)
         self.sm.set_training_values(X, y)
-        # SMT prints every failed Cholesky with the full eigenvalue list (and computes it, which
-        # is part of its fit time); keep it off the report
+        # SMT prints every failed Cholesky with the full eigenvalue list; keep it off the report
         with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()):
             warnings.simplefilter("ignore")
             self.sm.train()
 
     def predict(self, X):
         return self.sm.predict_values(X)[:, 0]
+
+
+def _gpytorch():
+    try:
+        import gpytorch
+        import torch
+    except ImportError as exc:
+        return None, f"GPyTorch not installed ({exc}); pip install '.[bench]'"
+    return (torch, gpytorch), ""
+
+
+class _GPyTorch:
+    """GPyTorch on CPU in float64: ExactGP, or SGPR with ``inducing`` points (Adam, 100 its)."""
+
+    def __init__(self, X, y, inducing=None, iters=100):
+        torch, gpytorch = _gpytorch()[0]
+        self.torch = torch
+        Xt = torch.as_tensor(X, dtype=torch.float64)
+        self.mu, self.sd = float(y.mean()), float(y.std())
+        yt = torch.as_tensor((y - self.mu) / self.sd, dtype=torch.float64)
+        lik = gpytorch.likelihoods.GaussianLikelihood().double()
+
+        class Model(gpytorch.models.ExactGP):
+            def __init__(self):
+                super().__init__(Xt, yt, lik)
+                self.mean_module = gpytorch.means.ConstantMean()
+                base = gpytorch.kernels.ScaleKernel(
+                    gpytorch.kernels.RBFKernel(ard_num_dims=X.shape[1]))
+                if inducing is None:
+                    self.covar_module = base
+                else:
+                    Z = torch.as_tensor(inducing, dtype=torch.float64)
+                    self.covar_module = gpytorch.kernels.InducingPointKernel(
+                        base, inducing_points=Z.clone(), likelihood=lik)
+
+            def forward(self, x):
+                return gpytorch.distributions.MultivariateNormal(self.mean_module(x),
+                                                                 self.covar_module(x))
+
+        self.model, self.lik = Model().double(), lik
+        self.model.train()
+        lik.train()
+        opt = torch.optim.Adam(self.model.parameters(), lr=0.1)
+        mll = gpytorch.mlls.ExactMarginalLogLikelihood(lik, self.model)
+        with gpytorch.settings.max_cholesky_size(10**6):  # Cholesky, not CG, as the others
+            for _ in range(iters):
+                opt.zero_grad()
+                loss = -mll(self.model(Xt), yt)
+                loss.backward()
+                opt.step()
+        self.model.eval()
+        lik.eval()
+        self.gpytorch = gpytorch
+
+    def predict(self, X, return_std=False):
+        torch = self.torch
+        with torch.no_grad(), self.gpytorch.settings.fast_pred_var(False), \
+                self.gpytorch.settings.max_cholesky_size(10**6):
+            out = self.lik(self.model(torch.as_tensor(X, dtype=torch.float64)))
+            mean = out.mean.numpy() * self.sd + self.mu
+            if return_std:
+                return mean, out.variance.sqrt().numpy() * self.sd
+        return mean
 
 
 def timed(fn, *args):
@@ -101,118 +185,184 @@ def timed(fn, *args):
 
 
 @numba.njit
-def _mean_loop(Z, reps, Xs, x_shift, x_scale, omega, alpha, beta, code, y_shift, y_scale, out):
+def _mean_loop(Z, reps, pm, work, out):
     acc = 0.0
     for _ in range(reps):
         for i in range(Z.shape[0]):
-            predict_mean_point(Z[i], Xs, x_shift, x_scale, omega, alpha, beta, code, y_shift,
-                               y_scale, out)
+            point_mean(pm, Z[i], work, out)
             acc += out[0]
     return acc
 
 
 @numba.njit
-def _std_loop(Z, reps, Xs, x_shift, x_scale, omega, alpha, beta, code, y_shift, y_scale, chol,
-              ft, gchol, sigma2, nugget, r, u, mo, so):
+def _std_loop(Z, reps, pm, work, mo, so):
     acc = 0.0
     for _ in range(reps):
         for i in range(Z.shape[0]):
-            predict_point(Z[i], Xs, x_shift, x_scale, omega, alpha, beta, code, y_shift, y_scale,
-                          chol, ft, gchol, sigma2, nugget, False, r, u, mo, so)
+            point_mean_std(pm, Z[i], work, mo, so)
             acc += so[0]
     return acc
 
 
-def latency(model, gpr, Xt):
-    """Per-point latencies in microseconds."""
-    arrs, sarrs = model.compiled_arrays(), model.compiled_std_arrays()
-    n, p = arrs[0].shape[0], arrs[5].shape[1]
-    Z = np.ascontiguousarray(Xt[:200])
-    out = np.empty(1)
-    bufs = (np.empty(n), np.empty(p), np.empty(1), np.empty(1))
-    _mean_loop(Z, 1, *arrs, out)  # compile
-    _std_loop(Z, 1, *arrs, *sarrs, *bufs)
-    def per_call(fn, *a, reps, repeats=7):
-        times = []
-        for _ in range(repeats):
-            t0 = time.perf_counter()
-            fn(*a)
-            times.append((time.perf_counter() - t0) / (reps * len(Z)) * 1e6)
-        return min(times), float(np.median(times))
+def per_call_us(fn, Z, reps, *args, repeats=7):
+    fn(Z, 1, *args)  # compile
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn(Z, reps, *args)
+        times.append((time.perf_counter() - t0) / (reps * len(Z)) * 1e6)
+    return min(times), float(np.median(times))
 
-    mean_numba = per_call(_mean_loop, Z, 50, *arrs, out, reps=50)
-    std_numba = per_call(_std_loop, Z, 2, *arrs, *sarrs, *bufs, reps=2, repeats=3)
-    fp = model.fast_predictor()
-    fp(Z[0])
 
-    def py_loop():
-        for z in Z:
-            fp(z)
+def row(cells):
+    return " | ".join(cells)
 
-    mean_py = per_call(lambda: [py_loop() for _ in range(10)], reps=10, repeats=3)
-    gpr.predict(Z[:1])
-    t0 = time.perf_counter()
-    for z in Z[:100]:
-        gpr.predict(z[None, :])
-    sk = (time.perf_counter() - t0) / 100 * 1e6
-    # agreement check of the compiled path with predict()
-    fp_err = max(abs(fp(z) - m) for z, m in zip(Z[:20], model.predict(Z[:20])))
-    return mean_numba, std_numba, mean_py, sk, fp_err
+
+def exact_table(args, gpt):
+    ns = [250, 1000] if args.quick else [250, 500, 1000, 2000, 4000]
+    print(f"\n1. exact fit, d=3, {STARTS} optimiser starts (GPyTorch: Adam, 100 iterations); "
+          "time [s] and test RMSE vs the noise-free signal (2000 points)")
+    head = row([f"{'n':>5}", f"{'rehabgp':>8} {'rmse':>7}", f"{'sklearn':>8} {'rmse':>7}",
+                f"{'SMT':>8} {'rmse':>7}", f"{'GPyTorch':>8} {'rmse':>7}",
+                f"{'vs sklearn':>10}"])
+    print(head)
+    print("-" * len(head))
+    res = {}
+    skipped = []
+    for n in ns:
+        X, y, Xt, ft, _ = make_data(n, seed=n)
+        ours, t_ours = timed(fit_ours, X, y)
+        cells = [f"{n:5d}", f"{t_ours:8.2f} {rmse(ours.predict(Xt), ft):7.4f}"]
+        speed = np.nan
+        if n <= 2000:
+            gpr, t_sk = timed(fit_sklearn, X, y)
+            speed = t_sk / t_ours
+            cells.append(f"{t_sk:8.2f} {rmse(gpr.predict(Xt), ft):7.4f}")
+        else:
+            cells.append(f"{'skipped':>16}")
+            gpr = None
+        if n <= (250 if args.quick else 1000) and not args.no_smt:
+            sm, t_smt = timed(_SMT, X, y)
+            cells.append(f"{t_smt:8.2f} {rmse(sm.predict(Xt), ft):7.4f}")
+        else:
+            cells.append(f"{'skipped':>16}")
+        if gpt[0] is not None and n <= 2000:
+            gp, t_g = timed(_GPyTorch, X, y)
+            cells.append(f"{t_g:8.2f} {rmse(gp.predict(Xt), ft):7.4f}")
+        else:
+            cells.append(f"{'skipped':>16}")
+        cells.append(f"{speed:9.1f}x" if np.isfinite(speed) else f"{'':>10}")
+        print(row(cells), flush=True)
+        res[n] = (ours, gpr, Xt, speed)
+    skipped.append("sklearn and GPyTorch skipped above n=2000, SMT above n=1000 (minutes per "
+                   "fit)")
+    if gpt[0] is None:
+        skipped.append(f"GPyTorch skipped: {gpt[1]}")
+    print("  " + "; ".join(skipped))
+    return res
+
+
+def sparse_table(args, gpt):
+    ns = [5000] if args.quick else [5000, 20000]
+    print(f"\n2. sparse fit, d=4, m={M_SPARSE} inducing points; time [s], test RMSE vs the "
+          "noise-free signal, coverage of the 95 % interval on noisy held-out samples")
+    X4, y4, Xt4, ft4, yt4 = make_data(4000, seed=4)
+    ex, t_ex = timed(fit_ours, X4, y4)
+    r_ex = rmse(ex.predict(Xt4), ft4)
+    print(f"  reference: rehabgp exact fit at n=4000: {t_ex:.2f} s, RMSE {r_ex:.4f}")
+    head = row([f"{'n':>6}", f"{'rehabgp sparse':>14} {'rmse':>7} {'cover':>6}",
+                f"{'GPyTorch SGPR':>13} {'rmse':>7} {'cover':>6}"])
+    print(head)
+    print("-" * len(head))
+    out = {}
+    for n in [4000, *ns]:
+        X, y, Xt, ft, yt = (X4, y4, Xt4, ft4, yt4) if n == 4000 else make_data(n, seed=n, d=4)
+        sp, t_sp = timed(fit_sparse, X, y)
+        mean, std = sp.predict(Xt, return_std=True, include_noise=True)
+        cells = [f"{n:6d}", f"{t_sp:14.2f} {rmse(mean, ft):7.4f} "
+                 f"{np.mean(np.abs(yt - mean) <= 1.96 * std):6.3f}"]
+        if gpt[0] is not None:
+            gp, t_g = timed(_GPyTorch, X, y, sp.inducing_points_)
+            gm, gs = gp.predict(Xt, return_std=True)
+            cells.append(f"{t_g:13.2f} {rmse(gm, ft):7.4f} "
+                         f"{np.mean(np.abs(yt - gm) <= 1.96 * gs):6.3f}")
+        else:
+            cells.append(f"skipped: {gpt[1]}")
+        print(row(cells), flush=True)
+        out[n] = (sp, t_sp, Xt)
+    print(f"  sparse/exact RMSE at n=4000: {rmse(out[4000][0].predict(Xt4), ft4) / r_ex:.3f}")
+    return out
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="n in {250, 1000}, no SMT at 1000")
+    ap.add_argument("--quick", action="store_true", help="fewer sizes")
     ap.add_argument("--no-smt", action="store_true", help="skip SMT entirely")
+    ap.add_argument("--no-gpytorch", action="store_true", help="skip GPyTorch entirely")
     ap.add_argument("--blas-threads", type=int, default=1, help="BLAS threads for all methods")
     args = ap.parse_args(argv)
-    kriging.BLAS_THREADS = args.blas_threads
+    factor.BLAS_THREADS = args.blas_threads
+    gpt = (None, "--no-gpytorch") if args.no_gpytorch else _gpytorch()
+    if gpt[0] is not None:
+        gpt[0][0].set_num_threads(args.blas_threads)
     with threadpool_limits(args.blas_threads, user_api="blas"):
-        run(args)
+        run(args, gpt)
 
 
-def run(args):
-    ns = [250, 1000] if args.quick else [250, 500, 1000, 2000]
-    smt_max = 250 if args.quick else 1000
+def run(args, gpt):
+    fit_ours(*make_data(30, 0)[:2])  # numba compilation outside the timings
+    fit_sparse(*make_data(300, 0, d=4)[:2])
+    print(f"{args.blas_threads} BLAS/torch thread(s) for every method")
+    exact = exact_table(args, gpt)
+    sparse = sparse_table(args, gpt)
 
-    # warm up numba compilation outside the timings
-    fit_ours(*make_data(30, 0)[:2])
+    ours, gpr, Xt, speed1000 = exact[1000]
+    X = ours.X_train_
+    y = ours.y_train_[:, 0]
+    znew, ynew = Xt[:1], np.array([0.1])
+    times = []
+    for _ in range(20):
+        m = UniversalKriging(omega0=ours.omega_, nugget=ours.nugget_, optimize=False).fit(X, y)
+        t0 = time.perf_counter()
+        m.update(znew, ynew)
+        times.append(time.perf_counter() - t0)
+    upd = min(times) * 1e6
+    _, t_fresh = timed(lambda: UniversalKriging(omega0=ours.omega_, nugget=ours.nugget_,
+                                                optimize=False).fit(np.vstack([X, znew]),
+                                                                    np.append(y, ynew)))
+    print("\n3. streaming update at n=1000 (one sample), microseconds:")
+    print(f"  rehabgp update (rank-1 Cholesky append + GLS) : {upd:10.0f}")
+    print(f"  fresh optimize=False fit on n=1001             : {t_fresh * 1e6:10.0f}")
 
-    print(f"d={D}, noise std = 10% of range, {STARTS} optimiser starts and {args.blas_threads} "
-          "BLAS thread(s) for every method;\ntimes in s, RMSE vs the noise-free signal on 2000 "
-          "test points")
-    head = f"{'n':>5} | {'ours fit':>8} {'rmse':>7} | {'sklearn':>8} {'rmse':>7} | " \
-           f"{'SMT':>8} {'rmse':>7} | {'speedup':>7}"
-    print(head)
-    print("-" * len(head))
-    results = {}
-    for n in ns:
-        X, y, Xt, ft = make_data(n, seed=n)
-        ours, t_ours = timed(fit_ours, X, y)
-        gpr, t_sk = timed(fit_sklearn, X, y)
-        r_ours, r_sk = rmse(ours.predict(Xt), ft), rmse(gpr.predict(Xt), ft)
-        if args.no_smt or n > smt_max:
-            smt_txt = f"{'skipped':>8} {'':>7}"
-        else:
-            sm, t_smt = timed(_SMT, X, y)
-            smt_txt = f"{t_smt:8.2f} {rmse(sm.predict(Xt), ft):7.4f}"
-        speed = t_sk / t_ours
-        results[n] = (ours, gpr, Xt, speed, r_ours, r_sk)
-        print(f"{n:5d} | {t_ours:8.2f} {r_ours:7.4f} | {t_sk:8.2f} {r_sk:7.4f} | {smt_txt} | "
-              f"{speed:6.1f}x", flush=True)
-
-    ours, gpr, Xt, speed, r_ours, r_sk = results[1000]
-    mean_numba, std_numba, mean_py, sk, err = latency(ours, gpr, Xt)
-    print()
-    print("single-point prediction at n=1000 (microseconds per call; best / median of repeats):")
-    print(f"  compiled mean, called from a numba loop : {mean_numba[0]:9.2f} / {mean_numba[1]:.2f}")
-    print(f"  compiled mean+std, from a numba loop    : {std_numba[0]:9.2f} / {std_numba[1]:.2f}")
-    print(f"  FastPredictor(z) from Python (mean)     : {mean_py[0]:9.2f} / {mean_py[1]:.2f}")
-    print(f"  scikit-learn predict on one point       : {sk:9.2f}")
-    print(f"  max |fast - predict| over 20 points     : {err:.2e}")
-    print(f"  fit at n=1000: {speed:.1f}x faster than sklearn, test RMSE {r_ours:.4f} "
-          f"vs {r_sk:.4f}")
-    print(f"fit_speedup_vs_sklearn_n1000={speed:.2f} predict_us_n1000={mean_numba[0]:.2f}")
+    Z = np.ascontiguousarray(Xt[:200])
+    pm = ours.point_model()
+    w, mo, so = point_workspace(pm), np.empty(1), np.empty(1)
+    mean_exact = per_call_us(_mean_loop, Z, 50, pm, w, mo)
+    std_exact = per_call_us(_std_loop, Z, 2, pm, w, mo, so, repeats=3)
+    sp = sparse[max(sparse)][0]
+    Zs = np.ascontiguousarray(sparse[max(sparse)][2][:200])
+    pms = sp.point_model()
+    ws = point_workspace(pms)
+    mean_sp = per_call_us(_mean_loop, Zs, 50, pms, ws, mo)
+    std_sp = per_call_us(_std_loop, Zs, 50, pms, ws, mo, so)
+    err = max(abs(ours.predict(Z[:20], return_std=True)[1] - np.array(
+        [(_std_loop(Z[i:i + 1], 1, pm, w, mo, so), so[0])[1] for i in range(20)])))
+    t0 = time.perf_counter()
+    for z in Z[:100]:
+        gpr.predict(z[None, :], return_std=True)
+    sk = (time.perf_counter() - t0) / 100 * 1e6
+    print("\n4. single-point prediction from a numba loop (microseconds; best / median):")
+    print(f"  exact n=1000 mean           : {mean_exact[0]:8.2f} / {mean_exact[1]:.2f}")
+    print(f"  exact n=1000 mean+std       : {std_exact[0]:8.2f} / {std_exact[1]:.2f}")
+    print(f"  sparse m={M_SPARSE} d=4 mean        : {mean_sp[0]:8.2f} / {mean_sp[1]:.2f}")
+    print(f"  sparse m={M_SPARSE} d=4 mean+std    : {std_sp[0]:8.2f} / {std_sp[1]:.2f}")
+    print(f"  scikit-learn predict(return_std) on one point, n=1000: {sk:8.2f}")
+    print(f"  max |point std - predict std| over 20 points (exact): {err:.2e}")
+    speed2000 = exact[2000][3] if 2000 in exact else float("nan")
+    t20k = sparse[20000][1] if 20000 in sparse else float("nan")
+    print(f"fit_speedup_vs_sklearn_n1000={speed1000:.2f} predict_us_n1000={mean_exact[0]:.2f} "
+          f"fit_speedup_vs_sklearn_n2000={speed2000:.2f} sparse_fit_s_n20000={t20k:.2f} "
+          f"update_us_n1000={upd:.0f} predict_std_us={std_sp[0]:.2f}")
 
 
 if __name__ == "__main__":

@@ -70,6 +70,19 @@ class KrigingBase:
     #: L-BFGS-B's relative-reduction stopping tolerance (scipy's default)
     _FTOL = 2.220446049250313e-09
 
+    def __init__(self, *, trend, omega0, omega_bounds, nugget, nugget_bounds, optimize,
+                 n_restarts, normalize, random_state, memory_limit) -> None:
+        self.trend = trend
+        self.omega0 = omega0
+        self.omega_bounds = omega_bounds
+        self.nugget = nugget
+        self.nugget_bounds = nugget_bounds
+        self.optimize = optimize
+        self.n_restarts = n_restarts
+        self.normalize = normalize
+        self.random_state = random_state
+        self.memory_limit = memory_limit
+
     # ------------------------------------------------------------------ parameters
     def get_params(self) -> dict:
         """Constructor arguments as a dict (sklearn style)."""
@@ -246,8 +259,44 @@ class KrigingBase:
         self.X_train_, self.y_train_ = X.copy(), Y2.copy()
         self.n_features_in_, self.n_outputs_ = X.shape[1], Y2.shape[1]
 
-    def _optimize_output(self, j, starts, bounds, estimate, objective, subsample=None):
-        """Multi-start L-BFGS-B of ``objective(phi, idx) -> (f, grad)`` for output ``j``.
+    def _fit_outputs(self, starts, bounds, estimate) -> None:
+        """Optimise every output (restarts on a subsample, see ``restart_subsample``), then
+        factorise at the optimum; ``self._work`` holds reused buffers during the fit."""
+        n, m = self._Ys.shape
+        sub, rs = None, self.restart_subsample
+        if self.optimize and rs is not None and n > rs:
+            sub = np.sort(self._rng.choice(n, rs, replace=False))
+        omega, lam = np.empty((m, self._Xs.shape[1])), np.empty(m)
+        self._work = {}
+        try:
+            with _blas_threads():
+                for j in range(m):
+                    omega[j], lam[j] = self._optimize_output(j, starts, bounds, estimate, sub)
+                self._finalize(omega, lam)
+        finally:
+            del self._work
+
+    def _objective(self, phi, j, idx, estimate, fixed_lam):
+        """Negative log-likelihood (or bound) and gradient at ``phi = log [omega, lambda]``.
+
+        ``idx``: the subsample to evaluate on (None: all data); the subclass's
+        ``_evaluate(X, B, ys, omega, lam, full)`` returns ``(value, gradient or None)``.
+        """
+        d = self._Xs.shape[1]
+        X, B, ys = self._Xs, self._B, self._Ys[:, j]
+        if idx is not None:
+            X, B, ys = np.ascontiguousarray(X[idx]), B[idx], ys[idx]
+        lam = float(np.exp(phi[d])) if estimate else fixed_lam
+        try:
+            value, g = self._evaluate(X, B, ys, np.exp(phi[:d]), lam, idx is None)
+        except np.linalg.LinAlgError:
+            return 1e300, np.zeros(d + 1)
+        if g is None:
+            return 1e300, np.zeros(d + 1)
+        return -value, -g
+
+    def _optimize_output(self, j, starts, bounds, estimate, subsample=None):
+        """Multi-start L-BFGS-B of :meth:`_objective` for output ``j``.
 
         With ``subsample`` (an index array) every start runs on those samples and only the best
         optimum is refined on all data. Returns ``(omega, lam)`` in scaled units.
@@ -256,7 +305,9 @@ class KrigingBase:
         x0 = starts[0]
         fixed_lam = None if estimate else float(self.nugget)
         lam0 = float(np.exp(x0[d])) if estimate else fixed_lam
-        if self._degenerate(j, np.exp(x0[:d]), lam0):
+        ys = self._Ys[:, j]
+        if self._sigma2_at(j, np.exp(x0[:d]), lam0) <= 1e-24 * max(float(ys @ ys) / ys.size,
+                                                                   1e-300):
             warnings.warn(
                 f"output {j}: the trend reproduces the data exactly (e.g. constant targets); "
                 "hyperparameters are not optimised and the predictive std is 0",
@@ -270,7 +321,7 @@ class KrigingBase:
 
         def run(x, idx):
             def fun(phi):
-                f, g = objective(phi, j, idx, estimate, fixed_lam)
+                f, g = self._objective(phi, j, idx, estimate, fixed_lam)
                 return f, g[:nvar]
 
             return optimize.minimize(fun, x[:nvar], jac=True, method="L-BFGS-B",

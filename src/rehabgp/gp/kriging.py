@@ -137,18 +137,12 @@ class UniversalKriging(KrigingBase):
         max_samples: int | None = None,
         memory_limit: float | None = None,
     ) -> None:
-        self.trend = trend
-        self.omega0 = omega0
-        self.omega_bounds = omega_bounds
-        self.nugget = nugget
-        self.nugget_bounds = nugget_bounds
-        self.optimize = optimize
-        self.n_restarts = n_restarts
-        self.normalize = normalize
-        self.random_state = random_state
+        super().__init__(trend=trend, omega0=omega0, omega_bounds=omega_bounds, nugget=nugget,
+                         nugget_bounds=nugget_bounds, optimize=optimize, n_restarts=n_restarts,
+                         normalize=normalize, random_state=random_state,
+                         memory_limit=memory_limit)
         self.restart_subsample = restart_subsample
         self.max_samples = max_samples
-        self.memory_limit = memory_limit
 
     def _check_hyper(self) -> None:
         super()._check_hyper()
@@ -188,20 +182,7 @@ class UniversalKriging(KrigingBase):
         n = X.shape[0]
         m = 1 if Y.ndim == 1 else Y.shape[1]
         self._check_memory("UniversalKriging.fit", n, 8.0 * n * n * (m + 2))
-        starts, bounds, estimate = self._prepare(X, Y)
-        sub, rs = None, self.restart_subsample
-        if self.optimize and rs is not None and n > rs:
-            sub = np.sort(self._rng.choice(n, rs, replace=False))
-        omega, lam = np.empty((m, X.shape[1])), np.empty(m)
-        self._bufs = {}
-        try:
-            with _blas_threads():
-                for j in range(m):
-                    omega[j], lam[j] = self._optimize_output(j, starts, bounds, estimate,
-                                                             self._objective, sub)
-                self._finalize(omega, lam)
-        finally:
-            del self._bufs
+        self._fit_outputs(*self._prepare(X, Y))
         return self
 
     def refit(self) -> UniversalKriging:
@@ -209,30 +190,15 @@ class UniversalKriging(KrigingBase):
         self._check_fitted()
         return self.fit(self.X_train_, self.y_train_[:, 0] if self._y1d else self.y_train_)
 
-    def _objective(self, phi, j, idx, estimate, fixed_lam):
-        """Negative log-likelihood and gradient at ``phi = log [omega, lambda]`` (scaled)."""
-        d = self._Xs.shape[1]
-        X, B, ys = self._Xs, self._B, self._Ys[:, j]
-        if idx is not None:
-            X, B, ys = np.ascontiguousarray(X[idx]), B[idx], ys[idx]
+    def _evaluate(self, X, B, ys, omega, lam, full):
         n = X.shape[0]
-        buf = self._bufs.get(n)
+        buf = self._work.get(n)
         if buf is None:
-            buf = self._bufs[n] = np.empty((n, n))
-        omega = np.exp(phi[:d])
-        lam = float(np.exp(phi[d])) if estimate else fixed_lam
-        try:
-            ll, g = concentrated(X, B, ys, omega, lam, buf)
-        except np.linalg.LinAlgError:
-            return 1e300, np.zeros(d + 1)
-        if g is None:
-            return 1e300, np.zeros(d + 1)
-        return -ll, -g
+            buf = self._work[n] = np.empty((n, n))
+        return concentrated(X, B, ys, omega, lam, buf)
 
-    def _degenerate(self, j, omega, lam) -> bool:
-        ys = self._Ys[:, j]
-        fac = factorize(self._Xs, self._B, ys, omega, lam)
-        return fac.sigma2 <= 1e-24 * max(float(ys @ ys) / ys.size, 1e-300)
+    def _sigma2_at(self, j, omega, lam) -> float:
+        return factorize(self._Xs, self._B, self._Ys[:, j], omega, lam).sigma2
 
     def _finalize(self, omega_s, lam) -> None:
         """Factorise every output at its final hyperparameters and set the fitted state."""

@@ -29,7 +29,7 @@ from scipy.linalg import lapack
 
 from .._validation import as_array, check_choice, check_int
 from .base import DEFAULT_NUGGET_BOUNDS, KrigingBase
-from .factor import _blas_threads, cholesky_corr, concentrated, loglik
+from .factor import cholesky_corr, concentrated, loglik
 from .kernels import corr_cross, grad_cross, wsqdist
 from .kriging import UniversalKriging
 
@@ -178,19 +178,13 @@ class SparseUniversalKriging(KrigingBase):
                  normalize: bool = True, random_state=None, n_inducing: int = 200,
                  inducing: str = "kmeans++", restart_subsample: int | None = 500,
                  memory_limit: float | None = None) -> None:
-        self.trend = trend
-        self.omega0 = omega0
-        self.omega_bounds = omega_bounds
-        self.nugget = nugget
-        self.nugget_bounds = nugget_bounds
-        self.optimize = optimize
-        self.n_restarts = n_restarts
-        self.normalize = normalize
-        self.random_state = random_state
+        super().__init__(trend=trend, omega0=omega0, omega_bounds=omega_bounds, nugget=nugget,
+                         nugget_bounds=nugget_bounds, optimize=optimize, n_restarts=n_restarts,
+                         normalize=normalize, random_state=random_state,
+                         memory_limit=memory_limit)
         self.n_inducing = n_inducing
         self.inducing = inducing
         self.restart_subsample = restart_subsample
-        self.memory_limit = memory_limit
 
     def _check_hyper(self) -> None:
         super()._check_hyper()
@@ -220,39 +214,22 @@ class SparseUniversalKriging(KrigingBase):
         else:
             zi = np.sort(_kmeanspp(self._Xs, rng.random(mi)))
         self._Z = np.ascontiguousarray(self._Xs[zi])
-        sub, rs = None, self.restart_subsample
-        if self.optimize and rs is not None and n > rs:
-            sub = np.sort(rng.choice(n, rs, replace=False))
-            self._buf = np.empty((rs, rs))
-        omega, lam = np.empty((m_out, X.shape[1])), np.empty(m_out)
-        with _blas_threads():
-            for j in range(m_out):
-                omega[j], lam[j] = self._optimize_output(j, starts, bounds, estimate,
-                                                         self._objective, sub)
-            self._finalize(omega, lam)
+        self._fit_outputs(starts, bounds, estimate)
         return self
 
-    def _objective(self, phi, j, idx, estimate, fixed_lam):
-        d = self._Xs.shape[1]
-        X, B, ys = self._Xs, self._B, self._Ys[:, j]
-        if idx is not None:
-            X, B, ys = np.ascontiguousarray(X[idx]), B[idx], ys[idx]
-        lam = float(np.exp(phi[d])) if estimate else fixed_lam
-        try:
-            if idx is None:
-                value, g, _ = sgpr(X, B, ys, self._Z, np.exp(phi[:d]), lam, gradient=True)
-            else:  # the exact likelihood of the subsample (see restart_subsample)
-                value, g = concentrated(X, B, ys, np.exp(phi[:d]), lam, self._buf)
-        except np.linalg.LinAlgError:
-            return 1e300, np.zeros(d + 1)
-        if g is None:
-            return 1e300, np.zeros(d + 1)
-        return -value, -g
+    def _evaluate(self, X, B, ys, omega, lam, full):
+        if full:
+            value, g, _ = sgpr(X, B, ys, self._Z, omega, lam, gradient=True)
+            return value, g
+        n = X.shape[0]  # the exact likelihood of the subsample, see restart_subsample
+        buf = self._work.get(n)
+        if buf is None:
+            buf = self._work[n] = np.empty((n, n))
+        return concentrated(X, B, ys, omega, lam, buf)
 
-    def _degenerate(self, j, omega, lam) -> bool:
-        ys = self._Ys[:, j]
-        _, _, post = sgpr(self._Xs, self._B, ys, self._Z, omega, lam, posterior=True)
-        return post["sigma2"] <= 1e-24 * max(float(ys @ ys) / ys.size, 1e-300)
+    def _sigma2_at(self, j, omega, lam) -> float:
+        return sgpr(self._Xs, self._B, self._Ys[:, j], self._Z, omega, lam, posterior=True)[2][
+            "sigma2"]
 
     def _finalize(self, omega_s, lam) -> None:
         m_out = self._Ys.shape[1]
