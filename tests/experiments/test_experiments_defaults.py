@@ -24,7 +24,7 @@ from rehabgp.experiments.config import (
     EXPERIMENT_OVERRIDES,
 )
 from rehabgp.experiments.runner import EXAMPLES, example_config_path
-from rehabgp.gp._core import TREND_CODES
+from rehabgp.gp.trend import TREND_CODES
 from rehabgp.sim import Sensor, simulate
 from rehabgp.sim.plants import METHODS
 

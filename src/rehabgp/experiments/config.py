@@ -19,7 +19,9 @@ from rehabgp.control import COMPENSATIONS, FeedbackLinearization
 from rehabgp.estimators.fte import VARIANTS, FiniteTimeEstimator
 from rehabgp.estimators.sampling import FEATURES, IntegrateAndDump
 from rehabgp.gp import UniversalKriging
-from rehabgp.gp._core import TREND_CODES
+from rehabgp.gp import make_gp
+from rehabgp.gp.sparse import GP_METHODS
+from rehabgp.gp.trend import TREND_CODES
 from rehabgp.robot import RobotParams
 from rehabgp.signals import MultiSine
 from rehabgp.sim import Sensor, simulate
@@ -51,7 +53,8 @@ CONSTRUCTOR_ARGS: dict[tuple[str, str], tuple] = {
     ("identification", "features"): (IntegrateAndDump.samples, "features"),
     ("identification", "log_every"): (simulate, "log_every"),
     **{("gp", k): (UniversalKriging, k)
-       for k in ("trend", "nugget", "n_restarts", "normalize", "theta_bounds")},
+       for k in ("trend", "nugget", "n_restarts", "normalize", "omega_bounds")},
+    **{("gp", k): (make_gp, k) for k in ("method", "n_inducing")},
     **{("controller", k): (FeedbackLinearization, k) for k in ("k1", "k2", "reference")},
 }
 
@@ -83,7 +86,8 @@ _SCHEMA: dict[str, dict] = {
     "identification": {"T": 40.0, "excitation": "tracking", "sample_rate": _C,
                        "features": _C, "split": "random", "test_fraction": 0.3,
                        "log_every": _C},
-    "gp": {k: _C for k in ("trend", "nugget", "n_restarts", "normalize", "theta_bounds")},
+    "gp": {k: _C for k in ("trend", "nugget", "n_restarts", "normalize", "omega_bounds",
+                           "method", "n_inducing")},
     "controller": {"k1": _C, "k2": _C, "reference": _C},
     "control": {"T": 10.0, "compensations": list(COMPENSATIONS), "metric_start": 2.0},
     "limits": {"max_steps": MAX_STEPS, "max_log_bytes": MAX_LOG_BYTES},
@@ -117,6 +121,7 @@ CHOICES = {
     ("identification", "features"): tuple(FEATURES),
     ("identification", "split"): ("random", "forecast"),
     ("gp", "trend"): tuple(TREND_CODES),
+    ("gp", "method"): GP_METHODS,
     ("control", "compensations"): tuple(COMPENSATIONS),
 }
 
@@ -129,7 +134,7 @@ KINDS = {
     ("estimator", "boundary_layer"): "positive",
     ("estimator", "xi0"): "pair",
     ("gp", "nugget"): "nugget",
-    ("gp", "theta_bounds"): "pair",
+    ("gp", "omega_bounds"): "pair",
     ("limits", "max_steps"): "positive",
     ("limits", "max_log_bytes"): "positive",
     ("robot", "params"): "table",

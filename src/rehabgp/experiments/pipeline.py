@@ -46,6 +46,7 @@ class Setup:
     estimator: FiniteTimeEstimator
     sensor: Sensor
     reference: MultiSine
+    gp: object  #: the unfitted GP of [gp] (exact or sparse)
     sim_kwargs: dict = field(default_factory=dict)
 
 
@@ -107,12 +108,7 @@ def run_identification(cfg: dict, setup: Setup | None = None,
     samples = sampler.samples(result, discard_before="bound", features=ident["features"])
     train, test = split_samples(len(samples), ident["test_fraction"], ident["split"],
                                 cfg["experiment"]["seed"])
-    g = cfg["gp"]
-    gp = UniversalKriging(trend=g["trend"], nugget=g["nugget"], n_restarts=g["n_restarts"],
-                          normalize=g["normalize"],
-                          theta_bounds=None if g["theta_bounds"] is None
-                          else tuple(g["theta_bounds"]),
-                          random_state=cfg["experiment"]["seed"])
+    gp = setup.gp
     started = time.perf_counter()
     gp.fit(samples.X[train], samples.Y[train])
     fit_seconds = time.perf_counter() - started
@@ -125,7 +121,7 @@ def run_identification(cfg: dict, setup: Setup | None = None,
             "n_train": int(train.size), "n_test": int(test.size),
             "split": ident["split"],
             "features": list(ident["features"]),
-            "theta": np.asarray(gp.theta_).tolist(), "nugget": np.asarray(gp.nugget_).tolist(),
+            "omega": np.asarray(gp.omega_).tolist(), "nugget": np.asarray(gp.nugget_).tolist(),
         },
         "estimator": {
             "convergence_time_bound": bound,

@@ -23,7 +23,7 @@ from rehabgp.control import FeedbackLinearization
 from rehabgp.dynamics import make_scenario, resolve_reference
 from rehabgp.estimators import FiniteTimeEstimator, IntegrateAndDump
 from rehabgp.experiments.config import _PARAM_KEYS, ConfigError
-from rehabgp.gp import UniversalKriging
+from rehabgp.gp import make_gp
 from rehabgp.robot import RobotParams
 from rehabgp.signals import MultiSine, paper_reference
 from rehabgp.sim import JointLimits, Sensor
@@ -177,9 +177,10 @@ def check_experiment(cfg: dict, *, allow_outside: bool = False, allow_import: bo
     _build(where, "controller", FeedbackLinearization, {"k1": "k1", "k2": "k2"}, k1=c["k1"],
            k2=c["k2"], reference=reference)
     g = cfg["gp"]
-    gp = _build(where, "gp", UniversalKriging, trend=g["trend"], nugget=g["nugget"],
-                n_restarts=g["n_restarts"], normalize=g["normalize"],
-                theta_bounds=None if g["theta_bounds"] is None else tuple(g["theta_bounds"]),
+    gp = _build(where, "gp", make_gp, method=g["method"], n_inducing=g["n_inducing"],
+                trend=g["trend"], nugget=g["nugget"], n_restarts=g["n_restarts"],
+                normalize=g["normalize"],
+                omega_bounds=None if g["omega_bounds"] is None else tuple(g["omega_bounds"]),
                 random_state=seed)
     check_hyper = getattr(gp, "_check_hyper", None)  # UniversalKriging checks at fit time
     if check_hyper is not None:
@@ -230,7 +231,7 @@ def check_experiment(cfg: dict, *, allow_outside: bool = False, allow_import: bo
                       params=params, true_params=true_params, plant=cfg["plant"]["type"],
                       dynamics=dynamics, sensor=sensor, seed=seed)
     return Setup(params, true_params, cfg["plant"]["type"], dynamics, estimator, sensor,
-                 reference, sim_kwargs)
+                 reference, gp, sim_kwargs)
 
 
 def _check_sample_count(where: str, cfg: dict, estimator: FiniteTimeEstimator,
