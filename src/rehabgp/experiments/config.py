@@ -18,8 +18,7 @@ from rehabgp._preflight import MAX_LOG_BYTES, MAX_STEPS
 from rehabgp.control import COMPENSATIONS, FeedbackLinearization
 from rehabgp.estimators.fte import VARIANTS, FiniteTimeEstimator
 from rehabgp.estimators.sampling import FEATURES, IntegrateAndDump
-from rehabgp.gp import UniversalKriging
-from rehabgp.gp import make_gp
+from rehabgp.gp import UniversalKriging, make_gp
 from rehabgp.gp.sparse import GP_METHODS
 from rehabgp.gp.trend import TREND_CODES
 from rehabgp.robot import RobotParams
