@@ -109,17 +109,20 @@ class Scenario(Dynamics):
 def _adapter(fn, with_params: bool):
     """The ``h(t, x, p, s)`` kernel that calls a user's ``fn(t, q, qd[, p])``.
 
-    The slices are views (no copy); ``fn`` may return an array or a 2-tuple.
+    The slices are views (no copy); ``fn`` may return an array or a 2-tuple. The user's Python
+    function is compiled again here, inlined at numba's IR level into the kernel with the
+    loop's error model, so that it is optimised together with the loop like a built-in.
     """
+    inner = njit(inline="always", error_model="numpy")(fn.py_func)
     if with_params:
-        @njit
+        @njit(inline="always", error_model="numpy")
         def h(t, x, p, s):  # pragma: no cover - compiled
-            r = fn(t, x[0:2], x[2:4], p)
+            r = inner(t, x[0:2], x[2:4], p)
             return float(r[0]), float(r[1])
     else:
-        @njit
+        @njit(inline="always", error_model="numpy")
         def h(t, x, p, s):  # pragma: no cover - compiled
-            r = fn(t, x[0:2], x[2:4])
+            r = inner(t, x[0:2], x[2:4])
             return float(r[0]), float(r[1])
     return h
 
