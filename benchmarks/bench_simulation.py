@@ -143,7 +143,7 @@ def main() -> None:
     results = {}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", rg.dynamics.PythonDynamicsWarning)
-        for name, kw in [(n, k) for n, k, _ in rows]:
+        for _, kw, _ in rows:
             kw.setdefault("dynamics", "eq35")
             rg.simulate(0.01, DT, **kw)  # warm-up: compile or load the cached loop
         for name, kw, T in rows:
