@@ -140,23 +140,27 @@ def atomic_write(path: str | Path, write: Callable[[Path], None], suffix: str = 
     return path
 
 
-def _zipinfo(name: str) -> zipfile.ZipInfo:
+def _zipinfo(name: str, compress: bool = True) -> zipfile.ZipInfo:
     info = zipfile.ZipInfo(name, date_time=ZIP_EPOCH)
-    info.compress_type = zipfile.ZIP_DEFLATED
+    info.compress_type = zipfile.ZIP_DEFLATED if compress else zipfile.ZIP_STORED
     info.external_attr = 0o644 << 16
     info.create_system = 3  # "unix", whatever the platform, for identical bytes
     return info
 
 
-def write_npz(fh, arrays: dict[str, np.ndarray]) -> None:
-    """Write ``arrays`` as a compressed npz (readable by ``np.load``) deterministically.
+def write_npz(fh, arrays: dict[str, np.ndarray], compress: bool = True) -> None:
+    """Write ``arrays`` as an npz (readable by ``np.load``) deterministically.
 
     Unlike ``np.savez_compressed``, every member has the same fixed timestamp and attributes,
     and members are written in the order given, so equal arrays give equal bytes.
+    ``compress=False`` stores the members as they are: about 50 times faster to write, for
+    saving a large partial result on the way out of an interrupted run.
     """
-    with zipfile.ZipFile(fh, mode="w", compression=zipfile.ZIP_DEFLATED) as zf:
+    mode = zipfile.ZIP_DEFLATED if compress else zipfile.ZIP_STORED
+    with zipfile.ZipFile(fh, mode="w", compression=mode) as zf:
         for name, value in arrays.items():
-            with zf.open(_zipinfo(f"{name}.npy"), mode="w", force_zip64=True) as member:
+            with zf.open(_zipinfo(f"{name}.npy", compress), mode="w",
+                         force_zip64=True) as member:
                 np.lib.format.write_array(member, np.asanyarray(value), allow_pickle=False)
 
 
@@ -180,11 +184,11 @@ def rewrite_npz_deterministic(path: str | Path) -> Path:
 
 
 def save_container(path: str | Path, kind: str, version: int, metadata: dict,
-                   arrays: dict[str, np.ndarray]) -> Path:
+                   arrays: dict[str, np.ndarray], compress: bool = True) -> Path:
     """Save arrays and JSON metadata in an npz tagged with a format name and version.
 
-    The file is written atomically and deterministically (see :func:`write_npz`); a missing
-    destination folder is created.
+    The file is written atomically and deterministically (see :func:`write_npz`, also for
+    ``compress``); a missing destination folder is created.
     """
     header = {"format": kind, "format_version": version}
     payload = {"header": np.array(json.dumps(header)),
@@ -193,7 +197,7 @@ def save_container(path: str | Path, kind: str, version: int, metadata: dict,
 
     def write(tmp: Path) -> None:
         with open(tmp, "wb") as fh:
-            write_npz(fh, payload)
+            write_npz(fh, payload, compress)
 
     return atomic_write(path, write, suffix=".npz")
 

@@ -101,11 +101,18 @@ def _plan_simulate(args: argparse.Namespace):
 
     def run() -> None:
         with output_transaction(out, args.force, SIMULATE_OUTPUTS) as staging:
-            result = rg.simulate(
-                args.T, args.dt, dynamics=args.dynamics, controller=controller,
-                estimator=estimator, sensor=sensor, control_dt=args.control_dt,
-                torque_limit=args.torque_limit, log_every=args.log_every, seed=args.seed,
-                method=args.method, progress=not args.quiet)
+            try:
+                result = rg.simulate(
+                    args.T, args.dt, dynamics=args.dynamics, controller=controller,
+                    estimator=estimator, sensor=sensor, control_dt=args.control_dt,
+                    torque_limit=args.torque_limit, log_every=args.log_every, seed=args.seed,
+                    method=args.method, progress=not args.quiet)
+            except (rg.SimulationDiverged, rg.SimulationInterrupted) as exc:
+                # the output folder keeps the earlier run; what was simulated goes beside it
+                partial = exc.result.save(out.with_name(out.name + ".partial.npz"),
+                                          compress=False)
+                exc.args = (f"{exc.args[0]}; the partial result is in {partial}",)
+                raise
             result.save(staging / "result.npz")
             result.to_csv(staging / "result.csv")
             result.plot(staging / "states.png")
@@ -280,8 +287,9 @@ def _report(exc: BaseException, debug: bool, validating: bool) -> int:
         traceback.print_exception(exc, file=sys.stderr)
     hint = "rerun with --debug for the traceback"
     if isinstance(exc, KeyboardInterrupt):
-        line, code = ("interrupted; nothing was written (an earlier run in --out is intact)",
-                      EXIT_INTERRUPTED)
+        done = f"{exc}; " if str(exc) else ""
+        line, code = (f"interrupted: {done}--out was not changed (an earlier run in it is "
+                      f"intact)", EXIT_INTERRUPTED)
     elif isinstance(exc, SimulationDiverged):
         line, code = f"run failed: {exc}", EXIT_FAILED
     elif isinstance(exc, UserCodeError):

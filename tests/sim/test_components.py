@@ -310,3 +310,62 @@ def test_a_second_process_loads_the_composed_loop_from_the_disk_cache(tmp_path):
 def test_compose_reports_a_missing_slot():
     with pytest.raises(ValueError, match="no component supplies the loop slot"):
         compose_loop({"controller": PDGravity()})
+
+
+# --- the resumable Simulation --------------------------------------------------------------
+def test_a_simulation_advanced_in_pieces_equals_one_run_bit_for_bit():
+    kw = dict(dynamics="eq35", controller=FL(), estimator=rg.FiniteTimeEstimator(),
+              control_dt=1e-3, sensor=rg.Sensor(noise_qd=0.01), sampler=rg.IntegrateAndDump(10.0))
+    whole = rg.simulate(3.0, 1e-4, **kw)
+    sim = rg.Simulation(3.0, 1e-4, **kw)
+    assert sim.result().status == "running" and len(sim.result()) == 0
+    pieces = []
+    while not sim.done:
+        pieces.append(sim.advance(0.37))
+    assert sum(pieces) == sim.n_ticks == 3000 and pieces[0] == 370
+    np.testing.assert_array_equal(sim.result().log, whole.log)
+    np.testing.assert_array_equal(sim.result().samples, whole.samples)
+    assert sim.result().status == "ok" and sim.time == pytest.approx(3.0)
+
+
+def test_replacing_a_component_between_segments_reuses_the_loop():
+    sim = rg.Simulation(1.0, 1e-4, dynamics="eq35", controller=FL(compensation="none"),
+                        control_dt=1e-3)
+    sim.advance(0.5)
+    with pytest.raises(ValueError, match="same kernels"):
+        sim.replace("compensation", rg.control.OracleCompensation())
+    with pytest.raises(ValueError, match="kind must be one of"):
+        sim.replace("integrator", rg.control.NoCompensation())
+    # a controller with other gains has the same kernels: the loop is reused
+    sim.replace("controller", FL(k1=200.0, k2=30.0))
+    sim.advance()
+    r = sim.result()
+    e = np.abs(r.q - 0.1 * np.sin(2 * r.t)[:, None]).max(axis=1)
+    assert e[r.t > 0.9].max() < e[(r.t > 0.4) & (r.t < 0.5)].max()
+
+
+def test_ctrl_c_stops_a_long_run_within_a_second_and_keeps_the_partial_result(tmp_path):
+    import signal
+    import time
+
+    out = tmp_path / "out"
+    # compile (or load) the CLI's loop here first, so the child loads it from the disk cache
+    rg.simulate(0.01, 1e-4, dynamics="eq35", controller=FL(), estimator=rg.FiniteTimeEstimator(),
+                control_dt=1e-3)
+    proc = subprocess.Popen([sys.executable, "-m", "rehabgp.cli", "simulate", "--T", "2000",
+                             "--dt", "1e-4", "--control-dt", "1e-3", "--out", str(out),
+                             "--quiet"], stderr=subprocess.PIPE, text=True)
+    deadline = time.perf_counter() + 120.0
+    while not any(tmp_path.glob(".out.tmp-*")) and time.perf_counter() < deadline:
+        time.sleep(0.1)  # the staging folder appears once the checks passed and the run starts
+    time.sleep(2.0)  # load the loop from the cache and simulate a while
+    sent = time.perf_counter()
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=30)
+    waited = time.perf_counter() - sent
+    assert proc.returncode == 130, err
+    assert waited < 1.5, waited
+    assert "interrupted" in err and "partial result" in err, err
+    partial = rg.SimulationResult.load(tmp_path / "out.partial.npz")
+    assert len(partial) > 100 and partial.status == "interrupted"
+    assert not out.exists() or not any(out.iterdir())

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import rehabgp as rg
-from rehabgp.sim.runner import CHUNK_TICKS
+from rehabgp.sim.runner import CHUNK_MIN_TICKS
 
 FL = rg.FeedbackLinearization
 
@@ -31,9 +31,10 @@ def test_same_seed_gives_bitwise_identical_arrays():
 def test_noise_stream_does_not_depend_on_chunking(monkeypatch):
     sensor = rg.Sensor(noise_q=1e-3)
     a = _run(T=0.5, sensor=sensor, seed=3)
-    monkeypatch.setattr("rehabgp.sim.runner.CHUNK_TICKS", 37)
+    monkeypatch.setattr("rehabgp.sim.runner.CHUNK_MIN_TICKS", 37)
+    monkeypatch.setattr("rehabgp.sim.runner.CHUNK_MAX_TICKS", 37)
     b = _run(T=0.5, sensor=sensor, seed=3)
-    assert CHUNK_TICKS != 37
+    assert CHUNK_MIN_TICKS != 37
     np.testing.assert_array_equal(a.log, b.log)
 
 

@@ -13,10 +13,12 @@ import math
 import numpy as np
 from numba import njit
 
+from rehabgp._preflight import check_estimator_step
 from rehabgp._validation import as_array, check_choice, check_int, check_real
 from rehabgp.estimators import diagnostics as D
 from rehabgp.robot import kernels as K
 from rehabgp.sim.components import Estimator
+from rehabgp.sim.sensor import JointLimits
 
 __all__ = ["FiniteTimeEstimator"]
 
@@ -187,6 +189,14 @@ class FiniteTimeEstimator(Estimator):
         # xi0 defaults to the first (noise-free) velocity, so that psi0 = 0
         xi = ctx.x0[2:] if self.xi0 is None else self.xi0
         return np.array([xi[0], xi[1], 0.0, 0.0])
+
+    def check_rate(self, control_dt: float) -> None:
+        """The explicit-Euler conditions of :func:`rehabgp._preflight.check_estimator_step`:
+        ``kd dt < 2`` (warned from 1) and a switching step ``nu dt`` below a tenth of the
+        default joint-rate envelope."""
+        check_estimator_step(self.kd, self.nu, control_dt,
+                             {"kd": "kd", "nu": "nu", "control_dt": "control_dt"},
+                             JointLimits().qd_max[0])
 
     def convergence_bound(self, result) -> float:
         """Lemma-1 bound for a run, from its first logged error ``result.psi[0]``, in s."""

@@ -15,6 +15,8 @@ _EXPORTS = {
     "SimulationDiverged": "rehabgp.sim.result",
     "SimulationResult": "rehabgp.sim.result",
     "simulate": "rehabgp.sim.runner",
+    "Simulation": "rehabgp.sim.runner",
+    "SimulationInterrupted": "rehabgp.sim.runner",
 }
 
 __all__ = sorted(_EXPORTS)

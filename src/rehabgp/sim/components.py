@@ -190,6 +190,11 @@ class Estimator(Component):
         """Time from the start of ``result`` after which the theory guarantees the output, s."""
         return 0.0
 
+    def check_rate(self, control_dt: float) -> None:
+        """Refuse (ValueError) or warn about a period at which the discretised estimator is
+        unstable or meaningless; called by :func:`rehabgp.simulate` before anything runs."""
+        return None
+
 
 class Compensation(Component):
     """Source of the compensation term ``c`` that the controller subtracts (an estimate of h).

@@ -8,6 +8,7 @@ import time
 import numpy as np
 
 from rehabgp import __version__
+from rehabgp._preflight import MAX_LOG_BYTES, MAX_STEPS, check_budget, ticks
 from rehabgp._progress import Progress
 from rehabgp._validation import as_array, check_int, check_real, describe
 from rehabgp.control import ZeroTorque
@@ -31,10 +32,7 @@ from rehabgp.sim.sensor import JointLimits, Sensor
 from rehabgp.sim.supervisors import TorqueLimit
 from rehabgp.sim.workspace import LoopModel, new_data
 
-__all__ = ["simulate"]
-
-#: control ticks per compiled chunk: bounds the noise buffer and sets the progress granularity
-CHUNK_TICKS = 50_000
+__all__ = ["Simulation", "SimulationInterrupted", "simulate"]
 
 
 def _resolve_plant(plant, true_params: RobotParams) -> Plant:
@@ -105,6 +103,8 @@ def simulate(
     log_every: int = 1,
     seed: int = 0,
     progress: bool = False,
+    max_steps: float = MAX_STEPS,
+    max_log_bytes: float = MAX_LOG_BYTES,
 ) -> SimulationResult:
     """Simulate the robot in closed loop with a fixed-step integrator.
 
@@ -167,6 +167,10 @@ def simulate(
         Seed of the sensor-noise generator; same inputs and seed give identical arrays.
     progress : bool
         Show a progress bar on stderr when the run takes more than a second.
+    max_steps, max_log_bytes : float
+        Caps on the integration steps (``T / dt``) and on the memory of the log
+        (:data:`rehabgp._preflight.MAX_STEPS`, :data:`~rehabgp._preflight.MAX_LOG_BYTES`); a
+        run above them is refused before anything is allocated.
 
     Returns
     -------
@@ -177,153 +181,342 @@ def simulate(
     SimulationDiverged
         If the state becomes non-finite or leaves ``joint_limits``; the partial result is
         attached as ``exc.result``.
+    SimulationInterrupted
+        On Ctrl-C (the compiled loop returns to Python several times a second); the partial
+        result is attached as ``exc.result``.
+
+    See Also
+    --------
+    Simulation : the same run, advanced piece by piece (for example to update a learned model
+        between segments).
     """
-    dt = check_real("dt", dt, low=0.0, low_inclusive=False)
-    T = check_real("T", T, low=0.0, low_inclusive=False)
-    if T < dt:
-        raise ValueError(f"T must be >= dt = {dt}, got {T}")
-    t0 = check_real("t0", t0)
-    control_dt = dt if control_dt is None else check_real(
-        "control_dt", control_dt, low=0.0, low_inclusive=False)
-    nsub = round(control_dt / dt)
-    if nsub < 1 or abs(nsub * dt - control_dt) > 1e-9 * control_dt:
-        raise ValueError(f"control_dt must be a whole multiple of dt = {dt}, got {control_dt}")
-    control_dt = nsub * dt
-    n_ticks = math.floor(T / control_dt + 1e-9)
-    if n_ticks < 1:
-        raise ValueError(f"T must be >= control_dt = {control_dt}, got {T}")
-    integrator = make_integrator(method)
-    log_every = check_int("log_every", log_every, low=1)
-    seed = check_int("seed", seed, low=0)
-    q0 = as_array("q0", q0, shape=(2,))
-    qd0 = as_array("qd0", qd0, shape=(2,))
+    return Simulation(
+        T, dt, params=params, true_params=true_params, plant=plant, dynamics=dynamics,
+        dynamics_options=dynamics_options, controller=controller, estimator=estimator,
+        sensor=sensor, sampler=sampler, control_dt=control_dt, torque_limit=torque_limit,
+        supervisor=supervisor, joint_limits=joint_limits, q0=q0, qd0=qd0, t0=t0,
+        method=method, log_every=log_every, seed=seed, max_steps=max_steps,
+        max_log_bytes=max_log_bytes,
+    ).run(progress=progress)
 
-    params = RobotParams.coerce(params)
-    true_params = params if true_params is None else RobotParams.coerce(true_params,
-                                                                          "true_params")
-    plant = _resolve_plant(plant, true_params)
-    h = make_scenario(dynamics, plant.params, **(dynamics_options or {}))
 
-    if controller is not None and not isinstance(controller, Controller):
-        raise TypeError(f"controller must be a Controller (for example FeedbackLinearization), "
-                        f"got {describe(controller)}")
-    if estimator is not None and not isinstance(estimator, Estimator):
-        raise TypeError(f"estimator must be an Estimator (for example FiniteTimeEstimator), "
-                        f"got {describe(estimator)}")
-    ctrl = ZeroTorque() if controller is None else controller
-    if ctrl.compensation.needs_estimator and estimator is None:
-        raise ValueError(f"controller compensation {ctrl.compensation.name!r} needs an "
-                         f"estimator")
-    sensor = Sensor() if sensor is None else sensor
-    if not isinstance(sensor, Sensor):
-        raise TypeError(f"sensor must be a Sensor, got {describe(sensor)}")
-    joint_limits = JointLimits() if joint_limits is None else joint_limits
-    if not isinstance(joint_limits, JointLimits):
-        raise TypeError(f"joint_limits must be a JointLimits, got {describe(joint_limits)}")
-    if sampler is not None and not isinstance(sampler, IntegrateAndDump):
-        raise TypeError(f"sampler must be an IntegrateAndDump, got {describe(sampler)}")
-    if sampler is not None and estimator is None:
-        raise ValueError("a sampler needs an estimator whose output it averages")
-    if supervisor is None:
-        supervisor = TorqueLimit(torque_limit)
-    elif torque_limit is not None:
-        raise ValueError("give torque_limit or a supervisor, not both")
-    elif not isinstance(supervisor, Supervisor):
-        raise TypeError(f"supervisor must be a Supervisor, got {describe(supervisor)}")
+#: wall-clock time one compiled chunk aims at, s: Ctrl-C is seen between chunks
+CHUNK_SECONDS = 0.2
+#: bounds of the chunk length in control ticks (the first chunk is the smallest)
+CHUNK_MIN_TICKS, CHUNK_MAX_TICKS = 1_000, 1_000_000
 
-    x0 = np.concatenate([q0, qd0])
-    for i in range(2):
-        if not (joint_limits.q_min[i] <= q0[i] <= joint_limits.q_max[i]) or \
-                abs(qd0[i]) > joint_limits.qd_max[i]:
-            raise ValueError(f"initial state q0={q0.tolist()}, qd0={qd0.tolist()} is outside "
-                             f"the joint limits {joint_limits.to_dict()}")
+_NAMES = {"T": "T", "dt": "dt", "control_dt": "control_dt"}
 
-    compiled = plant.compiled_integration() and isinstance(h, Dynamics)
-    components = {
-        "dynamics": h if isinstance(h, Dynamics) else zero(plant.params),
-        "estimator": NoEstimator() if estimator is None else estimator,
-        "compensation": ctrl.compensation, "controller": ctrl, "supervisor": supervisor,
-        "integrator": integrator,
-    }
-    ctx = LoopContext(params, plant.params, dt, control_dt, t0, x0)
-    p = {kind: comp.params(ctx) for kind, comp in components.items()}
-    states = {kind: np.array(comp.initial_state(ctx), dtype=float)
-              for kind, comp in components.items()}
-    mod = compose_loop(components)
 
-    sample_every = sampler.window_ticks(control_dt) if sampler is not None else 0
-    n_samples = n_ticks // sample_every if sample_every else 0
-    m = LoopModel(
-        dt=dt, t0=t0, nsub=nsub, log_every=log_every, sample_every=sample_every,
-        noisy=sensor.noisy, mv_nom=params.packed(), mv_true=plant.params.packed(),
-        noise_std=sensor.std(), resolution=sensor.resolution(),
-        q_min=np.array(joint_limits.q_min), q_max=np.array(joint_limits.q_max),
-        qd_max=np.array(joint_limits.qd_max))
-    d = new_data(x0, states, -(-n_ticks // log_every), n_samples)
-    rng = np.random.default_rng(seed)
-    args = (p["estimator"], p["compensation"], p["controller"], p["supervisor"])
-    if not compiled:
-        h_fn = (_kernel_h(h, p["dynamics"], d.dyn_s) if isinstance(h, Dynamics)
-                else _checked_h(h))
+class SimulationInterrupted(KeyboardInterrupt):
+    """A run stopped by Ctrl-C; ``result`` holds everything logged up to then."""
 
-    metadata = {
-        "rehabgp_version": __version__,
-        "T": T, "dt": dt, "control_dt": control_dt, "t0": t0, "n_ticks": n_ticks,
-        "method": integrator.name, "log_every": log_every, "seed": seed,
-        "q0": q0.tolist(), "qd0": qd0.tolist(),
-        "params": params.to_dict(), "plant": plant.to_dict(),
-        "dynamics": h.to_dict() if isinstance(h, Dynamics) else
-        {"name": getattr(dynamics, "__name__", str(dynamics)), "callable": True},
-        "controller": controller.to_dict() if controller is not None else None,
-        "estimator": estimator.to_dict() if estimator is not None else None,
-        "sensor": sensor.to_dict(), "sampler": sampler.to_dict() if sampler else None,
-        "supervisor": supervisor.to_dict(), "integrator": integrator.to_dict(),
-        "torque_limit": getattr(supervisor, "tau_max", np.full(2, np.inf)).tolist(),
-        "joint_limits": joint_limits.to_dict(),
-        "loop": "compiled" if compiled else "python", "loop_key": mod.key,
-    }
+    def __init__(self, message: str, result: SimulationResult) -> None:
+        super().__init__(message)
+        self.result = result
 
-    bar = Progress(total=n_ticks * control_dt, enabled=progress, label="simulate")
-    started = time.perf_counter()
-    status = L.STATUS_OK
-    done = 0
-    count = d.count[0]
-    while done < n_ticks and status == L.STATUS_OK:
-        n = min(CHUNK_TICKS, n_ticks - done)
-        noise = rng.standard_normal((n, 4)) if sensor.noisy else np.zeros((1, 4))
-        if compiled:
-            status = mod.run_chunk(n, m, d, noise, p["dynamics"], *args)
-        else:
-            for k in range(n):
-                t = mod.py_tick_time(m, d)
-                x = d.x.copy()
-                h1, h2 = h_fn(t, x[:2], x[2:])
-                tau = mod.py_control_tick(t, m, d, noise[k] if sensor.noisy else noise[0], h1, h2,
-                                       *args)
-                mod.py_advance_dynamics(t, m, d, p["dynamics"])
-                d.x[:] = plant.advance(t, x, np.array(tau), nsub, dt, integrator.name, h_fn)
-                status = mod.py_check_state(m, d)
-                if status != L.STATUS_OK:
-                    break
-        done = int(count["tick"])
-        bar.update(done * control_dt)
-    bar.close()
-    metadata["wall_seconds"] = time.perf_counter() - started
-    metadata["n_saturated_ticks"] = int(count["sat"])
 
-    result = SimulationResult(d.log[: count["rec"]].copy(),
-                              d.samples[: count["samp"]].copy() if sampler else None, metadata)
-    if status != L.STATUS_OK:
-        t_fail = t0 + int(count["tick"]) * nsub * dt
-        state = d.x.copy()
-        why = ("the state became non-finite" if status == L.STATUS_NONFINITE
-               else f"the state left the joint limits {joint_limits.to_dict()}")
-        metadata["status"] = "diverged"
-        raise SimulationDiverged(
-            f"simulation diverged at t = {t_fail:.6g} s: {why} "
-            f"(q = {state[:2].tolist()}, qd = {state[2:].tolist()})",
-            t_fail, state, result)
-    metadata["status"] = "ok"
-    if estimator is not None:
-        estimator.diagnose(result, stacklevel=3)
-    return result
+class Simulation:
+    """A closed-loop run that can be advanced piece by piece and resumed.
+
+    Takes the arguments of :func:`simulate` (which is ``Simulation(...).run()``); everything
+    is validated and allocated at construction, nothing runs until :meth:`advance` or
+    :meth:`run`. Between two calls a component can be replaced by another with the same
+    kernels (:meth:`replace`), for example a GP compensation whose model was updated with the
+    samples of the last segment: the compiled loop is reused.
+
+    Examples
+    --------
+    >>> sim = Simulation(10.0, 1e-4, dynamics="eq35", controller=FeedbackLinearization())
+    >>> while not sim.done:
+    ...     sim.advance(0.5)        # simulate the next half second
+    >>> result = sim.result()
+    """
+
+    def __init__(
+        self,
+        T: float,
+        dt: float = 1e-4,
+        *,
+        params: RobotParams | None = None,
+        true_params: RobotParams | None = None,
+        plant=None,
+        dynamics="zero",
+        dynamics_options: dict | None = None,
+        controller: Controller | None = None,
+        estimator: Estimator | None = None,
+        sensor: Sensor | None = None,
+        sampler: IntegrateAndDump | None = None,
+        control_dt: float | None = None,
+        torque_limit=None,
+        supervisor: Supervisor | None = None,
+        joint_limits: JointLimits | None = None,
+        q0=(0.0, 0.0),
+        qd0=(0.0, 0.0),
+        t0: float = 0.0,
+        method="rk4",
+        log_every: int = 1,
+        seed: int = 0,
+        max_steps: float = MAX_STEPS,
+        max_log_bytes: float = MAX_LOG_BYTES,
+    ) -> None:
+        dt = check_real("dt", dt, low=0.0, low_inclusive=False)
+        T = check_real("T", T, low=0.0, low_inclusive=False)
+        if T < dt:
+            raise ValueError(f"T must be >= dt = {dt}, got {T}")
+        t0 = check_real("t0", t0)
+        steps, n_ticks = ticks(T, dt, control_dt, _NAMES)
+        control_dt = dt if control_dt is None else control_dt
+        nsub = round(control_dt / dt)
+        control_dt = nsub * dt
+        integrator = make_integrator(method)
+        log_every = check_int("log_every", log_every, low=1)
+        check_budget([(f"T = {T!r} at dt = {dt!r}", steps, n_ticks, log_every)],
+                     {"max_steps": "max_steps", "max_log_bytes": "max_log_bytes"},
+                     check_real("max_steps", max_steps, low=1.0),
+                     check_real("max_log_bytes", max_log_bytes, low=1.0))
+        seed = check_int("seed", seed, low=0)
+        q0 = as_array("q0", q0, shape=(2,))
+        qd0 = as_array("qd0", qd0, shape=(2,))
+
+        params = RobotParams.coerce(params)
+        true_params = params if true_params is None else RobotParams.coerce(true_params,
+                                                                              "true_params")
+        plant = _resolve_plant(plant, true_params)
+        h = make_scenario(dynamics, plant.params, **(dynamics_options or {}))
+
+        if controller is not None and not isinstance(controller, Controller):
+            raise TypeError(f"controller must be a Controller (for example FeedbackLinearization), "
+                            f"got {describe(controller)}")
+        if estimator is not None and not isinstance(estimator, Estimator):
+            raise TypeError(f"estimator must be an Estimator (for example FiniteTimeEstimator), "
+                            f"got {describe(estimator)}")
+        ctrl = ZeroTorque() if controller is None else controller
+        if ctrl.compensation.needs_estimator and estimator is None:
+            raise ValueError(f"controller compensation {ctrl.compensation.name!r} needs an "
+                             f"estimator")
+        sensor = Sensor() if sensor is None else sensor
+        if not isinstance(sensor, Sensor):
+            raise TypeError(f"sensor must be a Sensor, got {describe(sensor)}")
+        joint_limits = JointLimits() if joint_limits is None else joint_limits
+        if not isinstance(joint_limits, JointLimits):
+            raise TypeError(f"joint_limits must be a JointLimits, got {describe(joint_limits)}")
+        if sampler is not None and not isinstance(sampler, IntegrateAndDump):
+            raise TypeError(f"sampler must be an IntegrateAndDump, got {describe(sampler)}")
+        if sampler is not None and estimator is None:
+            raise ValueError("a sampler needs an estimator whose output it averages")
+        if supervisor is None:
+            supervisor = TorqueLimit(torque_limit)
+        elif torque_limit is not None:
+            raise ValueError("give torque_limit or a supervisor, not both")
+        elif not isinstance(supervisor, Supervisor):
+            raise TypeError(f"supervisor must be a Supervisor, got {describe(supervisor)}")
+
+        x0 = np.concatenate([q0, qd0])
+        for i in range(2):
+            if not (joint_limits.q_min[i] <= q0[i] <= joint_limits.q_max[i]) or \
+                    abs(qd0[i]) > joint_limits.qd_max[i]:
+                raise ValueError(f"initial state q0={q0.tolist()}, qd0={qd0.tolist()} is outside "
+                                 f"the joint limits {joint_limits.to_dict()}")
+
+        if estimator is not None:
+            estimator.check_rate(control_dt)
+        compiled = plant.compiled_integration() and isinstance(h, Dynamics)
+        components = {
+            "dynamics": h if isinstance(h, Dynamics) else zero(plant.params),
+            "estimator": NoEstimator() if estimator is None else estimator,
+            "compensation": ctrl.compensation, "controller": ctrl, "supervisor": supervisor,
+            "integrator": integrator,
+        }
+        ctx = LoopContext(params, plant.params, dt, control_dt, t0, x0)
+        p = {kind: comp.params(ctx) for kind, comp in components.items()}
+        states = {kind: np.array(comp.initial_state(ctx), dtype=float)
+                  for kind, comp in components.items()}
+        mod = compose_loop(components)
+
+        sample_every = sampler.window_ticks(control_dt) if sampler is not None else 0
+        n_samples = n_ticks // sample_every if sample_every else 0
+        m = LoopModel(
+            dt=dt, t0=t0, nsub=nsub, log_every=log_every, sample_every=sample_every,
+            noisy=sensor.noisy, mv_nom=params.packed(), mv_true=plant.params.packed(),
+            noise_std=sensor.std(), resolution=sensor.resolution(),
+            q_min=np.array(joint_limits.q_min), q_max=np.array(joint_limits.q_max),
+            qd_max=np.array(joint_limits.qd_max))
+        d = new_data(x0, states, -(-n_ticks // log_every), n_samples)
+        rng = np.random.default_rng(seed)
+        h_fn = None
+        if not compiled:
+            h_fn = (_kernel_h(h, p["dynamics"], d.dyn_s) if isinstance(h, Dynamics)
+                    else _checked_h(h))
+
+        metadata = {
+            "rehabgp_version": __version__,
+            "T": T, "dt": dt, "control_dt": control_dt, "t0": t0, "n_ticks": n_ticks,
+            "method": integrator.name, "log_every": log_every, "seed": seed,
+            "q0": q0.tolist(), "qd0": qd0.tolist(),
+            "params": params.to_dict(), "plant": plant.to_dict(),
+            "dynamics": h.to_dict() if isinstance(h, Dynamics) else
+            {"name": getattr(dynamics, "__name__", str(dynamics)), "callable": True},
+            "controller": controller.to_dict() if controller is not None else None,
+            "estimator": estimator.to_dict() if estimator is not None else None,
+            "sensor": sensor.to_dict(), "sampler": sampler.to_dict() if sampler else None,
+            "supervisor": supervisor.to_dict(), "integrator": integrator.to_dict(),
+            "torque_limit": getattr(supervisor, "tau_max", np.full(2, np.inf)).tolist(),
+            "joint_limits": joint_limits.to_dict(),
+            "loop": "compiled" if compiled else "python", "loop_key": mod.key,
+        }
+
+        self._mod, self._m, self._d, self._p, self._rng = mod, m, d, p, rng
+        self._components, self._ctx, self._h_fn, self._plant = components, ctx, h_fn, plant
+        self._sensor, self._estimator, self._sampler = sensor, estimator, sampler
+        self._joint_limits, self._integrator = joint_limits, integrator
+        self.n_ticks, self.control_dt, self.compiled, self.metadata = (
+            n_ticks, control_dt, compiled, metadata)
+        self._status, self._wall = L.STATUS_OK, 0.0
+
+    # --- progress ------------------------------------------------------------------------
+    @property
+    def ticks_done(self) -> int:
+        """Control ticks simulated so far."""
+        return int(self._d.count[0]["tick"])
+
+    @property
+    def time(self) -> float:
+        """Simulated time of the next tick, s."""
+        return self.metadata["t0"] + self.ticks_done * self.control_dt
+
+    @property
+    def done(self) -> bool:
+        """Whether the run reached its end or stopped."""
+        return self.ticks_done >= self.n_ticks or self._status != L.STATUS_OK
+
+    @property
+    def state(self) -> np.ndarray:
+        """Current true state ``[q1, q2, qd1, qd2]`` (a copy)."""
+        return self._d.x.copy()
+
+    def component(self, kind: str):
+        """The component of ``kind`` ("dynamics", "estimator", "compensation", ...)."""
+        return self._components[kind]
+
+    def replace(self, kind: str, component, keep_state: bool = False) -> None:
+        """Use ``component`` for ``kind`` from the next tick on.
+
+        It must supply the same kernels as the one it replaces (so the compiled loop stays the
+        same); its parameters may differ in values and array sizes. Its state is reset to its
+        :meth:`~rehabgp.sim.components.Component.initial_state` unless ``keep_state``.
+        """
+        old = self._components.get(kind)
+        if old is None or kind == "integrator":
+            raise ValueError(f"kind must be one of {sorted(set(self._components) - {'integrator'})}"
+                             f", got {kind!r}")
+        if component.checked_kernels() != old.checked_kernels():
+            raise ValueError(f"the new {kind} must have the same kernels as the old "
+                             f"({type(old).__name__}); build a new Simulation instead")
+        self._components[kind] = component
+        self._p[kind] = component.params(self._ctx)
+        if kind == "compensation":
+            self._components["controller"].compensation = component
+        if not keep_state:
+            field = _STATE_FIELD[kind]
+            self._d = self._d._replace(
+                **{field: np.array(component.initial_state(self._ctx), dtype=float)})
+
+    # --- running -------------------------------------------------------------------------
+    def advance(self, duration: float | None = None, progress=None) -> int:
+        """Simulate ``duration`` more seconds (whole control ticks; to the end if None).
+
+        Returns the number of ticks run. Stops early, without raising, when the state diverges
+        (see :meth:`run` and :meth:`result`). Ctrl-C raises :class:`SimulationInterrupted`
+        with the partial result within about ``CHUNK_SECONDS`` of wall time.
+        """
+        remaining = self.n_ticks - self.ticks_done
+        if duration is not None:
+            duration = check_real("duration", duration, low=0.0)
+            remaining = min(remaining, math.floor(duration / self.control_dt + 1e-9))
+        start, target = self.ticks_done, self.ticks_done + remaining
+        chunk = CHUNK_MIN_TICKS
+        try:
+            while self.ticks_done < target and self._status == L.STATUS_OK:
+                n = min(chunk, target - self.ticks_done)
+                began = time.perf_counter()
+                self._run_ticks(n)
+                elapsed = time.perf_counter() - began
+                self._wall += elapsed
+                # aim each chunk at CHUNK_SECONDS of wall time, so that Ctrl-C is seen soon
+                chunk = int(min(CHUNK_MAX_TICKS, max(CHUNK_MIN_TICKS, n * CHUNK_SECONDS
+                                                     / max(elapsed, 1e-6))))
+                if progress is not None:
+                    progress.update(self.ticks_done * self.control_dt)
+        except KeyboardInterrupt:
+            partial = self._partial()
+            partial.metadata["status"] = "interrupted"
+            raise SimulationInterrupted(
+                f"simulation interrupted at t = {self.time:.6g} s", partial) from None
+        return self.ticks_done - start
+
+    def _run_ticks(self, n: int) -> None:
+        mod, m, d, p = self._mod, self._m, self._d, self._p
+        args = (p["estimator"], p["compensation"], p["controller"], p["supervisor"])
+        noisy = self._sensor.noisy
+        noise = self._rng.standard_normal((n, 4)) if noisy else np.zeros((1, 4))
+        if self.compiled:
+            self._status = mod.run_chunk(n, m, d, noise, p["dynamics"], *args)
+            return
+        h_fn, nsub, dt = self._h_fn, m.nsub, m.dt
+        for k in range(n):
+            t = mod.py_tick_time(m, d)
+            x = d.x.copy()
+            h1, h2 = h_fn(t, x[:2], x[2:])
+            tau = mod.py_control_tick(t, m, d, noise[k] if noisy else noise[0], h1, h2, *args)
+            mod.py_advance_dynamics(t, m, d, p["dynamics"])
+            d.x[:] = self._plant.advance(t, x, np.array(tau), nsub, dt, self._integrator.name,
+                                         h_fn)
+            self._status = mod.py_check_state(m, d)
+            if self._status != L.STATUS_OK:
+                return
+
+    def _partial(self) -> SimulationResult:
+        count, d = self._d.count[0], self._d
+        metadata = dict(self.metadata, wall_seconds=self._wall,
+                        n_saturated_ticks=int(count["sat"]))
+        return SimulationResult(d.log[: count["rec"]].copy(),
+                                d.samples[: count["samp"]].copy() if self._sampler else None,
+                                metadata)
+
+    def result(self) -> SimulationResult:
+        """Everything logged so far, with ``metadata["status"]`` ("ok", "diverged" or
+        "running")."""
+        res = self._partial()
+        res.metadata["status"] = ("diverged" if self._status != L.STATUS_OK
+                                  else "ok" if self.ticks_done >= self.n_ticks else "running")
+        return res
+
+    def run(self, progress: bool = False) -> SimulationResult:
+        """Advance to the end and return the result (what :func:`simulate` does).
+
+        Raises :class:`SimulationDiverged` with the partial result if the state diverged; runs
+        the estimator's :meth:`~rehabgp.sim.components.Estimator.diagnose` on a finished run.
+        """
+        bar = Progress(total=self.n_ticks * self.control_dt, enabled=progress, label="simulate")
+        try:
+            self.advance(progress=bar)
+        finally:
+            bar.close()
+        result = self.result()
+        if self._status != L.STATUS_OK:
+            t_fail = self.metadata["t0"] + self.ticks_done * self.control_dt
+            state = self._d.x.copy()
+            why = ("the state became non-finite" if self._status == L.STATUS_NONFINITE
+                   else f"the state left the joint limits {self._joint_limits.to_dict()}")
+            raise SimulationDiverged(
+                f"simulation diverged at t = {t_fail:.6g} s: {why} "
+                f"(q = {state[:2].tolist()}, qd = {state[2:].tolist()})",
+                t_fail, state, result)
+        if self._estimator is not None:
+            self._estimator.diagnose(result, stacklevel=4)
+        return result
+
+
+_STATE_FIELD = {"dynamics": "dyn_s", "estimator": "est_s", "compensation": "comp_s",
+                "controller": "ctrl_s", "supervisor": "sup_s"}
