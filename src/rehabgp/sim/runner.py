@@ -382,8 +382,9 @@ class Simulation:
 
     @property
     def time(self) -> float:
-        """Simulated time of the next tick, s."""
-        return self.metadata["t0"] + self.ticks_done * self.control_dt
+        """Simulated time of the next tick, s (the expression of ``loop.tick_time``, which IEEE
+        arithmetic evaluates identically in Python)."""
+        return self._m.t0 + (self.ticks_done * self._m.nsub) * self._m.dt
 
     @property
     def done(self) -> bool:
@@ -505,7 +506,7 @@ class Simulation:
             bar.close()
         result = self.result()
         if self._status != L.STATUS_OK:
-            t_fail = self.metadata["t0"] + self.ticks_done * self.control_dt
+            t_fail = self.time
             state = self._d.x.copy()
             why = ("the state became non-finite" if self._status == L.STATUS_NONFINITE
                    else f"the state left the joint limits {self._joint_limits.to_dict()}")
