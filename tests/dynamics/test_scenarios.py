@@ -199,10 +199,10 @@ def test_zero_is_zero(t, q1, q2, qd1, qd2):
 
 # --- registry and errors ------------------------------------------------------------------------
 def test_registry_names():
-    assert set(SCENARIOS) == {"zero", "eq35", "eq36", "human_force", "friction"}
+    assert set(SCENARIOS) == {"zero", "eq35", "eq36", "human_force", "friction", "patient"}
     for name in SCENARIOS:
         s = make_scenario(name, P)
-        assert isinstance(s, Scenario)
+        assert isinstance(s, Scenario if name != "patient" else rg.dynamics.PatientDynamics)
         assert s.name == name
         assert s.to_dict()["name"] == name
         json.dumps(s.to_dict())
@@ -212,7 +212,7 @@ def test_unknown_name_lists_the_known_names():
     with pytest.raises(ValueError) as info:
         make_scenario("eq37", P)
     assert str(info.value) == ("unknown dynamics 'eq37'; known scenarios: eq35, eq36, friction, "
-                               "human_force, zero")
+                               "human_force, patient, zero")
 
 
 @pytest.mark.parametrize(("name", "options"), [

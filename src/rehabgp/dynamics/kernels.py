@@ -15,7 +15,8 @@ from numba import njit
 from rehabgp.robot import kernels as K
 from rehabgp.robot.params import PACKED_SIZE as MV_SIZE
 
-__all__ = ["MV_SIZE", "eq35_h", "eq36_h", "friction_h", "human_force_h", "zero_h"]
+__all__ = ["MV_SIZE", "eq35_h", "eq36_h", "friction_h", "friction_torque", "human_force_h",
+           "zero_h"]
 
 
 @njit(cache=True, error_model="numpy")
@@ -57,13 +58,19 @@ def human_force_h(t, x, p, s):  # pragma: no cover - compiled
 
 
 @njit(cache=True, error_model="numpy")
-def friction_h(t, x, p, s):  # pragma: no cover - compiled
-    """h = -M^-1 (b qd + fc s(qd)) with ``p[MV_SIZE:] = [b1, b2, fc1, fc2, smoothing]``."""
-    o = MV_SIZE
-    b1, b2, fc1, fc2, vs = p[o], p[o + 1], p[o + 2], p[o + 3], p[o + 4]
-    qd1, qd2 = x[2], x[3]
+def friction_torque(c, o, qd1, qd2):  # pragma: no cover - compiled
+    """Joint friction torques ``-(b qd + fc s(qd))`` in N m, ``c[o:o + 5] = [b1, b2, fc1, fc2,
+    smoothing]``; ``s = tanh(qd / smoothing)``, or sign when the smoothing is 0."""
+    b1, b2, fc1, fc2, vs = c[o], c[o + 1], c[o + 2], c[o + 3], c[o + 4]
     if vs > 0.0:
         s1, s2 = math.tanh(qd1 / vs), math.tanh(qd2 / vs)
     else:
         s1, s2 = _sign(qd1), _sign(qd2)
-    return K.solve_mass(p, x[1], -(b1 * qd1 + fc1 * s1), -(b2 * qd2 + fc2 * s2))
+    return -(b1 * qd1 + fc1 * s1), -(b2 * qd2 + fc2 * s2)
+
+
+@njit(cache=True, error_model="numpy")
+def friction_h(t, x, p, s):  # pragma: no cover - compiled
+    """h = -M^-1 (b qd + fc s(qd)) with ``p[MV_SIZE:] = [b1, b2, fc1, fc2, smoothing]``."""
+    f1, f2 = friction_torque(p, MV_SIZE, x[2], x[3])
+    return K.solve_mass(p, x[1], f1, f2)

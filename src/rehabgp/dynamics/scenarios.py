@@ -24,6 +24,7 @@ from numba import njit
 from rehabgp._errors import UserCodeError
 from rehabgp._validation import as_array, check_real, describe
 from rehabgp.dynamics import kernels as HK
+from rehabgp.dynamics.patient import patient
 from rehabgp.robot.params import RobotParams
 from rehabgp.signals import MultiSine
 from rehabgp.sim.components import Dynamics, is_kernel, no_update_dynamics
@@ -250,12 +251,13 @@ def friction(
     return Scenario("friction", HK.friction_h, [*b, *fc, vs], params, options)
 
 
-SCENARIOS: dict[str, Callable[..., Scenario]] = {
+SCENARIOS: dict[str, Callable[..., Dynamics]] = {
     "zero": zero,
     "eq35": eq35,
     "eq36": eq36,
     "human_force": human_force,
     "friction": friction,
+    "patient": patient,  # a knee patient (rehabgp.dynamics.patient), options per term
 }
 
 
