@@ -1,4 +1,5 @@
-"""Two-channel multi-sine signals: reference trajectories, excitation and interaction forces."""
+"""Two-channel signals: multi-sines (reference trajectories, excitation, interaction forces) and
+sampled references (for example the EMG-derived one of :mod:`rehabgp.emg`)."""
 
 from __future__ import annotations
 
@@ -6,7 +7,7 @@ import numpy as np
 
 from rehabgp._validation import as_array
 
-__all__ = ["MultiSine", "paper_reference"]
+__all__ = ["MultiSine", "SampledReference", "paper_reference"]
 
 
 def _per_channel(name: str, value: object, n_terms: int | None) -> np.ndarray:
@@ -100,3 +101,63 @@ def paper_reference() -> MultiSine:
     """The paper's desired trajectory, eq. 37: q1d = q2d = 0.1 sin(2 t) rad."""
     return MultiSine(amplitude=[0.1, 0.1], omega=2.0)
 
+
+
+class SampledReference:
+    """A two-channel reference through uniformly spaced samples: a cubic spline (``not-a-knot``)
+    with its first and second derivatives, held at the end values (zero derivatives) outside
+    the sampled interval.
+
+    The controller's kernel evaluates the same piecewise polynomials
+    (:meth:`coeffs`), so the value, rate and acceleration it tracks are this object's.
+
+    Parameters
+    ----------
+    t : array_like, shape (n,)
+        Uniformly spaced, increasing sample times in s (n >= 4).
+    values : array_like, shape (n, 2)
+        The reference (rad) at those times, one column per joint.
+    """
+
+    def __init__(self, t, values) -> None:
+        from scipy.interpolate import CubicSpline
+
+        t = as_array("t", t, ndim=1)
+        y = as_array("values", values, shape=(t.size, 2))
+        if t.size < 4:
+            raise ValueError(f"t needs at least 4 samples, got {t.size}")
+        step = np.diff(t)
+        if np.any(step <= 0) or np.ptp(step) > 1e-6 * step.mean():
+            raise ValueError("t must be uniformly spaced and increasing")
+        self.t = t
+        self.values = y
+        self._spline = CubicSpline(t, y, axis=0)
+
+    def coeffs(self) -> tuple[np.ndarray, np.ndarray]:
+        """Kernel layout: ``([t0, step, n_intervals], c)`` with ``c[i, k, j]`` the coefficient
+        of ``(t - t_i)^(3 - k)`` of joint ``j`` on interval ``i``."""
+        c = np.ascontiguousarray(np.transpose(self._spline.c, (1, 0, 2)))
+        grid = np.array([self.t[0], (self.t[-1] - self.t[0]) / (self.t.size - 1),
+                         float(self.t.size - 1)])
+        return grid, c
+
+    def __call__(self, t) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Value, first and second derivative at times ``t`` (like :meth:`MultiSine.__call__`)."""
+        tt = np.asarray(t, dtype=float)
+        flat = tt.reshape(-1)
+        inside = (flat >= self.t[0]) & (flat <= self.t[-1])
+        clamped = np.clip(flat, self.t[0], self.t[-1])
+        y = self._spline(clamped)
+        yd = np.where(inside[:, None], self._spline(clamped, 1), 0.0)
+        ydd = np.where(inside[:, None], self._spline(clamped, 2), 0.0)
+        if tt.ndim == 0:
+            return y[0], yd[0], ydd[0]
+        return y, yd, ydd
+
+    def to_dict(self) -> dict:
+        """JSON-serialisable summary (the samples themselves are in the run's data)."""
+        return {"type": "SampledReference", "t0": float(self.t[0]), "t1": float(self.t[-1]),
+                "n_samples": int(self.t.size)}
+
+    def __repr__(self) -> str:
+        return f"SampledReference(n={self.t.size}, t=[{self.t[0]:g}, {self.t[-1]:g}] s)"

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numba import njit
 
@@ -13,7 +15,7 @@ from rehabgp.control.compensation import (
     make_compensation,
 )
 from rehabgp.robot import kernels as K
-from rehabgp.signals import MultiSine, paper_reference
+from rehabgp.signals import MultiSine, SampledReference, paper_reference
 from rehabgp.sim.components import Controller
 
 __all__ = ["GP_FEATURES", "FeedbackLinearization", "ZeroTorque"]
@@ -24,10 +26,17 @@ def fl_torque(mv, ref, k1, k2, t, q1, q2, qd1, qd2, comp1, comp2):  # pragma: no
     """``tau = M (u - p - hhat)`` with ``u = qdd_d - k1 (q - q_d) - k2 (qd - qd_d)``.
 
     Since ``-M p = C qd + Q`` this is ``M (u - hhat) + C qd + Q``, evaluated on the nominal model
-    ``mv`` at the measured state.
+    ``mv`` at the measured state; ``ref`` is a multi-sine's coefficients.
     """
     r1, rd1, rdd1 = K.multisine(ref, 0, t)
     r2, rd2, rdd2 = K.multisine(ref, 1, t)
+    return fl_law(mv, k1, k2, r1, rd1, rdd1, r2, rd2, rdd2, q1, q2, qd1, qd2, comp1, comp2)
+
+
+@njit(cache=True, error_model="numpy")
+def fl_law(mv, k1, k2, r1, rd1, rdd1, r2, rd2, rdd2, q1, q2, qd1, qd2, comp1,
+           comp2):  # pragma: no cover - compiled
+    """The feedback-linearising torque of :func:`fl_torque` for a given reference sample."""
     u1 = rdd1 - k1 * (q1 - r1) - k2 * (qd1 - rd1)
     u2 = rdd2 - k1 * (q2 - r2) - k2 * (qd2 - rd2)
     m1, m2 = K.mass_times(mv, q2, u1 - comp1, u2 - comp2)
@@ -39,6 +48,38 @@ def fl_torque(mv, ref, k1, k2, t, q1, q2, qd1, qd2, comp1, comp2):  # pragma: no
 def _fl_kernel(t, y, c, mv, p, s):  # pragma: no cover - compiled
     # p = [k1, k2, reference coefficients...]
     return fl_torque(mv, p[2:], p[0], p[1], t, y[0], y[1], y[2], y[3], c[0], c[1])
+
+
+@njit(cache=True, error_model="numpy")
+def _cubic(c, i, j, dx, inside):  # pragma: no cover - compiled
+    a, b, cc, d = c[i, 0, j], c[i, 1, j], c[i, 2, j], c[i, 3, j]
+    y = ((a * dx + b) * dx + cc) * dx + d
+    if not inside:
+        return y, 0.0, 0.0
+    return y, (3.0 * a * dx + 2.0 * b) * dx + cc, 6.0 * a * dx + 2.0 * b
+
+
+@njit(cache=True, error_model="numpy")
+def sampled_reference(grid, c, t):  # pragma: no cover - compiled
+    """Value, rate and acceleration of both channels of a :class:`SampledReference` at ``t``:
+    its cubic pieces ``c`` on the uniform ``grid = [t0, step, n_intervals]``, held outside."""
+    t0, step, n = grid[0], grid[1], int(grid[2])
+    u = (t - t0) / step
+    inside = 0.0 <= u <= n
+    i = min(max(math.floor(u), 0), n - 1)
+    dx = min(max(t, t0), t0 + n * step) - (t0 + i * step)
+    r1, rd1, rdd1 = _cubic(c, i, 0, dx, inside)
+    r2, rd2, rdd2 = _cubic(c, i, 1, dx, inside)
+    return r1, rd1, rdd1, r2, rd2, rdd2
+
+
+@njit(cache=True, error_model="numpy")
+def _fl_sampled_kernel(t, y, c, mv, p, s):  # pragma: no cover - compiled
+    # p = (gains [k1, k2], grid, cubic pieces) of a SampledReference
+    gains, grid, pieces = p
+    r1, rd1, rdd1, r2, rd2, rdd2 = sampled_reference(grid, pieces, t)
+    return fl_law(mv, gains[0], gains[1], r1, rd1, rdd1, r2, rd2, rdd2, y[0], y[1], y[2], y[3],
+                  c[0], c[1])
 
 
 @njit(cache=True, error_model="numpy")
@@ -56,8 +97,10 @@ class FeedbackLinearization(Controller):
     ----------
     k1, k2 : float
         Position and velocity gains in 1/s^2 and 1/s (> 0); the paper uses 30 and 10.
-    reference : MultiSine, optional
-        Desired trajectory q_d(t) in rad; the paper's eq. 37 by default.
+    reference : MultiSine or SampledReference, optional
+        Desired trajectory q_d(t) in rad; the paper's eq. 37 by default. A
+        :class:`SampledReference` (for example the EMG-derived one) runs its own kernel, which
+        evaluates the reference's cubic pieces.
     compensation : {"none", "fte", "gp", "oracle"} or Compensation
         Source of ``hhat``: none (0), the estimator's raw output (needs an estimator in the
         simulation), the GP mean at the current time and measured state (needs ``gp``), the true
@@ -69,14 +112,16 @@ class FeedbackLinearization(Controller):
         trained on; ``("t", "q1", "q2")`` by default (SPEC section 4).
     """
 
-    def __init__(self, k1: float = 30.0, k2: float = 10.0, reference: MultiSine | None = None,
+    def __init__(self, k1: float = 30.0, k2: float = 10.0,
+                 reference: MultiSine | SampledReference | None = None,
                  compensation="none", gp=None, gp_features=("t", "q1", "q2")) -> None:
         self.k1 = check_real("k1", k1, low=0.0, low_inclusive=False)
         self.k2 = check_real("k2", k2, low=0.0, low_inclusive=False)
         if reference is None:
             reference = paper_reference()
-        if not isinstance(reference, MultiSine):
-            raise TypeError(f"reference must be a MultiSine, got {describe(reference)}")
+        if not isinstance(reference, MultiSine | SampledReference):
+            raise TypeError(f"reference must be a MultiSine or a SampledReference, got "
+                            f"{describe(reference)}")
         self.reference = reference
         self.compensation = make_compensation(compensation, gp, gp_features)
         self.gp_features = (self.compensation.features
@@ -89,9 +134,13 @@ class FeedbackLinearization(Controller):
         return getattr(self.compensation, "gp", None)
 
     def kernels(self):
+        if isinstance(self.reference, SampledReference):
+            return {"torque": _fl_sampled_kernel}
         return {"torque": _fl_kernel}
 
-    def params(self, ctx=None) -> np.ndarray:
+    def params(self, ctx=None):
+        if isinstance(self.reference, SampledReference):
+            return (np.array([self.k1, self.k2]), *self.reference.coeffs())
         return np.concatenate([[self.k1, self.k2], self.reference.coeffs()])
 
     def to_dict(self) -> dict:
