@@ -183,7 +183,8 @@ def emg_reference(trial: EMGRecording, calibration: EMGRecording, *, mvc=None,
     pipeline : EMGPipeline, optional
         Processing settings.
     intended : array_like (n,), optional
-        The intended knee flexion of the trial, if known, for :meth:`EMGReference.tracking_of_intent`.
+        The intended knee flexion of the trial, if known
+        (:meth:`EMGReference.tracking_of_intent`).
     """
     pipeline = EMGPipeline() if pipeline is None else pipeline
     for name, rec in (("trial", trial), ("calibration", calibration)):
