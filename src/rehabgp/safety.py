@@ -294,10 +294,11 @@ def safety_events(result, merge_gap: float = 0.02) -> list[dict]:
     one event.
 
     Each row: ``cause`` (see :data:`FLAGS`), ``joint`` (1, 2 or None), ``code``, ``start`` and
-    ``end`` (s), ``n_ticks`` (logged ticks with the bit set) and ``value``: the extreme joint angle (rad) for a
-    range-of-motion brake, the peak speed (rad/s) for a speed limit, the peak commanded torque
-    magnitude (N m) for a torque clip, the peak command change rate (N m/s) for a rate limit,
-    and the stop time (s) for a soft stop. With ``log_every > 1`` only logged ticks are seen.
+    ``end`` (s), ``n_ticks`` (logged ticks with the bit set) and ``value``: the extreme joint
+    angle (rad) for a range-of-motion brake, the peak speed (rad/s) for a speed limit, the peak
+    commanded torque magnitude (N m) for a torque clip, the peak command change rate (N m/s)
+    for a rate limit, and the stop time (s) for a soft stop. With ``log_every > 1`` only logged
+    ticks are seen.
     """
     merge_gap = check_real("merge_gap", merge_gap, low=0.0)
     flag = np.asarray(result.flag).astype(np.int64)
