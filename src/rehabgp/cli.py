@@ -246,10 +246,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="reproduce the paper's examples (figures, data and metrics.json)",
         description="Run the paper's examples from their shipped configurations: example1 "
         "(continuous dynamics, eq. 35), example2 (discontinuous, eq. 36), example3 (control "
-        "with the identified model), or all. Writes DIR/<example>/ with metrics.json, "
+        "with the identified model), or all of these three; or patient (a spastic knee "
+        "following an EMG-derived reference, not part of all). Writes DIR/<example>/ with "
+        "metrics.json, "
         "timing.json, the data (npz) and PNG figures, and prints a summary table.",
     )
-    rep.add_argument("example", choices=("example1", "example2", "example3", "all"),
+    rep.add_argument("example", choices=("example1", "example2", "example3", "patient", "all"),
                      help="which example to run")
     rep.set_defaults(plan=_plan_reproduce)
 

@@ -21,6 +21,7 @@ from rehabgp.estimators.sampling import FEATURES, IntegrateAndDump
 from rehabgp.gp import UniversalKriging
 from rehabgp.gp._core import TREND_CODES
 from rehabgp.robot import RobotParams
+from rehabgp.safety import STOP_MODES, SafetySupervisor
 from rehabgp.signals import MultiSine
 from rehabgp.sim import Sensor, simulate
 from rehabgp.sim.plants import METHODS
@@ -53,6 +54,8 @@ CONSTRUCTOR_ARGS: dict[tuple[str, str], tuple] = {
     **{("gp", k): (UniversalKriging, k)
        for k in ("trend", "nugget", "n_restarts", "normalize", "theta_bounds")},
     **{("controller", k): (FeedbackLinearization, k) for k in ("k1", "k2", "reference")},
+    **{("safety", k): (SafetySupervisor, k)
+       for k in inspect.signature(SafetySupervisor).parameters},
 }
 
 #: the one place where an experiment deliberately departs from a constructor default
@@ -87,6 +90,11 @@ _SCHEMA: dict[str, dict] = {
     "controller": {"k1": _C, "k2": _C, "reference": _C},
     "control": {"T": 10.0, "compensations": list(COMPENSATIONS), "metric_start": 2.0},
     "limits": {"max_steps": MAX_STEPS, "max_log_bytes": MAX_LOG_BYTES},
+    # the controller's reference: [controller.reference] / eq. 37, or derived from EMG
+    "reference": {"source": "multisine", "emg": {}},
+    # the safety supervisor (rehabgp.safety), off by default: [simulation] torque_limit then
+    "safety": {"enabled": False,
+               **{k: _C for k in inspect.signature(SafetySupervisor).parameters}},
 }
 
 
@@ -118,6 +126,8 @@ CHOICES = {
     ("identification", "split"): ("random", "forecast"),
     ("gp", "trend"): tuple(TREND_CODES),
     ("control", "compensations"): tuple(COMPENSATIONS),
+    ("reference", "source"): ("multisine", "emg"),
+    ("safety", "stop_mode"): STOP_MODES,
 }
 
 #: keys whose accepted values do not follow from the type of their default
@@ -135,6 +145,10 @@ KINDS = {
     ("robot", "params"): "table",
     ("plant", "params"): "table",
     ("controller", "reference"): "table",
+    ("reference", "emg"): "table",
+    **{("safety", k): "number or pair"
+       for k in ("q_min", "q_max", "qd_max", "tau_max", "tau_rate_max", "margin")},
+    ("safety", "std_max"): "positive",
 }
 #: keys of [controller.reference] and of [robot.params] / [plant.params], from the classes
 _REFERENCE_KEYS = tuple(inspect.signature(MultiSine).parameters)
@@ -232,6 +246,12 @@ def _check_special(where: str, cfg: dict) -> None:
     if ref is not None:
         if "amplitude" not in ref or "omega" not in ref:
             raise ConfigError(f"{where}: [controller.reference] needs amplitude and omega")
+    if cfg["reference"]["source"] == "emg" and ref is not None:
+        raise ConfigError(f"{where}: [reference] source = 'emg' derives the reference from "
+                          f"EMG; remove [controller.reference]")
+    if cfg["safety"]["enabled"] and cfg["simulation"]["torque_limit"] is not None:
+        raise ConfigError(f"{where}: [safety] enabled = true sets the torque limits "
+                          f"([safety] tau_max); remove [simulation] torque_limit")
     if "gp" in cfg["control"]["compensations"] and \
             "identification" not in cfg["experiment"]["tasks"]:
         raise ConfigError(f"{where}: [control] compensations includes 'gp', which needs "

@@ -8,7 +8,7 @@ import numpy as np
 
 from rehabgp.plotting import _pyplot, save_figure
 
-__all__ = ["control_figures", "identification_figures"]
+__all__ = ["control_figures", "emg_figure", "identification_figures", "safety_figure"]
 
 
 def identification_figures(outcome, out: Path, title: str) -> list[Path]:
@@ -91,3 +91,62 @@ def control_figures(outcome, out: Path, title: str, compare: str = "none") -> li
     fig.tight_layout()
     paths.append(save_figure(fig, out / "torques.png"))
     return paths
+
+
+def emg_figure(emg, out: Path, title: str) -> Path:
+    """Raw EMG, its envelope and activation per channel, and the derived knee reference."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(3, 1, figsize=(9, 7.5), sharex=True)
+    for j, (ax, name) in enumerate(zip(axes[:2], ("flexor", "extensor"))):
+        ax.plot(emg.t, emg.emg[:, j], color="0.6", lw=0.3, label=f"raw EMG ({name})")
+        ax.plot(emg.t, emg.envelope[:, j], color="tab:blue", lw=1.2, label="envelope (MVC)")
+        ax.plot(emg.t, emg.activation[:, j], color="tab:red", lw=1.0, label="activation")
+        ax.set_ylabel(name)
+        ax.legend(loc="upper right", fontsize=8, ncol=3)
+        ax.grid(alpha=0.3)
+    ax = axes[2]
+    if emg.intended is not None:
+        ax.plot(emg.t, np.degrees(emg.intended), "k--", lw=1.2, label="intended")
+    ax.plot(emg.t, np.degrees(emg.knee), color="tab:red", lw=1.2, label="derived reference")
+    cal = emg.calibration
+    ax.set_title(f"transformer calibration: R² {cal['r2']:.3f}, RMSE "
+                 f"{np.degrees(cal['rmse']):.1f} deg", fontsize=9)
+    ax.set_ylabel("knee flexion [deg]")
+    ax.set_xlabel("time [s]")
+    ax.legend(loc="upper right", fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.suptitle(f"{title}: EMG front end")
+    fig.tight_layout()
+    return save_figure(fig, out / "emg.png")
+
+
+def safety_figure(outcome, supervisor, out: Path, title: str) -> Path:
+    """Per joint: q against the range of motion (limits and margins) and the torque against its
+    limits, for each compensation, with the supervisor's interventions marked."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(2, 2, figsize=(11, 6.5), sharex=True)
+    for comp, res in outcome.results.items():
+        active = res.flag != 0
+        for j in range(2):
+            axes[0, j].plot(res.t, res.q[:, j], lw=1.0, label=comp)
+            axes[1, j].plot(res.t, res.tau[:, j], lw=0.8, label=comp)
+            if active.any():
+                axes[1, j].plot(res.t[active], res.tau[active, j], "x", ms=3,
+                                label=f"{comp}: intervention")
+    for j in range(2):
+        for lim, m in ((supervisor.q_min[j], supervisor.margin[j]),
+                       (supervisor.q_max[j], -supervisor.margin[j])):
+            axes[0, j].axhline(lim, color="k", lw=1.2)
+            axes[0, j].axhline(lim + m, color="k", lw=0.8, ls=":")
+        for lim in (-supervisor.tau_max[j], supervisor.tau_max[j]):
+            axes[1, j].axhline(lim, color="k", lw=1.2)
+        axes[0, j].set_ylabel(f"q{j + 1} [rad]")
+        axes[1, j].set_ylabel(f"tau{j + 1} [N m]")
+        axes[1, j].set_xlabel("time [s]")
+        for ax in axes[:, j]:
+            ax.grid(alpha=0.3)
+    axes[0, 0].legend(loc="upper right", fontsize=8)
+    axes[1, 0].legend(loc="upper right", fontsize=7)
+    fig.suptitle(f"{title}: limits (solid), soft limits (dotted) and interventions")
+    fig.tight_layout()
+    return save_figure(fig, out / "safety.png")

@@ -14,11 +14,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from rehabgp.control import FeedbackLinearization
+from rehabgp.dynamics import PatientDynamics
+from rehabgp.emg import EMGReference
 from rehabgp.estimators import FiniteTimeEstimator, IdentificationSamples, IntegrateAndDump
+from rehabgp.experiments.clinical import clinical_metrics
 from rehabgp.experiments.metrics import identification_metrics, tracking_metrics
 from rehabgp.gp import UniversalKriging
 from rehabgp.robot import RobotParams
-from rehabgp.signals import MultiSine
+from rehabgp.signals import MultiSine, SampledReference
 from rehabgp.sim import Sensor, SimulationResult, simulate
 
 __all__ = [
@@ -45,8 +48,10 @@ class Setup:
     dynamics: object
     estimator: FiniteTimeEstimator
     sensor: Sensor
-    reference: MultiSine
+    reference: MultiSine | SampledReference
     sim_kwargs: dict = field(default_factory=dict)
+    #: the EMG front end's output when [reference] source = "emg"
+    emg: EMGReference | None = None
 
 
 def build_setup(cfg: dict) -> Setup:
@@ -167,6 +172,7 @@ def run_control(cfg: dict, gp: UniversalKriging | None, setup: Setup | None = No
     ctl = cfg["control"]
     c = cfg["controller"]
     results, per = {}, {"rms_error": {}, "max_abs_torque": {}, "torque_roughness": {}}
+    clinical = {}
     for comp in ctl["compensations"]:
         controller = FeedbackLinearization(
             c["k1"], c["k2"], reference=setup.reference, compensation=comp,
@@ -179,5 +185,12 @@ def run_control(cfg: dict, gp: UniversalKriging | None, setup: Setup | None = No
         for key in per:
             per[key][comp] = m[key]
         results[comp] = res
+        if isinstance(setup.dynamics, PatientDynamics):
+            clinical[comp] = clinical_metrics(res, q_ref, setup.true_params,
+                                              ctl["metric_start"],
+                                              safety=setup.sim_kwargs.get("supervisor")
+                                              is not None)
     metrics = {"control": {**per, "metric_start": ctl["metric_start"]}}
+    if clinical:
+        metrics["clinical"] = clinical
     return ControlOutcome(results, setup.reference, metrics)

@@ -25,6 +25,7 @@ from rehabgp.estimators import FiniteTimeEstimator, IntegrateAndDump
 from rehabgp.experiments.config import _PARAM_KEYS, ConfigError
 from rehabgp.gp import UniversalKriging
 from rehabgp.robot import RobotParams
+from rehabgp.safety import SafetySupervisor
 from rehabgp.signals import MultiSine, paper_reference
 from rehabgp.sim import JointLimits, Sensor
 
@@ -74,9 +75,65 @@ def _params(where: str, section: str, base: RobotParams | None) -> RobotParams:
                   data={**base.to_dict(), **section["params"]})
 
 
+def emg_setup(where: str, cfg: dict, seed: int):
+    """The EMG-derived reference of ``[reference] source = "emg"`` (an
+    :class:`~rehabgp.emg.EMGReference`): recordings from ``[reference.emg] trial_csv`` and
+    ``calibration_csv`` (relative to the configuration's folder), or a synthetic subject's
+    trials (``T``, ``fs``, ``flexion``, ``period``, ``calibration_T``; seeded by the experiment
+    seed), processed with the :class:`~rehabgp.emg.EMGPipeline` keys."""
+    from pathlib import Path
+
+    from rehabgp.emg import EMGPipeline, emg_reference, read_emg_csv, synthetic_trials
+    from rehabgp.emg.transformer import CSV_KEYS, SYNTHETIC_KEYS, pipeline_keys
+
+    opts = dict(cfg["reference"]["emg"])
+    unknown = sorted(set(opts) - set(pipeline_keys()))
+    if unknown:
+        raise ConfigError(f"{where}: [reference.emg] unknown key(s) {unknown}; allowed: "
+                          f"{', '.join(pipeline_keys())}")
+    section = "reference.emg"
+    pipe_opts = {k: v for k, v in opts.items() if k not in SYNTHETIC_KEYS + CSV_KEYS}
+    pipeline = _build(where, section, EMGPipeline, **pipe_opts)
+    if "trial_csv" in opts or "calibration_csv" in opts:
+        base = Path(cfg.get("_base_dir", "."))
+        recs = {}
+        for key in ("trial_csv", "calibration_csv"):
+            if key not in opts:
+                raise ConfigError(f"{where}: [reference.emg] {key} is needed with the other "
+                                  f"csv key")
+            try:
+                recs[key] = read_emg_csv(base / opts[key])
+            except (ValueError, TypeError) as exc:
+                raise ConfigError(f"{where}: [reference.emg] {key}: {exc}") from None
+        return _build(where, section, emg_reference, {"mvc": "mvc"}, trial=recs["trial_csv"],
+                      calibration=recs["calibration_csv"], mvc=opts.get("mvc"),
+                      pipeline=pipeline)
+    syn = {k: opts[k] for k in SYNTHETIC_KEYS if k in opts}
+    trial, calib, intended, _ = _build(where, section, synthetic_trials, seed=seed, **syn)
+    return emg_reference(trial, calib, pipeline=pipeline, intended=intended)
+
+
+def _patient_options(where: str, options: dict, emg) -> dict:
+    """``[dynamics.options.voluntary] source = "emg"``: the activations the EMG front end
+    derived (1 kHz), with the table's ``gains``."""
+    vol = options.get("voluntary")
+    if not isinstance(vol, dict) or "source" not in vol:
+        return options
+    if vol["source"] != "emg" or emg is None:
+        raise ConfigError(f"{where}: [dynamics.options.voluntary] source must be 'emg' with "
+                          f"[reference] source = 'emg', got {vol['source']!r}")
+    every = max(1, round(emg.fs / 1000.0))
+    rest = {k: v for k, v in vol.items() if k != "source"}
+    return {**options, "voluntary": {**rest, "t": emg.t[::every],
+                                     "flexor": emg.activation[::every, 0],
+                                     "extensor": emg.activation[::every, 1]}}
+
+
 def _dynamics(where: str, cfg: dict, true_params: RobotParams, allow_outside: bool,
-              allow_import: bool):
+              allow_import: bool, emg=None):
     name, options = cfg["dynamics"]["name"], cfg["dynamics"]["options"]
+    if name == "patient":
+        options = _patient_options(where, options, emg)
     q0 = np.asarray(cfg["simulation"]["q0"], float)
     qd0 = np.asarray(cfg["simulation"]["qd0"], float)
     if ":" not in name:
@@ -162,8 +219,12 @@ def check_experiment(cfg: dict, *, allow_outside: bool = False, allow_import: bo
                        boundary_layer=est["boundary_layer"], xi0=est["xi0"])
     sensor = _build(where, "sensor", Sensor, **cfg["sensor"])
     ref_cfg = cfg["controller"]["reference"]
-    reference = paper_reference() if ref_cfg is None else _build(
-        where, "controller.reference", MultiSine, **ref_cfg)
+    emg = emg_setup(where, cfg, seed) if cfg["reference"]["source"] == "emg" else None
+    if emg is not None:
+        reference = emg.reference
+    else:
+        reference = paper_reference() if ref_cfg is None else _build(
+            where, "controller.reference", MultiSine, **ref_cfg)
     c = cfg["controller"]
     _build(where, "controller", FeedbackLinearization, {"k1": "k1", "k2": "k2"}, k1=c["k1"],
            k2=c["k2"], reference=reference)
@@ -215,13 +276,25 @@ def check_experiment(cfg: dict, *, allow_outside: bool = False, allow_import: bo
         raise ConfigError(f"{where}: [control] metric_start must be < [control] T = "
                           f"{ctl['T']!r}, got {ctl['metric_start']!r}")
 
-    dynamics = _dynamics(where, cfg, true_params, allow_outside, allow_import)
+    dynamics = _dynamics(where, cfg, true_params, allow_outside, allow_import, emg)
+    safety = cfg["safety"]
+    supervisor = None
+    if safety["enabled"]:
+        supervisor = _build(where, "safety", SafetySupervisor,
+                            **{k: v for k, v in safety.items() if k != "enabled"})
+        for i in range(2):
+            if not supervisor.q_min[i] <= sim["q0"][i] <= supervisor.q_max[i]:
+                raise ConfigError(f"{where}: [simulation] q0 = {sim['q0']} is outside the "
+                                  f"range of motion [safety] q_min = "
+                                  f"{supervisor.q_min.tolist()}, q_max = "
+                                  f"{supervisor.q_max.tolist()}")
     sim_kwargs = dict(dt=sim["dt"], control_dt=control_dt, method=sim["method"],
                       q0=sim["q0"], qd0=sim["qd0"], torque_limit=sim["torque_limit"],
+                      supervisor=supervisor,
                       params=params, true_params=true_params, plant=cfg["plant"]["type"],
                       dynamics=dynamics, sensor=sensor, seed=seed)
     return Setup(params, true_params, cfg["plant"]["type"], dynamics, estimator, sensor,
-                 reference, sim_kwargs)
+                 reference, sim_kwargs, emg)
 
 
 def _check_sample_count(where: str, cfg: dict, estimator: FiniteTimeEstimator,

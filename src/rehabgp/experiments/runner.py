@@ -16,7 +16,12 @@ from rehabgp import __version__
 from rehabgp._io import atomic_write, rewrite_npz_deterministic, save_container
 from rehabgp._outputs import check_output, output_transaction
 from rehabgp.experiments.config import load_config
-from rehabgp.experiments.figures import control_figures, identification_figures
+from rehabgp.experiments.figures import (
+    control_figures,
+    emg_figure,
+    identification_figures,
+    safety_figure,
+)
 from rehabgp.experiments.pipeline import run_control, run_identification
 from rehabgp.experiments.preflight import check_experiment
 
@@ -24,12 +29,15 @@ __all__ = ["EXAMPLES", "ExperimentPlan", "example_config_path", "plan_experiment
            "plan_reproduce", "planned_outputs", "reproduce", "run_experiment"]
 
 EXAMPLES = ("example1", "example2", "example3")
+#: shipped experiments beyond the paper's examples; ``reproduce all`` runs only EXAMPLES
+EXTRA_EXPERIMENTS = ("patient",)
 
 
 def example_config_path(name: str) -> Path:
-    """Path of a shipped example configuration (``example1`` .. ``example3``)."""
-    if name not in EXAMPLES:
-        raise ValueError(f"unknown example {name!r}; known: {', '.join(EXAMPLES)}")
+    """Path of a shipped configuration (``example1`` .. ``example3``, ``patient``)."""
+    if name not in EXAMPLES + EXTRA_EXPERIMENTS:
+        raise ValueError(f"unknown example {name!r}; known: "
+                         f"{', '.join(EXAMPLES + EXTRA_EXPERIMENTS)}")
     return Path(str(resources.files("rehabgp.experiments") / "configs" / f"{name}.toml"))
 
 
@@ -45,6 +53,10 @@ def planned_outputs(cfg: dict) -> list[str]:
             files += ["identification/identification.png", "identification/torques.png"]
     else:
         files.append("identification.png")
+    if cfg["reference"]["source"] == "emg":
+        files.append("emg.png")
+    if cfg["safety"]["enabled"] and "control" in tasks:
+        files.append("safety.png")
     return files
 
 
@@ -195,6 +207,15 @@ def _write_experiment(cfg: dict, setup, out: Path, quiet: bool) -> tuple[dict, d
         control_figures(control, out, title, compare=compare)
         if ident is not None:
             identification_figures(ident, out / "identification", title)
+        supervisor = setup.sim_kwargs.get("supervisor")
+        if supervisor is not None:
+            safety_figure(control, supervisor, out, title)
+    if setup.emg is not None:
+        emg_figure(setup.emg, out, title)
+        arrays.update({"emg_t": setup.emg.t, "emg_raw": setup.emg.emg,
+                       "emg_envelope": setup.emg.envelope, "emg_knee": setup.emg.knee})
+        metrics["emg"] = {"calibration": setup.emg.calibration,
+                          "tracking_of_intent": setup.emg.tracking_of_intent()}
     timing["wall_seconds"] = time.perf_counter() - started
     metrics = _json_safe(metrics)
     save_container(out / "data.npz", "rehabgp.experiment", 1, metrics, arrays)
@@ -232,6 +253,14 @@ def summary_table(all_metrics: dict, timing: dict | None = None) -> str:
                 mt, rough = c["max_abs_torque"][comp], c["torque_roughness"][comp]
                 lines.append(f"  {comp:14s}{err[0]:11.2e}{err[1]:11.2e}"
                              f"{mt[0]:10.2f}{mt[1]:10.2f}{rough[0]:12.4f}{rough[1]:12.4f}")
+        for comp, cl in m.get("clinical", {}).items():
+            n_safe = cl.get("safety", {}).get("n_interventions", 0)
+            ratio = cl["assistance_ratio"]
+            lines.append(f"  clinical {comp:6s} ROM {cl['rom_deg'][0]:.1f} / "
+                         f"{cl['rom_deg'][1]:.1f} deg, assistance ratio "
+                         f"{'n/a' if ratio is None else f'{ratio:.2f}'}, peak patient torque "
+                         f"{max(cl['peak_interaction_torque']):.1f} N m, interaction work "
+                         f"{cl['interaction_work']:.1f} J, safety interventions {n_safe}")
     return "\n".join(lines)
 
 
