@@ -59,7 +59,9 @@ def _siblings(folder: Path) -> list[str]:
 
 
 def _one_line(err: str) -> str:
-    lines = err.strip("\n").split("\n")
+    """The one error line; warnings (each one line, such as the slow-Python-dynamics one for
+    the plain Python function these configs name) may precede it."""
+    lines = [ln for ln in err.strip("\n").split("\n") if not ln.startswith("rehabgp: warning:")]
     assert len(lines) == 1, err
     return lines[0]
 

@@ -13,12 +13,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from rehabgp.control import FeedbackLinearization
+from rehabgp.control import FeedbackLinearization, GPCompensation
+from rehabgp.dynamics import PatientDynamics
+from rehabgp.emg import EMGReference
 from rehabgp.estimators import FiniteTimeEstimator, IdentificationSamples, IntegrateAndDump
+from rehabgp.experiments.clinical import clinical_metrics
 from rehabgp.experiments.metrics import identification_metrics, tracking_metrics
 from rehabgp.gp import UniversalKriging
 from rehabgp.robot import RobotParams
-from rehabgp.signals import MultiSine
+from rehabgp.signals import MultiSine, SampledReference
 from rehabgp.sim import Sensor, SimulationResult, simulate
 
 __all__ = [
@@ -45,9 +48,11 @@ class Setup:
     dynamics: object
     estimator: FiniteTimeEstimator
     sensor: Sensor
-    reference: MultiSine
+    reference: MultiSine | SampledReference
     gp: object  #: the unfitted GP of [gp] (exact or sparse)
     sim_kwargs: dict = field(default_factory=dict)
+    #: the EMG front end's output when [reference] source = "emg"
+    emg: EMGReference | None = None
 
 
 def build_setup(cfg: dict) -> Setup:
@@ -163,10 +168,16 @@ def run_control(cfg: dict, gp: UniversalKriging | None, setup: Setup | None = No
     ctl = cfg["control"]
     c = cfg["controller"]
     results, per = {}, {"rms_error": {}, "max_abs_torque": {}, "torque_roughness": {}}
+    clinical = {}
+    supervisor = setup.sim_kwargs.get("supervisor")
+    # a supervisor that stops on an unsure GP needs the compensation's std at every tick
+    with_std = getattr(supervisor, "std_max", None) is not None
     for comp in ctl["compensations"]:
+        features = cfg["identification"]["features"]
+        compensation = GPCompensation(gp, features, with_std=with_std) if comp == "gp" else comp
         controller = FeedbackLinearization(
-            c["k1"], c["k2"], reference=setup.reference, compensation=comp,
-            gp=gp if comp == "gp" else None, gp_features=cfg["identification"]["features"])
+            c["k1"], c["k2"], reference=setup.reference, compensation=compensation,
+            gp_features=features)
         # the estimator runs in every case, so that h_hat is logged for comparison
         res = simulate(ctl["T"], controller=controller, estimator=setup.estimator,
                        progress=progress, **setup.sim_kwargs)
@@ -175,5 +186,11 @@ def run_control(cfg: dict, gp: UniversalKriging | None, setup: Setup | None = No
         for key in per:
             per[key][comp] = m[key]
         results[comp] = res
+        if isinstance(setup.dynamics, PatientDynamics):
+            clinical[comp] = clinical_metrics(res, q_ref, setup.true_params,
+                                              ctl["metric_start"],
+                                              safety=supervisor is not None)
     metrics = {"control": {**per, "metric_start": ctl["metric_start"]}}
+    if clinical:
+        metrics["clinical"] = clinical
     return ControlOutcome(results, setup.reference, metrics)
