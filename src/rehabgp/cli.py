@@ -243,14 +243,19 @@ def build_parser() -> argparse.ArgumentParser:
 
     rep = sub.add_parser(
         "reproduce", parents=[common],
-        help="reproduce the paper's examples (figures, data and metrics.json)",
-        description="Run the paper's examples from their shipped configurations: example1 "
-        "(continuous dynamics, eq. 35), example2 (discontinuous, eq. 36), example3 (control "
-        "with the identified model), or all. Writes DIR/<example>/ with metrics.json, "
-        "timing.json, the data (npz) and PNG figures, and prints a summary table.",
+        help="reproduce the paper's examples and the shipped experiments (figures, data and "
+        "metrics.json)",
+        description="Run the shipped configurations: example1 (continuous dynamics, eq. 35), "
+        "example2 (discontinuous, eq. 36), example3 (control with the identified model), "
+        "generalization (identification on a designed excitation, control on unseen "
+        "exercises: generalization_friction and generalization_human_force), or all. Writes "
+        "DIR/<configuration>/ with metrics.json, timing.json, the data (npz) and PNG figures, "
+        "and prints a summary table.",
     )
-    rep.add_argument("example", choices=("example1", "example2", "example3", "all"),
-                     help="which example to run")
+    # the names of rehabgp.experiments.runner.REPRODUCTIONS (a test checks they agree)
+    rep.add_argument("example", choices=("example1", "example2", "example3", "generalization",
+                                         "all"),
+                     help="which reproduction to run")
     rep.set_defaults(plan=_plan_reproduce)
 
     run = sub.add_parser(

@@ -2,9 +2,12 @@
 
 from rehabgp.control.compensation import (
     COMPENSATIONS,
+    GP_COMPENSATIONS,
+    ConfidentGPCompensation,
     EstimatorCompensation,
     GPCompensation,
     NoCompensation,
+    OnlineGPCompensation,
     OracleCompensation,
     make_compensation,
 )
@@ -12,10 +15,13 @@ from rehabgp.control.feedback_linearization import FeedbackLinearization, ZeroTo
 
 __all__ = [
     "COMPENSATIONS",
+    "GP_COMPENSATIONS",
+    "ConfidentGPCompensation",
     "EstimatorCompensation",
     "FeedbackLinearization",
     "GPCompensation",
     "NoCompensation",
+    "OnlineGPCompensation",
     "OracleCompensation",
     "ZeroTorque",
     "make_compensation",

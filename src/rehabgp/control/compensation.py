@@ -2,8 +2,10 @@
 
 Each is a :class:`~rehabgp.sim.components.Compensation` component whose ``value`` kernel fills
 ``out = [c1, c2, std1, std2]`` at every control tick: nothing, the estimator's raw output, the
-learned GP's mean at the measured state (through its allocation-free compiled predictor), or the
-true h (an oracle, for reference only).
+learned GP's mean at the measured state (through its allocation-free compiled predictor), the
+GP's mean weighted by its confidence (``gp_confident``; ``gp_online`` is the same law on a model
+that keeps learning between segments of the run, see
+:func:`rehabgp.experiments.pipeline.run_online`), or the true h (an oracle, for reference only).
 """
 
 from __future__ import annotations
@@ -14,18 +16,22 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
-from rehabgp._validation import check_choice, describe
+from rehabgp._validation import as_array, check_choice, check_int, check_real, describe
 from rehabgp.gp.point import PointModel, point_mean, point_mean_std, point_workspace
 from rehabgp.sim.components import Compensation
 
 __all__ = [
     "COMPENSATIONS",
+    "GP_COMPENSATIONS",
     "GP_FEATURES",
+    "ConfidentGPCompensation",
     "EstimatorCompensation",
     "GPCompensation",
     "NoCompensation",
+    "OnlineGPCompensation",
     "OracleCompensation",
     "make_compensation",
+    "noise_std",
 ]
 
 #: inputs a GP compensation can be evaluated on: time and the measured state
@@ -48,22 +54,28 @@ def _oracle_value(t, y, est, h, p, s, out):  # pragma: no cover - compiled
 
 
 @njit(cache=True, error_model="numpy")
+def _gp_input(t, y, p, s):  # pragma: no cover - compiled
+    """The tick's GP input written into the scratch ``s``; returns (z, work, mean, std) views."""
+    feat = p.features
+    d, nw = feat.shape[0], p.n_work
+    z, work = s[:d], s[d:d + nw]
+    for j in range(d):
+        z[j] = t if feat[j] == 0 else y[feat[j] - 1]
+    return z, work, s[d + nw:d + nw + 2], s[d + nw + 2:d + nw + 4]
+
+
+@njit(cache=True, error_model="numpy")
 def gp_point(t, y, p, s):  # pragma: no cover - compiled
     """GP mean (and std when ``p.with_std``) at the tick's input; returns (mean, std) views.
 
     ``s`` is the scratch laid out by :meth:`GPCompensation.state_size`: the input point, the
     predictor's workspace, the two means and the two stds.
     """
-    feat, model = p.features, p.model
-    d, nw = feat.shape[0], p.n_work
-    z, work = s[:d], s[d:d + nw]
-    mean, std = s[d + nw:d + nw + 2], s[d + nw + 2:d + nw + 4]
-    for j in range(d):
-        z[j] = t if feat[j] == 0 else y[feat[j] - 1]
+    z, work, mean, std = _gp_input(t, y, p, s)
     if p.with_std:
-        point_mean_std(model, z, work, mean, std)
+        point_mean_std(p.model, z, work, mean, std)
     else:
-        point_mean(model, z, work, mean)
+        point_mean(p.model, z, work, mean)
         std[0], std[1] = math.nan, math.nan
     return mean, std
 
@@ -72,6 +84,33 @@ def gp_point(t, y, p, s):  # pragma: no cover - compiled
 def _gp_value(t, y, est, h, p, s, out):  # pragma: no cover - compiled
     mean, std = gp_point(t, y, p, s)
     out[0], out[1], out[2], out[3] = mean[0], mean[1], std[0], std[1]
+
+
+@njit(cache=True, error_model="numpy")
+def confidence_weight(std, s_min, s_max):  # pragma: no cover - compiled
+    """``clip((s_max - std) / (s_max - s_min), 0, 1)``: 1 where the GP is sure, 0 where not."""
+    w = (s_max - std) / (s_max - s_min)
+    return min(1.0, max(0.0, w))
+
+
+@njit(cache=True, error_model="numpy")
+def _confident_value(t, y, est, h, p, s, out):  # pragma: no cover - compiled
+    # the mean at every tick; the std (O(n^2)) every p.std_every ticks, held in between in
+    # the last 5 floats of s: [ticks until the next std, w1, w2, std1, std2]
+    z, work, mean, std = _gp_input(t, y, p.gp, s)
+    held = s[s.shape[0] - 5:]
+    if held[0] <= 0.0:
+        point_mean_std(p.gp.model, z, work, mean, std)
+        for j in range(2):
+            held[1 + j] = confidence_weight(std[j], p.s_min[j], p.s_max[j])
+            held[3 + j] = std[j]
+        held[0] = p.std_every
+    else:
+        point_mean(p.gp.model, z, work, mean)
+    held[0] -= 1.0
+    for j in range(2):
+        out[j] = held[1 + j] * mean[j]
+        out[2 + j] = held[3 + j]
 
 
 class NoCompensation(Compensation):
@@ -135,7 +174,7 @@ class GPCompensation(Compensation):
         if not features or len(set(features)) != len(features):
             raise ValueError(f"gp_features must be distinct names, got {features}")
         if gp is None:
-            raise ValueError("compensation='gp' needs a fitted gp")
+            raise ValueError(f"compensation={self.name!r} needs a fitted gp")
         if not isinstance(with_std, bool | np.bool_):
             raise TypeError(f"with_std must be a bool, got {describe(with_std)}")
         model = gp.point_model()
@@ -167,16 +206,201 @@ class GPCompensation(Compensation):
                 "features": list(self.features), "with_std": self.with_std}
 
 
+def noise_std(gp) -> np.ndarray:
+    """Per-output std of the training targets' noise of a fitted GP, ``sqrt(sigma2 nugget)``,
+    in the outputs' units (the scale of :class:`ConfidentGPCompensation`'s thresholds)."""
+    if getattr(gp, "nugget_", None) is None:
+        raise ValueError("gp must be fitted")
+    return np.sqrt(np.asarray(gp.sigma2_, float) * np.asarray(gp.nugget_, float)).reshape(-1)
+
+
+class ConfidentParams(NamedTuple):
+    """Parameters of the confidence-weighted GP compensation kernel."""
+
+    gp: GPParams
+    s_min: np.ndarray  #: (2,) std at and below which the mean is applied in full
+    s_max: np.ndarray  #: (2,) std at and above which nothing is applied
+    std_every: float  #: control ticks between evaluations of the std (held in between)
+
+
+class ConfidentGPCompensation(GPCompensation):
+    """The GP mean weighted by the GP's confidence at the current state, per joint.
+
+    ``c_j = w_j m_j`` with ``w_j = clip((s_max_j - std_j) / (s_max_j - s_min_j), 0, 1)``, where
+    ``m`` and ``std`` are the predictive mean and latent std at the tick's input, and
+    ``s_min_j = confidence[0] sigma_n_j``, ``s_max_j = confidence[1] sigma_n_j`` scale with the
+    noise std ``sigma_n`` of the training targets (:func:`noise_std`). ``out[2:4]`` is the std,
+    so the weight can be recomputed from a run (:meth:`weights`). The mean is evaluated at
+    every tick (O(n d)); the std, which costs O(n^2) for the exact model and changes on the
+    scale of the length scales, every ``std_every`` ticks, the weight held in between.
+
+    Why this law. Inside the data the latent std is a fraction of ``sigma_n`` (it falls like
+    ``sigma_n / sqrt(local sample count)``), the mean is trustworthy and ``w = 1``: the
+    compensation is the "gp" one. Far from the data the std rises to the prior std and the mean
+    reverts to the trend, which is an extrapolation nothing supports; there ``w = 0`` and
+    ``c = 0`` *exactly*, so the controller is the uncompensated feedback linearisation of the
+    nominal model, whose closed loop ``e'' + k2 e' + k1 e = h`` is the baseline being compared
+    against. A GP that is wrong far from its data is exactly one whose std there is large (the
+    std is the model's own measure of how far the data are, in the length scales it learned), so
+    the weighting removes the term where it could do harm and keeps it where it was validated;
+    in between, the blend is continuous in the state, so the torque has no jumps. Out of the
+    envelope this is therefore never worse than no compensation in the regime where the GP's
+    std is calibrated (checked by the coverage95 of the unseen exercises' samples).
+
+    Parameters
+    ----------
+    gp, features
+        As :class:`GPCompensation`.
+    confidence : (float, float)
+        ``(k_min, k_max)`` with ``0 <= k_min < k_max``: the thresholds in units of the noise
+        std of the training targets.
+    std_every : int
+        Control ticks between evaluations of the std (>= 1).
+    """
+
+    name = "gp_confident"
+
+    def __init__(self, gp, features=("t", "q1", "q2"), confidence=(1.0, 2.0),
+                 std_every: int = 10) -> None:
+        super().__init__(gp, features, with_std=True)
+        k = np.array(self.check_confidence(confidence))
+        self.confidence = (float(k[0]), float(k[1]))
+        self.std_every = check_int("std_every", std_every, low=1)
+        sn = noise_std(gp)
+        self.s_min, self.s_max = k[0] * sn, k[1] * sn
+
+    @staticmethod
+    def check_confidence(confidence) -> tuple[float, float]:
+        """``confidence`` checked: ``(k_min, k_max)`` with ``0 <= k_min < k_max``."""
+        k = as_array("confidence", confidence, shape=(2,))
+        if not 0 <= k[0] < k[1]:
+            raise ValueError(f"confidence must be (k_min, k_max) with 0 <= k_min < k_max, "
+                             f"got {k.tolist()}")
+        return float(k[0]), float(k[1])
+
+    def kernels(self):
+        return {"value": _confident_value}
+
+    def params(self, ctx=None) -> ConfidentParams:
+        return ConfidentParams(super().params(ctx), self.s_min.copy(), self.s_max.copy(),
+                               float(self.std_every))
+
+    def state_size(self) -> int:
+        # the GP scratch, then the held [countdown, w1, w2, std1, std2]
+        return super().state_size() + 5
+
+    def weights(self, X) -> tuple[np.ndarray, np.ndarray]:
+        """The weights ``w`` (n, 2) and latent std (n, 2) the kernel applies at inputs ``X``.
+
+        ``X`` has one row per point and the columns :attr:`features` (for a run: the measured
+        state and time of its logged ticks).
+        """
+        X = as_array("X", X, shape=(None, len(self.features)))
+        _, std = self.gp.predict(X, return_std=True)
+        std = np.asarray(std).reshape(X.shape[0], 2)
+        w = np.clip((self.s_max - std) / (self.s_max - self.s_min), 0.0, 1.0)
+        return w, std
+
+    def to_dict(self) -> dict:
+        return {**super().to_dict(), "confidence": list(self.confidence),
+                "std_every": self.std_every}
+
+
+class OnlineGPCompensation(ConfidentGPCompensation):
+    """:class:`ConfidentGPCompensation` on a GP that keeps learning during the exercise.
+
+    The kernel is the confident one; the learning happens between segments of the run
+    (:func:`rehabgp.experiments.pipeline.run_online`): the estimator and the sampler keep running,
+    and after each segment of ``segment`` s its integrate-and-dump samples are *admitted* where
+    the GP is unsure or wrong, ``|y - mean| > admit_error * sigma_pred`` (``sigma_pred`` the
+    predictive std of a new sample, noise included) or ``std > admit_std * sigma_n`` (latent std
+    against the training noise), and added with :meth:`UniversalKriging.update` at fixed
+    hyperparameters. The model keeps at most ``max_samples`` samples: beyond that the oldest are
+    dropped first (the identification data go first, so the model follows the exercise being
+    done). With ``refit_every > 0`` the hyperparameters are re-estimated after every
+    ``refit_every``-th segment, between segments (seeded, so deterministic); 0 never refits.
+
+    Parameters
+    ----------
+    gp : UniversalKriging
+        The fitted exact GP (``update`` needs it); it is copied, the caller's model is not
+        changed.
+    features, confidence
+        As :class:`ConfidentGPCompensation`.
+    segment : float
+        Length of a learning segment in s (> 0).
+    max_samples : int
+        Data budget of the model (>= 2).
+    admit_error, admit_std : float
+        Admission thresholds (> 0), in predictive stds and in noise stds.
+    refit_every : int
+        Segments between hyperparameter refits (>= 0; 0: never).
+    """
+
+    name = "gp_online"
+
+    def __init__(self, gp, features=("t", "q1", "q2"), confidence=(1.0, 2.0),
+                 segment: float = 0.5, max_samples: int = 600, admit_error: float = 2.0,
+                 admit_std: float = 1.0, refit_every: int = 0) -> None:
+        if gp is not None and not hasattr(gp, "update"):
+            raise TypeError(f"compensation 'gp_online' needs a GP with update() "
+                            f"(UniversalKriging, [gp] method = 'exact'), got {describe(gp)}")
+        super().__init__(gp, features, confidence)
+        opts = self.check_options(segment, max_samples, admit_error, admit_std, refit_every)
+        self.segment, self.max_samples, self.admit_error, self.admit_std, \
+            self.refit_every = opts
+
+    @staticmethod
+    def check_options(segment, max_samples, admit_error, admit_std, refit_every) -> tuple:
+        """The online-learning settings checked (ValueError / TypeError naming the argument)."""
+        return (check_real("segment", segment, low=0.0, low_inclusive=False),
+                check_int("max_samples", max_samples, low=2),
+                check_real("admit_error", admit_error, low=0.0, low_inclusive=False),
+                check_real("admit_std", admit_std, low=0.0, low_inclusive=False),
+                check_int("refit_every", refit_every, low=0))
+
+    def with_gp(self, gp) -> OnlineGPCompensation:
+        """The same settings on another fitted model (the next segment's)."""
+        return OnlineGPCompensation(gp, self.features, self.confidence, self.segment,
+                                    self.max_samples, self.admit_error, self.admit_std,
+                                    self.refit_every)
+
+    def admit(self, X, Y) -> np.ndarray:
+        """Boolean mask (n,) of the samples ``(X, Y)`` worth adding: unsure or wrong there."""
+        X = as_array("X", X, shape=(None, len(self.features)))
+        Y = as_array("Y", Y, shape=(X.shape[0], 2))
+        mean, sd_new = self.gp.predict(X, return_std=True, include_noise=True)
+        _, sd = self.gp.predict(X, return_std=True)
+        wrong = np.abs(Y - mean) > self.admit_error * sd_new
+        unsure = sd > self.admit_std * noise_std(self.gp)
+        return np.any(wrong | unsure, axis=1)
+
+    def to_dict(self) -> dict:
+        return {**super().to_dict(), "segment": self.segment, "max_samples": self.max_samples,
+                "admit_error": self.admit_error, "admit_std": self.admit_std,
+                "refit_every": self.refit_every}
+
+
 #: registry of the compensation names accepted by FeedbackLinearization and the config
 COMPENSATIONS = {"none": NoCompensation, "fte": EstimatorCompensation, "gp": GPCompensation,
+                 "gp_confident": ConfidentGPCompensation, "gp_online": OnlineGPCompensation,
                  "oracle": OracleCompensation}
+#: the names whose component needs a fitted GP
+GP_COMPENSATIONS = tuple(n for n, c in COMPENSATIONS.items() if issubclass(c, GPCompensation))
 
 
-def make_compensation(spec, gp=None, features=("t", "q1", "q2")) -> Compensation:
-    """A :class:`Compensation` from a component or a name of :data:`COMPENSATIONS`."""
+def make_compensation(spec, gp=None, features=("t", "q1", "q2"), **options) -> Compensation:
+    """A :class:`Compensation` from a component or a name of :data:`COMPENSATIONS`.
+
+    ``options`` go to the constructor of a GP compensation (``confidence`` of "gp_confident";
+    also ``segment``, ``max_samples``, ``admit_error``, ``admit_std``, ``refit_every`` of
+    "gp_online").
+    """
     if isinstance(spec, Compensation):
         return spec
     name = check_choice("compensation", spec, tuple(COMPENSATIONS))
-    if name == "gp":
-        return GPCompensation(gp, features)
+    if name in GP_COMPENSATIONS:
+        return COMPENSATIONS[name](gp, features, **options)
+    if options:
+        raise TypeError(f"compensation {name!r} takes no options, got {sorted(options)}")
     return COMPENSATIONS[name]()

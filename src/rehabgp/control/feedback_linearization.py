@@ -58,12 +58,14 @@ class FeedbackLinearization(Controller):
         Position and velocity gains in 1/s^2 and 1/s (> 0); the paper uses 30 and 10.
     reference : MultiSine, optional
         Desired trajectory q_d(t) in rad; the paper's eq. 37 by default.
-    compensation : {"none", "fte", "gp", "oracle"} or Compensation
+    compensation : {"none", "fte", "gp", "gp_confident", "gp_online", "oracle"} or Compensation
         Source of ``hhat``: none (0), the estimator's raw output (needs an estimator in the
-        simulation), the GP mean at the current time and measured state (needs ``gp``), the true
+        simulation), the GP mean at the current time and measured state (needs ``gp``), that
+        mean weighted by the GP's confidence (``gp_confident``, and ``gp_online`` whose model
+        learns between segments of a run; see :mod:`rehabgp.control.compensation`), the true
         h (an oracle, for reference only), or any :class:`Compensation` component.
     gp : UniversalKriging, optional
-        Fitted two-output GP whose inputs are ``gp_features``; used when compensation is "gp".
+        Fitted two-output GP whose inputs are ``gp_features``; used by the GP compensations.
     gp_features : sequence of str
         GP inputs, a subset of ``("t", "q1", "q2", "qd1", "qd2")`` in the order the GP was
         trained on; ``("t", "q1", "q2")`` by default (SPEC section 4).

@@ -15,14 +15,20 @@ from pathlib import Path
 
 from rehabgp._defaults import argument_default
 from rehabgp._preflight import MAX_LOG_BYTES, MAX_STEPS
-from rehabgp.control import COMPENSATIONS, FeedbackLinearization
+from rehabgp.control import (
+    COMPENSATIONS,
+    GP_COMPENSATIONS,
+    ConfidentGPCompensation,
+    FeedbackLinearization,
+    OnlineGPCompensation,
+)
 from rehabgp.estimators.fte import VARIANTS, FiniteTimeEstimator
 from rehabgp.estimators.sampling import FEATURES, IntegrateAndDump
 from rehabgp.gp import UniversalKriging, make_gp
 from rehabgp.gp.sparse import GP_METHODS
 from rehabgp.gp.trend import TREND_CODES
 from rehabgp.robot import RobotParams
-from rehabgp.signals import MultiSine
+from rehabgp.signals import MultiSine, design_excitation
 from rehabgp.sim import Sensor, simulate
 from rehabgp.sim.plants import METHODS
 
@@ -55,6 +61,9 @@ CONSTRUCTOR_ARGS: dict[tuple[str, str], tuple] = {
        for k in ("trend", "nugget", "n_restarts", "normalize", "omega_bounds")},
     **{("gp", k): (make_gp, k) for k in ("method", "n_inducing")},
     **{("controller", k): (FeedbackLinearization, k) for k in ("k1", "k2", "reference")},
+    ("control", "confidence"): (ConfidentGPCompensation, "confidence"),
+    **{("control", f"online_{k}"): (OnlineGPCompensation, k)
+       for k in ("segment", "max_samples", "admit_error", "admit_std", "refit_every")},
 }
 
 #: the one place where an experiment deliberately departs from a constructor default
@@ -68,6 +77,10 @@ EXPERIMENT_OVERRIDES: dict[tuple[str, str], object] = {
     # the identification run logs every 10th tick: 40 s at 10 kHz logged every tick is 64 MB,
     # and the samples are accumulated in the loop at the full rate anyway
     ("identification", "log_every"): 10,
+    # the unknown dynamics of a robot (friction, a model error, a cuff force) are functions of
+    # the state: a GP on (q, qd) generalises to new exercises, one on t only replays the run
+    # it saw (the paper's examples, whose h depends on t, spell out ["t", "q1", "q2"])
+    ("identification", "features"): ["q1", "q2", "qd1", "qd2"],
 }
 
 _C = _FROM_CONSTRUCTOR
@@ -82,13 +95,16 @@ _SCHEMA: dict[str, dict] = {
     "sensor": {k: _C for k in ("noise_q", "noise_qd", "resolution_q", "resolution_qd")},
     "estimator": {k: _C for k in ("kd", "nu", "eps", "power", "variant", "boundary_layer",
                                   "xi0")},
-    "identification": {"T": 40.0, "excitation": "tracking", "sample_rate": _C,
-                       "features": _C, "split": "random", "test_fraction": 0.3,
-                       "log_every": _C},
+    "identification": {"T": 40.0, "excitation": "tracking", "reference": None,
+                       "envelope": None, "passes": 1, "sample_rate": _C, "features": _C, "split": "random",
+                       "test_fraction": 0.3, "log_every": _C},
     "gp": {k: _C for k in ("trend", "nugget", "n_restarts", "normalize", "omega_bounds",
                            "method", "n_inducing")},
     "controller": {"k1": _C, "k2": _C, "reference": _C},
-    "control": {"T": 10.0, "compensations": list(COMPENSATIONS), "metric_start": 2.0},
+    "control": {"T": 10.0, "compensations": list(COMPENSATIONS), "metric_start": 2.0,
+                "exercises": None, "confidence": _C,
+                **{f"online_{k}": _C for k in ("segment", "max_samples", "admit_error",
+                                                "admit_std", "refit_every")}},
     "limits": {"max_steps": MAX_STEPS, "max_log_bytes": MAX_LOG_BYTES},
 }
 
@@ -116,7 +132,7 @@ CHOICES = {
     ("plant", "type"): ("analytic", "mujoco"),  # what simulate(plant=...) accepts by name
     ("simulation", "method"): METHODS,
     ("estimator", "variant"): VARIANTS,
-    ("identification", "excitation"): ("tracking", "multisine"),
+    ("identification", "excitation"): ("tracking", "designed"),
     ("identification", "features"): tuple(FEATURES),
     ("identification", "split"): ("random", "forecast"),
     ("gp", "trend"): tuple(TREND_CODES),
@@ -139,9 +155,16 @@ KINDS = {
     ("robot", "params"): "table",
     ("plant", "params"): "table",
     ("controller", "reference"): "table",
+    ("identification", "reference"): "table",
+    ("identification", "envelope"): "table",
+    ("control", "exercises"): "list of tables",
+    ("control", "confidence"): "pair",
+    ("control", "online_segment"): "positive",
 }
 #: keys of [controller.reference] and of [robot.params] / [plant.params], from the classes
 _REFERENCE_KEYS = tuple(inspect.signature(MultiSine).parameters)
+#: keys of [identification.envelope]: the designer's arguments
+_ENVELOPE_KEYS = tuple(inspect.signature(design_excitation).parameters)
 _PARAM_KEYS = tuple(RobotParams.default().to_dict())
 
 
@@ -166,6 +189,8 @@ _KIND_RULES = {
     "nugget": (lambda v: v == "estimate" or (_is_number(v) and math.isfinite(v) and v >= 0),
                "'estimate' or a number >= 0"),
     "table": (lambda v: isinstance(v, dict), "a table"),
+    "list of tables": (lambda v: isinstance(v, list) and bool(v) and all(
+        isinstance(x, dict) for x in v), "a non-empty list of tables ([[control.exercises]])"),
 }
 
 
@@ -231,15 +256,52 @@ def _check_special(where: str, cfg: dict) -> None:
                           f"got {frac!r}")
     for section in ("robot", "plant"):
         _check_table(where, f"{section}.params", cfg[section]["params"], _PARAM_KEYS)
-    ref = cfg["controller"]["reference"]
-    _check_table(where, "controller.reference", ref, _REFERENCE_KEYS)
-    if ref is not None:
-        if "amplitude" not in ref or "omega" not in ref:
-            raise ConfigError(f"{where}: [controller.reference] needs amplitude and omega")
-    if "gp" in cfg["control"]["compensations"] and \
-            "identification" not in cfg["experiment"]["tasks"]:
-        raise ConfigError(f"{where}: [control] compensations includes 'gp', which needs "
-                          f"'identification' in [experiment] tasks")
+    ident, ctl = cfg["identification"], cfg["control"]
+    for name, ref in (("controller.reference", cfg["controller"]["reference"]),
+                      ("identification.reference", ident["reference"])):
+        _check_reference(where, name, ref)
+    _check_table(where, "identification.envelope", ident["envelope"], _ENVELOPE_KEYS)
+    if ident["excitation"] == "designed":
+        env = ident["envelope"]
+        if env is None or "q_max" not in env or "qd_max" not in env:
+            raise ConfigError(f"{where}: [identification] excitation = 'designed' needs "
+                              f"[identification.envelope] with q_max and qd_max")
+        if ident["reference"] is not None:
+            raise ConfigError(f"{where}: [identification.reference] is for excitation = "
+                              f"'tracking'; with 'designed' the envelope defines the signal")
+    elif ident["envelope"] is not None:
+        raise ConfigError(f"{where}: [identification.envelope] needs [identification] "
+                          f"excitation = 'designed', got {ident['excitation']!r}")
+    if ident["passes"] < 1:
+        raise ConfigError(f"{where}: [identification] passes must be >= 1, got "
+                          f"{ident['passes']!r}")
+    if ident["passes"] > 1 and "t" in ident["features"]:
+        raise ConfigError(f"{where}: [identification] passes > 1 repeats the excitation from "
+                          f"t = 0, which a GP on 't' cannot tell apart; drop 't' from features")
+    names = []
+    for i, ex in enumerate(ctl["exercises"] or ()):
+        name = ex.get("name")
+        if not isinstance(name, str) or not name.isidentifier() or name in names:
+            raise ConfigError(f"{where}: [[control.exercises]] entry {i} needs a unique name "
+                              f"made of letters, digits and _, got {name!r}")
+        names.append(name)
+        label = f"control.exercises.{name}"
+        _check_reference(where, label, {k: v for k, v in ex.items() if k != "name"})
+    gp_comps = [c for c in ctl["compensations"] if c in GP_COMPENSATIONS]
+    if gp_comps and "identification" not in cfg["experiment"]["tasks"]:
+        raise ConfigError(f"{where}: [control] compensations includes {gp_comps}, which "
+                          f"need 'identification' in [experiment] tasks")
+    if "gp_online" in ctl["compensations"] and cfg["gp"]["method"] != "exact":
+        raise ConfigError(f"{where}: [control] compensations 'gp_online' updates the GP "
+                          f"(UniversalKriging.update) and needs [gp] method = 'exact', got "
+                          f"{cfg['gp']['method']!r}")
+
+
+def _check_reference(where: str, name: str, ref) -> None:
+    """A reference table (MultiSine's arguments): known keys, amplitude and omega present."""
+    _check_table(where, name, ref, _REFERENCE_KEYS)
+    if ref is not None and ("amplitude" not in ref or "omega" not in ref):
+        raise ConfigError(f"{where}: [{name}] needs amplitude and omega")
 
 
 def validate_config(data: dict, where: str = "<config>", base_dir: str | Path = ".") -> dict:

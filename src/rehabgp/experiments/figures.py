@@ -8,7 +8,7 @@ import numpy as np
 
 from rehabgp.plotting import _pyplot, save_figure
 
-__all__ = ["control_figures", "identification_figures"]
+__all__ = ["control_figures", "exercise_figures", "identification_figures"]
 
 
 def identification_figures(outcome, out: Path, title: str) -> list[Path]:
@@ -90,4 +90,51 @@ def control_figures(outcome, out: Path, title: str, compare: str = "none") -> li
     fig.suptitle(f"{title}: applied torque")
     fig.tight_layout()
     paths.append(save_figure(fig, out / "torques.png"))
+    return paths
+
+
+def exercise_figures(outcome, out: Path, title: str) -> list[Path]:
+    """Tracking error per exercise and compensation (``exercises.png``) and, when a GP
+    compensation ran, the GP's std and the applied weight along the last exercise
+    (``gp_std.png``; the last is the one furthest from the data in the shipped configs)."""
+    plt = _pyplot()
+    per = outcome.metrics["control"]["exercises"]
+    names = list(per)
+    comps = list(next(iter(per.values()))["rms_error"])
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
+    width = 0.8 / len(comps)
+    x = np.arange(len(names))
+    for j, ax in enumerate(axes):
+        for k, comp in enumerate(comps):
+            vals = [per[n]["rms_error"][comp][j] for n in names]
+            ax.bar(x + (k - 0.5 * (len(comps) - 1)) * width, vals, width, label=comp)
+        ax.set_xticks(x, names, fontsize=8)
+        ax.set_yscale("log")
+        ax.set_title(f"joint {j + 1}", fontsize=9)
+        ax.grid(alpha=0.3, axis="y")
+    axes[0].set_ylabel("RMS tracking error after metric_start [rad]")
+    axes[1].legend(fontsize=8, ncol=2)
+    fig.suptitle(f"{title}: tracking error per exercise")
+    fig.tight_layout()
+    paths = [save_figure(fig, out / "exercises.png")]
+    last = names[-1]
+    traces = outcome.traces.get(last, {})
+    if traces:
+        fig, axes = plt.subplots(2, 2, figsize=(11, 5.5), sharex=True)
+        for comp, (t, w, std) in traces.items():
+            for j in range(2):
+                axes[0, j].plot(t, std[:, j], lw=0.9, label=comp)
+                axes[1, j].plot(t, w[:, j], lw=0.9, label=comp)
+        for j in range(2):
+            axes[0, j].set_title(f"joint {j + 1}", fontsize=9)
+            axes[0, j].set_yscale("log")
+            axes[1, j].set_xlabel("time [s]")
+            for ax in axes[:, j]:
+                ax.grid(alpha=0.3)
+        axes[0, 0].set_ylabel("GP latent std [rad/s²]")
+        axes[1, 0].set_ylabel("applied weight w")
+        axes[0, 1].legend(fontsize=8)
+        fig.suptitle(f"{title}: GP confidence along exercise {last!r}")
+        fig.tight_layout()
+        paths.append(save_figure(fig, out / "gp_std.png"))
     return paths

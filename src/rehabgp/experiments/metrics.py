@@ -6,7 +6,7 @@ import numpy as np
 
 from rehabgp._validation import as_array
 
-__all__ = ["identification_metrics", "tracking_metrics"]
+__all__ = ["identification_metrics", "tracking_metrics", "window_bias"]
 
 
 def identification_metrics(y_true, mean, std, y_train) -> list[dict]:
@@ -73,3 +73,30 @@ def tracking_metrics(t, q, q_ref, tau, start: float) -> dict:
         "max_abs_torque": np.abs(tau).max(axis=0).tolist(),
         "torque_roughness": np.sqrt(np.mean(np.diff(tau, axis=0) ** 2, axis=0)).tolist(),
     }
+
+
+def window_bias(result, sampler, h, discard_before: float | None = None) -> list[float]:
+    """RMS over the windows of ``mean_window(h) - h(mean_window(t, q, qd))``, per output.
+
+    The GP is trained on window averages of the estimator output (whose local mean is h) at
+    window averages of the measured state; for a nonlinear h the two averages do not commute.
+    This is that bias, measured with the true ``h(t, q, qd)`` on a run's windows (noise-free
+    sensing: the sampler averages the measured state). For a smooth h it falls like the square
+    of the window length.
+
+    Parameters
+    ----------
+    result : SimulationResult
+        A run with ``sampler`` and an estimator.
+    sampler : IntegrateAndDump
+    h : callable
+        ``h(t, q, qd) -> (2,)``, the dynamics that ran (a scenario or a user function).
+    discard_before : float, optional
+        Drop windows that start before this time, s.
+    """
+    data = sampler.samples(result, discard_before=discard_before,
+                           features=("t", "q1", "q2", "qd1", "qd2"))
+    if len(data) == 0:
+        raise ValueError("the run has no sample windows after discard_before")
+    at = np.array([np.asarray(h(x[0], x[1:3], x[3:5]), float) for x in data.X])
+    return np.sqrt(np.mean((data.H - at) ** 2, axis=0)).tolist()

@@ -8,14 +8,23 @@ predictor.
 
 from __future__ import annotations
 
+import copy
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from rehabgp.control import FeedbackLinearization
+from rehabgp.control import (
+    GP_COMPENSATIONS,
+    ConfidentGPCompensation,
+    FeedbackLinearization,
+    GPCompensation,
+    OnlineGPCompensation,
+    make_compensation,
+)
+from rehabgp.control.compensation import noise_std
 from rehabgp.estimators import FiniteTimeEstimator, IdentificationSamples, IntegrateAndDump
-from rehabgp.experiments.metrics import identification_metrics, tracking_metrics
+from rehabgp.experiments.metrics import identification_metrics, tracking_metrics, window_bias
 from rehabgp.gp import UniversalKriging
 from rehabgp.robot import RobotParams
 from rehabgp.signals import MultiSine
@@ -24,16 +33,14 @@ from rehabgp.sim import Sensor, SimulationResult, simulate
 __all__ = [
     "ControlOutcome",
     "IdentificationOutcome",
+    "OnlineRun",
+    "confidence_trace",
+    "run_online",
     "build_setup",
     "run_control",
     "run_identification",
     "split_samples",
 ]
-
-#: excitation "multisine": a richer reference than eq. 37 (two incommensurate tones per joint)
-MULTISINE_EXCITATION = MultiSine(amplitude=[[0.1, 0.05], [0.1, 0.05]],
-                                 omega=[[2.0, 3.7], [2.0, 5.3]])
-
 
 @dataclass
 class Setup:
@@ -48,6 +55,9 @@ class Setup:
     reference: MultiSine
     gp: object  #: the unfitted GP of [gp] (exact or sparse)
     sim_kwargs: dict = field(default_factory=dict)
+    excitation: MultiSine | None = None  #: the identification reference
+    #: the control exercises by name ([control] exercises; the controller's reference alone)
+    exercises: dict = field(default_factory=dict)
 
 
 def build_setup(cfg: dict) -> Setup:
@@ -94,18 +104,31 @@ class IdentificationOutcome:
 
 def run_identification(cfg: dict, setup: Setup | None = None,
                        progress: bool = False) -> IdentificationOutcome:
-    """Run the identification algorithm of a configuration and evaluate it on the test set."""
+    """Run the identification algorithm of a configuration and evaluate it on the test set.
+
+    With ``[identification] passes = N > 1`` the excitation is tracked N times: the first pass
+    without compensation, each later one compensated ("gp") by a GP fitted on all earlier
+    passes' samples, so that the later passes run on the excitation itself rather than offset
+    from it by the uncompensated tracking error; the final GP is fitted on every pass's samples.
+    """
     setup = build_setup(cfg) if setup is None else setup
     ident = cfg["identification"]
-    reference = MULTISINE_EXCITATION if ident["excitation"] == "multisine" else setup.reference
-    controller = FeedbackLinearization(cfg["controller"]["k1"], cfg["controller"]["k2"],
-                                       reference=reference, compensation="none")
+    features = ident["features"]
     sampler = IntegrateAndDump(ident["sample_rate"])
-    result = simulate(ident["T"], controller=controller, estimator=setup.estimator,
-                      sampler=sampler, log_every=ident["log_every"], progress=progress,
-                      **setup.sim_kwargs)
-    bound = setup.estimator.run_convergence_bound(result)
-    samples = sampler.samples(result, discard_before="bound", features=ident["features"])
+    parts = []
+    for k in range(ident["passes"]):
+        comp = "none"
+        if parts:
+            gp_pass = copy.deepcopy(setup.gp).fit(*_stack(parts)[1:3])
+            comp = GPCompensation(gp_pass, features)
+        controller = FeedbackLinearization(cfg["controller"]["k1"], cfg["controller"]["k2"],
+                                           reference=setup.excitation, compensation=comp)
+        result = simulate(ident["T"], controller=controller, estimator=setup.estimator,
+                          sampler=sampler, log_every=ident["log_every"], progress=progress,
+                          **setup.sim_kwargs)
+        bound = setup.estimator.run_convergence_bound(result)
+        parts.append(sampler.samples(result, discard_before="bound", features=features))
+    samples = IdentificationSamples(*_stack(parts), features=tuple(features))
     train, test = split_samples(len(samples), ident["test_fraction"], ident["split"],
                                 cfg["experiment"]["seed"])
     gp = setup.gp
@@ -114,6 +137,7 @@ def run_identification(cfg: dict, setup: Setup | None = None,
     fit_seconds = time.perf_counter() - started
     mean, std = gp.predict(samples.X[test], return_std=True)
     outputs = identification_metrics(samples.H[test], mean, std, samples.Y[train])
+    bias = window_bias(result, sampler, setup.dynamics, discard_before=bound)
     est = setup.estimator
     metrics = {
         "identification": {
@@ -122,6 +146,9 @@ def run_identification(cfg: dict, setup: Setup | None = None,
             "split": ident["split"],
             "features": list(ident["features"]),
             "omega": np.asarray(gp.omega_).tolist(), "nugget": np.asarray(gp.nugget_).tolist(),
+            "noise_std": noise_std(gp).tolist(),
+            "window_bias_rms": bias,
+            "excitation": setup.excitation.to_dict(),
         },
         "estimator": {
             "convergence_time_bound": bound,
@@ -130,12 +157,19 @@ def run_identification(cfg: dict, setup: Setup | None = None,
             "sample_rmse": np.sqrt(np.mean((samples.Y - samples.H) ** 2, axis=0)).tolist(),
             "raw_chatter_rms": _raw_chatter(result, bound),
             "n_samples": len(samples),
+            "passes": ident["passes"],
         },
         "simulation": {"n_saturated_ticks": result.n_saturated_ticks},
     }
     timing = {"fit_seconds": fit_seconds,
               "simulation_wall_seconds": result.wall_seconds}
     return IdentificationOutcome(result, samples, train, test, gp, mean, std, metrics, timing)
+
+
+def _stack(parts: list) -> tuple:
+    """``(t, X, Y, H)`` of several passes' samples, one after the other."""
+    return tuple(np.concatenate([getattr(p, k) for p in parts])
+                 for k in ("t", "X", "Y", "H"))
 
 
 def _finite_or_none(x: float):
@@ -149,31 +183,196 @@ def _raw_chatter(result: SimulationResult, after: float) -> list[float]:
 
 @dataclass
 class ControlOutcome:
-    """Closed-loop runs for each compensation and their tracking metrics."""
+    """Closed-loop runs for each exercise and compensation, and their metrics."""
 
+    #: the first exercise's runs by compensation
     results: dict
+    #: the first exercise's reference
     reference: MultiSine
     metrics: dict
+    #: every run: exercise name -> compensation -> SimulationResult
+    exercise_results: dict = field(default_factory=dict)
+    #: exercise name -> reference
+    exercises: dict = field(default_factory=dict)
+    #: exercise name -> compensation -> (t, weight (n, 2), std (n, 2)) along the GP runs
+    traces: dict = field(default_factory=dict)
+
+
+def _inputs(t, y, features) -> np.ndarray:
+    """GP inputs (n, d) from times and measured states, columns named by ``features``."""
+    cols = {"t": t, **{f: y[:, i] for i, f in enumerate(("q1", "q2", "qd1", "qd2"))}}
+    return np.column_stack([cols[f] for f in features])
+
+
+def confidence_trace(comp, result: SimulationResult, every: int = 10):
+    """``(t, w, std)`` along a run: the weight a GP compensation applied and the GP's latent
+    std, recomputed at every ``every``-th logged tick from the measured state (``w = 1`` for
+    the plain "gp" compensation)."""
+    t, y = result.t[::every], result.y[::every]
+    X = _inputs(t, y, comp.features)
+    if isinstance(comp, ConfidentGPCompensation):
+        w, std = comp.weights(X)
+    else:
+        _, std = comp.gp.predict(X, return_std=True)
+        w = np.ones_like(std)
+    return t, w, std
+
+
+@dataclass
+class OnlineRun:
+    """A "gp_online" run: the joined result, the final model and what was learned."""
+
+    result: SimulationResult
+    gp: UniversalKriging
+    trace: tuple  #: (t, w, std) as :func:`confidence_trace`, each segment with its model
+    n_admitted: int
+    n_offered: int
+
+
+def run_online(T: float, controller: FeedbackLinearization, estimator, sampler: IntegrateAndDump,
+               sim_kwargs: dict, features) -> OnlineRun:
+    """Run an exercise while the GP learns from it, in segments of ``comp.segment`` s.
+
+    ``controller.compensation`` is an :class:`OnlineGPCompensation`. Each segment is simulated
+    from the previous one's end state (joint state, time and the estimator's state ``xi``)
+    with the current model; its integrate-and-dump samples that the model finds unsure or
+    wrong (:meth:`OnlineGPCompensation.admit`) are added with ``UniversalKriging.update``
+    (fixed hyperparameters, at most ``max_samples`` kept, oldest dropped first), and the
+    compensation is rebuilt on the updated model for the next segment. Refits, if asked, happen
+    between segments. Segment ``i`` seeds its sensor noise with ``seed + i``; the model is a
+    copy, the controller's own GP is not changed.
+
+    Implementation: chained :func:`rehabgp.simulate` calls. A segment runs one extra control
+    tick whose logged row is the exact state at the segment's end (the log holds the state at
+    each tick before the plant advances, and ``xi = psi + measured qd``); that row is dropped
+    and the next segment starts from it, so the joined run equals one continuous run up to the
+    sensor-noise stream.
+    """
+    comp = controller.compensation
+    if not isinstance(comp, OnlineGPCompensation):
+        raise TypeError(f"controller.compensation must be an OnlineGPCompensation, got "
+                        f"{type(comp).__name__}")
+    gp = copy.deepcopy(comp.gp)
+    kw = dict(sim_kwargs)
+    q0, qd0 = np.asarray(kw.pop("q0"), float), np.asarray(kw.pop("qd0"), float)
+    seed, t0 = kw.pop("seed", 0), kw.pop("t0", 0.0)
+    dtc = kw["control_dt"] if kw.get("control_dt") is not None else kw.get("dt", 1e-4)
+    n_seg = round(T / comp.segment)
+    est_data = estimator.to_dict()
+    logs, samples, traces, parts = [], [], [], []
+    n_admitted = n_offered = 0
+    for i in range(n_seg):
+        seg_comp = comp.with_gp(gp)
+        ctrl = FeedbackLinearization(controller.k1, controller.k2, controller.reference,
+                                     compensation=seg_comp)
+        est = type(estimator).from_dict(est_data)
+        res = simulate(comp.segment + dtc, controller=ctrl, estimator=est, sampler=sampler,
+                       q0=q0, qd0=qd0, t0=t0 + i * comp.segment, seed=seed + i,
+                       log_every=1, **kw)
+        q0, qd0 = res.q[-1], res.qd[-1]
+        est_data = {**est_data, "xi0": (res.psi[-1] + res.y[-1, 2:]).tolist()}
+        parts.append(res)
+        tr = confidence_trace(seg_comp, res)
+        traces.append(tuple(a[tr[0] < res.t[-1]] for a in tr))  # not the extra tick
+        data = sampler.samples(res, discard_before="bound", features=features)
+        keep = seg_comp.admit(data.X, data.Y)
+        n_offered += len(data)
+        n_admitted += int(keep.sum())
+        if keep.any():
+            gp.update(data.X[keep], data.Y[keep], max_samples=comp.max_samples)
+        if comp.refit_every and (i + 1) % comp.refit_every == 0 and i + 1 < n_seg:
+            gp.refit()
+    result = _join(parts, T)
+    trace = tuple(np.concatenate([tr[k] for tr in traces]) for k in range(3))
+    return OnlineRun(result, gp, trace, n_admitted, n_offered)
+
+
+def _join(parts: list, T: float) -> SimulationResult:
+    """One result from consecutive segments that each end with one extra logged tick (the
+    next segment's first)."""
+    log = np.concatenate([r.log[:-1] for r in parts])
+    samples = np.concatenate([r.samples for r in parts])
+    first = parts[0]
+    metadata = {**first.metadata, "T": T, "wall_seconds": sum(r.wall_seconds for r in parts),
+        "n_saturated_ticks": sum(r.n_saturated_ticks for r in parts), "segments": len(parts)}
+    return SimulationResult(log, samples, metadata)
 
 
 def run_control(cfg: dict, gp: UniversalKriging | None, setup: Setup | None = None,
                 progress: bool = False) -> ControlOutcome:
-    """Track the reference with feedback linearisation under each configured compensation."""
+    """Track each exercise with feedback linearisation under each configured compensation.
+
+    The estimator runs in every case (so that h_hat is logged) and, when the configuration
+    identifies, so does its integrate-and-dump sampler: the unseen exercises' samples give the
+    coverage of the identified GP.
+    """
     setup = build_setup(cfg) if setup is None else setup
-    ctl = cfg["control"]
-    c = cfg["controller"]
-    results, per = {}, {"rms_error": {}, "max_abs_torque": {}, "torque_roughness": {}}
-    for comp in ctl["compensations"]:
-        controller = FeedbackLinearization(
-            c["k1"], c["k2"], reference=setup.reference, compensation=comp,
-            gp=gp if comp == "gp" else None, gp_features=cfg["identification"]["features"])
-        # the estimator runs in every case, so that h_hat is logged for comparison
-        res = simulate(ctl["T"], controller=controller, estimator=setup.estimator,
-                       progress=progress, **setup.sim_kwargs)
-        q_ref = setup.reference(res.t)[0]
-        m = tracking_metrics(res.t, res.q, q_ref, res.tau, ctl["metric_start"])
-        for key in per:
-            per[key][comp] = m[key]
-        results[comp] = res
-    metrics = {"control": {**per, "metric_start": ctl["metric_start"]}}
-    return ControlOutcome(results, setup.reference, metrics)
+    ctl, c = cfg["control"], cfg["controller"]
+    features = cfg["identification"]["features"]
+    sampler = IntegrateAndDump(cfg["identification"]["sample_rate"]) if gp is not None else None
+    online = {k: ctl[f"online_{k}"] for k in ("segment", "max_samples", "admit_error",
+                                               "admit_std", "refit_every")}
+    options = {"gp_confident": {"confidence": ctl["confidence"]},
+               "gp_online": {"confidence": ctl["confidence"], **online}}
+    runs, traces, per_exercise = {}, {}, {}
+    for ex_name, reference in setup.exercises.items():
+        runs[ex_name], traces[ex_name] = {}, {}
+        m_ex = per_exercise[ex_name] = {"reference": reference.to_dict()}
+        for comp in ctl["compensations"]:
+            compensation = make_compensation(
+                comp, gp if comp in GP_COMPENSATIONS else None, features,
+                **options.get(comp, {}))
+            controller = FeedbackLinearization(c["k1"], c["k2"], reference=reference,
+                                               compensation=compensation)
+            if comp == "gp_online":
+                run = run_online(ctl["T"], controller, setup.estimator, sampler,
+                                 setup.sim_kwargs, features)
+                res, traces[ex_name][comp] = run.result, run.trace
+                m_ex.setdefault("online", {})[comp] = {
+                    "n_admitted": run.n_admitted, "n_offered": run.n_offered,
+                    "n_samples_final": int(run.gp.X_train_.shape[0])}
+            else:
+                res = simulate(ctl["T"], controller=controller, estimator=setup.estimator,
+                               sampler=sampler, progress=progress, **setup.sim_kwargs)
+                if comp in GP_COMPENSATIONS:
+                    traces[ex_name][comp] = confidence_trace(compensation, res)
+            runs[ex_name][comp] = res
+            _exercise_metrics(m_ex, comp, res, reference, ctl, traces[ex_name].get(comp))
+        if gp is not None:
+            m_ex["coverage95"] = {comp: _coverage(gp, sampler, res, features,
+                                                  ctl["metric_start"])
+                                  for comp, res in runs[ex_name].items()}
+    first = next(iter(setup.exercises))
+    keys = ("rms_error", "max_abs_torque", "torque_roughness")
+    metrics = {"control": {**{k: per_exercise[first][k] for k in keys},
+                           "metric_start": ctl["metric_start"], "exercises": per_exercise}}
+    return ControlOutcome(runs[first], setup.exercises[first], metrics, runs,
+                          dict(setup.exercises), traces)
+
+
+def _exercise_metrics(m_ex: dict, comp: str, res: SimulationResult, reference: MultiSine,
+                      ctl: dict, trace) -> None:
+    """Add one run's tracking metrics (whole run after metric_start and its last half), and
+    its GP's confidence along the run, to the exercise's metrics."""
+    q_ref = reference(res.t)[0]
+    m = tracking_metrics(res.t, res.q, q_ref, res.tau, ctl["metric_start"])
+    late = tracking_metrics(res.t, res.q, q_ref, res.tau, res.t[0] + 0.5 * ctl["T"])
+    for key, value in (*m.items(), ("rms_error_last_half", late["rms_error"])):
+        m_ex.setdefault(key, {})[comp] = value
+    if trace is not None:
+        _, w, std = trace
+        m_ex.setdefault("gp_std_mean", {})[comp] = std.mean(axis=0).tolist()
+        if comp != "gp":  # the plain GP compensation never backs off
+            m_ex.setdefault("backoff_fraction", {})[comp] = np.mean(w < 1.0, axis=0).tolist()
+            m_ex.setdefault("weight_mean", {})[comp] = w.mean(axis=0).tolist()
+
+
+def _coverage(gp, sampler: IntegrateAndDump, res: SimulationResult, features,
+              start: float) -> list[float]:
+    """Fraction of a run's samples (windows after ``start``) inside the identified GP's 95 %
+    interval for a new sample (noise included): observable on a real robot, no true h needed."""
+    data = sampler.samples(res, discard_before=start, features=features)
+    if len(data) == 0:
+        return [float("nan")] * 2
+    mean, sd = gp.predict(data.X, return_std=True, include_noise=True)
+    return np.mean(np.abs(data.Y - mean) <= 1.96 * sd, axis=0).tolist()

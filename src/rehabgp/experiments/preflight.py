@@ -19,13 +19,13 @@ import numpy as np
 from rehabgp._errors import UserCodeError
 from rehabgp._preflight import check_budget, check_estimator_step, ticks
 from rehabgp._validation import as_array, check_int, keyed_message
-from rehabgp.control import FeedbackLinearization
+from rehabgp.control import ConfidentGPCompensation, FeedbackLinearization, OnlineGPCompensation
 from rehabgp.dynamics import make_scenario, resolve_reference
 from rehabgp.estimators import FiniteTimeEstimator, IntegrateAndDump
 from rehabgp.experiments.config import _PARAM_KEYS, ConfigError
 from rehabgp.gp import make_gp
 from rehabgp.robot import RobotParams
-from rehabgp.signals import MultiSine, paper_reference
+from rehabgp.signals import MultiSine, design_excitation, paper_reference
 from rehabgp.sim import JointLimits, Sensor
 from rehabgp.sim.components import is_kernel
 
@@ -176,6 +176,17 @@ def check_experiment(cfg: dict, *, allow_outside: bool = False, allow_import: bo
     c = cfg["controller"]
     _build(where, "controller", FeedbackLinearization, {"k1": "k1", "k2": "k2"}, k1=c["k1"],
            k2=c["k2"], reference=reference)
+    excitation = _excitation(where, cfg, reference, seed)
+    exercises = {"reference": reference} if ctl["exercises"] is None else {
+        ex["name"]: _build(where, f"control.exercises.{ex['name']}", MultiSine,
+                           **{k: v for k, v in ex.items() if k != "name"})
+        for ex in ctl["exercises"]}
+    _build(where, "control", ConfidentGPCompensation.check_confidence,
+           confidence=ctl["confidence"])
+    online = {k: ctl[f"online_{k}"] for k in ("segment", "max_samples", "admit_error",
+                                               "admit_std", "refit_every")}
+    _build(where, "control", OnlineGPCompensation.check_options,
+           {k: f"online_{k}" for k in online}, **online)
     g = cfg["gp"]
     gp = _build(where, "gp", make_gp, method=g["method"], n_inducing=g["n_inducing"],
                 trend=g["trend"], nugget=g["nugget"], n_restarts=g["n_restarts"],
@@ -192,8 +203,10 @@ def check_experiment(cfg: dict, *, allow_outside: bool = False, allow_import: bo
     step_names = {"max_steps": "[limits] max_steps or --max-steps",
                   "max_log_bytes": "[limits] max_log_bytes or --max-log-bytes"}
     for task, section, T, every, count in (
-            ("identification", "identification", ident["T"], ident["log_every"], 1),
-            ("control", "control", ctl["T"], 1, len(ctl["compensations"]))):
+            ("identification", "identification", ident["T"], ident["log_every"],
+             ident["passes"]),
+            ("control", "control", ctl["T"], 1,
+             len(ctl["compensations"]) * max(1, len(ctl["exercises"] or ())))):
         if task not in tasks:
             continue
         names = _names(section)
@@ -224,6 +237,8 @@ def check_experiment(cfg: dict, *, allow_outside: bool = False, allow_import: bo
     if "control" in tasks and not ctl["metric_start"] < ctl["T"]:
         raise ConfigError(f"{where}: [control] metric_start must be < [control] T = "
                           f"{ctl['T']!r}, got {ctl['metric_start']!r}")
+    if "control" in tasks and "gp_online" in ctl["compensations"]:
+        _check_segments(where, ctl, ident["sample_rate"], control_dt)
 
     dynamics = _dynamics(where, cfg, true_params, allow_outside, allow_import)
     sim_kwargs = dict(dt=sim["dt"], control_dt=control_dt, method=sim["method"],
@@ -231,7 +246,34 @@ def check_experiment(cfg: dict, *, allow_outside: bool = False, allow_import: bo
                       params=params, true_params=true_params, plant=cfg["plant"]["type"],
                       dynamics=dynamics, sensor=sensor, seed=seed)
     return Setup(params, true_params, cfg["plant"]["type"], dynamics, estimator, sensor,
-                 reference, gp, sim_kwargs)
+                 reference, gp, sim_kwargs, excitation, exercises)
+
+
+def _excitation(where: str, cfg: dict, reference: MultiSine, seed: int) -> MultiSine:
+    """The identification reference: [identification.reference], the designed multi-sine of
+    [identification.envelope] (seeded by [experiment] seed unless it gives its own), or the
+    controller's reference."""
+    ident = cfg["identification"]
+    if ident["excitation"] == "designed":
+        env = {"seed": seed, **ident["envelope"]}
+        return _build(where, "identification.envelope", design_excitation, **env)
+    if ident["reference"] is not None:
+        return _build(where, "identification.reference", MultiSine, **ident["reference"])
+    return reference
+
+
+def _check_segments(where: str, ctl: dict, sample_rate: float, control_dt: float) -> None:
+    """gp_online: a whole number of segments per run and of sampler windows per segment."""
+    seg = ctl["online_segment"]
+    for what, n in (("[control] T", ctl["T"] / seg),
+                    ("the sampler window 1 / [identification] sample_rate",
+                     seg * sample_rate)):
+        if round(n) < 1 or abs(n - round(n)) > 1e-9 * n:
+            raise ConfigError(f"{where}: [control] online_segment = {seg!r} s must divide "
+                              f"{what} into a whole number (>= 1), got {n:g}")
+    if abs(seg / control_dt - round(seg / control_dt)) > 1e-9 * seg / control_dt:
+        raise ConfigError(f"{where}: [control] online_segment = {seg!r} s must be a whole "
+                          f"number of control periods ({control_dt!r} s)")
 
 
 def _check_sample_count(where: str, cfg: dict, estimator: FiniteTimeEstimator,

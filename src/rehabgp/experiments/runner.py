@@ -16,18 +16,26 @@ from rehabgp import __version__
 from rehabgp._io import atomic_write, rewrite_npz_deterministic, save_container
 from rehabgp._outputs import check_output, output_transaction
 from rehabgp.experiments.config import load_config
-from rehabgp.experiments.figures import control_figures, identification_figures
+from rehabgp.control import GP_COMPENSATIONS
+from rehabgp.experiments.figures import control_figures, exercise_figures, identification_figures
 from rehabgp.experiments.pipeline import run_control, run_identification
 from rehabgp.experiments.preflight import check_experiment
 
-__all__ = ["EXAMPLES", "ExperimentPlan", "example_config_path", "plan_experiment",
+__all__ = ["EXAMPLES", "REPRODUCTIONS", "ExperimentPlan", "example_config_path", "plan_experiment",
            "plan_reproduce", "planned_outputs", "reproduce", "run_experiment"]
 
-EXAMPLES = ("example1", "example2", "example3")
+#: reproducible experiments: name -> the shipped configurations it runs (in configs/)
+REPRODUCTIONS = {
+    "example1": ("example1",), "example2": ("example2",), "example3": ("example3",),
+    # identification on a designed excitation, control on unseen exercises (issue 9)
+    "generalization": ("generalization_friction", "generalization_human_force"),
+}
+#: every shipped configuration, in the order "all" runs them
+EXAMPLES = tuple(c for configs in REPRODUCTIONS.values() for c in configs)
 
 
 def example_config_path(name: str) -> Path:
-    """Path of a shipped example configuration (``example1`` .. ``example3``)."""
+    """Path of a shipped configuration (one of :data:`EXAMPLES`)."""
     if name not in EXAMPLES:
         raise ValueError(f"unknown example {name!r}; known: {', '.join(EXAMPLES)}")
     return Path(str(resources.files("rehabgp.experiments") / "configs" / f"{name}.toml"))
@@ -40,7 +48,10 @@ def planned_outputs(cfg: dict) -> list[str]:
     if "identification" in tasks:
         files.append("gp.npz")
     if "control" in tasks:
-        files += ["joint1.png", "joint2.png"]
+        files += ["joint1.png", "joint2.png", "exercises.png"]
+        if "identification" in tasks and any(
+                c in GP_COMPENSATIONS for c in cfg["control"]["compensations"]):
+            files.append("gp_std.png")
         if "identification" in tasks:
             files += ["identification/identification.png", "identification/torques.png"]
     else:
@@ -126,13 +137,15 @@ def plan_experiment(cfg: dict, out: str | Path, *, force: bool = False,
 def plan_reproduce(example: str, out: str | Path, *, force: bool = False,
                    max_steps: float | None = None,
                    max_log_bytes: float | None = None) -> ExperimentPlan:
-    """:func:`plan_experiment` for the paper's examples (or ``"all"``), into ``out/<example>/``.
+    """:func:`plan_experiment` for a reproduction of :data:`REPRODUCTIONS` (or ``"all"``), each
+    of its configurations into ``out/<configuration>/``.
 
-    Only the named examples' earlier outputs are replaced; another example's stay.
+    Only the named configurations' earlier outputs are replaced; another's stay.
     """
-    names = EXAMPLES if example == "all" else (example,)
-    for name in names:
-        example_config_path(name)
+    if example != "all" and example not in REPRODUCTIONS:
+        raise ValueError(f"unknown reproduction {example!r}; known: "
+                         f"{', '.join(REPRODUCTIONS)}, all")
+    names = EXAMPLES if example == "all" else REPRODUCTIONS[example]
     plan = ExperimentPlan(Path(out), force, scope=list(names))
     for name in names:
         cfg = load_config(example_config_path(name))
@@ -193,6 +206,7 @@ def _write_experiment(cfg: dict, setup, out: Path, quiet: bool) -> tuple[dict, d
     if "control" in tasks:
         compare = "none" if "none" in control.results else next(iter(control.results))
         control_figures(control, out, title, compare=compare)
+        exercise_figures(control, out, title)
         if ident is not None:
             identification_figures(ident, out / "identification", title)
     timing["wall_seconds"] = time.perf_counter() - started
