@@ -171,7 +171,7 @@ def design_excitation(q_max, qd_max, omega_band=(1.0, 8.0), n_tones: int = 6,
         pick = harmonics[np.round(np.linspace(0, harmonics.size - 1, 2 * n_tones)).astype(int)]
     omega = (pick * w0).reshape(n_tones, 2).T.copy()
     # 500 points per period of the fastest tone: a sampled peak is within 2e-5 of the true one
-    t = np.linspace(0.0, period, int(math.ceil(period * band[1] / (2 * np.pi) * 500)),
+    t = np.linspace(0.0, period, math.ceil(period * band[1] / (2 * np.pi) * 500),
                     endpoint=False)
     rng = np.random.default_rng(seed)
     amp, phase = np.zeros((2, n_tones)), np.zeros((2, n_tones))

@@ -34,11 +34,11 @@ __all__ = [
     "ControlOutcome",
     "IdentificationOutcome",
     "OnlineRun",
-    "confidence_trace",
-    "run_online",
     "build_setup",
+    "confidence_trace",
     "run_control",
     "run_identification",
+    "run_online",
     "split_samples",
 ]
 
@@ -116,7 +116,7 @@ def run_identification(cfg: dict, setup: Setup | None = None,
     features = ident["features"]
     sampler = IntegrateAndDump(ident["sample_rate"])
     parts = []
-    for k in range(ident["passes"]):
+    for _ in range(ident["passes"]):
         comp = "none"
         if parts:
             gp_pass = copy.deepcopy(setup.gp).fit(*_stack(parts)[1:3])
@@ -259,7 +259,7 @@ def run_online(T: float, controller: FeedbackLinearization, estimator, sampler: 
     dtc = kw["control_dt"] if kw.get("control_dt") is not None else kw.get("dt", 1e-4)
     n_seg = round(T / comp.segment)
     est_data = estimator.to_dict()
-    logs, samples, traces, parts = [], [], [], []
+    traces, parts = [], []
     n_admitted = n_offered = 0
     for i in range(n_seg):
         seg_comp = comp.with_gp(gp)

@@ -15,8 +15,8 @@ import numpy as np
 from rehabgp import __version__
 from rehabgp._io import atomic_write, rewrite_npz_deterministic, save_container
 from rehabgp._outputs import check_output, output_transaction
-from rehabgp.experiments.config import load_config
 from rehabgp.control import GP_COMPENSATIONS
+from rehabgp.experiments.config import load_config
 from rehabgp.experiments.figures import control_figures, exercise_figures, identification_figures
 from rehabgp.experiments.pipeline import run_control, run_identification
 from rehabgp.experiments.preflight import check_experiment
