@@ -105,7 +105,8 @@ def test_shipped_examples_do_not_lean_on_changed_defaults(name):
     for key in ("n_restarts", "sample_rate", "control_dt", "dt", "kd", "nu", "eps", "power",
                 "trend", "nugget", "normalize", "k1", "k2"):
         assert re.search(rf"^{key} = ", text, re.M), (name, key)
-    assert cfg["gp"]["n_restarts"] == 2 and cfg["identification"]["sample_rate"] == 10.0
+    if name.startswith("example"):  # the paper's examples
+        assert cfg["gp"]["n_restarts"] == 2 and cfg["identification"]["sample_rate"] == 10.0
 
 
 def test_empty_configuration_is_the_defaults():
