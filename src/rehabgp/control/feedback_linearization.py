@@ -101,12 +101,14 @@ class FeedbackLinearization(Controller):
         Desired trajectory q_d(t) in rad; the paper's eq. 37 by default. A
         :class:`SampledReference` (for example the EMG-derived one) runs its own kernel, which
         evaluates the reference's cubic pieces.
-    compensation : {"none", "fte", "gp", "oracle"} or Compensation
+    compensation : {"none", "fte", "gp", "gp_confident", "gp_online", "oracle"} or Compensation
         Source of ``hhat``: none (0), the estimator's raw output (needs an estimator in the
-        simulation), the GP mean at the current time and measured state (needs ``gp``), the true
+        simulation), the GP mean at the current time and measured state (needs ``gp``), that
+        mean weighted by the GP's confidence (``gp_confident``, and ``gp_online`` whose model
+        learns between segments of a run; see :mod:`rehabgp.control.compensation`), the true
         h (an oracle, for reference only), or any :class:`Compensation` component.
     gp : UniversalKriging, optional
-        Fitted two-output GP whose inputs are ``gp_features``; used when compensation is "gp".
+        Fitted two-output GP whose inputs are ``gp_features``; used by the GP compensations.
     gp_features : sequence of str
         GP inputs, a subset of ``("t", "q1", "q2", "qd1", "qd2")`` in the order the GP was
         trained on; ``("t", "q1", "q2")`` by default (SPEC section 4).
