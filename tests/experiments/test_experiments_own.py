@@ -147,7 +147,7 @@ def test_control_only_without_gp(control_only_run):
     code, out = control_only_run
     assert code == 0
     assert _files(out) == {"metrics.json", "timing.json", "data.npz", "config.json",
-                           "joint1.png", "joint2.png", "torques.png", MANIFEST}
+                           "joint1.png", "joint2.png", "exercises.png", "torques.png", MANIFEST}
     metrics = json.loads((out / "metrics.json").read_text())
     assert "identification" not in metrics
     c = metrics["control"]
