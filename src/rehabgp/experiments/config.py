@@ -16,6 +16,8 @@ from pathlib import Path
 from rehabgp._defaults import argument_default
 from rehabgp._preflight import MAX_LOG_BYTES, MAX_STEPS
 from rehabgp.control import COMPENSATIONS, FeedbackLinearization
+from rehabgp.estimators import ESTIMATOR_TYPES
+from rehabgp.estimators.eso import MEASUREMENTS
 from rehabgp.estimators.fte import VARIANTS, FiniteTimeEstimator
 from rehabgp.estimators.sampling import FEATURES, IntegrateAndDump
 from rehabgp.gp import UniversalKriging
@@ -25,8 +27,8 @@ from rehabgp.signals import MultiSine
 from rehabgp.sim import Sensor, simulate
 from rehabgp.sim.plants import METHODS
 
-__all__ = ["CONSTRUCTOR_ARGS", "DEFAULTS", "EXPERIMENT_OVERRIDES", "ConfigError", "load_config",
-           "validate_config"]
+__all__ = ["CONSTRUCTOR_ARGS", "DEFAULTS", "ESTIMATOR_TABLES", "EXPERIMENT_OVERRIDES",
+           "ConfigError", "load_config", "validate_config"]
 
 
 class ConfigError(ValueError):
@@ -68,6 +70,23 @@ EXPERIMENT_OVERRIDES: dict[tuple[str, str], object] = {
     ("identification", "log_every"): 10,
 }
 
+#: ``[estimator.<type>]`` sub-tables: the gains of each comparison estimator (``[estimator]
+#: type``), whose defaults are the constructor's (``p0_h`` of the Kalman filter is API-only)
+ESTIMATOR_TABLES: dict[str, tuple[str, ...]] = {
+    kind: tuple(k for k in inspect.signature(cls).parameters if k != "p0_h")
+    for kind, cls in ESTIMATOR_TYPES.items() if kind != "fte"}
+
+#: sub-table keys whose experiment default departs from the constructor's: the Kalman filter's
+#: measurement noise is the configured sensor's (see the README)
+TABLE_OVERRIDES: dict[tuple[str, str], object] = {("estimator.kalman", "sigma_qd"): "sensor"}
+
+
+def _estimator_table(kind: str) -> dict:
+    return {k: TABLE_OVERRIDES.get((f"estimator.{kind}", k),
+                                   argument_default(ESTIMATOR_TYPES[kind], k))
+            for k in ESTIMATOR_TABLES[kind]}
+
+
 _C = _FROM_CONSTRUCTOR
 # section -> key -> default, in the documented order; None marks "optional, no default"
 _SCHEMA: dict[str, dict] = {
@@ -78,8 +97,10 @@ _SCHEMA: dict[str, dict] = {
     "dynamics": {"name": _C, "options": {}},
     "simulation": {k: _C for k in ("dt", "control_dt", "method", "q0", "qd0", "torque_limit")},
     "sensor": {k: _C for k in ("noise_q", "noise_qd", "resolution_q", "resolution_qd")},
-    "estimator": {k: _C for k in ("kd", "nu", "eps", "power", "variant", "boundary_layer",
-                                  "xi0")},
+    "estimator": {"type": "fte",
+                  **{k: _C for k in ("kd", "nu", "eps", "power", "variant", "boundary_layer",
+                                     "xi0")},
+                  **{kind: _estimator_table(kind) for kind in ESTIMATOR_TABLES}},
     "identification": {"T": 40.0, "excitation": "tracking", "sample_rate": _C,
                        "features": _C, "split": "random", "test_fraction": 0.3,
                        "log_every": _C},
@@ -112,7 +133,9 @@ CHOICES = {
     ("robot", "preset"): ("default",),
     ("plant", "type"): ("analytic", "mujoco"),  # what simulate(plant=...) accepts by name
     ("simulation", "method"): METHODS,
+    ("estimator", "type"): tuple(ESTIMATOR_TYPES),
     ("estimator", "variant"): VARIANTS,
+    ("estimator.eso", "measurement"): MEASUREMENTS,
     ("identification", "excitation"): ("tracking", "multisine"),
     ("identification", "features"): tuple(FEATURES),
     ("identification", "split"): ("random", "forecast"),
@@ -128,6 +151,7 @@ KINDS = {
        for k in ("noise_q", "noise_qd", "resolution_q", "resolution_qd")},
     ("estimator", "boundary_layer"): "positive",
     ("estimator", "xi0"): "pair",
+    ("estimator.kalman", "sigma_qd"): "positive or sensor",
     ("gp", "nugget"): "nugget",
     ("gp", "theta_bounds"): "pair",
     ("limits", "max_steps"): "positive",
@@ -162,6 +186,8 @@ _KIND_RULES = {
     "nugget": (lambda v: v == "estimate" or (_is_number(v) and math.isfinite(v) and v >= 0),
                "'estimate' or a number >= 0"),
     "table": (lambda v: isinstance(v, dict), "a table"),
+    "positive or sensor": (lambda v: v == "sensor" or (
+        _is_number(v) and math.isfinite(v) and v > 0), "'sensor' or a finite number > 0"),
 }
 
 
@@ -219,8 +245,20 @@ def _check_table(where: str, name: str, table, allowed: tuple) -> None:
                           f"allowed: {', '.join(allowed)}")
 
 
+def _check_estimator_tables(where: str, cfg: dict) -> None:
+    """Merge each ``[estimator.<type>]`` the file gives over its defaults and check its keys."""
+    for kind in ESTIMATOR_TABLES:
+        section, default = f"estimator.{kind}", DEFAULTS["estimator"][kind]
+        given = cfg["estimator"][kind]
+        _check_table(where, section, given, tuple(default))
+        for key, value in given.items():
+            _check_value(where, section, key, value, default[key])
+        cfg["estimator"][kind] = {**default, **given}
+
+
 def _check_special(where: str, cfg: dict) -> None:
     """Rules across keys that the schema of single values cannot express."""
+    _check_estimator_tables(where, cfg)
     frac = cfg["identification"]["test_fraction"]
     if not 0 < frac < 1:
         raise ConfigError(f"{where}: [identification] test_fraction must be in (0, 1), "

@@ -14,12 +14,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from rehabgp.control import FeedbackLinearization
-from rehabgp.estimators import FiniteTimeEstimator, IdentificationSamples, IntegrateAndDump
+from rehabgp.estimators import IdentificationSamples, IntegrateAndDump
 from rehabgp.experiments.metrics import identification_metrics, tracking_metrics
 from rehabgp.gp import UniversalKriging
 from rehabgp.robot import RobotParams
 from rehabgp.signals import MultiSine
 from rehabgp.sim import Sensor, SimulationResult, simulate
+from rehabgp.sim.components import Estimator
 
 __all__ = [
     "ControlOutcome",
@@ -43,7 +44,7 @@ class Setup:
     true_params: RobotParams
     plant: object
     dynamics: object
-    estimator: FiniteTimeEstimator
+    estimator: Estimator
     sensor: Sensor
     reference: MultiSine
     sim_kwargs: dict = field(default_factory=dict)
@@ -103,7 +104,7 @@ def run_identification(cfg: dict, setup: Setup | None = None,
     result = simulate(ident["T"], controller=controller, estimator=setup.estimator,
                       sampler=sampler, log_every=ident["log_every"], progress=progress,
                       **setup.sim_kwargs)
-    bound = setup.estimator.run_convergence_bound(result)
+    bound = setup.estimator.convergence_bound(result)
     samples = sampler.samples(result, discard_before="bound", features=ident["features"])
     train, test = split_samples(len(samples), ident["test_fraction"], ident["split"],
                                 cfg["experiment"]["seed"])

@@ -16,12 +16,13 @@ import math
 
 import numpy as np
 
+from rehabgp._defaults import argument_default
 from rehabgp._errors import UserCodeError
 from rehabgp._preflight import check_budget, check_estimator_step, ticks
 from rehabgp._validation import as_array, check_int, keyed_message
 from rehabgp.control import FeedbackLinearization
 from rehabgp.dynamics import make_scenario, resolve_reference
-from rehabgp.estimators import FiniteTimeEstimator, IntegrateAndDump
+from rehabgp.estimators import ESTIMATOR_TYPES, FiniteTimeEstimator, IntegrateAndDump, KalmanFilter
 from rehabgp.experiments.config import _PARAM_KEYS, ConfigError
 from rehabgp.gp import UniversalKriging
 from rehabgp.robot import RobotParams
@@ -156,10 +157,7 @@ def check_experiment(cfg: dict, *, allow_outside: bool = False, allow_import: bo
     if tl is not None and np.any(np.asarray(tl, float) <= 0):
         raise ConfigError(f"{where}: [simulation] torque_limit must be > 0, got {tl!r}")
 
-    est = cfg["estimator"]
-    estimator = _build(where, "estimator", FiniteTimeEstimator, kd=est["kd"], nu=est["nu"],
-                       eps=est["eps"], power=tuple(est["power"]), variant=est["variant"],
-                       boundary_layer=est["boundary_layer"], xi0=est["xi0"])
+    estimator = _estimator(where, cfg)
     sensor = _build(where, "sensor", Sensor, **cfg["sensor"])
     ref_cfg = cfg["controller"]["reference"]
     reference = paper_reference() if ref_cfg is None else _build(
@@ -200,8 +198,11 @@ def check_experiment(cfg: dict, *, allow_outside: bool = False, allow_import: bo
         check_budget(runs, step_names,
                      cfg["limits"]["max_steps"] if max_steps is None else max_steps,
                      cfg["limits"]["max_log_bytes"] if max_log_bytes is None else max_log_bytes)
-        check_estimator_step(estimator.kd, estimator.nu, control_dt, _names("simulation"),
-                             float(np.min(limits.qd_max)))
+        if isinstance(estimator, FiniteTimeEstimator):
+            check_estimator_step(estimator.kd, estimator.nu, control_dt, _names("simulation"),
+                                 float(np.min(limits.qd_max)))
+        else:
+            estimator.check_discretisation(control_dt)
     except ValueError as exc:
         raise ConfigError(f"{where}: {exc}") from None
 
@@ -210,7 +211,7 @@ def check_experiment(cfg: dict, *, allow_outside: bool = False, allow_import: bo
                          rate=ident["sample_rate"])
         window = _build(where, "identification", sampler.window_ticks,
                         {"sampler rate": "sample_rate"}, control_dt=control_dt)
-        _check_sample_count(where, cfg, estimator, ident_ticks // window)
+        _check_sample_count(where, cfg, estimator, ident_ticks // window, control_dt)
     if "control" in tasks and not ctl["metric_start"] < ctl["T"]:
         raise ConfigError(f"{where}: [control] metric_start must be < [control] T = "
                           f"{ctl['T']!r}, got {ctl['metric_start']!r}")
@@ -224,13 +225,44 @@ def check_experiment(cfg: dict, *, allow_outside: bool = False, allow_import: bo
                  reference, sim_kwargs)
 
 
-def _check_sample_count(where: str, cfg: dict, estimator: FiniteTimeEstimator,
-                        n_windows: int) -> None:
-    """Enough windows must remain after the Lemma-1 bound for the train/test split."""
+def _estimator(where: str, cfg: dict):
+    """The estimator of ``[estimator] type``: the FTE from ``[estimator]``'s own keys, another
+    from its ``[estimator.<type>]`` table; the Kalman filter's ``sigma_qd = "sensor"`` is the
+    rate sensor's standard deviation (noise and quantisation, per joint), or the filter's
+    default where that is zero."""
+    est = cfg["estimator"]
+    kind = est["type"]
+    if kind == "fte":
+        return _build(where, "estimator", FiniteTimeEstimator, kd=est["kd"], nu=est["nu"],
+                      eps=est["eps"], power=tuple(est["power"]), variant=est["variant"],
+                      boundary_layer=est["boundary_layer"], xi0=est["xi0"])
+    table = dict(est[kind])
+    if kind == "kalman" and table["sigma_qd"] == "sensor":
+        table["sigma_qd"] = sensor_rate_sigma(cfg["sensor"])
+    return _build(where, f"estimator.{kind}", ESTIMATOR_TYPES[kind], **table)
+
+
+def sensor_rate_sigma(sensor: dict) -> list[float]:
+    """Standard deviation of the rate measurement per joint, ``(noise^2 + step^2 / 12)^(1/2)``
+    (rad/s), with the Kalman filter's default ``sigma_qd`` where it is zero."""
+    noise = np.broadcast_to(np.asarray(sensor["noise_qd"], float), (2,))
+    step = np.broadcast_to(np.asarray(sensor["resolution_qd"], float), (2,))
+    sigma = np.sqrt(noise**2 + step**2 / 12.0)
+    default = float(argument_default(KalmanFilter, "sigma_qd"))
+    return [float(s) if s > 0 else default for s in sigma]
+
+
+def _check_sample_count(where: str, cfg: dict, estimator, n_windows: int,
+                        control_dt: float) -> None:
+    """Enough windows must remain after the estimator's convergence bound for the split."""
     ident = cfg["identification"]
-    xi0 = estimator.xi0
-    psi0 = np.zeros(2) if xi0 is None else xi0 - np.asarray(cfg["simulation"]["qd0"], float)
-    bound = estimator.convergence_time_bound(psi0)
+    if isinstance(estimator, FiniteTimeEstimator):
+        xi0 = estimator.xi0
+        psi0 = np.zeros(2) if xi0 is None else xi0 - np.asarray(cfg["simulation"]["qd0"],
+                                                                  float)
+        bound = estimator.convergence_time_bound(psi0)
+    else:
+        bound = estimator.planned_bound(control_dt)
     # one window of margin: the bound of the run uses the first *measured* rate
     n = n_windows - math.ceil(bound * ident["sample_rate"]) - 1
     n_test = max(1, round(ident["test_fraction"] * n))
