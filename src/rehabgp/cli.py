@@ -1,7 +1,8 @@
 """Command-line interface: a thin layer over the public API.
 
 ``rehabgp simulate`` runs one closed loop; ``rehabgp reproduce`` the paper's examples;
-``rehabgp run CONFIG.toml`` an experiment described in a file.
+``rehabgp run CONFIG.toml`` an experiment described in a file; ``rehabgp sweep SWEEP.toml`` a
+design of many experiments.
 
 Every command has two phases. The validation phase checks the whole call (options, the
 configuration, the objects built from it, the output folder) and writes nothing; the run phase
@@ -21,6 +22,7 @@ import os
 import signal
 import sys
 import threading
+import time
 import traceback
 import warnings
 
@@ -133,6 +135,30 @@ def _plan_run(args: argparse.Namespace):
                            allow_outside=args.allow_code_outside_config,
                            allow_import=args.allow_import, **_limits(args))
     return lambda: plan.run(quiet=args.quiet, print_summary=not args.quiet)
+
+
+def _plan_sweep(args: argparse.Namespace):
+    from rehabgp.sweep import load_sweep, plan_sweep
+
+    if args.workers is not None and args.workers < 1:
+        raise CliError(f"--workers must be >= 1, got {args.workers}")
+    spec = load_sweep(args.config)
+    plan = plan_sweep(spec, args.out, force=args.force, confirm=args.yes,
+                      workers=args.workers, scheduler=args.scheduler, **_limits(args))
+
+    def run() -> None:
+        from rehabgp.sweep.core import markdown_table, table_rows
+
+        started = time.perf_counter()
+        records = plan.run(quiet=args.quiet)
+        if not args.quiet:
+            rows = table_rows(records)
+            if rows and "sample_rmse_1" in rows[0] and "scenario" in rows[0]:
+                print(markdown_table(rows))
+            print(f"{len(records)} runs in {time.perf_counter() - started:.1f} s; "
+                  f"results in {plan.out / 'results.csv'}")
+
+    return run
 
 
 def _positive_float(text: str) -> float:
@@ -267,6 +293,23 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--allow-import", action="store_true",
                      help="allow [dynamics] code imported by module name from the Python path")
     run.set_defaults(plan=_plan_run)
+
+    swp = sub.add_parser(
+        "sweep", parents=[common],
+        help="run a grid or random design of experiments and write one table of results",
+        description="Run every experiment of a sweep file (schema in the README, 'Sweeps'): "
+        "writes DIR/runs/<hash>.json per run as it finishes (an interrupted sweep resumes "
+        "where it stopped), then DIR/results.csv (and results.parquet with pyarrow) and "
+        "summary figures in DIR/figures/.",
+    )
+    swp.add_argument("config", help="path of the sweep TOML file")
+    swp.add_argument("--workers", type=int, default=None, metavar="N",
+                     help="run on N local processes (default: [sweep] workers, 1 = serial)")
+    swp.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                     help="run on the Dask cluster at ADDRESS (needs the dask extra)")
+    swp.add_argument("--yes", action="store_true",
+                     help="run a design of more than rehabgp.sweep.MAX_RUNS runs")
+    swp.set_defaults(plan=_plan_sweep)
     return parser
 
 

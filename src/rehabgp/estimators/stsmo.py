@@ -49,14 +49,19 @@ REACHED = 0.01
 @njit(cache=True, error_model="numpy")
 def _unit_reaching_time(e0, s0, alpha, lam, step, t_max):  # pragma: no cover - compiled
     # Euler integration of e' = -lam |e|^(1/2) sign(e) + s, s' = -alpha sign(e) from a unit
-    # initial condition; the last time with |s| or |e|^(1/2) above REACHED, or inf
-    e, s, last, n = e0, s0, 0.0, int(t_max / step)
+    # initial condition; the last time with |s| or |e|^(1/2) above REACHED, or inf. Once
+    # inside, the discrete solution chatters in a band of order alpha step (1e-3 here, ten
+    # times below REACHED); the integration stops when it has stayed inside as long as it
+    # took to get there (and at least 2000 steps)
+    e, s, last, n = e0, s0, 0, int(t_max / step)
     for k in range(n):
         if abs(s) > REACHED or math.sqrt(abs(e)) > REACHED:
-            last = (k + 1) * step
+            last = k + 1
+        elif k - last > max(2000, last):
+            return last * step
         sg = sign(e)
         e, s = e + step * (-lam * math.sqrt(abs(e)) * sg + s), s - step * alpha * sg
-    return last if last < 0.9 * n * step else math.inf
+    return math.inf
 
 
 @njit(cache=True, error_model="numpy")

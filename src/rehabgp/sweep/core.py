@@ -1,0 +1,634 @@
+"""Sweep files, their runs, the execution backends and the result table."""
+
+from __future__ import annotations
+
+import copy
+import csv
+import hashlib
+import itertools
+import json
+import math
+import multiprocessing
+import os
+import sys
+import time
+import tomllib
+import warnings
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from rehabgp import __version__
+from rehabgp._io import atomic_write
+from rehabgp._outputs import _Lock, _write_manifest, check_output, read_manifest
+from rehabgp.estimators import ESTIMATOR_TYPES
+from rehabgp.estimators._common import observed_convergence_time
+from rehabgp.experiments.config import ConfigError, load_config, validate_config
+from rehabgp.robot import RobotParams
+
+__all__ = ["BACKENDS", "MAX_RUNS", "SweepError", "SweepPlan", "execute_run", "load_sweep",
+           "plan_sweep"]
+
+#: a sweep of more runs than this needs ``--yes`` (``confirm=True``)
+MAX_RUNS = 500
+
+BACKENDS = ("serial", "processes", "dask")
+DESIGNS = ("grid", "random")
+
+#: Winter's segment lengths as fractions of body height: thigh (hip to knee) and leg (knee to
+#: ankle), D. A. Winter, *Biomechanics and Motor Control of Human Movement*, fig. 4.1
+THIGH_OF_HEIGHT, LEG_OF_HEIGHT = 0.245, 0.246
+
+#: bumped when the per-run record changes, so that older run files are not reused
+RECORD_VERSION = 1
+
+_SWEEP_KEYS = {"name": "sweep", "seed": 0, "design": "grid", "n_runs": 0, "replicates": 1,
+               "backend": "serial", "workers": 1, "scheduler": "", "base": ""}
+_PATIENT_KEYS = ("count", "body_mass", "height")
+#: named axes of [grid] and where each goes in the experiment configuration
+_AXES = {"estimator": ("estimator", "type"), "scenario": ("dynamics", "name"),
+         "noise_qd": ("sensor", "noise_qd")}
+_SECTIONS = ("sweep", "base", "grid", "patients")
+
+
+class SweepError(ConfigError):
+    """An invalid sweep file (exit code 2)."""
+
+
+def _fail(where: str, message: str):
+    raise SweepError(f"{where}: {message}")
+
+
+def _check_scalar(where, section, key, value, default):
+    ok = (isinstance(value, bool) is isinstance(default, bool)) and (
+        isinstance(value, type(default)) or (isinstance(default, float)
+                                             and isinstance(value, int)))
+    if not ok:
+        _fail(where, f"[{section}] {key} must be {type(default).__name__}, got {value!r}")
+
+
+@dataclass
+class SweepSpec:
+    """A validated sweep file."""
+
+    where: str
+    base_dir: Path
+    sweep: dict
+    base: dict
+    grid: dict
+    patients: dict | None
+
+    def to_dict(self) -> dict:
+        return {"sweep": self.sweep, "base": self.base, "grid": self.grid,
+                "patients": self.patients}
+
+
+def load_sweep(path: str | Path) -> SweepSpec:
+    """Read and validate a sweep file; raises :class:`SweepError` naming the key."""
+    path = Path(path)
+    where = str(path)
+    if not path.is_file():
+        _fail(where, "no such sweep file")
+    try:
+        data = tomllib.loads(path.read_text())
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        _fail(where, f"not valid TOML ({exc})")
+    return validate_sweep(data, where, path.resolve().parent)
+
+
+def validate_sweep(data: dict, where: str = "<sweep>", base_dir: str | Path = ".") -> SweepSpec:
+    """Check a parsed sweep file (see the README, "Sweeps")."""
+    unknown = sorted(set(data) - set(_SECTIONS))
+    if unknown:
+        _fail(where, f"unknown section(s) {unknown}; allowed: {', '.join(_SECTIONS)}")
+    sweep = dict(_SWEEP_KEYS)
+    given = data.get("sweep", {})
+    bad = sorted(set(given) - set(_SWEEP_KEYS))
+    if bad:
+        _fail(where, f"[sweep] unknown key(s) {bad}; allowed: {', '.join(_SWEEP_KEYS)}")
+    for key, value in given.items():
+        _check_scalar(where, "sweep", key, value, _SWEEP_KEYS[key])
+        sweep[key] = value
+    for key, choices in (("design", DESIGNS), ("backend", BACKENDS)):
+        if sweep[key] not in choices:
+            _fail(where, f"[sweep] {key} must be one of {', '.join(choices)}, got "
+                         f"{sweep[key]!r}")
+    for key, low in (("seed", 0), ("replicates", 1), ("workers", 1)):
+        if sweep[key] < low:
+            _fail(where, f"[sweep] {key} must be >= {low}, got {sweep[key]}")
+    if sweep["design"] == "random" and sweep["n_runs"] < 1:
+        _fail(where, "[sweep] design = 'random' needs n_runs >= 1")
+    grid = data.get("grid", {})
+    if not isinstance(grid, dict):
+        _fail(where, "[grid] must be a table")
+    for axis, values in grid.items():
+        if not isinstance(values, list) or not values:
+            _fail(where, f"[grid] {axis} must be a non-empty list of values, got {values!r}")
+        if axis not in _AXES and "." not in axis:
+            _fail(where, f"[grid] unknown axis {axis!r}; allowed: {', '.join(_AXES)} or a "
+                         f"configuration key 'section.key'")
+    bad = [v for v in grid.get("estimator", []) if v not in ESTIMATOR_TYPES]
+    if bad:
+        _fail(where, f"[grid] estimator: unknown {bad}; known: {', '.join(ESTIMATOR_TYPES)}")
+    patients = data.get("patients")
+    if patients is not None:
+        bad = sorted(set(patients) - set(_PATIENT_KEYS))
+        if bad or set(patients) != set(_PATIENT_KEYS):
+            _fail(where, f"[patients] needs exactly the keys {', '.join(_PATIENT_KEYS)}, got "
+                         f"{sorted(patients)}")
+        if not isinstance(patients["count"], int) or patients["count"] < 1:
+            _fail(where, f"[patients] count must be an integer >= 1, got {patients['count']!r}")
+        for key in ("body_mass", "height"):
+            r = patients[key]
+            if not (isinstance(r, list) and len(r) == 2 and all(
+                    isinstance(x, int | float) and not isinstance(x, bool) for x in r)
+                    and 0 < r[0] <= r[1]):
+                _fail(where, f"[patients] {key} must be a range [low, high] with "
+                             f"0 < low <= high, got {r!r}")
+    base = data.get("base", {})
+    if not isinstance(base, dict):
+        _fail(where, "[base] must be a table of experiment sections")
+    return SweepSpec(where, Path(base_dir), sweep, base, grid, patients)
+
+
+def _patients(spec: SweepSpec) -> list[dict]:
+    """Seeded draws of body mass and height, uniform in the ranges; segment lengths from
+    Winter's fractions of height."""
+    p = spec.patients
+    rng = np.random.default_rng(np.random.SeedSequence([spec.sweep["seed"], 0x9A71E]))
+    out = []
+    for _ in range(p["count"]):
+        mass = float(rng.uniform(*p["body_mass"]))
+        height = float(rng.uniform(*p["height"]))
+        params = RobotParams.from_anthropometry(mass, THIGH_OF_HEIGHT * height,
+                                                LEG_OF_HEIGHT * height)
+        out.append({"body_mass": round(mass, 3), "height": round(height, 4),
+                    "params": params.to_dict()})
+    return out
+
+
+def _axes(spec: SweepSpec) -> dict[str, list]:
+    axes = dict(spec.grid)
+    if spec.patients is not None:
+        axes["patient"] = list(range(spec.patients["count"]))
+    axes["replicate"] = list(range(spec.sweep["replicates"]))
+    return axes
+
+
+def _designs(spec: SweepSpec) -> list[dict]:
+    axes = _axes(spec)
+    names = list(axes)
+    if spec.sweep["design"] == "grid":
+        return [dict(zip(names, combo)) for combo in itertools.product(*axes.values())]
+    points = []
+    for i in range(spec.sweep["n_runs"]):
+        rng = np.random.default_rng(np.random.SeedSequence([spec.sweep["seed"], i, 1]))
+        points.append({n: axes[n][int(rng.integers(len(axes[n])))] for n in names})
+    return points
+
+
+def run_seed(sweep_seed: int, index: int) -> int:
+    """Seed of run ``index``: derived from the sweep's seed and the index only."""
+    return int(np.random.SeedSequence([sweep_seed, index]).generate_state(1)[0])
+
+
+def _set(data: dict, dotted: str, value) -> None:
+    *path, key = dotted.split(".")
+    node = data
+    for part in path:
+        node = node.setdefault(part, {})
+    node[key] = value
+
+
+def _config_hash(cfg: dict) -> str:
+    clean = {k: v for k, v in cfg.items() if not k.startswith("_")}
+    text = json.dumps({"record": RECORD_VERSION, "config": clean}, sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:20]
+
+
+@dataclass
+class Run:
+    index: int
+    values: dict
+    cfg: dict
+    hash: str
+
+
+def _build_runs(spec: SweepSpec, limits: dict) -> list[Run]:
+    from rehabgp.experiments.preflight import check_experiment
+
+    base: dict = {}
+    if spec.sweep["base"]:
+        base_cfg = load_config(spec.base_dir / spec.sweep["base"])
+        base = {k: v for k, v in base_cfg.items() if not k.startswith("_")}
+    for section, values in spec.base.items():
+        if not isinstance(values, dict):
+            _fail(spec.where, f"[base.{section}] must be a table")
+        base.setdefault(section, {}).update(copy.deepcopy(values))
+    patients = _patients(spec) if spec.patients is not None else []
+    runs = []
+    for index, values in enumerate(_designs(spec)):
+        data = copy.deepcopy(base)
+        shown = dict(values)
+        for axis, value in values.items():
+            if axis in _AXES:
+                _set(data, ".".join(_AXES[axis]), value)
+            elif axis == "patient":
+                _set(data, "robot.params", patients[value]["params"])
+                shown.update(body_mass=patients[value]["body_mass"],
+                             height=patients[value]["height"])
+            elif axis != "replicate":
+                _set(data, axis, value)
+        _set(data, "experiment.seed", run_seed(spec.sweep["seed"], index))
+        _set(data, "experiment.name", f"{spec.sweep['name']}-{index}")
+        where = f"{spec.where} run {index} ({', '.join(f'{k}={v}' for k, v in values.items())})"
+        try:
+            cfg = validate_config(data, where=where, base_dir=spec.base_dir)
+        except ConfigError as exc:
+            raise SweepError(str(exc)) from None
+        check_experiment(cfg, **limits)
+        runs.append(Run(index, shown, cfg, _config_hash(cfg)))
+    return runs
+
+
+# --- one run ------------------------------------------------------------------------------
+
+def _finite(x) -> float:
+    x = float(x)
+    return x if math.isfinite(x) else math.nan
+
+
+def execute_run(task: dict) -> dict:
+    """Run one experiment of a sweep (any backend's worker calls this); returns its record.
+
+    ``task`` holds ``index``, ``hash``, ``values`` and ``cfg`` (a validated configuration).
+    BLAS runs on one thread, so that a run gives the same numbers in every backend.
+    """
+    from threadpoolctl import threadpool_limits
+
+    from rehabgp.experiments.pipeline import run_control, run_identification
+    from rehabgp.experiments.preflight import check_experiment
+    from rehabgp.sim import SimulationDiverged
+
+    cfg = task["cfg"]
+    record = {"index": task["index"], "hash": task["hash"], "values": task["values"],
+              "seed": cfg["experiment"]["seed"], "status": "ok", "metrics": {},
+              "warnings": [], "record_version": RECORD_VERSION}
+    started = time.perf_counter()
+    simulated = 0.0
+    with threadpool_limits(1), warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            setup = check_experiment(cfg)
+            m = record["metrics"]
+            gp = None
+            if "identification" in cfg["experiment"]["tasks"]:
+                ident = run_identification(cfg, setup)
+                gp = ident.gp
+                simulated += cfg["identification"]["T"]
+                e, outs = ident.metrics["estimator"], ident.metrics["identification"]["outputs"]
+                diag = setup.estimator.diagnose(ident.result, warn=False)
+                for j in range(2):
+                    m[f"sample_rmse_{j + 1}"] = e["sample_rmse"][j]
+                    m[f"chatter_rms_{j + 1}"] = e["raw_chatter_rms"][j]
+                    m[f"nrmse_{j + 1}"] = outs[j]["nrmse"]
+                m["convergence_bound"] = _finite(e["convergence_time_bound"])
+                m["convergence_observed"] = _finite(observed_convergence_time(ident.result))
+                m["condition_ok"] = bool(diag.get("satisfied", True))
+                m["n_samples"] = e["n_samples"]
+            if "control" in cfg["experiment"]["tasks"]:
+                ctl = run_control(cfg, gp, setup).metrics["control"]
+                simulated += cfg["control"]["T"] * len(cfg["control"]["compensations"])
+                for comp in cfg["control"]["compensations"]:
+                    for j in range(2):
+                        m[f"rms_error_{comp}_{j + 1}"] = ctl["rms_error"][comp][j]
+                        m[f"torque_roughness_{comp}_{j + 1}"] = ctl["torque_roughness"][comp][j]
+        except SimulationDiverged as exc:
+            record["status"] = f"diverged: {exc}"
+        except (ValueError, ArithmeticError) as exc:
+            record["status"] = f"failed: {type(exc).__name__}: {exc}"
+    wall = time.perf_counter() - started
+    record["warnings"] = sorted({w.category.__name__ for w in caught})
+    record["wall_seconds"] = wall
+    record["wall_per_sim_second"] = wall / simulated if simulated else math.nan
+    return record
+
+
+# --- backends -------------------------------------------------------------------------------
+
+def _loop_key(task: dict) -> str:
+    """Runs with the same key use the same compiled loops (estimator and dynamics kinds), so
+    one worker loading them once serves them all."""
+    cfg = task["cfg"]
+    return json.dumps([cfg["estimator"]["type"], cfg["dynamics"]["name"], cfg["plant"]["type"],
+                       cfg["experiment"]["tasks"], cfg["control"]["compensations"]])
+
+
+def _groups(tasks: list[dict]) -> list[list[dict]]:
+    """The tasks grouped by :func:`_loop_key`, in order of first appearance: a parallel
+    backend sends each group to one worker, since loading a compiled loop into a fresh process
+    costs several runs' time."""
+    groups: dict[str, list] = {}
+    for task in tasks:
+        groups.setdefault(_loop_key(task), []).append(task)
+    return list(groups.values())
+
+
+def execute_runs(tasks: list[dict]) -> list[dict]:
+    """:func:`execute_run` on each task of a group, in one worker."""
+    return [execute_run(t) for t in tasks]
+
+
+def _serial(tasks, workers, scheduler):
+    for task in tasks:
+        yield execute_run(task)
+
+
+def _processes(tasks, workers, scheduler):
+    ctx = multiprocessing.get_context("spawn")
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx)
+    pending = {pool.submit(execute_runs, g) for g in _groups(tasks)}
+    try:
+        while pending:
+            # a timed wait, so that Ctrl-C / SIGTERM reach the main thread promptly
+            finished, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
+            for fut in finished:
+                yield from fut.result()
+    except BaseException:
+        # stop at once: the finished runs are saved, the running ones are redone on resume
+        for proc in list(getattr(pool, "_processes", {}).values()):
+            proc.terminate()
+        pool.shutdown(wait=False, cancel_futures=True)
+        raise
+    pool.shutdown()
+
+
+def _dask(tasks, workers, scheduler):
+    try:
+        from distributed import Client
+        from distributed import as_completed as dask_completed
+    except ImportError:
+        raise SweepError("the dask backend needs dask.distributed "
+                         "(pip install 'rehabgp[dask]')") from None
+    client = scheduler if isinstance(scheduler, Client) else Client(scheduler)
+    try:
+        futures = client.map(execute_runs, _groups(tasks), pure=False)
+        try:
+            for fut in dask_completed(futures):
+                yield from fut.result()
+        except BaseException:
+            client.cancel(futures)
+            raise
+    finally:
+        if client is not scheduler:
+            client.close()
+
+
+_BACKEND_FUNCS = {"serial": _serial, "processes": _processes, "dask": _dask}
+
+
+# --- the plan -------------------------------------------------------------------------------
+
+RUNS_DIR = "runs"
+
+
+@dataclass
+class SweepPlan:
+    """Every run of a sweep, checked, and where the results go (nothing has run)."""
+
+    spec: SweepSpec
+    out: Path
+    runs: list = field(default_factory=list)
+    done: dict = field(default_factory=dict)
+    backend: str = "serial"
+    workers: int = 1
+    scheduler: object = None
+
+    @property
+    def pending(self) -> list:
+        return [r for r in self.runs if r.hash not in self.done]
+
+    def run(self, quiet: bool = False) -> list[dict]:
+        """Run the pending runs, write each run's record as it finishes, then the table and
+        the figures; returns the records in run order."""
+        out = self.out
+        out.mkdir(parents=True, exist_ok=True)
+        lock = _Lock(out.parent / f".{out.name}.lock", out)
+        lock.acquire()
+        try:
+            written = set(read_manifest(out)["files"])
+            self._write(out / "sweep.json", json.dumps(
+                {"written_by": f"rehabgp {__version__}", "spec": self.spec.to_dict(),
+                 "runs": [{"index": r.index, "hash": r.hash, "values": r.values}
+                          for r in self.runs]}, indent=1, default=str), written)
+            (out / RUNS_DIR).mkdir(exist_ok=True)
+            tasks = [{"index": r.index, "hash": r.hash, "values": r.values, "cfg": r.cfg}
+                     for r in self.pending]
+            if not quiet:
+                print(f"sweep {self.spec.sweep['name']}: {len(self.runs)} runs, "
+                      f"{len(self.runs) - len(tasks)} already done, {len(tasks)} to run on "
+                      f"{self.backend}", file=sys.stderr, flush=True)
+            func = _BACKEND_FUNCS[self.backend]
+            for k, record in enumerate(func(tasks, self.workers, self.scheduler)):
+                self.done[record["hash"]] = record
+                self._write(out / RUNS_DIR / f"{record['hash']}.json",
+                            json.dumps(record, default=str), written)
+                if not quiet:
+                    print(f"  [{k + 1}/{len(tasks)}] run {record['index']} "
+                          f"{record['status']} ({record['wall_seconds']:.1f} s)",
+                          file=sys.stderr, flush=True)
+            records = [self.done[r.hash] for r in self.runs]
+            rows = table_rows(records)
+            self._write(out / "results.csv", _csv_text(rows), written)
+            if _write_parquet(rows, out / "results.parquet"):
+                written.add("results.parquet")
+                _write_manifest(out, sorted(written), [RUNS_DIR, "figures"])
+            for name in summary_figures(rows, out / "figures"):
+                written.add(f"figures/{name}")
+            _write_manifest(out, sorted(written), [RUNS_DIR, "figures"])
+        finally:
+            lock.release()
+        return records
+
+    def _write(self, path: Path, text: str, written: set) -> None:
+        atomic_write(path, lambda tmp: tmp.write_text(text + "\n"))
+        written.add(str(path.relative_to(self.out)))
+        _write_manifest(self.out, sorted(written), [RUNS_DIR, "figures"])
+
+
+def _load_done(out: Path, runs: list) -> dict:
+    done = {}
+    for r in runs:
+        path = out / RUNS_DIR / f"{r.hash}.json"
+        try:
+            record = json.loads(path.read_text())
+        except (OSError, ValueError):
+            continue
+        if record.get("hash") == r.hash and record.get("record_version") == RECORD_VERSION:
+            record["index"], record["values"] = r.index, r.values
+            done[r.hash] = record
+    return done
+
+
+def plan_sweep(spec: SweepSpec, out: str | Path, *, force: bool = False, confirm: bool = False,
+               workers: int | None = None, scheduler=None, max_steps: float | None = None,
+               max_log_bytes: float | None = None) -> SweepPlan:
+    """Build and check every run of ``spec`` and the output folder; nothing runs or is written.
+
+    The backend is ``spec``'s ``[sweep] backend`` unless ``scheduler`` (a Dask address or
+    ``distributed.Client``: the dask backend) or ``workers > 1`` (local processes) is given.
+    A folder holding an earlier run of a sweep is resumed: runs whose result file (named by
+    the run's configuration hash) is there are not run again.
+    """
+    out = Path(os.path.abspath(out))
+    limits = {"max_steps": max_steps, "max_log_bytes": max_log_bytes}
+    n = len(_designs(spec))
+    if n == 0:
+        _fail(spec.where, "the design has no runs")
+    if n > MAX_RUNS and not confirm:
+        _fail(spec.where, f"the design has {n} runs, more than {MAX_RUNS}; pass --yes to run "
+                          f"them all")
+    runs = _build_runs(spec, limits)
+    manifest = read_manifest(out) if out.is_dir() else {"files": []}
+    resuming = "sweep.json" in manifest["files"]
+    planned = ["sweep.json", "results.csv", *(f"{RUNS_DIR}/{r.hash}.json" for r in runs)]
+    if not resuming:
+        check_output(out, force, planned)
+    elif not (out / RUNS_DIR).is_dir() and os.path.lexists(out / RUNS_DIR):
+        raise SweepError(f"--out {out}: {out / RUNS_DIR} is not a folder")
+    backend = spec.sweep["backend"]
+    workers = spec.sweep["workers"] if workers is None else workers
+    if scheduler is None and spec.sweep["scheduler"]:
+        scheduler = spec.sweep["scheduler"]
+    if scheduler is not None:
+        backend = "dask"
+    elif workers > 1 and backend == "serial":
+        backend = "processes"
+    if backend == "dask" and scheduler is None:
+        _fail(spec.where, "[sweep] backend = 'dask' needs a scheduler address ([sweep] "
+                          "scheduler or --scheduler)")
+    if backend == "dask":
+        import importlib.util
+
+        if importlib.util.find_spec("distributed") is None:
+            raise SweepError("the dask backend needs dask.distributed "
+                             "(pip install 'rehabgp[dask]')")
+    done = _load_done(out, runs) if resuming else {}
+    return SweepPlan(spec, out, runs, done, backend, workers, scheduler)
+
+
+# --- table and figures ---------------------------------------------------------------------
+
+def table_rows(records: list[dict]) -> list[dict]:
+    """One flat row per run: index, hash, status, seed, the swept values, the metrics, the
+    warning classes and the wall times."""
+    rows = []
+    for rec in sorted(records, key=lambda r: r["index"]):
+        row = {"index": rec["index"], "hash": rec["hash"], "status": rec["status"],
+               "seed": rec["seed"], **rec["values"], **rec["metrics"],
+               "warnings": ";".join(rec["warnings"]), "wall_seconds": rec["wall_seconds"],
+               "wall_per_sim_second": rec["wall_per_sim_second"]}
+        rows.append(row)
+    return rows
+
+
+def _columns(rows: list[dict]) -> list[str]:
+    cols: list[str] = []
+    for row in rows:
+        cols += [c for c in row if c not in cols]
+    return cols
+
+
+def _csv_text(rows: list[dict]) -> str:
+    import io
+
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=_columns(rows), lineterminator="\n")
+    writer.writeheader()
+    for row in rows:
+        writer.writerow({k: (repr(v) if isinstance(v, float) else v) for k, v in row.items()})
+    return buf.getvalue().rstrip("\n")
+
+
+def _write_parquet(rows: list[dict], path: Path) -> bool:
+    try:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+    except ImportError:
+        return False
+    cols = _columns(rows)
+    table = pa.table({c: [r.get(c) for r in rows] for c in cols})
+    atomic_write(path, lambda tmp: pq.write_table(table, tmp))
+    return True
+
+
+#: metrics of the summary figures (mean over the joints, replicates and patients)
+FIGURE_METRICS = {"sample_rmse": "sample RMSE [rad/s^2]", "nrmse": "GP test NRMSE"}
+
+
+def summary_figures(rows: list[dict], folder: Path) -> list[str]:
+    """One figure per metric of :data:`FIGURE_METRICS` against ``noise_qd``, one panel per
+    scenario, one line per estimator; none when the sweep has no such axes."""
+    ok = [r for r in rows if r["status"] == "ok"]
+    if not ok or not all(k in ok[0] for k in ("estimator", "scenario", "noise_qd")):
+        return []
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    folder.mkdir(parents=True, exist_ok=True)
+    scenarios = sorted({r["scenario"] for r in ok})
+    estimators = sorted({r["estimator"] for r in ok})
+    names = []
+    for metric, label in FIGURE_METRICS.items():
+        if f"{metric}_1" not in ok[0]:
+            continue
+        fig, axes = plt.subplots(1, len(scenarios), figsize=(4 * len(scenarios), 3.2),
+                                 squeeze=False)
+        for ax, scen in zip(axes[0], scenarios):
+            for est in estimators:
+                sel = [r for r in ok if r["scenario"] == scen and r["estimator"] == est]
+                noise = sorted({r["noise_qd"] for r in sel})
+                vals = [np.mean([0.5 * (r[f"{metric}_1"] + r[f"{metric}_2"])
+                                 for r in sel if r["noise_qd"] == n]) for n in noise]
+                ax.plot(noise, vals, "o-", label=est)
+            ax.set_yscale("log")
+            ax.set_title(scen)
+            ax.set_xlabel("noise_qd [rad/s]")
+        axes[0][0].set_ylabel(label)
+        axes[0][-1].legend(fontsize=7)
+        fig.tight_layout()
+        name = f"{metric}_vs_noise.png"
+        atomic_write(folder / name, lambda tmp, fig=fig: fig.savefig(tmp, format="png",
+                                                                       dpi=100))
+        plt.close(fig)
+        names.append(name)
+    return names
+
+
+def markdown_table(rows: list[dict]) -> str:
+    """The README's comparison: sample RMSE (mean of the joints) and GP NRMSE per estimator,
+    scenario and noise level, averaged over replicates and patients."""
+    ok = [r for r in rows if r["status"] == "ok"]
+    noise = sorted({r["noise_qd"] for r in ok})
+    scen = sorted({r["scenario"] for r in ok})
+    head = "| estimator | " + " | ".join(f"{s}, noise {n:g}" for s in scen for n in noise) + " |"
+    lines = [head, "|" + " --- |" * (1 + len(scen) * len(noise))]
+    for est in ESTIMATOR_TYPES:
+        cells = []
+        for s in scen:
+            for n in noise:
+                sel = [r for r in ok if (r["estimator"], r["scenario"], r["noise_qd"]) ==
+                       (est, s, n)]
+                if not sel:
+                    cells.append("")
+                    continue
+                rm = np.mean([0.5 * (r["sample_rmse_1"] + r["sample_rmse_2"]) for r in sel])
+                nr = np.mean([0.5 * (r["nrmse_1"] + r["nrmse_2"]) for r in sel])
+                cells.append(f"{rm:.3g} / {100 * nr:.1f} %")
+        if any(cells):
+            lines.append(f"| {est} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
