@@ -1,9 +1,9 @@
 """Throughput of the sweep backends on the same 40 runs: serial, local processes and a Dask
 LocalCluster (2 workers each, on the loopback interface).
 
-Each parallel backend is warmed up first (workers started and the compiled loops loaded from
-numba's cache by one run per worker), so the figures are runs per second of the sweep itself;
-the start-up time is printed separately. The last line is
+The serial figure is measured after this process has loaded the compiled loops; the parallel
+backends start from fresh workers, which load them during the timed part as in a real sweep (the
+Dask cluster's own start-up is excluded and printed). The last line is
 ``serial_runs_per_s=... processes_runs_per_s=... dask_runs_per_s=...``.
 
     python benchmarks/bench_sweep.py
@@ -11,10 +11,8 @@ the start-up time is printed separately. The last line is
 
 from __future__ import annotations
 
-import multiprocessing
 import tempfile
 import time
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 from rehabgp.sweep import execute_run, load_sweep, plan_sweep
@@ -58,16 +56,12 @@ def main() -> None:
     list(_BACKEND_FUNCS["serial"](tasks, 1, None))
     serial = len(tasks) / (time.perf_counter() - started)
 
+    # both parallel backends start from fresh worker processes that load the compiled loops
+    # from numba's cache during the timed part; the Dask cluster's own start-up is excluded
+    # (printed), the process pool's (a fraction of a second) is included
     started = time.perf_counter()
-    pool = ProcessPoolExecutor(WORKERS, mp_context=multiprocessing.get_context("spawn"))
-    list(pool.map(execute_run, tasks[:WORKERS]))
-    print(f"processes: start-up and warm-up {time.perf_counter() - started:.1f} s")
-    started = time.perf_counter()
-    futures = [pool.submit(execute_run, t) for t in tasks]
-    for f in futures:
-        f.result()
+    list(_BACKEND_FUNCS["processes"](tasks, WORKERS, None))
     processes = len(tasks) / (time.perf_counter() - started)
-    pool.shutdown()
 
     from distributed import Client, LocalCluster
 
@@ -75,8 +69,7 @@ def main() -> None:
     with LocalCluster(n_workers=WORKERS, threads_per_worker=1, processes=True,
                       host="127.0.0.1", dashboard_address=None) as cluster, \
             Client(cluster) as client:
-        client.gather(client.map(execute_run, tasks[:WORKERS], pure=False))
-        print(f"dask: start-up and warm-up {time.perf_counter() - started:.1f} s")
+        print(f"dask: cluster start-up {time.perf_counter() - started:.1f} s")
         started = time.perf_counter()
         list(_BACKEND_FUNCS["dask"](tasks, WORKERS, client))
         dask = len(tasks) / (time.perf_counter() - started)
