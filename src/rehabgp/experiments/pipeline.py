@@ -25,13 +25,14 @@ from rehabgp.control import (
 from rehabgp.control.compensation import noise_std
 from rehabgp.dynamics import PatientDynamics
 from rehabgp.emg import EMGReference
-from rehabgp.estimators import FiniteTimeEstimator, IdentificationSamples, IntegrateAndDump
+from rehabgp.estimators import IdentificationSamples, IntegrateAndDump
 from rehabgp.experiments.clinical import clinical_metrics
 from rehabgp.experiments.metrics import identification_metrics, tracking_metrics, window_bias
 from rehabgp.gp import UniversalKriging
 from rehabgp.robot import RobotParams
 from rehabgp.signals import MultiSine, SampledReference
 from rehabgp.sim import Sensor, SimulationResult, simulate
+from rehabgp.sim.components import Estimator
 
 __all__ = [
     "ControlOutcome",
@@ -53,7 +54,7 @@ class Setup:
     true_params: RobotParams
     plant: object
     dynamics: object
-    estimator: FiniteTimeEstimator
+    estimator: Estimator
     sensor: Sensor
     reference: MultiSine | SampledReference
     gp: object  #: the unfitted GP of [gp] (exact or sparse)
@@ -131,7 +132,7 @@ def run_identification(cfg: dict, setup: Setup | None = None,
         result = simulate(ident["T"], controller=controller, estimator=setup.estimator,
                           sampler=sampler, log_every=ident["log_every"], progress=progress,
                           **setup.sim_kwargs)
-        bound = setup.estimator.run_convergence_bound(result)
+        bound = setup.estimator.convergence_bound(result)
         parts.append(sampler.samples(result, discard_before="bound", features=features))
     samples = IdentificationSamples(*_stack(parts), features=tuple(features))
     train, test = split_samples(len(samples), ident["test_fraction"], ident["split"],
