@@ -16,7 +16,10 @@ factorisations 50-100x; rehabgp uses one thread internally, see
    inducing points) against GPyTorch SGPR (InducingPointKernel, the same m, Adam lr 0.1, 100
    iterations), with rehabgp's exact fit at n = 4000 as the accuracy reference, and the coverage
    of the 95 % interval of noisy held-out samples.
-3. Streaming: ``update`` with one sample at n = 1000 against a fresh ``optimize=False`` fit.
+3. Streaming: ``update`` with one sample at n = 1000 (steady state, and amortised over 1000
+   updates including the buffer growth) against its floor (one BLAS ``dtrsv`` on the 4 MB
+   factor: the new row of the Cholesky factor is one triangular solve) and a fresh
+   ``optimize=False`` fit.
 4. Single-point latency from a numba loop: exact mean at n = 1000 and sparse mean + std
    (m = 100, d = 4), against scikit-learn's ``predict`` on one point.
 
@@ -26,7 +29,8 @@ Usage::
     python benchmarks/bench_gp.py --quick    # n in {250, 1000}; sparse n = 5000 only
 
 The last line is ``fit_speedup_vs_sklearn_n1000=.. predict_us_n1000=..
-fit_speedup_vs_sklearn_n2000=.. sparse_fit_s_n20000=.. update_us_n1000=.. predict_std_us=..``
+fit_speedup_vs_sklearn_n2000=.. sparse_fit_s_n20000=.. update_us_n1000=.. dtrsv_floor_us_n1000=..
+predict_std_us=..``
 (latencies: best of 7 repeats of 10 000 calls).
 """
 
@@ -40,6 +44,7 @@ import warnings
 
 import numba
 import numpy as np
+from scipy.linalg import blas
 from threadpoolctl import threadpool_limits
 
 import rehabgp.gp.factor as factor
@@ -214,6 +219,44 @@ def per_call_us(fn, Z, reps, *args, repeats=7):
     return min(times), float(np.median(times))
 
 
+def streaming(ours, Xt, reps=40):
+    """Update cost at n = 1000: steady state (best / median of ``reps`` single-sample updates
+    after the first one has grown the buffers), amortised over 200 updates from a fresh fit,
+    the floor (one BLAS ``dtrsv`` on the n = 1000 factor, interleaved with the updates) and a
+    fresh fit on n = 1001."""
+    X, y = ours.X_train_, ours.y_train_[:, 0]
+
+    def fresh(Xf, yf):
+        return UniversalKriging(omega0=ours.omega_, nugget=ours.nugget_, optimize=False).fit(
+            Xf, yf)
+
+    rng = np.random.default_rng(1)
+    Znew, ynew = rng.uniform(-1.0, 1.0, (200, X.shape[1])), rng.standard_normal(200)
+    model = fresh(X, y)
+    Lf = np.asfortranarray(model._L1[0])
+    t0 = time.perf_counter()
+    for i in range(200):
+        model.update(Znew[i : i + 1], ynew[i : i + 1])
+    amort = (time.perf_counter() - t0) / 200 * 1e6
+    model = fresh(X, y)
+    model.update(Znew[:1], ynew[:1])
+    upd, flo = [], []
+    for i in range(1, reps):
+        x = np.ones(1000)
+        t0 = time.perf_counter()
+        blas.dtrsv(Lf, x, lower=1, overwrite_x=1)
+        flo.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        model.update(Znew[i : i + 1], ynew[i : i + 1])
+        upd.append(time.perf_counter() - t0)
+    _, t_fresh = timed(fresh, np.vstack([X, Znew[:1]]), np.append(y, ynew[0]))
+
+    def stats(t):
+        return min(t) * 1e6, float(np.median(t)) * 1e6
+
+    return stats(upd), amort, stats(flo), t_fresh
+
+
 def row(cells):
     return " | ".join(cells)
 
@@ -317,22 +360,13 @@ def run(args, gpt):
     sparse = sparse_table(args, gpt)
 
     ours, gpr, Xt, speed1000 = exact[1000]
-    X = ours.X_train_
-    y = ours.y_train_[:, 0]
-    znew, ynew = Xt[:1], np.array([0.1])
-    times = []
-    for _ in range(20):
-        m = UniversalKriging(omega0=ours.omega_, nugget=ours.nugget_, optimize=False).fit(X, y)
-        t0 = time.perf_counter()
-        m.update(znew, ynew)
-        times.append(time.perf_counter() - t0)
-    upd = min(times) * 1e6
-    _, t_fresh = timed(lambda: UniversalKriging(omega0=ours.omega_, nugget=ours.nugget_,
-                                                optimize=False).fit(np.vstack([X, znew]),
-                                                                    np.append(y, ynew)))
-    print("\n3. streaming update at n=1000 (one sample), microseconds:")
-    print(f"  rehabgp update (rank-1 Cholesky append + GLS) : {upd:10.0f}")
-    print(f"  fresh optimize=False fit on n=1001             : {t_fresh * 1e6:10.0f}")
+    upd, amort, floor, t_fresh = streaming(ours, Xt)
+    print("\n3. streaming update at n=1000 (one sample), microseconds (best / median):")
+    print(f"  rehabgp update (one row of the factor + GLS) : {upd[0]:10.0f} / {upd[1]:.0f}")
+    print(f"  amortised, 200 updates from the fit (n 1000-1200, buffer growth included): "
+          f"{amort:.0f}")
+    print(f"  floor: one BLAS dtrsv, n=1000 (4 MB factor)  : {floor[0]:10.0f} / {floor[1]:.0f}")
+    print(f"  fresh optimize=False fit on n=1001           : {t_fresh * 1e6:10.0f}")
 
     Z = np.ascontiguousarray(Xt[:200])
     pm = ours.point_model()
@@ -362,7 +396,8 @@ def run(args, gpt):
     t20k = sparse[20000][1] if 20000 in sparse else float("nan")
     print(f"fit_speedup_vs_sklearn_n1000={speed1000:.2f} predict_us_n1000={mean_exact[0]:.2f} "
           f"fit_speedup_vs_sklearn_n2000={speed2000:.2f} sparse_fit_s_n20000={t20k:.2f} "
-          f"update_us_n1000={upd:.0f} predict_std_us={std_sp[0]:.2f}")
+          f"update_us_n1000={upd[0]:.0f} dtrsv_floor_us_n1000={floor[0]:.0f} "
+          f"predict_std_us={std_sp[0]:.2f}")
 
 
 if __name__ == "__main__":

@@ -15,7 +15,7 @@ from rehabgp.gp import (
     point_mean_std,
     point_workspace,
 )
-from rehabgp.gp.factor import chol_drop_leading
+from rehabgp.gp.factor import backward_solve, chol_drop_leading, forward_solve
 
 TRENDS = ["constant", "linear", "quadratic"]
 
@@ -49,6 +49,62 @@ def test_update_equals_fresh_fit_at_fixed_hyperparameters(trend):
                              optimize=False).fit(np.vstack([X, X[:1] + 0.01]),
                                                  np.append(y, y[:1]))
     _same(model, fresh, Xt)
+
+
+def test_single_sample_updates_across_buffer_growth_equal_fresh_fit():
+    X, y = _data(90, 21)
+    Y = np.column_stack([y, np.cos(X[:, 0]) + 0.05 * np.random.default_rng(1).standard_normal(90)])
+    Xt = _data(12, 22)[0]
+    model = UniversalKriging(trend="quadratic", random_state=0, n_restarts=0).fit(X[:30], Y[:30])
+    for i in range(30, 90):  # capacity 30 -> 60 -> 120, predictions in between (lazy alpha)
+        model.update(X[i : i + 1], Y[i : i + 1])
+        if i in (31, 59, 60, 89):
+            for j in range(2):
+                fresh = UniversalKriging(trend="quadratic", omega0=model.omega_[j],
+                                         nugget=model.nugget_[j], optimize=False).fit(
+                    X[: i + 1], Y[: i + 1, j])
+                m, s = model.predict(Xt, return_std=True)
+                mf, sf = fresh.predict(Xt, return_std=True)
+                np.testing.assert_allclose(m[:, j], mf, rtol=1e-8, atol=1e-8 * np.abs(mf).max())
+                np.testing.assert_allclose(s[:, j], sf, rtol=1e-8, atol=1e-8 * sf.max())
+                for a, b in (("mu_", "mu_"), ("sigma2_", "sigma2_"),
+                             ("log_likelihood_", "log_likelihood_")):
+                    np.testing.assert_allclose(getattr(model, a)[j], getattr(fresh, b),
+                                               rtol=1e-8, atol=1e-8)
+    np.testing.assert_array_equal(model.X_train_, X)
+
+
+def test_update_with_a_duplicate_sample_fails_and_leaves_the_model_unchanged():
+    X, y = _data(40, 23)
+    Xt = _data(8, 24)[0]
+    model = UniversalKriging(nugget=0.0, omega0=[0.5, 0.5, 0.5], optimize=False).fit(X, y)
+    before = model.predict(Xt, return_std=True)
+    ll = model.log_likelihood_
+    with pytest.raises(ValueError, match=r"sample 41 .*not positive definite.*duplicate"):
+        model.update(np.vstack([X[5:6] + 0.2, X[3:4]]), [0.0, y[3]])  # the 2nd is a duplicate
+    assert model.X_train_.shape == (40, 3) and model.log_likelihood_ == ll
+    for a, b in zip(model.predict(Xt, return_std=True), before):
+        np.testing.assert_array_equal(a, b)
+    model.update(X[:1] + 0.3, y[:1])  # and it still updates exactly
+    fresh = UniversalKriging(nugget=0.0, omega0=[0.5, 0.5, 0.5], optimize=False).fit(
+        np.vstack([X, X[:1] + 0.3]), np.append(y, y[:1]))
+    _same(model, fresh, Xt, rtol=1e-7)
+
+
+def test_triangular_solves_on_the_live_block_of_a_buffer():
+    rng = np.random.default_rng(2)
+    A = rng.standard_normal((40, 40))
+    L = np.linalg.cholesky(A @ A.T + 40 * np.eye(40))
+    buf = np.full((64, 64), np.nan)
+    buf[:40, :40] = L
+    b = rng.standard_normal(64)
+    x = b.copy()
+    forward_solve(buf, 40, x)
+    np.testing.assert_allclose(x[:40], np.linalg.solve(L, b[:40]), rtol=1e-12)
+    np.testing.assert_array_equal(x[40:], b[40:])
+    x = b.copy()
+    backward_solve(buf, 40, x)
+    np.testing.assert_allclose(x[:40], np.linalg.solve(L.T, b[:40]), rtol=1e-12)
 
 
 @pytest.mark.parametrize("budget", [60, 20])  # drop by rank-one updates / windowed refactor

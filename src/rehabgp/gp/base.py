@@ -335,28 +335,42 @@ class KrigingBase:
         lam = float(np.exp(best.x[d])) if estimate else fixed_lam
         return omega, lam
 
+    def _weights(self) -> np.ndarray:
+        """``alpha`` (n_out, m), the weights of the correlations in the mean (eq. 11)."""
+        return self._alpha
+
     def _set_outputs(self, omega_s, lam, jitter, ll, arrays) -> None:
-        """Store the per-output prediction arrays and the public fitted attributes."""
+        """Store the hyperparameters, the per-output prediction arrays and the fitted attributes.
+
+        ``arrays`` and ``ll`` as :meth:`_set_arrays`.
+        """
+        self._omega_s, self._lam, self._jitter = omega_s, lam, jitter
+        out = self._out
+        self.omega_ = out(omega_s / self._x_scale**2)
+        self.nugget_, self.jitter_ = out(lam.copy()), out(jitter)
+        self._set_arrays(ll, arrays)
+
+    def _out(self, a):
+        """A per-output array as reported: its first entry for a model fitted with 1-D ``Y``."""
+        return (float(a[0]) if a.ndim == 1 else a[0].copy()) if self._y1d else a
+
+    def _set_arrays(self, ll, arrays) -> None:
+        """Store the prediction arrays and the attributes that change with the data.
+
+        ``arrays = (alpha, beta, L1, L2, c2, Ft, G, sigma2)`` in scaled units (``alpha`` may be
+        None when the subclass computes it lazily in :meth:`_weights`); ``ll`` (n_out,) the
+        scaled log-likelihood (``inf`` marks a degenerate output, whose ``sigma2`` becomes 0).
+        """
         (self._alpha, self._beta, self._L1, self._L2, self._c2, self._ft, self._gchol,
          sigma2_s) = arrays
         sigma2_s[~np.isfinite(ll)] = 0.0
         self._sigma2_s = sigma2_s
-        self._omega_s, self._lam, self._jitter = omega_s, lam, jitter
-        m = omega_s.shape[0]
         n = self._Ys.shape[0]
-        single = self._y1d
-        omega = omega_s / self._x_scale**2
-        mu = np.stack([mu_original(self._beta[j], self._trend_code, self._x_shift,
-                                   self._x_scale, self._y_shift[j], self._y_scale[j])
-                       for j in range(m)])
-        ll_orig = ll - n * np.log(self._y_scale)
-        s2 = sigma2_s * self._y_scale**2
-
-        def out(a):
-            return (float(a[0]) if a.ndim == 1 else a[0].copy()) if single else a
-
-        self.omega_, self.nugget_, self.jitter_ = out(omega), out(lam.copy()), out(jitter)
-        self.mu_, self.sigma2_, self.log_likelihood_ = out(mu), out(s2), out(ll_orig)
+        out = self._out
+        self.mu_ = out(mu_original(self._beta, self._trend_code, self._x_shift, self._x_scale,
+                                   self._y_shift, self._y_scale))
+        self.sigma2_ = out(sigma2_s * self._y_scale**2)
+        self.log_likelihood_ = out(ll - n * np.log(self._y_scale))
 
     # ------------------------------------------------------------------ prediction
     def _query(self, X):
@@ -411,10 +425,11 @@ class KrigingBase:
         cov = np.empty((ns, ns, m)) if return_cov else None
         r = np.empty((ns, nc))
         tri = linalg.solve_triangular
+        alpha = self._weights()
         with _blas_threads():
             for j in range(m):
                 corr_cross(Zs, self._centers, self._omega_s[j], r)
-                mean[:, j] = bst @ self._beta[j] + r @ self._alpha[j]
+                mean[:, j] = bst @ self._beta[j] + r @ alpha[j]
                 if not (return_std or return_cov):
                     continue
                 V = tri(self._L1[j], r.T, lower=True, check_finite=False)
@@ -470,7 +485,7 @@ class KrigingBase:
         c = np.ascontiguousarray
         return PointModel(
             c(self._centers.copy()), c(self._x_shift.copy()), c(self._x_scale.copy()),
-            c(self._omega_s.copy()), c(self._alpha.copy()), c(self._beta.copy()),
+            c(self._omega_s.copy()), c(self._weights().copy()), c(self._beta.copy()),
             int(self._trend_code), c(self._y_shift.copy()), c(self._y_scale.copy()),
             c(self._L1.copy()), c(self._L2.copy()), c(self._c2.copy()), c(self._ft.copy()),
             c(self._gchol.copy()), c(self._sigma2_s.copy()),

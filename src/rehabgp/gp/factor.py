@@ -2,8 +2,9 @@
 
 Everything here works in the model's scaled units and trusts its arguments. One Cholesky
 factorisation per likelihood evaluation gives the value and the gradient together
-(:func:`concentrated`); :func:`gls` is the closed-form trend/variance step shared by fitting and
-streaming updates; :func:`chol_append` and :func:`chol_drop_leading` change the factor by rows.
+(:func:`concentrated`); :func:`gls` is the closed-form trend/variance step of a factorisation;
+:class:`Stream` keeps the factors of a model in growable buffers and appends one sample in one
+triangular solve; :func:`chol_drop_leading` removes the oldest samples from a factor.
 """
 
 from __future__ import annotations
@@ -17,10 +18,10 @@ from scipy import linalg
 from scipy.linalg import lapack
 from threadpoolctl import ThreadpoolController
 
-from .kernels import corr_cross, corr_sym, grad_log_omega
+from .kernels import corr_sym, grad_log_omega, wsqdist
 
-__all__ = ["BLAS_THREADS", "Factor", "chol_append", "chol_drop_leading", "concentrated",
-           "factorize", "gls"]
+__all__ = ["BLAS_THREADS", "Factor", "Stream", "backward_solve", "chol_drop_leading",
+           "concentrated", "factorize", "forward_solve", "gls"]
 
 LOG_2PI_1 = 1.0 + math.log(2.0 * math.pi)
 #: jitter ladder tried (added to the diagonal of K) when the Cholesky factorisation fails
@@ -150,30 +151,6 @@ def factorize(X, B, ys, omega, lam) -> Factor:
     return Factor(L, B, ys, lam + jitter, jitter)
 
 
-def chol_append(L, X_old, X_new, omega, lam):
-    """Factor of ``K`` with the samples ``X_new`` appended: O(n^2 k) instead of O(n^3).
-
-    ``L21^T = L^-1 K12`` and ``L22 = chol(K22 - L21 L21^T)`` (the Schur complement). Raises
-    ``numpy.linalg.LinAlgError`` if the Schur complement is not positive definite.
-    """
-    n, k = X_old.shape[0], X_new.shape[0]
-    K12 = np.empty((n, k))
-    corr_cross(X_old, X_new, omega, K12)
-    K22 = np.empty((k, k))
-    corr_sym(X_new, omega, lam, K22, True)
-    L21 = _tri(L, K12).T
-    S = K22 - L21 @ L21.T
-    c, info = lapack.dpotrf(S, lower=1, clean=1)
-    if not _potrf_ok(c, info, n + k, lam):
-        raise np.linalg.LinAlgError("the Schur complement of the appended samples is not "
-                                    "positive definite")
-    out = np.zeros((n + k, n + k))
-    out[:n, :n] = L
-    out[n:, :n] = L21
-    out[n:, n:] = c
-    return out
-
-
 @numba.njit(cache=True)
 def _chol_update(L, x):  # pragma: no cover - compiled
     """Rank-one update ``L L^T + x x^T`` of a lower factor, in place (``x`` overwritten)."""
@@ -199,3 +176,208 @@ def chol_drop_leading(L, k):
     for r in range(k):
         _chol_update(L22, np.ascontiguousarray(L21[:, r]))
     return L22
+
+
+# ---------------------------------------------------------------------------- streaming
+@numba.njit(cache=True, fastmath=True)
+def forward_solve(L, n, x):  # pragma: no cover - compiled
+    """``x[:n] <- L[:n, :n]^-1 x[:n]`` in place, ``L`` a row-major buffer with a lower factor.
+
+    Works on the live ``n x n`` block of a larger buffer without copying it (row ``i`` of the
+    block is contiguous); fastmath lets the dot products vectorise (reassociation only).
+    """
+    for i in range(n):
+        s = 0.0
+        for k in range(i):
+            s += L[i, k] * x[k]
+        x[i] = (x[i] - s) / L[i, i]
+
+
+@numba.njit(cache=True, fastmath=True)
+def backward_solve(L, n, x):  # pragma: no cover - compiled
+    """``x[:n] <- L[:n, :n]^-T x[:n]`` in place (row-oriented: one contiguous axpy per row)."""
+    for i in range(n - 1, -1, -1):
+        xi = x[i] / L[i, i]
+        x[i] = xi
+        for k in range(i):
+            x[k] -= xi * L[i, k]
+
+
+@numba.njit(cache=True)
+def _new_row(L, Xs, n, omega, lam):  # pragma: no cover - compiled
+    """Row ``n`` of the factor with sample ``Xs[n]`` appended, written to ``L[n, :n]``.
+
+    ``l = L^-1 r`` with ``r`` the sample's correlations to the first ``n`` samples (one forward
+    solve, O(n^2)); returns the squared pivot ``1 + lam - l^T l``. The live block is untouched.
+    """
+    row = L[n]
+    z = Xs[n]
+    for i in range(n):
+        row[i] = math.exp(-wsqdist(Xs[i], z, omega))
+    forward_solve(L, n, row)
+    s = 0.0
+    for i in range(n):
+        s += row[i] * row[i]
+    return 1.0 + lam - s
+
+
+@numba.njit(cache=True)
+def _commit_row(L, Q, w, R, c, rho, beta, B, ys, n, d2):  # pragma: no cover - compiled
+    """Finish appending sample ``n`` whose factor row ``L[n, :n]`` and pivot ``d2`` are known.
+
+    New rows of ``Q = L^-1 B`` and ``w = L^-1 y`` in O(n p); the triangular ``R`` with
+    ``R^T R = Q^T Q`` and ``c = R^-T Q^T w`` by ``p`` Givens rotations (the QR factorisation of
+    ``Q`` updated by one row, as stable as a fresh QR); ``beta = R^-1 c``; the whitened residual
+    ``rho = w - Q beta`` (O(n p)). Returns ``sigma2 = rho^T rho / (n + 1)``.
+    """
+    p = Q.shape[1]
+    dn = math.sqrt(d2)
+    L[n, n] = dn
+    q = np.empty(p)
+    for a in range(p):
+        q[a] = B[n, a]
+    wn = ys[n]
+    for i in range(n):
+        li = L[n, i]
+        wn -= li * w[i]
+        for a in range(p):
+            q[a] -= li * Q[i, a]
+    wn /= dn
+    w[n] = wn
+    for a in range(p):
+        q[a] /= dn
+        Q[n, a] = q[a]
+    for a in range(p):  # rotate the new row [q, wn] into [R, c]
+        r = math.hypot(R[a, a], q[a])
+        if r == 0.0:
+            continue
+        cs, sn = R[a, a] / r, q[a] / r
+        for b in range(a, p):
+            t = R[a, b]
+            R[a, b] = cs * t + sn * q[b]
+            q[b] = cs * q[b] - sn * t
+        t = c[a]
+        c[a] = cs * t + sn * wn
+        wn = cs * wn - sn * t
+    for a in range(p - 1, -1, -1):
+        s = c[a]
+        for b in range(a + 1, p):
+            s -= R[a, b] * beta[b]
+        beta[a] = s / R[a, a]
+    ss = 0.0
+    for i in range(n + 1):
+        s = w[i]
+        for a in range(p):
+            s -= Q[i, a] * beta[a]
+        rho[i] = s
+        ss += s * s
+    return ss / (n + 1)
+
+
+class Stream:
+    """The factors of every output of an exact model in growable buffers (appends in O(n^2)).
+
+    Per output ``j`` (``n`` live samples, capacity ``cap`` rows): ``L[j]`` (cap, cap) the lower
+    Cholesky factor of ``K = R + lam I`` in its leading ``n x n`` block, ``Q[j] = L^-1 B`` and
+    ``w[j] = L^-1 y`` (first ``n`` rows), the QR factor ``R[j]`` of ``Q`` (``G = R^T``) with
+    ``c[j] = R^-T Q^T w``, ``beta``, ``rho = w - Q beta``, ``sigma2``, ``logdet``; the data
+    (original and scaled inputs, trend basis, original and scaled outputs) in buffers of the same
+    capacity. ``alpha = L^-T rho`` is computed lazily (:meth:`alpha`): appending a sample costs
+    one forward solve per output, and the backward solve runs only when a prediction needs it.
+    Growth doubles the capacity (amortised O(n^2) per sample, bounded by ``max_cap``).
+    """
+
+    __slots__ = ("B", "L", "Q", "R", "X", "Xs", "Y", "Ys", "_alpha", "_alpha_n", "beta", "c",
+                 "logdet", "max_cap", "n", "rho", "sigma2", "w")
+
+    def __init__(self, facs, X, Xs, B, Y, Ys, max_cap):
+        n, m, p = X.shape[0], len(facs), B.shape[1]
+        self.n, self.max_cap = n, max_cap
+        self.L = np.zeros((m, n, n))
+        self.Q, self.w, self.rho = np.empty((m, n, p)), np.empty((m, n)), np.empty((m, n))
+        self.X, self.Xs, self.B, self.Y, self.Ys = X.copy(), Xs.copy(), B.copy(), Y.copy(), \
+            Ys.copy()
+        self.R = np.stack([f.G.T for f in facs])
+        self.beta = np.stack([f.beta for f in facs])
+        self.c = np.einsum("jab,jb->ja", self.R, self.beta)
+        self.sigma2 = np.array([f.sigma2 for f in facs])
+        self.logdet = np.array([f.logdet for f in facs])
+        for j, f in enumerate(facs):
+            self.L[j] = f.L
+            self.Q[j], self.rho[j] = f.Ft, f.rho
+            self.w[j] = f.rho + f.Ft @ f.beta
+        self._alpha = np.stack([f.alpha for f in facs])
+        self._alpha_n = n
+
+    @property
+    def cap(self) -> int:
+        """Rows the buffers hold."""
+        return self.L.shape[1]
+
+    def reserve(self, n: int) -> None:
+        """Make room for ``n`` samples (capacity doubling, at most ``max(n, max_cap)``)."""
+        cap = self.cap
+        if n <= cap:
+            return
+        new = max(n, min(2 * cap, self.max_cap))
+        k = self.n
+        L = np.zeros((self.L.shape[0], new, new))
+        L[:, :k, :k] = self.L[:, :k, :k]
+        self.L = L
+
+        def grow(a, axis):
+            shape = list(a.shape)
+            shape[axis] = new
+            out = np.empty(shape, dtype=a.dtype)
+            index = (slice(None),) * axis + (slice(0, k),)
+            out[index] = a[index]
+            return out
+
+        self.Q, self.w, self.rho, self._alpha = (grow(a, 1) for a in (self.Q, self.w, self.rho,
+                                                                      self._alpha))
+        self.X, self.Xs, self.B, self.Y, self.Ys = (grow(a, 0) for a in (self.X, self.Xs,
+                                                                         self.B, self.Y, self.Ys))
+
+    def append(self, X, Xs, B, Y, Ys, omega, lam) -> None:
+        """Append samples one by one at fixed ``omega`` (m, d) and ``lam`` (m,), O(k n^2).
+
+        Raises ``numpy.linalg.LinAlgError`` when a pivot is not positive beyond round-off (a
+        sample duplicates earlier ones at this nugget); the state is then rolled back to before
+        the call.
+        """
+        self.reserve(self.n + X.shape[0])
+        n0, saved = self.n, [a.copy() for a in (self.R, self.c, self.beta, self.sigma2,
+                                                 self.logdet)]
+        eps = np.finfo(float).eps
+        for i in range(X.shape[0]):
+            n = self.n
+            self.X[n], self.Xs[n], self.B[n], self.Y[n], self.Ys[n] = X[i], Xs[i], B[i], Y[i], \
+                Ys[i]
+            d2 = [_new_row(self.L[j], self.Xs, n, omega[j], lam[j]) for j in range(len(lam))]
+            for j, v in enumerate(d2):
+                if not (np.isfinite(v) and v > (n + 1) * eps * (1.0 + lam[j])):
+                    self.L[:, n0 : n + 1, :] = 0.0
+                    self.R, self.c, self.beta, self.sigma2, self.logdet = saved
+                    self.n = n0
+                    for jj in range(len(lam)):
+                        self.rho[jj, :n0] = self.w[jj, :n0] - self.Q[jj, :n0] @ self.beta[jj]
+                    raise np.linalg.LinAlgError(
+                        f"appending sample {n} leaves a pivot of {v:.3g} for output {j} (not "
+                        "positive definite)")
+            for j, v in enumerate(d2):
+                self.sigma2[j] = _commit_row(self.L[j], self.Q[j], self.w[j], self.R[j],
+                                             self.c[j], self.rho[j], self.beta[j], self.B,
+                                             self.Ys[:, j], n, v)
+                self.logdet[j] += math.log(v)
+            self.n = n + 1
+
+    def alpha(self) -> np.ndarray:
+        """``alpha = K^-1 (y - B beta) = L^-T rho`` of every output (m, n), computed when stale."""
+        n = self.n
+        if self._alpha_n != n:
+            for j in range(self._alpha.shape[0]):
+                a = self._alpha[j]
+                a[:n] = self.rho[j, :n]
+                backward_solve(self.L[j], n, a)
+            self._alpha_n = n
+        return self._alpha[:, :n]

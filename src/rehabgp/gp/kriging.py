@@ -18,6 +18,7 @@ every public quantity is reported in the original units.
 
 from __future__ import annotations
 
+import math
 import warnings
 from collections.abc import Callable
 
@@ -26,7 +27,15 @@ import numpy as np
 from .._io import FormatError
 from .._validation import as_array, check_int, check_real
 from .base import DEFAULT_NUGGET_BOUNDS, KrigingBase
-from .factor import Factor, _blas_threads, chol_append, chol_drop_leading, concentrated, factorize
+from .factor import (
+    Factor,
+    Stream,
+    _blas_threads,
+    chol_drop_leading,
+    concentrated,
+    factorize,
+    loglik,
+)
 
 __all__ = ["UniversalKriging"]
 
@@ -225,25 +234,49 @@ class UniversalKriging(KrigingBase):
         self._store(omega_s, facs)
 
     def _store(self, omega_s, facs: list[Factor]) -> None:
+        """Put the factors of every output (on the current data) into a fresh :class:`Stream`."""
         m = len(facs)
+        max_cap = int(math.sqrt(self._limit() / (8.0 * (m + 2))))
+        if self.max_samples is not None:
+            max_cap = min(max_cap, int(self.max_samples))
+        self._stream = Stream(facs, self.X_train_, self._Xs, self._B, self.y_train_, self._Ys,
+                              max_cap)
+        self._omega_s = np.array(omega_s, dtype=float)
+        self._publish(np.array([f.lam for f in facs]), np.array([f.jitter for f in facs]))
+
+    def _publish(self, lam=None, jitter=None) -> None:
+        """Expose the stream's live blocks as the data and prediction arrays (views, no copy).
+
+        With ``lam`` and ``jitter`` (after a factorisation) the hyperparameters are set too.
+        """
+        st = self._stream
+        n, m = st.n, st.beta.shape[0]
+        self._Xs, self._B, self._Ys = st.Xs[:n], st.B[:n], st.Ys[:n]
+        self.X_train_, self.y_train_ = st.X[:n], st.Y[:n]
         self._centers = self._Xs
-        arrays = (np.stack([f.alpha for f in facs]), np.stack([f.beta for f in facs]),
-                  np.stack([f.L for f in facs]), np.zeros((m, 0, 0)), np.zeros(m),
-                  np.stack([f.Ft for f in facs]), np.stack([f.G for f in facs]),
-                  np.array([f.sigma2 for f in facs]))
-        self._set_outputs(np.array(omega_s, dtype=float), np.array([f.lam for f in facs]),
-                          np.array([f.jitter for f in facs]), np.array([f.ll for f in facs]),
-                          arrays)
+        ll = np.array([loglik(st.sigma2[j], st.logdet[j], n) for j in range(m)])
+        arrays = (None, st.beta.copy(), st.L[:, :n, :n], np.zeros((m, 0, 0)), np.zeros(m),
+                  st.Q[:, :n], np.transpose(st.R, (0, 2, 1)).copy(), st.sigma2.copy())
+        if lam is None:
+            self._set_arrays(ll, arrays)
+        else:
+            self._set_outputs(self._omega_s, lam, jitter, ll, arrays)
+
+    def _weights(self) -> np.ndarray:
+        return self._stream.alpha()
 
     # ------------------------------------------------------------------ streaming
     def update(self, X_new, Y_new, max_samples: int | None = None) -> UniversalKriging:
         """Add samples at the current hyperparameters (no re-optimisation; see :meth:`refit`).
 
-        The correlation factor grows by a rank-k Cholesky update (the new rows' off-diagonal
-        block by a triangular solve, then the Cholesky factor of the Schur complement:
-        O(n^2 k) instead of O(n^3)); the trend coefficients, ``sigma2_`` and the
-        log-likelihood are recomputed in closed form (O(n^2 p)), so the model equals a fresh
-        ``optimize=False`` fit on the kept samples with the same ``omega_`` and ``nugget_``.
+        Each sample appends one row to the Cholesky factor of every output: one forward
+        triangular solve ``l = L^-1 r`` on the live block of a capacity-doubling buffer
+        (O(n^2), memory bound: about the time of one BLAS ``dtrsv``), one row of ``L^-1 B`` and
+        ``L^-1 y`` (O(n p)), a Givens update of the QR factor of ``L^-1 B`` (O(p^2)) and the
+        residual (O(n p)) give the trend coefficients, ``sigma2_`` and the log-likelihood; the
+        weights ``alpha`` of the mean (one backward solve) are computed at the next prediction.
+        The model equals a fresh ``optimize=False`` fit on the kept samples with the same
+        ``omega_`` and ``nugget_`` (to round-off).
 
         Parameters
         ----------
@@ -252,13 +285,21 @@ class UniversalKriging(KrigingBase):
             As the training outputs (1-D only for a model fitted with 1-D ``Y``).
         max_samples : int or None, default None
             Budget for this call (None: the constructor's ``max_samples``). When exceeded, the
-            oldest samples are dropped first, by ``k`` rank-one updates of the trailing block
-            of the factor (O(k n^2), no refactorisation); when every old sample goes, the model
-            is refactorised on the newest ``max_samples`` samples.
+            oldest samples are dropped first: ``drop`` rank-one updates of the trailing block
+            of the factor and a fresh GLS step (O(drop n^2 + n^2 p), no refactorisation, but
+            the buffers are rebuilt: about a millisecond at n = 1000), then the new samples are
+            appended as above; when every old sample goes, the model is refactorised on the
+            newest ``max_samples`` samples (O(n^3)).
 
         Returns
         -------
         self : UniversalKriging
+
+        Raises
+        ------
+        ValueError
+            Bad shapes, or a new sample that (nearly) duplicates an old one at this nugget (the
+            model is then left as before the failing sample's call, after any drop).
         """
         self._check_fitted()
         d, m = self.n_features_in_, self.n_outputs_
@@ -270,34 +311,35 @@ class UniversalKriging(KrigingBase):
         Y_new = as_array("Y_new", Y_new, shape=shape).reshape(k, m)
         budget = self.max_samples if max_samples is None else check_int(
             "max_samples", max_samples, low=2)
-        X_all = np.vstack([self.X_train_, X_new])
-        Y_all = np.vstack([self.y_train_, Y_new])
-        n_old = self.X_train_.shape[0]
+        n_old = self._stream.n
         drop = 0 if budget is None else max(0, n_old + k - budget)
-        X_all, Y_all = X_all[drop:], Y_all[drop:]
-        if X_all.shape[0] <= self._p:
-            raise ValueError(f"update would keep {X_all.shape[0]} samples, not more than the "
+        n = n_old + k - drop
+        if n <= self._p:
+            raise ValueError(f"update would keep {n} samples, not more than the "
                              f"{self._p} trend basis functions")
-        n = X_all.shape[0]
         self._check_memory("UniversalKriging.update", n, 8.0 * n * n * (m + 2))
         omega_s, lam, jitter = self._omega_s, self._lam, self._jitter
-        L_old, Xs_old = self._L1, self._Xs
-        self._set_data(X_all, Y_all, self._x_shift, self._x_scale, self._y_shift, self._y_scale)
-        with _blas_threads():
-            if drop >= n_old:  # windowed: nothing of the old factor survives
+        shifts = (self._x_shift, self._x_scale, self._y_shift, self._y_scale)
+        if drop >= n_old:  # windowed: nothing of the old factor survives
+            self._set_data(X_new[drop - n_old :], Y_new[drop - n_old :], *shifts)
+            with _blas_threads():
                 self._finalize(omega_s, lam - jitter)
-                return self
-            kept_old = Xs_old[drop:]
-            facs = []
-            for j in range(m):
-                L = chol_drop_leading(L_old[j], drop) if drop else L_old[j]
-                try:
-                    L = chol_append(L, kept_old, self._Xs[n_old - drop :], omega_s[j], lam[j])
-                except np.linalg.LinAlgError as exc:
-                    raise ValueError(f"output {j}: {exc} (new samples duplicate old ones?); "
-                                     "call refit() or use a larger nugget") from None
-                facs.append(Factor(L, self._B, self._Ys[:, j], float(lam[j]), float(jitter[j])))
-            self._store(omega_s, facs)
+            return self
+        if drop:
+            L_old = self._L1
+            self._set_data(self.X_train_[drop:], self.y_train_[drop:], *shifts)
+            with _blas_threads():
+                self._store(omega_s, [Factor(chol_drop_leading(L_old[j], drop), self._B,
+                                             self._Ys[:, j], float(lam[j]), float(jitter[j]))
+                                      for j in range(m)])
+        Xs_new = np.ascontiguousarray((X_new - self._x_shift) / self._x_scale)
+        try:  # compiled code only: no BLAS thread limit needed
+            self._stream.append(X_new, Xs_new, self._basis(X_new, Xs_new), Y_new,
+                                (Y_new - self._y_shift) / self._y_scale, omega_s, lam)
+        except np.linalg.LinAlgError as exc:
+            raise ValueError(f"{exc} (new samples duplicate old ones?); call refit() or use a "
+                             "larger nugget") from None
+        self._publish()
         return self
 
     # ------------------------------------------------------------------ likelihood

@@ -67,28 +67,29 @@ def polynomial_basis(X: np.ndarray, trend_code: int) -> np.ndarray:
 def mu_original(beta_s, trend_code, x_shift, x_scale, y_shift, y_scale):
     """Trend coefficients in original units from scaled-unit ones (``trend_code < 0``: callable).
 
-    The model's trend is ``y_shift + y_scale * b((z - x_shift) / x_scale)^T beta_s``; the result
-    ``mu`` satisfies ``trend(z) = b(z)^T mu`` with ``z`` in original units.
+    ``beta_s`` (n_out, p) with ``y_shift``, ``y_scale`` (n_out,): output ``j``'s trend is
+    ``y_shift_j + y_scale_j * b((z - x_shift) / x_scale)^T beta_s[j]``; the result ``mu``
+    (n_out, p) satisfies ``trend_j(z) = b(z)^T mu[j]`` with ``z`` in original units.
     """
     if trend_code < 0:
-        return y_scale * beta_s
+        return y_scale[:, None] * beta_s
     c, s = x_shift, x_scale
     d = c.size
     mu = np.zeros_like(beta_s)
-    mu[0] = beta_s[0]
+    mu[:, 0] = beta_s[:, 0]
     if trend_code >= 1:
-        mu[1 : 1 + d] = beta_s[1 : 1 + d] / s
-        mu[0] -= float(np.sum(beta_s[1 : 1 + d] * c / s))
+        mu[:, 1 : 1 + d] = beta_s[:, 1 : 1 + d] / s
+        mu[:, 0] -= beta_s[:, 1 : 1 + d] @ (c / s)
     if trend_code == 2:
         col = 1 + d
         for a in range(d):
             for b in range(a, d):
-                q = beta_s[col] / (s[a] * s[b])
-                mu[col] = q
-                mu[1 + a] -= q * c[b]
-                mu[1 + b] -= q * c[a]
-                mu[0] += q * c[a] * c[b]
+                q = beta_s[:, col] / (s[a] * s[b])
+                mu[:, col] = q
+                mu[:, 1 + a] -= q * c[b]
+                mu[:, 1 + b] -= q * c[a]
+                mu[:, 0] += q * (c[a] * c[b])
                 col += 1
-    mu *= y_scale
-    mu[0] += y_shift
+    mu *= y_scale[:, None]
+    mu[:, 0] += y_shift
     return mu
