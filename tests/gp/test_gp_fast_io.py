@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import os
 import zipfile
 
@@ -20,6 +21,7 @@ from rehabgp.gp import (
     point_workspace,
     predict_mean_point,
 )
+from rehabgp.gp.kernels import EXP_NEG_MIN, exp_neg
 
 
 @pytest.fixture(params=["constant", "linear", "quadratic"])
@@ -106,6 +108,56 @@ def _loop(Z, pm, work, mo, res):
 
 
 @numba.njit
+def _loop_compat(Z, arrs, mo, res):
+    for i in range(Z.shape[0]):
+        predict_mean_point(Z[i], arrs[0], arrs[1], arrs[2], arrs[3], arrs[4], arrs[5], arrs[6],
+                           arrs[7], arrs[8], mo)
+        res[i] = mo[0]
+
+
+@numba.njit
+def _exp_all(x, out):
+    for i in range(x.shape[0]):
+        out[i] = exp_neg(x[i])
+
+
+def test_exp_neg_is_within_one_ulp_of_math_exp_over_the_whole_range():
+    rng = np.random.default_rng(5)
+    x = -np.concatenate([np.linspace(0.0, 760.0, 400_001), rng.exponential(2.0, 100_000),
+                         np.array([0.0, 1e-300, 5e-324, 1e-8, np.log(2) / 2, 745.2, 1e308])])
+    y = np.empty_like(x)
+    _exp_all(x, y)
+    ref = np.array([math.exp(v) for v in x])
+    normal = x >= EXP_NEG_MIN
+    assert ref[normal].min() >= np.finfo(float).tiny
+    assert np.max(np.abs(y - ref)[normal] / np.spacing(ref[normal])) <= 1.0
+    assert np.all(y[~normal] == 0.0) and np.max(ref[~normal]) < 2.3e-308
+    assert exp_neg(0.0) == 1.0 and exp_neg(-np.inf) == 0.0 and np.isnan(exp_neg(np.nan))
+
+
+def test_point_mean_correlations_are_math_exp_to_one_ulp():
+    """The vectorised loop of the point mean (reassociating its sum) keeps exp_neg exact."""
+    X, y = design(smooth3d, 200, [-1, 0, 2], [1, 3, 3], seed=36, noise=0.05)
+    model = UniversalKriging(omega0=[3.0, 1.0, 2.0], nugget=1e-3, optimize=False).fit(X, y)
+    pm = model.point_model()
+    work, mo = point_workspace(pm), np.empty(1)
+    z = np.array([0.1, 1.2, 2.5])
+    point_mean(pm, z, work, mo)
+    zs = (z - pm.x_shift) / pm.x_scale
+
+    def dist(c):  # the summation order of the kernels (wsqdist)
+        s = 0.0
+        for k in range(3):
+            t = c[k] - zs[k]
+            s += pm.omega[0, k] * t * t
+        return s
+
+    ref = np.array([math.exp(-dist(c)) for c in pm.centers])
+    kv = work[3 : 3 + 200]
+    assert np.max(np.abs(kv - ref) / np.spacing(ref)) <= 1.0
+
+
+@numba.njit
 def _loop_std(Z, pm, work, mo, so, res):
     for i in range(Z.shape[0]):
         point_mean_std(pm, Z[i], work, mo, so)
@@ -116,7 +168,10 @@ def test_callable_from_numba_without_allocation(fitted):
     model, Xt = fitted
     pm = model.point_model()
     work, mo, so, res = point_workspace(pm), np.empty(2), np.empty(2), np.empty(len(Xt))
-    _loop(Xt, pm, work, mo, res)  # compile
+    arrs = model.compiled_arrays()
+    _loop_compat(Xt, arrs, mo, res)  # compile
+    np.testing.assert_allclose(res, model.predict(Xt)[:, 0], rtol=0, atol=1e-10)
+    _loop(Xt, pm, work, mo, res)
     _loop_std(Xt, pm, work, mo, so, res)
     np.testing.assert_allclose(res, model.predict(Xt, return_std=True)[1][:, 1], rtol=1e-10,
                                atol=1e-12)
@@ -129,6 +184,7 @@ def test_callable_from_numba_without_allocation(fitted):
         before = rtsys.get_allocation_stats().alloc
         _loop(Z, pm, work, mo, res)
         _loop_std(Z, pm, work, mo, so, res)
+        _loop_compat(Z, arrs, mo, res)
         return rtsys.get_allocation_stats().alloc - before
 
     nrt.memsys_enable_stats()

@@ -490,6 +490,7 @@ class KrigingBase:
             c(self._L1.copy()), c(self._L2.copy()), c(self._c2.copy()), c(self._ft.copy()),
             c(self._gchol.copy()), c(self._sigma2_s.copy()),
             c(self._lam.copy()) if include_noise else np.zeros(self.n_outputs_),
+            c(self._centers.T),
         )
 
     def compiled_arrays(self) -> tuple:

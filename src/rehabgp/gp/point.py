@@ -7,10 +7,12 @@ as a kriging predictor on ``m`` centres (the training inputs, or the inducing po
     var  = y_scale^2 sigma2 (1 - |v|^2 + c2 |w|^2 + |G^-1 u|^2 + noise),
     v = L1^-1 k,   w = L2^-1 v (sparse only),   u = Ft^T (w if sparse else v) - b(zs)
 
-with ``zs = (z - x_shift) / x_scale``. Exact model: ``L1 = chol(R + lambda I)`` over the ``n``
-training points, so one point costs O(n d) for the mean and O(n^2) for the std (the triangular
-solve is inherent to eq. 12). Sparse model: ``L1 = chol(Kuu)``, ``L2 = chol(lambda I + A A^T)``,
-``c2 = lambda``, O(m^2) per point.
+with ``zs = (z - x_shift) / x_scale``. The correlations are computed from the transposed
+centres (``centers_t``, (d, m)) so that every loop over the centres, the exponential included
+(:func:`~rehabgp.gp.kernels.exp_neg`), vectorises. Exact model: ``L1 = chol(R + lambda I)``
+over the ``n`` training points, so one point costs O(n d) for the mean and O(n^2) for the std
+(the triangular solve is inherent to eq. 12). Sparse model: ``L1 = chol(Kuu)``,
+``L2 = chol(lambda I + A A^T)``, ``c2 = lambda``, O(m^2) per point.
 
 :func:`point_mean` and :func:`point_mean_std` are ``numba.njit`` functions callable from other
 compiled code; the caller owns the work buffer (:func:`point_workspace`), nothing is allocated.
@@ -24,8 +26,8 @@ from typing import NamedTuple
 import numba
 import numpy as np
 
-from .kernels import wsqdist
-from .trend import basis_row
+from .kernels import exp_neg
+from .trend import basis_dot
 
 __all__ = ["PointModel", "point_mean", "point_mean_std", "point_workspace",
            "predict_mean_point"]
@@ -54,6 +56,7 @@ class PointModel(NamedTuple):
     G: np.ndarray  #: (n_out, p, p) lower factor of the trend-coefficient precision
     sigma2: np.ndarray  #: (n_out,) process variance in scaled output units
     noise: np.ndarray  #: (n_out,) variance added to the latent one, relative to sigma2
+    centers_t: np.ndarray  #: (d, m) the centres transposed: the loop over them is contiguous
 
 
 def point_workspace(model: PointModel) -> np.ndarray:
@@ -62,20 +65,47 @@ def point_workspace(model: PointModel) -> np.ndarray:
 
 
 @numba.njit(cache=True)
-def _mean_one(centers, omega, alpha, beta, trend_code, j, zs, kv, b):  # pragma: no cover
-    """Scaled mean of output ``j`` at scaled ``zs``; ``kv`` gets ``k`` when it has length m."""
-    keep = kv.shape[0] > 0
-    acc = 0.0
-    w = omega[j]
-    for i in range(centers.shape[0]):
-        v = math.exp(-wsqdist(centers[i], zs, w))
-        if keep:
-            kv[i] = v
-        acc += alpha[j, i] * v
-    basis_row(zs, trend_code, b)
-    for a in range(b.shape[0]):
-        acc += beta[j, a] * b[a]
-    return acc
+def _sqdist_t(centers_t, w, zs, kv):  # pragma: no cover - compiled
+    """``kv[i] = sum_k w_k (centers_i,k - zs_k)^2`` from the (d, m) transpose of the centres.
+
+    Accumulated per dimension over contiguous rows (the loops vectorise) in the order of
+    :func:`~rehabgp.gp.kernels.wsqdist`, so with the same rounding.
+    """
+    m = centers_t.shape[1]
+    for k in range(centers_t.shape[0]):
+        wk, zk, row = w[k], zs[k], centers_t[k]
+        if k == 0:
+            for i in range(m):
+                t = row[i] - zk
+                kv[i] = wk * t * t
+        else:
+            for i in range(m):
+                t = row[i] - zk
+                kv[i] += wk * t * t
+
+
+@numba.njit(cache=True, fastmath={"reassoc", "contract"})
+def _exp_dot(alpha, kv):  # pragma: no cover - compiled
+    """``kv <- exp(-kv)`` (the correlations) and return ``alpha^T kv``, in one vectorised pass.
+
+    Reassociation lets the sum vectorise; :func:`~rehabgp.gp.kernels.exp_neg` is compiled on
+    its own with ``contract`` only, so its range reduction is not reassociated (tested).
+    """
+    s = 0.0
+    for i in range(kv.shape[0]):
+        e = exp_neg(-kv[i])
+        kv[i] = e
+        s += alpha[i] * e
+    return s
+
+
+@numba.njit(cache=True)
+def _mean_one(model, j, z, zs, kv, b):  # pragma: no cover - compiled
+    """Scaled mean of output ``j`` at ``z`` (scaled: ``zs``); leaves ``k`` in ``kv`` and
+    ``b(zs)`` in ``b``."""
+    _sqdist_t(model.centers_t, model.omega[j], zs, kv)
+    return _exp_dot(model.alpha[j], kv) + basis_dot(z, model.x_shift, model.x_scale,
+                                                    model.trend_code, model.beta[j], b)
 
 
 @numba.njit(cache=True, fastmath=True)
@@ -117,12 +147,10 @@ def point_mean(model, z, work, out_mean):  # pragma: no cover - compiled
     """
     m, d = model.centers.shape
     p = model.beta.shape[1]
-    zs, b = work[:d], work[d + m : d + m + p]
+    zs, kv, b = work[:d], work[d : d + m], work[d + m : d + m + p]
     _scale(z, model.x_shift, model.x_scale, zs)
     for j in range(model.omega.shape[0]):
-        mean = _mean_one(model.centers, model.omega, model.alpha, model.beta, model.trend_code,
-                         j, zs, work[d:d], b)
-        out_mean[j] = model.y_shift[j] + model.y_scale[j] * mean
+        out_mean[j] = model.y_shift[j] + model.y_scale[j] * _mean_one(model, j, z, zs, kv, b)
 
 
 @numba.njit(cache=True)
@@ -139,8 +167,7 @@ def point_mean_std(model, z, work, out_mean, out_std):  # pragma: no cover - com
     _scale(z, model.x_shift, model.x_scale, zs)
     sparse = model.L2.shape[1] > 0
     for j in range(model.omega.shape[0]):
-        mean = _mean_one(model.centers, model.omega, model.alpha, model.beta, model.trend_code,
-                         j, zs, kv, u)
+        mean = _mean_one(model, j, z, zs, kv, u)
         out_mean[j] = model.y_shift[j] + model.y_scale[j] * mean
         var = 1.0 + model.noise[j] - _lower_solve_sq(model.L1, j, kv)
         if sparse:
@@ -157,17 +184,43 @@ def point_mean_std(model, z, work, out_mean, out_std):  # pragma: no cover - com
 
 
 @numba.njit(cache=True)
+def _sqdist_raw(Xs, i, z, x_shift, x_scale, w):  # pragma: no cover - compiled
+    """Scaled squared distance of centre ``Xs[i]`` to ``z`` scaled on the fly."""
+    s = 0.0
+    for k in range(Xs.shape[1]):
+        t = Xs[i, k] - (z[k] - x_shift[k]) / x_scale[k]
+        s += w[k] * t * t
+    return s
+
+
+@numba.njit(cache=True)
 def predict_mean_point(z, Xs, x_shift, x_scale, omega, alpha, beta, trend_code, y_shift, y_scale,
                        out):  # pragma: no cover - compiled
     """Compatibility wrapper: :func:`point_mean` on the ``compiled_arrays()`` tuple.
 
-    Allocates its (d + p) work buffer on each call; new code should use :func:`point_mean` with a
-    :func:`point_workspace` buffer.
+    Allocation-free without a work buffer: the scaled point is formed on the fly, once per
+    dimension for a block of four centres (the (m, d) centres are read row by row, four
+    exponentials in flight); :func:`point_mean` on a :class:`PointModel` vectorises fully and is
+    what new code should use.
     """
-    d, p = Xs.shape[1], beta.shape[1]
-    work = np.empty(d + p)
-    zs, b = work[:d], work[d:]
-    _scale(z, x_shift, x_scale, zs)
+    m, d = Xs.shape
     for j in range(omega.shape[0]):
-        out[j] = y_shift[j] + y_scale[j] * _mean_one(Xs, omega, alpha, beta, trend_code, j, zs,
-                                                     work[:0], b)
+        w = omega[j]
+        acc = basis_dot(z, x_shift, x_scale, trend_code, beta[j], beta[j, :0])
+        i = 0
+        while i + 4 <= m:
+            s0 = s1 = s2 = s3 = 0.0
+            for k in range(d):
+                zk, wk = (z[k] - x_shift[k]) / x_scale[k], w[k]
+                t0, t1, t2, t3 = Xs[i, k] - zk, Xs[i + 1, k] - zk, Xs[i + 2, k] - zk, \
+                    Xs[i + 3, k] - zk
+                s0 += wk * t0 * t0
+                s1 += wk * t1 * t1
+                s2 += wk * t2 * t2
+                s3 += wk * t3 * t3
+            acc += (alpha[j, i] * exp_neg(-s0) + alpha[j, i + 1] * exp_neg(-s1)
+                    + alpha[j, i + 2] * exp_neg(-s2) + alpha[j, i + 3] * exp_neg(-s3))
+            i += 4
+        for r in range(i, m):
+            acc += alpha[j, r] * exp_neg(-_sqdist_raw(Xs, r, z, x_shift, x_scale, w))
+        out[j] = y_shift[j] + y_scale[j] * acc

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-__all__ = ["TREND_CODES", "basis_row", "mu_original", "n_basis", "polynomial_basis"]
+__all__ = ["TREND_CODES", "basis_dot", "mu_original", "n_basis", "polynomial_basis"]
 
 #: Integer codes of the named trends, as used by the compiled predictors.
 TREND_CODES = {"constant": 0, "linear": 1, "quadratic": 2}
@@ -22,25 +22,43 @@ def n_basis(trend_code: int, d: int) -> int:
 
 
 @numba.njit(cache=True)
-def basis_row(z, trend_code, out):  # pragma: no cover - compiled
-    """Write ``b(z)`` of one (d,) point into ``out`` (p,)."""
+def basis_dot(z, x_shift, x_scale, trend_code, coef, out):  # pragma: no cover - compiled
+    """``b(zs)^T coef`` of one point, ``zs = (z - x_shift) / x_scale`` formed on the fly.
+
+    ``b(zs)`` (p,) is also written to ``out`` unless ``out`` is empty; an empty ``coef`` gives
+    0. Needs no work buffer, so the compiled predictors stay allocation-free.
+    """
     d = z.shape[0]
-    out[0] = 1.0
+    dot, keep = coef.shape[0] > 0, out.shape[0] > 0
+    acc = coef[0] if dot else 0.0
+    if keep:
+        out[0] = 1.0
     if trend_code >= 1:
         for k in range(d):
-            out[1 + k] = z[k]
+            v = (z[k] - x_shift[k]) / x_scale[k]
+            if keep:
+                out[1 + k] = v
+            if dot:
+                acc += coef[1 + k] * v
     if trend_code == 2:
         col = 1 + d
         for a in range(d):
+            va = (z[a] - x_shift[a]) / x_scale[a]
             for b in range(a, d):
-                out[col] = z[a] * z[b]
+                v = va * ((z[b] - x_shift[b]) / x_scale[b])
+                if keep:
+                    out[col] = v
+                if dot:
+                    acc += coef[col] * v
                 col += 1
+    return acc
 
 
 @numba.njit(cache=True)
 def _basis_rows(X, trend_code, out):  # pragma: no cover - compiled
+    zero, one = np.zeros(X.shape[1]), np.ones(X.shape[1])  # (x - 0) / 1 == x exactly
     for i in range(X.shape[0]):
-        basis_row(X[i], trend_code, out[i])
+        basis_dot(X[i], zero, one, trend_code, zero[:0], out[i])
 
 
 def polynomial_basis(X: np.ndarray, trend_code: int) -> np.ndarray:
