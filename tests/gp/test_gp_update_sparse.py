@@ -217,6 +217,31 @@ def test_sparse_accuracy_and_calibration_against_exact():
     assert 0.9 <= coverage <= 0.99, coverage
 
 
+def test_weak_input_survives_the_subsample_restarts():
+    """Regression: the restarts' 500-point subsample nearly dropped the weak 4th input
+    (omega_4 standardised 0.002, RMSE 0.13 for both models); the refinement starts from raised
+    omegas now (KrigingBase._refine)."""
+    rng = np.random.default_rng(1)
+    n = 1500
+    X = rng.uniform(-1, 1, (n, 4))
+    f = _f4(X)
+    s = 0.1 * np.ptp(f)
+    Xt = rng.uniform(-1, 1, (2000, 4))
+    ft = _f4(Xt)
+    y = f + s * rng.standard_normal(n)
+    yt = ft + s * rng.standard_normal(2000)
+    exact = UniversalKriging(random_state=0, n_restarts=0).fit(X, y)
+    sparse = SparseUniversalKriging(n_inducing=50, random_state=0, n_restarts=1).fit(X, y)
+    for model in (exact, sparse):
+        assert model.omega_[3] * X[:, 3].var() > 0.01, model.omega_ * X.var(axis=0)
+    r_exact = np.sqrt(np.mean((exact.predict(Xt) - ft) ** 2))
+    mean, std = sparse.predict(Xt, return_std=True, include_noise=True)
+    r_sparse = np.sqrt(np.mean((mean - ft) ** 2))
+    assert r_sparse <= 1.1 * r_exact, (r_sparse, r_exact)
+    coverage = np.mean(np.abs(yt - mean) <= 1.96 * std)
+    assert 0.9 <= coverage <= 0.99, coverage
+
+
 def test_sparse_save_load_and_factory(tmp_path):
     X, y = _data(120, 11)
     Xt = _data(10, 12)[0]

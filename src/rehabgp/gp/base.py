@@ -30,6 +30,9 @@ MEMORY_LIMIT = 2 * 1024**3
 DEFAULT_OMEGA_BOUNDS = (1e-5, 1e3)
 DEFAULT_OMEGA0 = 0.5
 DEFAULT_NUGGET0 = 1e-2
+#: before the full-data refinement of a subsample optimum, every omega is raised to at least this
+#: fraction of its start (see ``KrigingBase._refine``)
+OMEGA_FLOOR = 0.1
 #: default lower nugget bound: 100 machine epsilons (SMT's fixed nugget); noise-free data have
 #: their likelihood maximum at lambda -> 0, so a larger bound would cap the likelihood
 DEFAULT_NUGGET_BOUNDS = (100.0 * np.finfo(float).eps, 10.0)
@@ -276,30 +279,33 @@ class KrigingBase:
         finally:
             del self._work
 
-    def _objective(self, phi, j, idx, estimate, fixed_lam):
+    def _objective(self, phi, j, idx, estimate, fixed_lam, gradient=True):
         """Negative log-likelihood (or bound) and gradient at ``phi = log [omega, lambda]``.
 
         ``idx``: the subsample to evaluate on (None: all data); the subclass's
-        ``_evaluate(X, B, ys, omega, lam, full)`` returns ``(value, gradient or None)``.
+        ``_evaluate(X, B, ys, omega, lam, full, gradient)`` returns ``(value, gradient or
+        None)``. With ``gradient=False`` the gradient is not computed and None is returned.
         """
         d = self._Xs.shape[1]
         X, B, ys = self._Xs, self._B, self._Ys[:, j]
         if idx is not None:
             X, B, ys = np.ascontiguousarray(X[idx]), B[idx], ys[idx]
         lam = float(np.exp(phi[d])) if estimate else fixed_lam
+        failed = (1e300, np.zeros(d + 1) if gradient else None)
         try:
-            value, g = self._evaluate(X, B, ys, np.exp(phi[:d]), lam, idx is None)
+            value, g = self._evaluate(X, B, ys, np.exp(phi[:d]), lam, idx is None, gradient)
         except np.linalg.LinAlgError:
-            return 1e300, np.zeros(d + 1)
-        if g is None:
-            return 1e300, np.zeros(d + 1)
-        return -value, -g
+            return failed
+        if not np.isfinite(value) or (gradient and g is None):
+            return failed
+        return -value, (-g if gradient else None)
 
     def _optimize_output(self, j, starts, bounds, estimate, subsample=None):
         """Multi-start L-BFGS-B of :meth:`_objective` for output ``j``.
 
         With ``subsample`` (an index array) every start runs on those samples and only the best
-        optimum is refined on all data. Returns ``(omega, lam)`` in scaled units.
+        optimum is refined on all data (:meth:`_refine`). Returns ``(omega, lam)`` in scaled
+        units.
         """
         d = self._Xs.shape[1]
         x0 = starts[0]
@@ -330,7 +336,9 @@ class KrigingBase:
 
         best = min((run(x, subsample) for x in starts), key=lambda r: r.fun)
         if subsample is not None:
-            best = run(best.x, None)
+            best = self._refine(best.x, x0[:nvar], bounds[:nvar], lambda x: run(x, None),
+                                lambda x: self._objective(x, j, None, estimate, fixed_lam,
+                                                              gradient=False)[0])
         omega = np.exp(best.x[:d])
         lam = float(np.exp(best.x[d])) if estimate else fixed_lam
         return omega, lam
@@ -338,6 +346,28 @@ class KrigingBase:
     def _weights(self) -> np.ndarray:
         """``alpha`` (n_out, m), the weights of the correlations in the mean (eq. 11)."""
         return self._alpha
+
+    def _refine(self, x, x0, bounds, refine, value):
+        """Refine the best subsample optimum ``x`` (log hyperparameters) on all data.
+
+        A subsample can nearly drop an input that matters weakly (omega -> 0), and the
+        full-data refinement cannot leave that plateau: the gradient in ``log omega`` vanishes
+        with ``omega`` (measured: d = 4, n = 1500-5000, one input at 0.2-0.7 % of its start,
+        RMSE twice the right optimum's, exact and sparse model alike). So the refinement starts
+        from ``x`` with every omega raised to at least ``OMEGA_FLOOR`` times its start ``x0``
+        (the likelihood lowers it again if the input does not matter), and from ``x`` as found
+        too only when its value, unrefined, already beats the refined raised start.
+        ``refine(x)`` runs L-BFGS-B on all data, ``value(x)`` is the full-data objective (to
+        minimise); ``bounds`` are the log bounds. Returns the best ``OptimizeResult``.
+        """
+        d = self._Xs.shape[1]
+        raised = x.copy()
+        hi = np.array([b[1] for b in bounds[:d]])
+        raised[:d] = np.minimum(np.maximum(x[:d], x0[:d] + np.log(OMEGA_FLOOR)), hi)
+        best = refine(raised)
+        if np.any(raised != x) and value(x) < best.fun:
+            best = min(best, refine(x), key=lambda r: r.fun)
+        return best
 
     def _set_outputs(self, omega_s, lam, jitter, ll, arrays) -> None:
         """Store the hyperparameters, the per-output prediction arrays and the fitted attributes.

@@ -81,7 +81,10 @@ class UniversalKriging(KrigingBase):
     restart_subsample : int or None, default 500
         With more samples than this, every start runs on a seeded random subsample of this size
         and only the best optimum is refined on all data: the restarts then cost O(1) in n and
-        the full-data optimisation starts next to its optimum. None: every start on all data.
+        the full-data optimisation starts next to its optimum. Omegas the subsample nearly
+        dropped (below 10 % of their start, ``rehabgp.gp.base.OMEGA_FLOOR``) are raised to that
+        floor before the refinement, which could not leave that plateau of the likelihood
+        otherwise. None: every start on all data.
     max_samples : int or None, default None
         Data budget: the model keeps at most this many samples, dropping the OLDEST (first
         rows) in :meth:`fit` and :meth:`update`.
@@ -199,12 +202,12 @@ class UniversalKriging(KrigingBase):
         self._check_fitted()
         return self.fit(self.X_train_, self.y_train_[:, 0] if self._y1d else self.y_train_)
 
-    def _evaluate(self, X, B, ys, omega, lam, full):
+    def _evaluate(self, X, B, ys, omega, lam, full, gradient):
         n = X.shape[0]
         buf = self._work.get(n)
         if buf is None:
             buf = self._work[n] = np.empty((n, n))
-        return concentrated(X, B, ys, omega, lam, buf)
+        return concentrated(X, B, ys, omega, lam, buf, gradient=gradient)
 
     def _sigma2_at(self, j, omega, lam) -> float:
         return factorize(self._Xs, self._B, self._Ys[:, j], omega, lam).sigma2

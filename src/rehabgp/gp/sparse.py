@@ -37,6 +37,8 @@ __all__ = ["SparseUniversalKriging", "make_gp"]
 
 FORMAT_NAME = "rehabgp.gp.SparseUniversalKriging"
 INDUCING = ("kmeans++", "random")
+#: default number of inducing points (of the class and of :func:`make_gp`)
+N_INDUCING = 100
 
 
 @numba.njit(cache=True)
@@ -145,9 +147,10 @@ class SparseUniversalKriging(KrigingBase):
 
     Parameters
     ----------
-    n_inducing : int, default 200
+    n_inducing : int, default 100
         Number of inducing points ``m`` (all training points when ``n <= m``: then the model is
-        the exact one).
+        the exact one). The default keeps a fit of n = 20 000 samples (d = 4) within about
+        5 s on one core (measured: 3.3 s; m = 200 took 21 s).
     inducing : {"kmeans++", "random"}, default "kmeans++"
         Selection of the inducing points among the (scaled) training inputs: k-means++ seeding
         (spread over the data) or a uniform subset, both seeded by ``random_state``.
@@ -155,7 +158,10 @@ class SparseUniversalKriging(KrigingBase):
         Every start maximises the EXACT likelihood of a seeded subsample of this size; the best
         optimum is then refined on the bound of all data (None: all starts on the bound). The
         exact likelihood has no trace penalty, which on its own pulls omegas towards 0 (a
-        plateau of the bound: measured, an input was dropped from the default start).
+        plateau of the bound: measured, an input was dropped from the default start). Before
+        the refinement, omegas that the subsample nearly dropped are raised (as in
+        :class:`rehabgp.gp.UniversalKriging`: measured at n = 5000, d = 4, without it omega_4
+        stayed at 0.3 % of its start and the RMSE was 2.7x GPyTorch's).
 
     Attributes
     ----------
@@ -175,7 +181,7 @@ class SparseUniversalKriging(KrigingBase):
 
     def __init__(self, *, trend="constant", omega0=None, omega_bounds=None, nugget="estimate",
                  nugget_bounds=DEFAULT_NUGGET_BOUNDS, optimize: bool = True, n_restarts: int = 3,
-                 normalize: bool = True, random_state=None, n_inducing: int = 200,
+                 normalize: bool = True, random_state=None, n_inducing: int = N_INDUCING,
                  inducing: str = "kmeans++", restart_subsample: int | None = 500,
                  memory_limit: float | None = None) -> None:
         super().__init__(trend=trend, omega0=omega0, omega_bounds=omega_bounds, nugget=nugget,
@@ -217,15 +223,15 @@ class SparseUniversalKriging(KrigingBase):
         self._fit_outputs(starts, bounds, estimate)
         return self
 
-    def _evaluate(self, X, B, ys, omega, lam, full):
+    def _evaluate(self, X, B, ys, omega, lam, full, gradient):
         if full:
-            value, g, _ = sgpr(X, B, ys, self._Z, omega, lam, gradient=True)
+            value, g, _ = sgpr(X, B, ys, self._Z, omega, lam, gradient=gradient)
             return value, g
         n = X.shape[0]  # the exact likelihood of the subsample, see restart_subsample
         buf = self._work.get(n)
         if buf is None:
             buf = self._work[n] = np.empty((n, n))
-        return concentrated(X, B, ys, omega, lam, buf)
+        return concentrated(X, B, ys, omega, lam, buf, gradient=gradient)
 
     def _sigma2_at(self, j, omega, lam) -> float:
         return sgpr(self._Xs, self._B, self._Ys[:, j], self._Z, omega, lam, posterior=True)[2][
@@ -266,7 +272,7 @@ class SparseUniversalKriging(KrigingBase):
 GP_METHODS = ("exact", "sparse")
 
 
-def make_gp(method: str = "exact", n_inducing: int = 200, **common):
+def make_gp(method: str = "exact", n_inducing: int = N_INDUCING, **common):
     """A GP selected by name: ``"exact"`` (:class:`UniversalKriging`, ``n_inducing`` ignored)
     or ``"sparse"`` (:class:`SparseUniversalKriging` with ``n_inducing`` inducing points).
 
