@@ -290,7 +290,7 @@ class UniversalKriging(KrigingBase):
             Budget for this call (None: the constructor's ``max_samples``). When exceeded, the
             oldest samples are dropped first: ``drop`` rank-one updates of the trailing block
             of the factor and a fresh GLS step (O(drop n^2 + n^2 p), no refactorisation, but
-            the buffers are rebuilt: about a millisecond at n = 1000), then the new samples are
+            the buffers are rebuilt: 6-7 ms at n = 1000, measured), then the new samples are
             appended as above; when every old sample goes, the model is refactorised on the
             newest ``max_samples`` samples (O(n^3)).
 
@@ -301,8 +301,9 @@ class UniversalKriging(KrigingBase):
         Raises
         ------
         ValueError
-            Bad shapes, or a new sample that (nearly) duplicates an old one at this nugget (the
-            model is then left as before the failing sample's call, after any drop).
+            Bad shapes, or a new sample that (nearly) duplicates an old one at this nugget:
+            none of the call's samples is then added (a drop of old samples for the budget
+            stays done).
         """
         self._check_fitted()
         d, m = self.n_features_in_, self.n_outputs_
