@@ -30,6 +30,9 @@ MEMORY_LIMIT = 2 * 1024**3
 DEFAULT_OMEGA_BOUNDS = (1e-5, 1e3)
 DEFAULT_OMEGA0 = 0.5
 DEFAULT_NUGGET0 = 1e-2
+#: before the full-data refinement of a subsample optimum, every omega is raised to at least this
+#: fraction of its start (see ``KrigingBase._refine``)
+OMEGA_FLOOR = 0.1
 #: default lower nugget bound: 100 machine epsilons (SMT's fixed nugget); noise-free data have
 #: their likelihood maximum at lambda -> 0, so a larger bound would cap the likelihood
 DEFAULT_NUGGET_BOUNDS = (100.0 * np.finfo(float).eps, 10.0)
@@ -276,30 +279,33 @@ class KrigingBase:
         finally:
             del self._work
 
-    def _objective(self, phi, j, idx, estimate, fixed_lam):
+    def _objective(self, phi, j, idx, estimate, fixed_lam, gradient=True):
         """Negative log-likelihood (or bound) and gradient at ``phi = log [omega, lambda]``.
 
         ``idx``: the subsample to evaluate on (None: all data); the subclass's
-        ``_evaluate(X, B, ys, omega, lam, full)`` returns ``(value, gradient or None)``.
+        ``_evaluate(X, B, ys, omega, lam, full, gradient)`` returns ``(value, gradient or
+        None)``. With ``gradient=False`` the gradient is not computed and None is returned.
         """
         d = self._Xs.shape[1]
         X, B, ys = self._Xs, self._B, self._Ys[:, j]
         if idx is not None:
             X, B, ys = np.ascontiguousarray(X[idx]), B[idx], ys[idx]
         lam = float(np.exp(phi[d])) if estimate else fixed_lam
+        failed = (1e300, np.zeros(d + 1) if gradient else None)
         try:
-            value, g = self._evaluate(X, B, ys, np.exp(phi[:d]), lam, idx is None)
+            value, g = self._evaluate(X, B, ys, np.exp(phi[:d]), lam, idx is None, gradient)
         except np.linalg.LinAlgError:
-            return 1e300, np.zeros(d + 1)
-        if g is None:
-            return 1e300, np.zeros(d + 1)
-        return -value, -g
+            return failed
+        if not np.isfinite(value) or (gradient and g is None):
+            return failed
+        return -value, (-g if gradient else None)
 
     def _optimize_output(self, j, starts, bounds, estimate, subsample=None):
         """Multi-start L-BFGS-B of :meth:`_objective` for output ``j``.
 
         With ``subsample`` (an index array) every start runs on those samples and only the best
-        optimum is refined on all data. Returns ``(omega, lam)`` in scaled units.
+        optimum is refined on all data (:meth:`_refine`). Returns ``(omega, lam)`` in scaled
+        units.
         """
         d = self._Xs.shape[1]
         x0 = starts[0]
@@ -330,33 +336,71 @@ class KrigingBase:
 
         best = min((run(x, subsample) for x in starts), key=lambda r: r.fun)
         if subsample is not None:
-            best = run(best.x, None)
+            best = self._refine(best.x, x0[:nvar], bounds[:nvar], lambda x: run(x, None),
+                                lambda x: self._objective(x, j, None, estimate, fixed_lam,
+                                                              gradient=False)[0])
         omega = np.exp(best.x[:d])
         lam = float(np.exp(best.x[d])) if estimate else fixed_lam
         return omega, lam
 
+    def _weights(self) -> np.ndarray:
+        """``alpha`` (n_out, m), the weights of the correlations in the mean (eq. 11)."""
+        return self._alpha
+
+    def _refine(self, x, x0, bounds, refine, value):
+        """Refine the best subsample optimum ``x`` (log hyperparameters) on all data.
+
+        A subsample can nearly drop an input that matters weakly (omega -> 0), and the
+        full-data refinement cannot leave that plateau: the gradient in ``log omega`` vanishes
+        with ``omega`` (measured: d = 4, n = 1500-5000, one input at 0.2-0.7 % of its start,
+        RMSE twice the right optimum's, exact and sparse model alike). So the refinement starts
+        from ``x`` with every omega raised to at least ``OMEGA_FLOOR`` times its start ``x0``
+        (the likelihood lowers it again if the input does not matter), and from ``x`` as found
+        too only when its value, unrefined, already beats the refined raised start.
+        ``refine(x)`` runs L-BFGS-B on all data, ``value(x)`` is the full-data objective (to
+        minimise); ``bounds`` are the log bounds. Returns the best ``OptimizeResult``.
+        """
+        d = self._Xs.shape[1]
+        raised = x.copy()
+        hi = np.array([b[1] for b in bounds[:d]])
+        raised[:d] = np.minimum(np.maximum(x[:d], x0[:d] + np.log(OMEGA_FLOOR)), hi)
+        best = refine(raised)
+        if np.any(raised != x) and value(x) < best.fun:
+            best = min(best, refine(x), key=lambda r: r.fun)
+        return best
+
     def _set_outputs(self, omega_s, lam, jitter, ll, arrays) -> None:
-        """Store the per-output prediction arrays and the public fitted attributes."""
+        """Store the hyperparameters, the per-output prediction arrays and the fitted attributes.
+
+        ``arrays`` and ``ll`` as :meth:`_set_arrays`.
+        """
+        self._omega_s, self._lam, self._jitter = omega_s, lam, jitter
+        out = self._out
+        self.omega_ = out(omega_s / self._x_scale**2)
+        self.nugget_, self.jitter_ = out(lam.copy()), out(jitter)
+        self._set_arrays(ll, arrays)
+
+    def _out(self, a):
+        """A per-output array as reported: its first entry for a model fitted with 1-D ``Y``."""
+        return (float(a[0]) if a.ndim == 1 else a[0].copy()) if self._y1d else a
+
+    def _set_arrays(self, ll, arrays) -> None:
+        """Store the prediction arrays and the attributes that change with the data.
+
+        ``arrays = (alpha, beta, L1, L2, c2, Ft, G, sigma2)`` in scaled units (``alpha`` may be
+        None when the subclass computes it lazily in :meth:`_weights`); ``ll`` (n_out,) the
+        scaled log-likelihood (``inf`` marks a degenerate output, whose ``sigma2`` becomes 0).
+        """
         (self._alpha, self._beta, self._L1, self._L2, self._c2, self._ft, self._gchol,
          sigma2_s) = arrays
         sigma2_s[~np.isfinite(ll)] = 0.0
         self._sigma2_s = sigma2_s
-        self._omega_s, self._lam, self._jitter = omega_s, lam, jitter
-        m = omega_s.shape[0]
         n = self._Ys.shape[0]
-        single = self._y1d
-        omega = omega_s / self._x_scale**2
-        mu = np.stack([mu_original(self._beta[j], self._trend_code, self._x_shift,
-                                   self._x_scale, self._y_shift[j], self._y_scale[j])
-                       for j in range(m)])
-        ll_orig = ll - n * np.log(self._y_scale)
-        s2 = sigma2_s * self._y_scale**2
-
-        def out(a):
-            return (float(a[0]) if a.ndim == 1 else a[0].copy()) if single else a
-
-        self.omega_, self.nugget_, self.jitter_ = out(omega), out(lam.copy()), out(jitter)
-        self.mu_, self.sigma2_, self.log_likelihood_ = out(mu), out(s2), out(ll_orig)
+        out = self._out
+        self.mu_ = out(mu_original(self._beta, self._trend_code, self._x_shift, self._x_scale,
+                                   self._y_shift, self._y_scale))
+        self.sigma2_ = out(sigma2_s * self._y_scale**2)
+        self.log_likelihood_ = out(ll - n * np.log(self._y_scale))
 
     # ------------------------------------------------------------------ prediction
     def _query(self, X):
@@ -411,10 +455,11 @@ class KrigingBase:
         cov = np.empty((ns, ns, m)) if return_cov else None
         r = np.empty((ns, nc))
         tri = linalg.solve_triangular
+        alpha = self._weights()
         with _blas_threads():
             for j in range(m):
                 corr_cross(Zs, self._centers, self._omega_s[j], r)
-                mean[:, j] = bst @ self._beta[j] + r @ self._alpha[j]
+                mean[:, j] = bst @ self._beta[j] + r @ alpha[j]
                 if not (return_std or return_cov):
                     continue
                 V = tri(self._L1[j], r.T, lower=True, check_finite=False)
@@ -470,11 +515,12 @@ class KrigingBase:
         c = np.ascontiguousarray
         return PointModel(
             c(self._centers.copy()), c(self._x_shift.copy()), c(self._x_scale.copy()),
-            c(self._omega_s.copy()), c(self._alpha.copy()), c(self._beta.copy()),
+            c(self._omega_s.copy()), c(self._weights().copy()), c(self._beta.copy()),
             int(self._trend_code), c(self._y_shift.copy()), c(self._y_scale.copy()),
             c(self._L1.copy()), c(self._L2.copy()), c(self._c2.copy()), c(self._ft.copy()),
             c(self._gchol.copy()), c(self._sigma2_s.copy()),
             c(self._lam.copy()) if include_noise else np.zeros(self.n_outputs_),
+            c(self._centers.T),
         )
 
     def compiled_arrays(self) -> tuple:

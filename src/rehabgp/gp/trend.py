@@ -10,7 +10,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-__all__ = ["TREND_CODES", "basis_row", "mu_original", "n_basis", "polynomial_basis"]
+__all__ = ["TREND_CODES", "basis_dot", "mu_original", "n_basis", "polynomial_basis"]
 
 #: Integer codes of the named trends, as used by the compiled predictors.
 TREND_CODES = {"constant": 0, "linear": 1, "quadratic": 2}
@@ -22,25 +22,43 @@ def n_basis(trend_code: int, d: int) -> int:
 
 
 @numba.njit(cache=True)
-def basis_row(z, trend_code, out):  # pragma: no cover - compiled
-    """Write ``b(z)`` of one (d,) point into ``out`` (p,)."""
+def basis_dot(z, x_shift, x_scale, trend_code, coef, out):  # pragma: no cover - compiled
+    """``b(zs)^T coef`` of one point, ``zs = (z - x_shift) / x_scale`` formed on the fly.
+
+    ``b(zs)`` (p,) is also written to ``out`` unless ``out`` is empty; an empty ``coef`` gives
+    0. Needs no work buffer, so the compiled predictors stay allocation-free.
+    """
     d = z.shape[0]
-    out[0] = 1.0
+    dot, keep = coef.shape[0] > 0, out.shape[0] > 0
+    acc = coef[0] if dot else 0.0
+    if keep:
+        out[0] = 1.0
     if trend_code >= 1:
         for k in range(d):
-            out[1 + k] = z[k]
+            v = (z[k] - x_shift[k]) / x_scale[k]
+            if keep:
+                out[1 + k] = v
+            if dot:
+                acc += coef[1 + k] * v
     if trend_code == 2:
         col = 1 + d
         for a in range(d):
+            va = (z[a] - x_shift[a]) / x_scale[a]
             for b in range(a, d):
-                out[col] = z[a] * z[b]
+                v = va * ((z[b] - x_shift[b]) / x_scale[b])
+                if keep:
+                    out[col] = v
+                if dot:
+                    acc += coef[col] * v
                 col += 1
+    return acc
 
 
 @numba.njit(cache=True)
 def _basis_rows(X, trend_code, out):  # pragma: no cover - compiled
+    zero, one = np.zeros(X.shape[1]), np.ones(X.shape[1])  # (x - 0) / 1 == x exactly
     for i in range(X.shape[0]):
-        basis_row(X[i], trend_code, out[i])
+        basis_dot(X[i], zero, one, trend_code, zero[:0], out[i])
 
 
 def polynomial_basis(X: np.ndarray, trend_code: int) -> np.ndarray:
@@ -67,28 +85,29 @@ def polynomial_basis(X: np.ndarray, trend_code: int) -> np.ndarray:
 def mu_original(beta_s, trend_code, x_shift, x_scale, y_shift, y_scale):
     """Trend coefficients in original units from scaled-unit ones (``trend_code < 0``: callable).
 
-    The model's trend is ``y_shift + y_scale * b((z - x_shift) / x_scale)^T beta_s``; the result
-    ``mu`` satisfies ``trend(z) = b(z)^T mu`` with ``z`` in original units.
+    ``beta_s`` (n_out, p) with ``y_shift``, ``y_scale`` (n_out,): output ``j``'s trend is
+    ``y_shift_j + y_scale_j * b((z - x_shift) / x_scale)^T beta_s[j]``; the result ``mu``
+    (n_out, p) satisfies ``trend_j(z) = b(z)^T mu[j]`` with ``z`` in original units.
     """
     if trend_code < 0:
-        return y_scale * beta_s
+        return y_scale[:, None] * beta_s
     c, s = x_shift, x_scale
     d = c.size
     mu = np.zeros_like(beta_s)
-    mu[0] = beta_s[0]
+    mu[:, 0] = beta_s[:, 0]
     if trend_code >= 1:
-        mu[1 : 1 + d] = beta_s[1 : 1 + d] / s
-        mu[0] -= float(np.sum(beta_s[1 : 1 + d] * c / s))
+        mu[:, 1 : 1 + d] = beta_s[:, 1 : 1 + d] / s
+        mu[:, 0] -= beta_s[:, 1 : 1 + d] @ (c / s)
     if trend_code == 2:
         col = 1 + d
         for a in range(d):
             for b in range(a, d):
-                q = beta_s[col] / (s[a] * s[b])
-                mu[col] = q
-                mu[1 + a] -= q * c[b]
-                mu[1 + b] -= q * c[a]
-                mu[0] += q * c[a] * c[b]
+                q = beta_s[:, col] / (s[a] * s[b])
+                mu[:, col] = q
+                mu[:, 1 + a] -= q * c[b]
+                mu[:, 1 + b] -= q * c[a]
+                mu[:, 0] += q * (c[a] * c[b])
                 col += 1
-    mu *= y_scale
-    mu[0] += y_shift
+    mu *= y_scale[:, None]
+    mu[:, 0] += y_shift
     return mu
