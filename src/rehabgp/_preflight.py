@@ -11,6 +11,7 @@ import math
 import warnings
 
 from rehabgp._validation import check_real
+from rehabgp.sim.layout import LOG_SIZE
 
 __all__ = ["MAX_LOG_BYTES", "MAX_STEPS", "check_budget", "check_estimator_step", "ticks"]
 
@@ -18,11 +19,11 @@ __all__ = ["MAX_LOG_BYTES", "MAX_STEPS", "check_budget", "check_estimator_step",
 #: compiled loop at ~1e6 steps/s, and beyond it a typo (``--dt 1e-12``) is far likelier than intent
 MAX_STEPS = 2_000_000_000
 
-#: most memory the logs of one command may need: rows x 20 columns x 8 B (4 GiB)
+#: most memory the logs of one command may need: rows x LOG_COLUMNS x 8 B (4 GiB)
 MAX_LOG_BYTES = 4 * 2**30
 
-#: float64 columns of a simulation log (``rehabgp.sim.loop.LOG_SIZE``)
-LOG_COLUMNS = 20
+#: float64 columns of a simulation log
+LOG_COLUMNS = LOG_SIZE
 
 
 def _fmt(x: float) -> str:

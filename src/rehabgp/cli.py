@@ -177,7 +177,7 @@ def _default(name: str):
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of the ``rehabgp`` command."""
     from rehabgp import SCENARIOS, __version__
-    from rehabgp._preflight import MAX_LOG_BYTES, MAX_STEPS
+    from rehabgp._preflight import LOG_COLUMNS, MAX_LOG_BYTES, MAX_STEPS
     from rehabgp.control import COMPENSATIONS
     from rehabgp.sim.plants import METHODS
 
@@ -207,7 +207,7 @@ def build_parser() -> argparse.ArgumentParser:
                         f"(default {MAX_STEPS:.0e}, or [limits] max_steps)")
     common.add_argument("--max-log-bytes", type=_positive_float, default=None, metavar="B",
                         help=f"cap on the memory of the simulation logs, ticks / log_every x "
-                        f"20 x 8 B (default {MAX_LOG_BYTES // 2**30} GiB, or [limits] "
+                        f"{LOG_COLUMNS} x 8 B (default {MAX_LOG_BYTES // 2**30} GiB, or [limits] "
                         f"max_log_bytes)")
 
     sim = sub.add_parser(

@@ -9,6 +9,11 @@ import importlib
 
 _EXPORTS = {
     "AnalyticPlant": "rehabgp.sim.plants",
+    "Event": "rehabgp.sim.result",
+    "Fault": "rehabgp.sim.faults",
+    "FaultMonitor": "rehabgp.sim.faults",
+    "Faults": "rehabgp.sim.faults",
+    "NoFaults": "rehabgp.sim.faults",
     "Plant": "rehabgp.sim.plants",
     "JointLimits": "rehabgp.sim.sensor",
     "Sensor": "rehabgp.sim.sensor",

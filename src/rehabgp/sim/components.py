@@ -1,6 +1,6 @@
 """Interfaces of the closed-loop components: what each kind supplies to the compiled loop.
 
-:func:`rehabgp.simulate` composes six kinds of component around the plant:
+:func:`rehabgp.simulate` composes seven kinds of component around the plant:
 
 ==============  ===========================  ================================================
 kind            built-ins                    kernels (numba ``njit`` functions)
@@ -14,6 +14,11 @@ controller      ``FeedbackLinearization``    ``torque(t, y, c, mv, p, s) -> (tau
 supervisor      ``TorqueLimit``              ``filter(t, y, tc1, tc2, est, c, p, s)
                                              -> (tau1, tau2, flag)``
 integrator      ``RK4``, ``Euler``           ``step(f, t, dt, q1, q2, qd1, qd2, tau1, tau2, a)``
+faults          ``NoFaults``, ``Faults``     ``measure(t, k, y, p, s) -> code``,
+                                             ``estimate(t, k, est, p, s) -> code``,
+                                             ``compensation(t, k, c, p, s) -> code``,
+                                             ``torque(t, k, tau1, tau2, p, s)
+                                             -> (tau1, tau2, code, age)``
 ==============  ===========================  ================================================
 
 Arguments: ``t`` time in s; ``x`` the true state ``[q1, q2, qd1, qd2]`` and ``y`` the measured
@@ -29,6 +34,10 @@ for oracles only); ``c`` the compensation's ``out``; ``tau`` the applied torque 
 ``dtc`` the control period; ``flag`` an int, 0 when the supervisor left the command alone.
 An integrator's ``step`` advances the state by ``dt`` calling ``f(t, q1, q2, qd1, qd2, tau1,
 tau2, a)`` (the state derivative, a 4-tuple) with the opaque argument ``a`` it was given.
+A fault injector's kernels get the tick index ``k`` (int) and change the signal they are given
+in place (``y``, ``est``, ``c``) or return the torque the plant receives; ``code`` is the int
+bit mask of the faults they injected (:func:`rehabgp.sim.faults.fault_bit`) and ``age`` the
+number of ticks by which the applied torque is late (0 when on time).
 
 The loop (:mod:`rehabgp.sim.loop`) is specialised for each combination of kernels and cached on
 disk (:mod:`rehabgp.sim.compose`), so a user's component runs exactly as fast as a built-in:
@@ -55,6 +64,7 @@ __all__ = [
     "Controller",
     "Dynamics",
     "Estimator",
+    "FaultInjector",
     "Integrator",
     "LoopContext",
     "NoEstimator",
@@ -251,6 +261,24 @@ class Integrator(Component):
 
     def to_dict(self) -> dict:
         return {"type": type(self).__name__, "name": self.name, "order": self.order}
+
+
+class FaultInjector(Component):
+    """Injects faults into the loop's signals, for testing detection and safe behaviour.
+
+    Kernels, each given the tick time ``t`` and index ``k`` and returning the int bit mask of
+    the faults it injected (0: none): ``measure(t, k, y, p, s)`` changes the measurement ``y``
+    (4) in place after the sensor model and before the estimator; ``estimate(t, k, est, p, s)``
+    the estimator's ``out`` (4) before anything reads it; ``compensation(t, k, c, p, s)`` the
+    compensation's ``out`` (4) before the controller reads it; ``torque(t, k, tau1, tau2, p,
+    s) -> (tau1, tau2, code, age)`` maps the supervisor's output to the torque the actuator
+    applies, ``age`` being how many ticks late it is. The loop then never lets a non-finite
+    torque through (see :mod:`rehabgp.sim.loop`). :class:`rehabgp.sim.faults.NoFaults` (the
+    default) changes nothing; :class:`rehabgp.sim.faults.Faults` injects a list of specs.
+    """
+
+    kind = "faults"
+    KERNELS = ("measure", "estimate", "compensation", "torque")
 
 
 def estimator_from_dict(data: dict) -> Estimator:

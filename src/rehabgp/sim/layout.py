@@ -15,6 +15,7 @@ __all__ = ["COUNTERS", "LOG_COLUMNS", "SAMPLE_COLUMNS", "SAMPLE_SOURCE"]
 LOG_COLUMNS = (
     "t", "q1", "q2", "qd1", "qd2", "y_q1", "y_q2", "y_qd1", "y_qd2", "tau1", "tau2",
     "tau_cmd1", "tau_cmd2", "h1", "h2", "h_hat1", "h_hat2", "psi1", "psi2", "flag",
+    "fault", "alarm",
 )
 #: integrate-and-dump window averages
 SAMPLE_COLUMNS = ("t", "y_q1", "y_q2", "y_qd1", "y_qd2", "h_hat1", "h_hat2", "h1", "h2")
@@ -35,6 +36,10 @@ L_H = _at(LOG_COLUMNS, "h1")
 L_HHAT = _at(LOG_COLUMNS, "h_hat1")
 L_AUX = _at(LOG_COLUMNS, "psi1")
 L_FLAG = _at(LOG_COLUMNS, "flag")  # supervisor intervention code, 0 = none
+# bit masks (rehabgp.sim.faults) of the faults injected and the alarms raised, OR-ed over the
+# ticks since the previous logged row
+L_FAULT = _at(LOG_COLUMNS, "fault")
+L_ALARM = _at(LOG_COLUMNS, "alarm")
 LOG_SIZE = len(LOG_COLUMNS)
 
 #: log column averaged into each sample column, in order
@@ -52,4 +57,6 @@ COUNTERS = np.dtype([
     ("samp", np.int64),  # samples written
     ("acc_n", np.int64),  # ticks in the current sampling window
     ("sat", np.int64),  # ticks at which the supervisor intervened (flag != 0)
+    ("fault", np.int64),  # OR of the fault masks since the last logged row
+    ("alarm", np.int64),  # OR of the alarm masks since the last logged row
 ], align=True)

@@ -1,8 +1,8 @@
 """The closed loop of :func:`rehabgp.simulate`, written once.
 
-One control tick (measure, estimate, compensate, command, supervise, update the estimator,
-record, sample) is :func:`control_tick`; :func:`run_chunk` strings ticks together with the
-analytic plant's integrator without returning to Python; the Python driver of
+One control tick (measure, estimate, compensate, command, supervise, actuate, monitor, update
+the estimator, record, sample) is :func:`control_tick`; :func:`run_chunk` strings ticks
+together with the analytic plant's integrator without returning to Python; the Python driver of
 :mod:`rehabgp.sim.runner` calls the same :func:`control_tick`, :func:`tick_time` and
 :func:`check_state` around a plant that cannot be compiled (MuJoCo, or a ``Plant`` with its own
 ``advance``), so both paths compute the same thing.
@@ -18,6 +18,17 @@ reads the workspace fields once instead of taking a reference count on every fie
 call, which more than doubles the throughput; the Python driver calls cached ``py_*`` entry
 points that inline the same functions.
 
+Faults (:mod:`rehabgp.sim.faults`) enter at four slots of the tick: the measurement after
+the sensor model, the estimator's and the compensation's outputs, and the torque after the
+supervisor. Whatever they do, the guard (:func:`_guard`) never lets a non-finite torque reach
+the plant: it applies zero torque on that joint instead. Zero rather than the last finite
+torque because it is the actuator's safe state (safe torque off): it needs no history that may
+itself be stale or faulty, and it does not prolong a command whose inputs have failed; a
+non-finite command typically persists as long as its cause (a dropped-out sensor, a NaN
+estimator), and holding a torque open-loop for that long is the more dangerous choice. The
+monitor (:func:`_monitor`) flags implausible signals; its thresholds are those of a
+:class:`~rehabgp.sim.faults.FaultMonitor` in the model.
+
 Data follows Pinocchio's split: ``m`` is the constant :class:`~rehabgp.sim.workspace.LoopModel`
 of the run and ``d`` the mutable :class:`~rehabgp.sim.workspace.LoopData` workspace.
 """
@@ -26,11 +37,27 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 from numba import njit
 
 from rehabgp.robot import kernels as K
+from rehabgp.sim.faults import (
+    A_COMP_HUGE,
+    A_COMP_NONFINITE,
+    A_EST_HUGE,
+    A_EST_NONFINITE,
+    A_TAU_LATE,
+    A_TAU_MISMATCH,
+    A_TAU_NONFINITE,
+    A_Y_FROZEN,
+    A_Y_JUMP,
+    A_Y_NONFINITE,
+    fault_bit,
+)
 from rehabgp.sim.layout import (
+    L_ALARM,
     L_AUX,
+    L_FAULT,
     L_FLAG,
     L_H,
     L_HHAT,
@@ -52,12 +79,18 @@ comp_value = None  # value(t, y, est, h, p, s, out)
 ctrl_torque = None  # torque(t, y, c, mv, p, s) -> (tau1, tau2)
 sup_filter = None  # filter(t, y, tc1, tc2, est, c, p, s) -> (tau1, tau2, flag)
 integ_step = None  # step(f, t, dt, q1, q2, qd1, qd2, tau1, tau2, a) -> state
+flt_measure = None  # measure(t, k, y, p, s) -> code
+flt_estimate = None  # estimate(t, k, est, p, s) -> code
+flt_compensation = None  # compensation(t, k, c, p, s) -> code
+flt_torque = None  # torque(t, k, tau1, tau2, p, s) -> (tau1, tau2, code, age)
 
 KERNEL_SLOTS = {
     ("dynamics", "h"): "dyn_h", ("dynamics", "update"): "dyn_update",
     ("estimator", "output"): "est_output", ("estimator", "update"): "est_update",
     ("compensation", "value"): "comp_value", ("controller", "torque"): "ctrl_torque",
     ("supervisor", "filter"): "sup_filter", ("integrator", "step"): "integ_step",
+    ("faults", "measure"): "flt_measure", ("faults", "estimate"): "flt_estimate",
+    ("faults", "compensation"): "flt_compensation", ("faults", "torque"): "flt_torque",
 }
 
 STATUS_OK, STATUS_NONFINITE, STATUS_LIMIT = 0, 1, 2
@@ -93,14 +126,18 @@ def advance_dynamics(t, m, d, dyn_p):  # pragma: no cover - compiled
 
 
 @njit(inline="always", error_model="numpy")
-def _record(m, d):  # pragma: no cover - compiled
+def _record(m, d, fault, alarm):  # pragma: no cover - compiled
     c = d.count[0]
     row = d.row
     if row[L_FLAG] != 0.0:
         c.sat += 1
+    c.fault |= fault
+    c.alarm |= alarm
     if c.tick % m.log_every == 0 and c.rec < d.log.shape[0]:
+        row[L_FAULT], row[L_ALARM] = c.fault, c.alarm
         d.log[c.rec, :] = row
         c.rec += 1
+        c.fault, c.alarm = 0, 0
     every = m.sample_every
     if every > 0:
         acc = d.acc
@@ -119,32 +156,100 @@ def _record(m, d):  # pragma: no cover - compiled
 
 
 @njit(inline="always", error_model="numpy")
-def control_tick(t, m, d, z, h1, h2, est_p, comp_p, ctrl_p, sup_p):  # pragma: no cover
+def _guard(tau1, tau2):  # pragma: no cover - compiled
+    """The torque the plant may receive: a non-finite joint torque becomes zero (alarmed)."""
+    alarm = np.int64(0)
+    if not math.isfinite(tau1):
+        tau1 = 0.0
+        alarm |= fault_bit(A_TAU_NONFINITE, 0)
+    if not math.isfinite(tau2):
+        tau2 = 0.0
+        alarm |= fault_bit(A_TAU_NONFINITE, 1)
+    return tau1, tau2, alarm
+
+
+@njit(inline="always", error_model="numpy")
+def _output_alarms(v, bound, nonfinite, huge):  # pragma: no cover - compiled
+    alarm = np.int64(0)
+    for j in range(2):
+        if not math.isfinite(v[j]):
+            alarm |= fault_bit(nonfinite, j)
+        elif abs(v[j]) > bound:
+            alarm |= fault_bit(huge, j)
+    return alarm
+
+
+@njit(inline="always", error_model="numpy")
+def _monitor(m, d, ts1, ts2, tau1, tau2, late):  # pragma: no cover - compiled
+    """Alarms of the tick: implausible measurements and outputs, a late or wrong torque.
+
+    Called with the supervisor's output ``ts`` and the applied torque ``tau`` of the tick,
+    before ``tau`` replaces the last one in ``d.tau``.
+    """
+    y, mon = d.y, d.mon
+    alarm = np.int64(0)
+    for i in range(4):
+        v, last = y[i], mon[i]
+        if not math.isfinite(v):
+            alarm |= fault_bit(A_Y_NONFINITE, i)
+        elif abs(v - last) > m.mon_step[i]:
+            alarm |= fault_bit(A_Y_JUMP, i)
+        # a frozen channel repeats exactly while the torque of its joint moves
+        if v != last:
+            mon[4 + i] = 0.0
+        elif (tau1 if i % 2 == 0 else tau2) != d.tau[i % 2]:
+            mon[4 + i] += 1.0
+        if mon[4 + i] >= m.mon_frozen:
+            alarm |= fault_bit(A_Y_FROZEN, i)
+        mon[i] = v
+    if m.mon_est:
+        alarm |= _output_alarms(d.est_out, m.mon_max, A_EST_NONFINITE, A_EST_HUGE)
+    alarm |= _output_alarms(d.comp_out, m.mon_max, A_COMP_NONFINITE, A_COMP_HUGE)
+    if late > 0:
+        alarm |= fault_bit(A_TAU_LATE, 0)
+    else:
+        if math.isfinite(ts1) and tau1 != ts1:
+            alarm |= fault_bit(A_TAU_MISMATCH, 0)
+        if math.isfinite(ts2) and tau2 != ts2:
+            alarm |= fault_bit(A_TAU_MISMATCH, 1)
+    return alarm
+
+
+@njit(inline="always", error_model="numpy")
+def control_tick(t, m, d, z, h1, h2, est_p, comp_p, ctrl_p, sup_p, flt_p):  # pragma: no cover
     """One control tick at time ``t`` with the true unknown dynamics ``(h1, h2)`` at ``t``.
 
     ``z`` is the tick's row of standard normal draws (4). Fills and records ``d.row``, advances
-    the estimator and returns the applied torque.
+    the estimator and returns the torque the plant receives (always finite).
     """
     row, x, y = d.row, d.x, d.y
+    k = d.count[0].tick
     row[L_T] = t
     for i in range(4):
         row[L_X + i] = x[i]
         y[i] = _measure(x[i], m.noise_std[i], m.resolution[i], z[i])
+    fault = flt_measure(t, k, y, flt_p, d.flt_s)
+    for i in range(4):
         row[L_Y + i] = y[i]
     d.h[0], d.h[1] = h1, h2
     row[L_H], row[L_H + 1] = h1, h2
 
     eo = d.est_out
     est_output(t, y, m.mv_nom, est_p, d.est_s, eo)
+    fault |= flt_estimate(t, k, eo, flt_p, d.flt_s)
     row[L_HHAT], row[L_HHAT + 1], row[L_AUX], row[L_AUX + 1] = eo[0], eo[1], eo[2], eo[3]
     comp_value(t, y, eo, d.h, comp_p, d.comp_s, d.comp_out)
+    fault |= flt_compensation(t, k, d.comp_out, flt_p, d.flt_s)
     tc1, tc2 = ctrl_torque(t, y, d.comp_out, m.mv_nom, ctrl_p, d.ctrl_s)
-    tau1, tau2, flag = sup_filter(t, y, tc1, tc2, eo, d.comp_out, sup_p, d.sup_s)
+    ts1, ts2, flag = sup_filter(t, y, tc1, tc2, eo, d.comp_out, sup_p, d.sup_s)
+    ta1, ta2, fault_tau, late = flt_torque(t, k, ts1, ts2, flt_p, d.flt_s)
+    tau1, tau2, alarm = _guard(ta1, ta2)
+    alarm |= _monitor(m, d, ts1, ts2, tau1, tau2, late)
     d.tau[0], d.tau[1] = tau1, tau2
     row[L_TAU], row[L_TAU + 1], row[L_TAU_CMD], row[L_TAU_CMD + 1] = tau1, tau2, tc1, tc2
     row[L_FLAG] = flag
     est_update(t, y, d.tau, m.mv_nom, est_p, d.est_s, eo, m.nsub * m.dt)
-    _record(m, d)
+    _record(m, d, fault | fault_tau, alarm)
     return tau1, tau2
 
 
@@ -170,9 +275,9 @@ def py_tick_time(m, d):  # pragma: no cover - compiled
 
 
 @njit(cache=True, error_model="numpy")
-def py_control_tick(t, m, d, z, h1, h2, est_p, comp_p, ctrl_p, sup_p):  # pragma: no cover
+def py_control_tick(t, m, d, z, h1, h2, est_p, comp_p, ctrl_p, sup_p, flt_p):  # pragma: no cover
     """:func:`control_tick` for the Python driver."""
-    return control_tick(t, m, d, z, h1, h2, est_p, comp_p, ctrl_p, sup_p)
+    return control_tick(t, m, d, z, h1, h2, est_p, comp_p, ctrl_p, sup_p, flt_p)
 
 
 @njit(cache=True, error_model="numpy")
@@ -188,7 +293,7 @@ def py_check_state(m, d):  # pragma: no cover - compiled
 
 
 @njit(cache=True, error_model="numpy")
-def run_chunk(n_ticks, m, d, noise, dyn_p, est_p, comp_p, ctrl_p, sup_p):  # pragma: no cover
+def run_chunk(n_ticks, m, d, noise, dyn_p, est_p, comp_p, ctrl_p, sup_p, flt_p):  # pragma: no cover
     """Run ``n_ticks`` control ticks of the analytic plant; returns the status.
 
     On failure the offending state, reached at the end of the last tick, is left in ``d.x``.
@@ -200,7 +305,7 @@ def run_chunk(n_ticks, m, d, noise, dyn_p, est_p, comp_p, ctrl_p, sup_p):  # pra
         t = tick_time(m, d)
         h1, h2 = dyn_h(t, x, dyn_p, d.dyn_s)
         z = noise[k] if m.noisy else noise[0]
-        tau1, tau2 = control_tick(t, m, d, z, h1, h2, est_p, comp_p, ctrl_p, sup_p)
+        tau1, tau2 = control_tick(t, m, d, z, h1, h2, est_p, comp_p, ctrl_p, sup_p, flt_p)
         advance_dynamics(t, m, d, dyn_p)
         x1, x2, x3, x4 = x[0], x[1], x[2], x[3]
         for i in range(m.nsub):

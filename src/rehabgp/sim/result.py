@@ -4,16 +4,30 @@ from __future__ import annotations
 
 import csv
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
 from rehabgp._io import atomic_write, load_container, save_container
 from rehabgp.sim import layout as L
+from rehabgp.sim.faults import ALARMS, CHANNELS, FAULT_KINDS
 
-__all__ = ["SimulationDiverged", "SimulationResult"]
+__all__ = ["Event", "SimulationDiverged", "SimulationResult"]
 
 FORMAT = "rehabgp.simulation"
-FORMAT_VERSION = 1
+#: version 2 added the "fault" and "alarm" log columns; a version-1 log reads them as zero
+FORMAT_VERSION = 2
+_V1_COLUMNS = L.LOG_COLUMNS.index("fault")
+
+
+class Event(NamedTuple):
+    """One row of :meth:`SimulationResult.events`."""
+
+    time: float  #: first logged tick at which it was active, s
+    end: float  #: last logged tick at which it was active, s
+    source: str  #: "fault" (injected), "alarm" (detected) or "stop" (the run stopped)
+    name: str  #: a name of FAULT_KINDS or ALARMS, or the stop's cause
+    channel: int  #: channel (q1, q2, qd1, qd2 or joint 1, 2 by the name); -1 for a stop
 
 
 class SimulationResult:
@@ -24,7 +38,7 @@ class SimulationResult:
 
     Attributes
     ----------
-    log : ndarray, shape (n, 20)
+    log : ndarray, shape (n, 22)
         All logged columns, named by :attr:`columns`.
     samples : ndarray, shape (m, 9) or None
         Integrate-and-dump window averages (``SAMPLE_COLUMNS``) when a sampler ran.
@@ -95,6 +109,45 @@ class SimulationResult:
     def flag(self) -> np.ndarray:
         """Supervisor intervention code at each logged tick, shape (n,) int (0: none)."""
         return self.log[:, L.L_FLAG].astype(np.int64)
+
+    @property
+    def fault(self) -> np.ndarray:
+        """Bit mask of the faults injected at each logged tick (OR over the ticks since the
+        previous logged row), shape (n,) int; decoded by :meth:`events`."""
+        return self.log[:, L.L_FAULT].astype(np.int64)
+
+    @property
+    def alarm(self) -> np.ndarray:
+        """Bit mask of the monitor's and the guard's alarms at each logged tick (OR over the
+        ticks since the previous logged row), shape (n,) int; decoded by :meth:`events`."""
+        return self.log[:, L.L_ALARM].astype(np.int64)
+
+    def events(self) -> list[Event]:
+        """Injected faults, detections and the stop of a diverged run, in order of time.
+
+        An event is one stretch of consecutive logged ticks at which a fault kind (or alarm)
+        was active on a channel; a run logged every ``log_every`` ticks reports a one-tick
+        event at the next logged row. A diverged run ends with a ``"stop"`` event at the time
+        of the failure (``metadata["stop"]`` holds its message and state).
+        """
+        t = self.t
+        out = []
+        for source, masks, names in (("fault", self.fault, FAULT_KINDS),
+                                     ("alarm", self.alarm, ALARMS)):
+            present = int(np.bitwise_or.reduce(masks)) if len(masks) else 0
+            for bit in range(CHANNELS * len(names)):
+                if not present >> bit & 1:
+                    continue
+                on = np.concatenate([[0], (masks >> bit) & 1, [0]])
+                starts = np.flatnonzero(np.diff(on) == 1)
+                ends = np.flatnonzero(np.diff(on) == -1) - 1
+                code, channel = divmod(bit, CHANNELS)
+                out += [Event(float(t[a]), float(t[b]), source, names[code], channel)
+                        for a, b in zip(starts, ends, strict=True)]
+        stop = self.metadata.get("stop")
+        if stop is not None:
+            out.append(Event(stop["time"], stop["time"], "stop", stop["cause"], -1))
+        return sorted(out, key=lambda e: (e.time, e.source != "fault"))
 
     @property
     def saturated(self) -> np.ndarray:
@@ -202,6 +255,8 @@ class SimulationResult:
         """Load a file written by :meth:`save`; a corrupt or foreign file raises ValueError."""
         metadata, arrays = load_container(path, FORMAT, FORMAT_VERSION)
         log = arrays.get("log")
+        if log is not None and log.ndim == 2 and log.shape[1] == _V1_COLUMNS:
+            log = np.pad(log, ((0, 0), (0, len(cls.columns) - _V1_COLUMNS)))
         if log is None or log.ndim != 2 or log.shape[1] != len(cls.columns):
             raise ValueError(f"{path}: simulation log missing or of the wrong shape")
         return cls(log, arrays.get("samples"), metadata)

@@ -20,11 +20,13 @@ from rehabgp.sim.components import (
     Controller,
     Dynamics,
     Estimator,
+    FaultInjector,
     LoopContext,
     NoEstimator,
     Supervisor,
 )
 from rehabgp.sim.compose import compose_loop
+from rehabgp.sim.faults import FaultMonitor, NoFaults
 from rehabgp.sim.integrators import make_integrator
 from rehabgp.sim.plants import AnalyticPlant, Plant
 from rehabgp.sim.result import SimulationDiverged, SimulationResult
@@ -96,6 +98,8 @@ def simulate(
     torque_limit=None,
     supervisor: Supervisor | None = None,
     joint_limits: JointLimits | None = None,
+    faults: FaultInjector | None = None,
+    monitor: FaultMonitor | None = None,
     q0=(0.0, 0.0),
     qd0=(0.0, 0.0),
     t0: float = 0.0,
@@ -155,6 +159,15 @@ def simulate(
         default.
     joint_limits : JointLimits, optional
         Safety envelope; the run stops with :class:`SimulationDiverged` outside it.
+    faults : FaultInjector, optional
+        Faults injected into the measurement, the estimator's and the compensation's outputs
+        and the applied torque (:class:`~rehabgp.sim.faults.Faults`); none by default. The
+        specs are recorded in ``metadata["faults"]``, the injected and detected faults per tick
+        in the ``fault`` and ``alarm`` log columns (see :meth:`SimulationResult.events`).
+    monitor : FaultMonitor, optional
+        Thresholds of the loop's fault monitor (:class:`~rehabgp.sim.faults.FaultMonitor`,
+        its defaults when omitted). Whatever the faults, the plant never receives a non-finite
+        torque: the loop applies zero torque on that joint instead and raises an alarm.
     q0, qd0 : array_like, shape (2,)
         Initial joint angles (rad) and rates (rad/s).
     t0 : float
@@ -194,7 +207,8 @@ def simulate(
         T, dt, params=params, true_params=true_params, plant=plant, dynamics=dynamics,
         dynamics_options=dynamics_options, controller=controller, estimator=estimator,
         sensor=sensor, sampler=sampler, control_dt=control_dt, torque_limit=torque_limit,
-        supervisor=supervisor, joint_limits=joint_limits, q0=q0, qd0=qd0, t0=t0,
+        supervisor=supervisor, joint_limits=joint_limits, faults=faults, monitor=monitor,
+        q0=q0, qd0=qd0, t0=t0,
         method=method, log_every=log_every, seed=seed, max_steps=max_steps,
         max_log_bytes=max_log_bytes,
     ).run(progress=progress)
@@ -251,6 +265,8 @@ class Simulation:
         torque_limit=None,
         supervisor: Supervisor | None = None,
         joint_limits: JointLimits | None = None,
+        faults: FaultInjector | None = None,
+        monitor: FaultMonitor | None = None,
         q0=(0.0, 0.0),
         qd0=(0.0, 0.0),
         t0: float = 0.0,
@@ -311,6 +327,13 @@ class Simulation:
             raise ValueError("give torque_limit or a supervisor, not both")
         elif not isinstance(supervisor, Supervisor):
             raise TypeError(f"supervisor must be a Supervisor, got {describe(supervisor)}")
+        faults = NoFaults() if faults is None else faults
+        if not isinstance(faults, FaultInjector):
+            raise TypeError(f"faults must be a FaultInjector (for example Faults), got "
+                            f"{describe(faults)}")
+        monitor = FaultMonitor() if monitor is None else monitor
+        if not isinstance(monitor, FaultMonitor):
+            raise TypeError(f"monitor must be a FaultMonitor, got {describe(monitor)}")
 
         x0 = np.concatenate([q0, qd0])
         for i in range(2):
@@ -326,7 +349,7 @@ class Simulation:
             "dynamics": h if isinstance(h, Dynamics) else zero(plant.params),
             "estimator": NoEstimator() if estimator is None else estimator,
             "compensation": ctrl.compensation, "controller": ctrl, "supervisor": supervisor,
-            "integrator": integrator,
+            "integrator": integrator, "faults": faults,
         }
         ctx = LoopContext(params, plant.params, dt, control_dt, t0, x0)
         p = {kind: comp.params(ctx) for kind, comp in components.items()}
@@ -341,7 +364,10 @@ class Simulation:
             noisy=sensor.noisy, mv_nom=params.packed(), mv_true=plant.params.packed(),
             noise_std=sensor.std(), resolution=sensor.resolution(),
             q_min=np.array(joint_limits.q_min), q_max=np.array(joint_limits.q_max),
-            qd_max=np.array(joint_limits.qd_max))
+            qd_max=np.array(joint_limits.qd_max),
+            mon_step=monitor.step_bounds(control_dt, joint_limits, sensor),
+            mon_frozen=monitor.frozen_ticks, mon_max=monitor.max_output,
+            mon_est=estimator is not None)
         d = new_data(x0, states, -(-n_ticks // log_every), n_samples)
         rng = np.random.default_rng(seed)
         h_fn = None
@@ -363,6 +389,7 @@ class Simulation:
             "supervisor": supervisor.to_dict(), "integrator": integrator.to_dict(),
             "torque_limit": getattr(supervisor, "tau_max", np.full(2, np.inf)).tolist(),
             "joint_limits": joint_limits.to_dict(),
+            "faults": faults.to_dict(), "monitor": monitor.to_dict(),
             "loop": "compiled" if compiled else "python", "loop_key": mod.key,
         }
 
@@ -457,7 +484,8 @@ class Simulation:
 
     def _run_ticks(self, n: int) -> None:
         mod, m, d, p = self._mod, self._m, self._d, self._p
-        args = (p["estimator"], p["compensation"], p["controller"], p["supervisor"])
+        args = (p["estimator"], p["compensation"], p["controller"], p["supervisor"],
+                p["faults"])
         noisy = self._sensor.noisy
         noise = self._rng.standard_normal((n, 4)) if noisy else np.zeros((1, 4))
         if self.compiled:
@@ -486,17 +514,29 @@ class Simulation:
 
     def result(self) -> SimulationResult:
         """Everything logged so far, with ``metadata["status"]`` ("ok", "diverged" or
-        "running")."""
+        "running"); a diverged run also has ``metadata["stop"]``: its ``time`` (s), ``cause``
+        ("state_nonfinite" or "joint_limits"), ``message`` and offending ``state``."""
         res = self._partial()
         res.metadata["status"] = ("diverged" if self._status != L.STATUS_OK
                                   else "ok" if self.ticks_done >= self.n_ticks else "running")
+        if self._status != L.STATUS_OK:
+            state = self._d.x.copy()
+            nonfinite = self._status == L.STATUS_NONFINITE
+            why = ("the state became non-finite" if nonfinite
+                   else f"the state left the joint limits {self._joint_limits.to_dict()}")
+            res.metadata["stop"] = {
+                "time": self.metadata["t0"] + self.ticks_done * self.control_dt,
+                "cause": "state_nonfinite" if nonfinite else "joint_limits",
+                "message": f"{why} (q = {state[:2].tolist()}, qd = {state[2:].tolist()})",
+                "state": state.tolist()}
         return res
 
     def run(self, progress: bool = False) -> SimulationResult:
         """Advance to the end and return the result (what :func:`simulate` does).
 
         Raises :class:`SimulationDiverged` with the partial result if the state diverged; runs
-        the estimator's :meth:`~rehabgp.sim.components.Estimator.diagnose` on a finished run.
+        the estimator's :meth:`~rehabgp.sim.components.Estimator.diagnose` on a finished run
+        into which no fault was injected (its theory's checks assume the fault-free loop).
         """
         bar = Progress(total=self.n_ticks * self.control_dt, enabled=progress, label="simulate")
         try:
@@ -504,19 +544,15 @@ class Simulation:
         finally:
             bar.close()
         result = self.result()
-        if self._status != L.STATUS_OK:
-            t_fail = self.metadata["t0"] + self.ticks_done * self.control_dt
-            state = self._d.x.copy()
-            why = ("the state became non-finite" if self._status == L.STATUS_NONFINITE
-                   else f"the state left the joint limits {self._joint_limits.to_dict()}")
+        stop = result.metadata.get("stop")
+        if stop is not None:
             raise SimulationDiverged(
-                f"simulation diverged at t = {t_fail:.6g} s: {why} "
-                f"(q = {state[:2].tolist()}, qd = {state[2:].tolist()})",
-                t_fail, state, result)
-        if self._estimator is not None:
+                f"simulation diverged at t = {stop['time']:.6g} s: {stop['message']}",
+                stop["time"], np.array(stop["state"]), result)
+        if self._estimator is not None and not result.fault.any():
             self._estimator.diagnose(result, stacklevel=4)
         return result
 
 
 _STATE_FIELD = {"dynamics": "dyn_s", "estimator": "est_s", "compensation": "comp_s",
-                "controller": "ctrl_s", "supervisor": "sup_s"}
+                "controller": "ctrl_s", "supervisor": "sup_s", "faults": "flt_s"}

@@ -34,6 +34,10 @@ class LoopModel(NamedTuple):
     q_min: np.ndarray  #: (2,) joint limits, rad
     q_max: np.ndarray
     qd_max: np.ndarray  #: (2,) speed limits, rad/s
+    mon_step: np.ndarray  #: (4,) fault monitor: bound of |y_k - y_{k-1}| per channel
+    mon_frozen: int  #: fault monitor: ticks of a repeated channel flagged as frozen
+    mon_max: float  #: fault monitor: bound of |h_hat| and |c|
+    mon_est: bool  #: whether the monitor checks the estimator's output (one runs)
 
 
 class LoopData(NamedTuple):
@@ -54,6 +58,8 @@ class LoopData(NamedTuple):
     comp_s: np.ndarray
     ctrl_s: np.ndarray
     sup_s: np.ndarray
+    flt_s: np.ndarray
+    mon: np.ndarray  #: (8,) fault monitor: last y (4), ticks each repeated while tau moved
     log: np.ndarray  #: (n_log, LOG_SIZE)
     samples: np.ndarray  #: (n_samples, SAMPLE_SIZE)
 
@@ -65,6 +71,7 @@ def new_data(x0, states: dict, n_log: int, n_samples: int) -> LoopData:
         est_out=np.zeros(4), comp_out=np.zeros(4), hx=np.zeros(4), row=np.zeros(LOG_SIZE),
         acc=np.zeros(SAMPLE_SIZE), count=np.zeros(1, dtype=COUNTERS),
         dyn_s=states["dynamics"], est_s=states["estimator"], comp_s=states["compensation"],
-        ctrl_s=states["controller"], sup_s=states["supervisor"],
+        ctrl_s=states["controller"], sup_s=states["supervisor"], flt_s=states["faults"],
+        mon=np.concatenate([np.full(4, np.nan), np.zeros(4)]),
         log=np.zeros((n_log, LOG_SIZE)), samples=np.zeros((n_samples, SAMPLE_SIZE)),
     )
