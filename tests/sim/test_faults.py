@@ -283,3 +283,21 @@ def test_faults_and_monitor_arguments_are_checked():
     with pytest.raises(TypeError, match=r"monitor must be a FaultMonitor"):
         rg.simulate(0.01, 1e-3, monitor={"frozen_ticks": 3})
     assert len(FAULT_KINDS) * 4 <= 53 and len(ALARMS) * 4 <= 53  # exact in a float64 column
+
+
+@pytest.mark.slow
+def test_the_python_driver_injects_and_detects_the_same():
+    import warnings
+
+    from rehabgp.dynamics import PythonDynamicsWarning
+
+    specs = (Fault("dropout", 0.1, 0.01, channel=0), Fault("jitter", 0.2, 0.05, magnitude=2),
+             Fault("saturation", 0.3, 0.05, magnitude=0.05))
+    scen = rg.make_scenario("eq35", rg.RobotParams.default())
+    compiled = run(*specs, seed=3)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", PythonDynamicsWarning)
+        python = run(*specs, seed=3, dynamics=lambda t, q, qd: scen(t, q, qd))
+    assert python.metadata["loop"] == "python"
+    np.testing.assert_allclose(python.log, compiled.log, rtol=1e-9, atol=1e-10)
+    assert python.events() == compiled.events()
