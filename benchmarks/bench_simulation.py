@@ -17,7 +17,8 @@ It also reports the compile time of a new component combination in a fresh proce
 cache) and the start-up of a second process that loads it from the disk cache.
 Usage: ``python benchmarks/bench_simulation.py [--T 20] [--repeat 3]``. The last line is
 ``steps_per_second=<compiled, FTE in loop, 1 kHz> mujoco_steps_per_second=<...>
-user_njit_steps_per_second=<...>``.
+user_njit_steps_per_second=<...>``, the first and last from repeats that alternate the
+built-in and the user's h.
 """
 
 from __future__ import annotations
@@ -165,11 +166,20 @@ def main() -> None:
     for name, sps in results.items():
         ratio = sps / mujoco_sps if mujoco_sps == mujoco_sps else float("nan")
         print(f"{name:62s} {sps:14,.0f} {ratio:11.1f}")
-    builtin = results["compiled, FL + FTE @ 1 kHz"]
-    user = results["compiled, user njit h, FL + FTE @ 1 kHz"]
-    user_array = results["compiled, user njit h returning an array, FL + FTE @ 1 kHz"]
-    print(f"user njit h / built-in eq35: {user / builtin:.2f} (returning an array: "
-          f"{user_array / builtin:.2f})")
+    # the user/built-in ratio from interleaved repeats, so that a drift of the host's speed
+    # during the run (seen on shared machines) affects both sides alike
+    pair = {name: float("inf") for name in ("builtin", "user", "array")}
+    kws = {"builtin": rows[1][1], "user": rows[5][1], "array": rows[6][1]}
+    for _ in range(args.repeat):
+        for name, kw in kws.items():
+            t0 = time.perf_counter()
+            rg.simulate(args.T, DT, **kw)
+            pair[name] = min(pair[name], time.perf_counter() - t0)
+    builtin, user, user_array = (round(args.T / DT) / pair[n] for n in ("builtin", "user",
+                                                                         "array"))
+    print(f"interleaved, FL + FTE @ 1 kHz: built-in eq35 {builtin:,.0f}, user njit h "
+          f"{user:,.0f} ({user / builtin:.2f}), returning an array {user_array:,.0f} "
+          f"({user_array / builtin:.2f}) steps/s")
 
     with tempfile.TemporaryDirectory() as cache:  # an empty loop cache
         first = _process_seconds(cache)
