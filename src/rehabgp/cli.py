@@ -1,8 +1,9 @@
 """Command-line interface: a thin layer over the public API.
 
 ``rehabgp simulate`` runs one closed loop; ``rehabgp reproduce`` the paper's examples;
-``rehabgp run CONFIG.toml`` an experiment described in a file; ``rehabgp sweep SWEEP.toml`` a
-design of many experiments.
+``rehabgp run CONFIG.toml`` an experiment described in a file; ``rehabgp identify RECORDING``
+the identification from a robot's recording; ``rehabgp sweep SWEEP.toml`` a design of many
+experiments.
 
 Every command has two phases. The validation phase checks the whole call (options, the
 configuration, the objects built from it, the output folder) and writes nothing; the run phase
@@ -142,6 +143,15 @@ def _plan_run(args: argparse.Namespace):
                            allow_outside=args.allow_code_outside_config,
                            allow_import=args.allow_import, **_limits(args))
     return lambda: plan.run(quiet=args.quiet, print_summary=not args.quiet)
+
+
+def _plan_identify(args: argparse.Namespace):
+    from rehabgp.experiments.identify import load_identify_config, plan_identify
+
+    config, spec = load_identify_config(args.config)
+    plan = plan_identify(args.recording, config, spec, args.out, force=args.force,
+                         **_limits(args))
+    return lambda: plan.run(quiet=args.quiet)
 
 
 def _plan_sweep(args: argparse.Namespace):
@@ -307,6 +317,23 @@ def build_parser() -> argparse.ArgumentParser:
                      help="allow [dynamics] code imported by module name from the Python path")
     run.set_defaults(plan=_plan_run)
 
+    idf = sub.add_parser(
+        "identify", parents=[common],
+        help="identify the unknown dynamics offline from a robot's recording (CSV, Parquet, "
+        "ROS 2 bag)",
+        description="Run the estimator, the integrate-and-dump sampler and the GP of a TOML "
+        "configuration on a recording of joint angles and torques, and write the outputs of "
+        "'run' (its identification part) without the fields that need the true h (metrics.json, "
+        "data.npz, gp.npz, figures) plus recording.json, the report of the cleaning (row "
+        "numbers of NaN rows, duplicate or backward time stamps, gaps, saturation). The "
+        "[recording] table maps the columns or topics and sets the units (docs/recordings.md).",
+    )
+    idf.add_argument("recording", help="the recording: a .csv or .parquet file, or a ROS 2 bag "
+                     "(folder, .mcap or .db3; needs the ros extra)")
+    idf.add_argument("--config", required=True, metavar="CONFIG.toml",
+                     help="experiment configuration with a [recording] table")
+    idf.set_defaults(plan=_plan_identify)
+
     swp = sub.add_parser(
         "sweep", parents=[common],
         help="run a grid or random design of experiments and write one table of results",
@@ -331,6 +358,7 @@ def _report(exc: BaseException, debug: bool, validating: bool) -> int:
     from rehabgp import SimulationDiverged
     from rehabgp._errors import OutputError, UserCodeError
     from rehabgp.experiments.config import ConfigError
+    from rehabgp.recordings import RecordingError
 
     if debug and not isinstance(exc, KeyboardInterrupt):
         traceback.print_exception(exc, file=sys.stderr)
@@ -343,7 +371,7 @@ def _report(exc: BaseException, debug: bool, validating: bool) -> int:
         line, code = f"run failed: {exc}", EXIT_FAILED
     elif isinstance(exc, UserCodeError):
         line, code = f"error in user code: {exc} ({hint})", EXIT_INTERNAL
-    elif isinstance(exc, ConfigError | OutputError | CliError) or (
+    elif isinstance(exc, ConfigError | OutputError | CliError | RecordingError) or (
             validating and isinstance(exc, ValueError | TypeError)):
         line, code = f"error: {exc}", EXIT_INPUT
     elif isinstance(exc, MemoryError):

@@ -24,13 +24,17 @@ def identification_figures(outcome, out: Path, title: str) -> list[Path]:
         tt = t[order]
         ax.fill_between(tt, mean - 2 * sd, mean + 2 * sd, color="tab:red", alpha=0.2,
                         label="GP mean ± 2 sigma")
-        ax.plot(tt, s.H[test][order, j], color="tab:blue", lw=1.6, label="true h")
-        ax.plot(tt, s.Y[test][order, j], ".", color="0.45", ms=3, label="FTE samples")
-        ax.plot(tt, mean, color="tab:red", lw=1.2, label="GP mean")
         m = outcome.metrics["identification"]["outputs"][j]
+        if "nrmse" in m:  # a simulation: the true h is known
+            ax.plot(tt, s.H[test][order, j], color="tab:blue", lw=1.6, label="true h")
+            score = f"NRMSE {100 * m['nrmse']:.1f}%, coverage95 {m['coverage95']:.2f}"
+        else:  # a recording: only the samples
+            score = (f"sample RMSE {m['sample_rmse']:.3g}, sample coverage95 "
+                     f"{m['sample_coverage95']:.2f}")
+        ax.plot(tt, s.Y[test][order, j], ".", color="0.45", ms=3, label="estimator samples")
+        ax.plot(tt, mean, color="tab:red", lw=1.2, label="GP mean")
         ax.set_ylabel(f"h{j + 1} [rad/s²]")
-        ax.set_title(f"output {j + 1}: NRMSE {100 * m['nrmse']:.1f}%, "
-                     f"coverage95 {m['coverage95']:.2f}", fontsize=9)
+        ax.set_title(f"output {j + 1}: {score}", fontsize=9)
         ax.grid(alpha=0.3)
     axes[0].legend(loc="upper right", fontsize=8, ncol=4)
     axes[-1].set_xlabel("time [s] (test windows)")

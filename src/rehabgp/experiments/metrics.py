@@ -6,7 +6,7 @@ import numpy as np
 
 from rehabgp._validation import as_array
 
-__all__ = ["identification_metrics", "tracking_metrics", "window_bias"]
+__all__ = ["identification_metrics", "sample_metrics", "tracking_metrics", "window_bias"]
 
 
 def identification_metrics(y_true, mean, std, y_train) -> list[dict]:
@@ -51,6 +51,35 @@ def identification_metrics(y_true, mean, std, y_train) -> list[dict]:
             "msll": float(np.mean(nlpd - nlpd0)),
         })
     return out
+
+
+def sample_metrics(y_samples, mean, std_noisy) -> list[dict]:
+    """Per-output agreement of a GP with held-out estimator samples, without any truth.
+
+    What a recording allows: the samples are the estimator's window averages (h plus the
+    estimator's window error), so these measure fit and calibration against that noisy target,
+    not against h.
+
+    Parameters
+    ----------
+    y_samples : array_like, shape (n, m)
+        Held-out samples (the test windows' estimator averages), rad/s^2.
+    mean, std_noisy : array_like, shape (n, m)
+        Predictive mean and standard deviation of a new sample (noise included).
+
+    Returns
+    -------
+    list of dict
+        For each output: ``sample_rmse`` (RMS of sample minus mean) and
+        ``sample_coverage95`` (fraction of samples inside mean +- 1.96 std).
+    """
+    y = as_array("y_samples", y_samples, ndim=2)
+    mu = as_array("mean", mean, shape=y.shape)
+    sd = as_array("std_noisy", std_noisy, shape=y.shape)
+    err = y - mu
+    return [{"sample_rmse": float(np.sqrt(np.mean(err[:, j] ** 2))),
+             "sample_coverage95": float(np.mean(np.abs(err[:, j]) <= 1.96 * sd[:, j]))}
+            for j in range(y.shape[1])]
 
 
 def tracking_metrics(t, q, q_ref, tau, start: float) -> dict:

@@ -40,10 +40,14 @@ __all__ = [
     "OnlineRun",
     "build_setup",
     "confidence_trace",
+    "fit_and_predict",
+    "fit_summary",
+    "join_results",
     "run_control",
     "run_identification",
     "run_online",
     "split_samples",
+    "stack_samples",
 ]
 
 @dataclass
@@ -134,25 +138,16 @@ def run_identification(cfg: dict, setup: Setup | None = None,
                           **setup.sim_kwargs)
         bound = setup.estimator.convergence_bound(result)
         parts.append(sampler.samples(result, discard_before="bound", features=features))
-    samples = IdentificationSamples(*_stack(parts), features=tuple(features))
-    train, test = split_samples(len(samples), ident["test_fraction"], ident["split"],
-                                cfg["experiment"]["seed"])
+    samples = stack_samples(parts, features)
     gp = setup.gp
-    started = time.perf_counter()
-    gp.fit(samples.X[train], samples.Y[train])
-    fit_seconds = time.perf_counter() - started
-    mean, std = gp.predict(samples.X[test], return_std=True)
+    train, test, mean, std, fit_seconds = fit_and_predict(gp, samples, cfg)
     outputs = identification_metrics(samples.H[test], mean, std, samples.Y[train])
     bias = window_bias(result, sampler, setup.dynamics, discard_before=bound)
     est = setup.estimator
     metrics = {
         "identification": {
             "outputs": outputs,
-            "n_train": int(train.size), "n_test": int(test.size),
-            "split": ident["split"],
-            "features": list(ident["features"]),
-            "omega": np.asarray(gp.omega_).tolist(), "nugget": np.asarray(gp.nugget_).tolist(),
-            "noise_std": noise_std(gp).tolist(),
+            **fit_summary(gp, train, test, cfg),
             "window_bias_rms": bias,
             "excitation": setup.excitation.to_dict(),
         },
@@ -170,6 +165,37 @@ def run_identification(cfg: dict, setup: Setup | None = None,
     timing = {"fit_seconds": fit_seconds,
               "simulation_wall_seconds": result.wall_seconds}
     return IdentificationOutcome(result, samples, train, test, gp, mean, std, metrics, timing)
+
+
+def fit_and_predict(gp, samples: IdentificationSamples, cfg: dict) -> tuple:
+    """Split ``samples`` by ``[identification] split`` and ``test_fraction`` (seeded by
+    ``[experiment] seed``), fit ``gp`` on the training windows and predict the test windows.
+
+    Returns ``(train, test, mean, std, fit_seconds)``.
+    """
+    ident = cfg["identification"]
+    train, test = split_samples(len(samples), ident["test_fraction"], ident["split"],
+                                cfg["experiment"]["seed"])
+    started = time.perf_counter()
+    gp.fit(samples.X[train], samples.Y[train])
+    fit_seconds = time.perf_counter() - started
+    mean, std = gp.predict(samples.X[test], return_std=True)
+    return train, test, mean, std, fit_seconds
+
+
+def fit_summary(gp, train: np.ndarray, test: np.ndarray, cfg: dict) -> dict:
+    """The identification metrics that need no truth: sizes of the split, features and the
+    fitted hyperparameters."""
+    ident = cfg["identification"]
+    return {"n_train": int(train.size), "n_test": int(test.size), "split": ident["split"],
+            "features": list(ident["features"]),
+            "omega": np.asarray(gp.omega_).tolist(), "nugget": np.asarray(gp.nugget_).tolist(),
+            "noise_std": noise_std(gp).tolist()}
+
+
+def stack_samples(parts: list, features) -> IdentificationSamples:
+    """One :class:`IdentificationSamples` of several runs' (passes', segments') samples."""
+    return IdentificationSamples(*_stack(parts), features=tuple(features))
 
 
 def _stack(parts: list) -> tuple:
@@ -288,15 +314,15 @@ def run_online(T: float, controller: FeedbackLinearization, estimator, sampler: 
             gp.update(data.X[keep], data.Y[keep], max_samples=comp.max_samples)
         if comp.refit_every and (i + 1) % comp.refit_every == 0 and i + 1 < n_seg:
             gp.refit()
-    result = _join(parts, T)
+    result = join_results(parts, T)
     trace = tuple(np.concatenate([tr[k] for tr in traces]) for k in range(3))
     return OnlineRun(result, gp, trace, n_admitted, n_offered)
 
 
-def _join(parts: list, T: float) -> SimulationResult:
-    """One result from consecutive segments that each end with one extra logged tick (the
-    next segment's first)."""
-    log = np.concatenate([r.log[:-1] for r in parts])
+def join_results(parts: list, T: float, drop_last: bool = True) -> SimulationResult:
+    """One result from consecutive segments of total duration ``T``; ``drop_last`` drops each
+    segment's last logged tick (in :func:`run_online` it is the next segment's first)."""
+    log = np.concatenate([r.log[:-1] if drop_last else r.log for r in parts])
     samples = np.concatenate([r.samples for r in parts])
     first = parts[0]
     metadata = {**first.metadata, "T": T, "wall_seconds": sum(r.wall_seconds for r in parts),

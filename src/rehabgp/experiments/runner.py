@@ -28,7 +28,8 @@ from rehabgp.experiments.pipeline import run_control, run_identification
 from rehabgp.experiments.preflight import check_experiment
 
 __all__ = ["ALL", "EXAMPLES", "REPRODUCTIONS", "ExperimentPlan", "example_config_path",
-           "plan_experiment", "plan_reproduce", "planned_outputs", "reproduce", "run_experiment"]
+           "plan_experiment", "plan_reproduce", "planned_outputs", "reproduce", "run_experiment",
+           "write_identification", "write_json"]
 
 #: reproducible experiments: name -> the shipped configurations it runs (in configs/)
 REPRODUCTIONS = {
@@ -93,6 +94,25 @@ def _json_safe(obj):
 def _decimate(res, every: int) -> dict:
     return {"t": res.t[::every], "q": res.q[::every], "qd": res.qd[::every],
             "tau": res.tau[::every], "h": res.h[::every], "h_hat": res.h_hat[::every]}
+
+
+def write_identification(ident, out: Path) -> dict:
+    """Save an identification's GP as ``out/gp.npz`` (deterministic bytes); return its arrays
+    for ``data.npz``: samples, split, test predictions and the run decimated by 10."""
+    s = ident.samples
+    arrays = {"samples_t": s.t, "samples_X": s.X, "samples_Y": s.Y, "samples_H": s.H,
+              "train": ident.train, "test": ident.test, "test_mean": ident.mean,
+              "test_std": ident.std}
+    arrays.update({f"ident_{k}": v for k, v in _decimate(ident.result, 10).items()})
+    ident.gp.save(out / "gp.npz")
+    # UniversalKriging.save stamps the zip with the current time and mode 0600
+    rewrite_npz_deterministic(out / "gp.npz")
+    return arrays
+
+
+def write_json(path: Path, data: dict) -> None:
+    """Write ``data`` as strict JSON (non-finite floats as null), atomically."""
+    _write_json(path, _json_safe(data))
 
 
 @dataclass
@@ -202,14 +222,7 @@ def _write_experiment(cfg: dict, setup, out: Path, quiet: bool) -> tuple[dict, d
         ident = run_identification(cfg, setup, progress=progress)
         metrics.update(ident.metrics)
         timing.update(ident.timing)
-        s = ident.samples
-        arrays.update({"samples_t": s.t, "samples_X": s.X, "samples_Y": s.Y, "samples_H": s.H,
-                       "train": ident.train, "test": ident.test, "test_mean": ident.mean,
-                       "test_std": ident.std})
-        arrays.update({f"ident_{k}": v for k, v in _decimate(ident.result, 10).items()})
-        ident.gp.save(out / "gp.npz")
-        # UniversalKriging.save stamps the zip with the current time and mode 0600
-        rewrite_npz_deterministic(out / "gp.npz")
+        arrays.update(write_identification(ident, out))
     if "control" in tasks:
         control = run_control(cfg, ident.gp if ident else None, setup, progress=progress)
         metrics.update(control.metrics)

@@ -28,7 +28,7 @@ from types import ModuleType
 import numba
 import numpy as np
 
-from rehabgp.sim import loop as template
+from rehabgp.sim import loop as loop_template
 from rehabgp.sim.components import Component, is_kernel
 
 __all__ = ["cache_dir", "compose_loop"]
@@ -107,25 +107,28 @@ def _kernel_identity(fn, seen=None) -> str:
     return "|".join(parts)
 
 
-def _bindings(components: dict[str, Component]) -> dict[str, object]:
+def _bindings(components: dict[str, Component], slots: dict) -> dict[str, object]:
     out = {}
     for kind, comp in components.items():
         for name, fn in comp.checked_kernels().items():
-            out[template.KERNEL_SLOTS[(kind, name)]] = fn
-    missing = set(template.KERNEL_SLOTS.values()) - set(out)
+            out[slots[(kind, name)]] = fn
+    missing = set(slots.values()) - set(out)
     if missing:
         raise ValueError(f"no component supplies the loop slot(s) {sorted(missing)}")
     return out
 
 
-def compose_loop(components: dict[str, Component]) -> ModuleType:
+def compose_loop(components: dict[str, Component],
+                 template: ModuleType = loop_template) -> ModuleType:
     """The loop module specialised for ``components`` (kind -> component).
 
     The module has ``run_chunk`` and the Python driver's entry points ``py_tick_time``,
     ``py_control_tick``, ``py_advance_dynamics`` and ``py_check_state`` (see
-    :mod:`rehabgp.sim.loop`).
+    :mod:`rehabgp.sim.loop`). Another ``template`` (a module whose ``KERNEL_SLOTS`` maps
+    ``(kind, kernel)`` to the module-level names it calls, such as the offline estimator
+    driver :mod:`rehabgp.recordings.replay_template`) is specialised and cached the same way.
     """
-    bindings = _bindings(components)
+    bindings = _bindings(components, template.KERNEL_SLOTS)
     source = inspect.getsource(template)
     h = hashlib.sha256(source.encode())
     for slot in sorted(bindings):
