@@ -41,7 +41,7 @@ class SavitzkyGolay:
         Polynomial order (>= 1).
     """
 
-    window: float = 0.02
+    window: float = 0.05
     order: int = 2
 
     def __post_init__(self) -> None:

@@ -175,29 +175,33 @@ def _read_ros2(path: Path, wanted: dict) -> tuple[dict, np.ndarray]:
     stamp = wanted["t"]
     if stamp not in ("header", "log"):
         raise RecordingError(f"[recording] t = {stamp!r}: in a bag the time is 'header' (the "
-                             f"messages' header stamps) or 'log' (the bag's receive time)")
+                             f"messages' header stamps, the receive time of messages without "
+                             f"a header) or 'log' (the bag's receive time)")
     fields = {sig: _parse_field(sig, spec) for sig, spec in wanted.items() if sig != "t"}
-    topics = {f[0] for f in fields.values()}
-    series: dict[str, tuple[list, list]] = {topic: ([], []) for topic in topics}
+    # topic -> its signals, and per topic the message times and the signals' values
+    per_topic: dict[str, list[str]] = {}
+    for sig, (topic, _, _) in fields.items():
+        per_topic.setdefault(topic, []).append(sig)
+    series: dict[str, tuple[list, list]] = {topic: ([], []) for topic in per_topic}
     try:
         with AnyReader([path]) as reader:
             available = sorted({c.topic for c in reader.connections})
-            absent = sorted(topics - set(available))
+            absent = sorted(set(per_topic) - set(available))
             if absent:
                 raise RecordingError(f"{path}: topic(s) not found: {', '.join(absent)}; the "
                                      f"bag has {', '.join(available)}")
-            conns = [c for c in reader.connections if c.topic in topics]
+            conns = [c for c in reader.connections if c.topic in per_topic]
             for conn, log_ns, raw in reader.messages(connections=conns):
                 msg = reader.deserialize(raw, conn.msgtype)
-                if stamp == "header":
+                if stamp == "header" and hasattr(msg, "header"):
                     s = msg.header.stamp
-                    t = s.sec + 1e-9 * s.nanosec
-                else:
-                    t = 1e-9 * log_ns
+                    log_ns = s.sec * 10**9 + s.nanosec
+                t = 1e-9 * log_ns  # header and log stamps alike: integer ns to s
                 times, values = series[conn.topic]
                 times.append(t)
                 try:
-                    values.append([_value(msg, f[1], f[2]) for f in fields.values()])
+                    values.append([_value(msg, fields[sig][1], fields[sig][2])
+                                   for sig in per_topic[conn.topic]])
                 except AttributeError as exc:
                     raise RecordingError(f"{path}: {conn.topic} ({conn.msgtype}) has no field "
                                          f"{exc.name!r}") from None
@@ -209,14 +213,16 @@ def _read_ros2(path: Path, wanted: dict) -> tuple[dict, np.ndarray]:
     base = fields["q1"][0]
     t_rows = np.array(series[base][0], dtype=np.float64)
     columns = {"t": t_rows}
-    for k, (sig, (topic, _, _)) in enumerate(fields.items()):
+    for topic, sigs in per_topic.items():
         times = np.array(series[topic][0], dtype=np.float64)
-        vals = np.array(series[topic][1], dtype=np.float64).reshape(len(times), -1)[:, k]
-        if topic == base:
-            columns[sig] = vals
-        else:  # another topic: linear interpolation onto the q1 topic's stamps, NaN outside
-            order = np.argsort(times, kind="stable")
-            columns[sig] = np.interp(t_rows, times[order], vals[order], left=np.nan,
-                                     right=np.nan) if times.size else np.full(t_rows.size,
-                                                                              np.nan)
+        vals = np.array(series[topic][1], dtype=np.float64).reshape(times.size, len(sigs))
+        order = np.argsort(times, kind="stable")
+        for k, sig in enumerate(sigs):
+            if topic == base:
+                columns[sig] = vals[:, k]
+            elif times.size:  # another topic: linear interpolation onto the rows, NaN outside
+                columns[sig] = np.interp(t_rows, times[order], vals[order, k], left=np.nan,
+                                         right=np.nan)
+            else:
+                columns[sig] = np.full(t_rows.size, np.nan)
     return columns, np.arange(t_rows.size)

@@ -14,6 +14,7 @@ import math
 from dataclasses import dataclass, fields
 
 from rehabgp._validation import check_choice, check_int, check_real, describe
+from rehabgp.recordings.differentiate import SavitzkyGolay
 
 __all__ = ["ANGLE_UNITS", "FORMATS", "SATURATION_POLICIES", "SIGNALS", "TIME_UNITS",
            "RecordingError", "RecordingSpec", "spec_from_table"]
@@ -48,8 +49,10 @@ class RecordingSpec:
     t, q1, q2, tau1, tau2 : str
         Columns (CSV, Parquet) of the time stamps, the joint angles and the commanded torques
         (N m). In a bag, each is ``"/topic:field[index]"`` (for example
-        ``"/joint_states:position[0]"``); ``t`` is ``"header"`` (the messages' header stamps) or
-        ``"log"`` (the bag's receive time) of the topic of ``q1``.
+        ``"/joint_states:position[0]"``); ``t`` is ``"header"`` (the messages' header stamps;
+        the receive time of a message without a header) or ``"log"`` (the bag's receive
+        time). The rows are the messages of the topic of ``q1``; a signal on another topic is
+        interpolated linearly onto their times (NaN outside its span).
     qd1, qd2 : str, optional
         Columns of the measured joint rates; estimated from the angles by the differentiator
         when omitted.
@@ -101,8 +104,8 @@ class RecordingSpec:
     sort: bool = False
     saturation: str = "split"
     plateau_rows: int = 5
-    savgol_window: float = 0.02
-    savgol_order: int = 2
+    savgol_window: float = SavitzkyGolay.window  # the differentiator's own defaults
+    savgol_order: int = SavitzkyGolay.order
 
     def __post_init__(self) -> None:
         check_choice("format", self.format, FORMATS)

@@ -261,14 +261,28 @@ class SimulationResult:
             raise ValueError(f"{path}: simulation log missing or of the wrong shape")
         return cls(log, arrays.get("samples"), metadata)
 
-    def to_csv(self, path: str | Path) -> Path:
-        """Export the log as CSV with a header row (written atomically)."""
+    def to_csv(self, path: str | Path, columns=None) -> Path:
+        """Export the log as CSV with a header row (written atomically).
+
+        ``columns`` selects and orders log columns by name (all of :attr:`columns` by
+        default); for example ``("t", "y_q1", "y_q2", "tau1", "tau2")`` is what a robot's
+        controller logs: the measured angles and the torque. Values are written in full
+        precision (``repr``), so reading the file back gives the same floats.
+        """
+        names = tuple(self.columns) if columns is None else tuple(columns)
+        unknown = [c for c in names if c not in self.columns]
+        if unknown or not names:
+            raise ValueError(f"columns must be a non-empty selection of {list(self.columns)}, "
+                             f"got unknown {unknown}" if unknown else
+                             "columns must not be empty")
+        log = self.log if columns is None else self.log[:, [self.columns.index(c)
+                                                            for c in names]]
 
         def write(tmp: Path) -> None:
             with open(tmp, "w", newline="") as fh:
                 w = csv.writer(fh)
-                w.writerow(self.columns)
-                w.writerows(self.log.tolist())
+                w.writerow(names)
+                w.writerows(log.tolist())
 
         return atomic_write(path, write)
 
