@@ -11,6 +11,10 @@ from rehabgp.plotting import _pyplot, save_figure
 __all__ = ["control_figures", "emg_figure", "exercise_figures", "identification_figures",
            "safety_figure"]
 
+#: most points of a time series drawn in the torque figure of an identification (a
+#: 10-minute recording logged at 1 kHz is decimated; a figure shows no more anyway)
+MAX_POINTS = 50_000
+
 
 def identification_figures(outcome, out: Path, title: str) -> list[Path]:
     """Per output: true h, estimator samples and GP mean +- 2 sigma on the test set; torques."""
@@ -43,9 +47,10 @@ def identification_figures(outcome, out: Path, title: str) -> list[Path]:
     paths = [save_figure(fig, out / "identification.png")]
 
     r = outcome.result
+    step = max(1, len(r) // MAX_POINTS)
     fig, ax = plt.subplots(1, 1, figsize=(9, 3.5))
     for j in range(2):
-        ax.plot(r.t, r.tau[:, j], lw=0.8, label=f"tau{j + 1}")
+        ax.plot(r.t[::step], r.tau[::step, j], lw=0.8, label=f"tau{j + 1}")
     ax.set_xlabel("time [s]")
     ax.set_ylabel("torque [N m]")
     ax.set_title(f"{title}: applied torque during identification", fontsize=10)
