@@ -18,9 +18,11 @@ Usage::
     python benchmarks/bench_identify.py            # 600 s recording (about 1 minute)
     python benchmarks/bench_identify.py --T 60     # a shorter one
 
-The last line is ``identify_s=.. target_s=30 baseline_in_simulation_s=.. csv_rows=..
-nrmse_h1=.. nrmse_h2=..`` (NRMSE of the recorded GP against the true h on the in-simulation
-windows, which only a simulated recording allows).
+The last line is ``identify_s=.. identify_cpu_s=.. target_s=30 baseline_in_simulation_s=..
+csv_rows=.. nrmse_h1=.. nrmse_h2=..``: the faster of two runs' wall time, its CPU time (user +
+system of the process; on a shared, loaded host the wall time is inflated by the other
+processes, the CPU time is what the run itself costs), and the NRMSE of the recorded GP against
+the true h on the in-simulation windows (which only a simulated recording allows).
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import resource
 import subprocess
 import sys
 import tempfile
@@ -107,12 +110,17 @@ def main() -> None:
     env = {**os.environ}
     command = [sys.executable, "-m", "rehabgp.cli", "identify", str(recording), "--config",
                str(config), "--quiet", "--force"]
-    times = []
+    times, cpu = [], []
     for attempt in ("first", "second"):
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
         started = time.perf_counter()
         subprocess.run([*command, "--out", str(work / "out")], check=True, env=env)
         times.append(time.perf_counter() - started)
-        print(f"rehabgp identify, {attempt} run (fresh process): {times[-1]:.2f} s")
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+        cpu.append(after.ru_utime + after.ru_stime - before.ru_utime - before.ru_stime)
+        print(f"rehabgp identify, {attempt} run (fresh process): {times[-1]:.2f} s wall, "
+              f"{cpu[-1]:.2f} s CPU, load average {os.getloadavg()[0]:.1f} on "
+              f"{os.cpu_count()} cores")
     gp = SparseUniversalKriging.load(work / "out" / "gp.npz")
     H = sim.samples.H
     nrmse = np.sqrt(np.mean((gp.predict(sim.samples.X) - H) ** 2, axis=0)) / np.ptp(H, axis=0)
@@ -120,7 +128,8 @@ def main() -> None:
     verdict = "meets" if max(times) <= TARGET_S else "misses"
     print(f"{verdict} the {TARGET_S:g} s target (slowest run {max(times):.2f} s); "
           f"in-simulation baseline {baseline:.2f} s")
-    print(f"identify_s={best:.2f} target_s={TARGET_S:g} baseline_in_simulation_s={baseline:.2f} "
+    print(f"identify_s={best:.2f} identify_cpu_s={min(cpu):.2f} target_s={TARGET_S:g} "
+          f"baseline_in_simulation_s={baseline:.2f} "
           f"csv_rows={len(sim.result)} nrmse_h1={nrmse[0]:.3f} nrmse_h2={nrmse[1]:.3f}")
 
 
