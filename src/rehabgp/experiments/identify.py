@@ -168,9 +168,11 @@ def run_identify(prepared: PreparedRecording, cfg: dict, setup: Setup,
         results.append(res)
         parts.append(sampler.samples(res, discard_before="bound", features=features))
     samples = stack_samples(parts, features)
-    if len(samples) < 3:
-        raise RecordingError(f"{prepared.source}: {len(samples)} sample window(s) after the "
-                             f"estimator's convergence bound, too few to fit a GP")
+    try:
+        split_samples(len(samples), ident["test_fraction"], ident["split"], 0)
+    except ValueError as exc:
+        raise RecordingError(f"{prepared.source}: {len(samples)} sample windows after the "
+                             f"estimator's convergence bound of each segment: {exc}") from None
     estimator_seconds = time.perf_counter() - started
     gp = setup.gp
     train, test, mean, std, fit_seconds = fit_and_predict(gp, samples, cfg)
