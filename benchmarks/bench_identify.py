@@ -80,32 +80,45 @@ compensations = ["none", "gp"]   # gp_online needs the exact GP (a rule of the s
 """
 
 
+def make_recording(T: float, work: Path):
+    """Simulate the benchmark's configuration for ``T`` s with the in-simulation pipeline and
+    export its log as a robot's CSV into ``work``; returns ``(outcome, csv path, config path,
+    seconds of the pipeline)``."""
+    from rehabgp.experiments.identify import load_identify_config
+    from rehabgp.experiments.pipeline import run_identification
+
+    config = work / "identify.toml"
+    config.write_text(TOML.format(res=2 * math.pi / 2**16, T=T)
+                      + '[recording]\nq1 = "y_q1"\nq2 = "y_q2"\n')
+    cfg, _ = load_identify_config(config)
+    started = time.perf_counter()
+    sim = run_identification(cfg)
+    baseline = time.perf_counter() - started
+    recording = work / "recording.csv"
+    sim.result.to_csv(recording, columns=LOGGED)
+    return sim, recording, config, baseline
+
+
+def nrmse(sim, gp) -> np.ndarray:
+    """RMS error of ``gp`` against the true h on the in-simulation windows, over h's range."""
+    H = sim.samples.H
+    return np.sqrt(np.mean((gp.predict(sim.samples.X) - H) ** 2, axis=0)) / np.ptp(H, axis=0)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--T", type=float, default=600.0, help="recording length in s")
     args = parser.parse_args()
 
-    from rehabgp.experiments.identify import load_identify_config
-    from rehabgp.experiments.pipeline import run_identification
     from rehabgp.gp import SparseUniversalKriging
 
     work = Path(tempfile.mkdtemp(prefix="bench_identify_"))
-    config = work / "identify.toml"
-    config.write_text(TOML.format(res=2 * math.pi / 2**16, T=args.T)
-                      + '[recording]\nq1 = "y_q1"\nq2 = "y_q2"\n')
-    cfg, _ = load_identify_config(config)
-
     started = time.perf_counter()
-    sim = run_identification(cfg)
-    baseline = time.perf_counter() - started
+    sim, recording, config, baseline = make_recording(args.T, work)
     print(f"in-simulation pipeline ({args.T:g} s simulated, sparse GP on {len(sim.samples)} "
           f"windows): {baseline:.2f} s (GP fit {sim.timing['fit_seconds']:.2f} s)")
-
-    started = time.perf_counter()
-    recording = work / "recording.csv"
-    sim.result.to_csv(recording, columns=LOGGED)
     print(f"export to CSV ({len(sim.result)} rows, {recording.stat().st_size / 1e6:.0f} MB): "
-          f"{time.perf_counter() - started:.2f} s (not part of the target)")
+          f"{time.perf_counter() - started - baseline:.2f} s (not part of the target)")
 
     env = {**os.environ}
     command = [sys.executable, "-m", "rehabgp.cli", "identify", str(recording), "--config",
@@ -121,16 +134,14 @@ def main() -> None:
         print(f"rehabgp identify, {attempt} run (fresh process): {times[-1]:.2f} s wall, "
               f"{cpu[-1]:.2f} s CPU, load average {os.getloadavg()[0]:.1f} on "
               f"{os.cpu_count()} cores")
-    gp = SparseUniversalKriging.load(work / "out" / "gp.npz")
-    H = sim.samples.H
-    nrmse = np.sqrt(np.mean((gp.predict(sim.samples.X) - H) ** 2, axis=0)) / np.ptp(H, axis=0)
+    err = nrmse(sim, SparseUniversalKriging.load(work / "out" / "gp.npz"))
     best = min(times)
     verdict = "meets" if max(times) <= TARGET_S else "misses"
     print(f"{verdict} the {TARGET_S:g} s target (slowest run {max(times):.2f} s); "
           f"in-simulation baseline {baseline:.2f} s")
     print(f"identify_s={best:.2f} identify_cpu_s={min(cpu):.2f} target_s={TARGET_S:g} "
           f"baseline_in_simulation_s={baseline:.2f} "
-          f"csv_rows={len(sim.result)} nrmse_h1={nrmse[0]:.3f} nrmse_h2={nrmse[1]:.3f}")
+          f"csv_rows={len(sim.result)} nrmse_h1={err[0]:.3f} nrmse_h2={err[1]:.3f}")
 
 
 if __name__ == "__main__":

@@ -261,3 +261,26 @@ def test_csv_export_selects_columns_and_round_trips_floats(sim, csv_path):
     np.testing.assert_array_equal(table.columns["tau2"], sim.result.tau[:, 1])
     with pytest.raises(ValueError, match="unknown"):
         sim.result.to_csv(csv_path.with_name("x.csv"), columns=("t", "nope"))
+
+
+@pytest.mark.slow  # about half a minute of CPU: a 600 s run, its 600 000-row CSV, the identify
+def test_ten_minute_recording_with_the_sparse_gp(tmp_path):
+    """The benchmark's case, run for correctness (its speed is benchmarks/bench_identify.py's):
+    a 10-minute 1 kHz recording without rates, identified by the CLI with the sparse GP."""
+    from importlib.util import module_from_spec, spec_from_file_location
+    from pathlib import Path
+
+    path = Path(__file__).parents[2] / "benchmarks" / "bench_identify.py"
+    spec = spec_from_file_location("bench_identify", path)
+    bench = module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    sim, recording, config, _ = bench.make_recording(600.0, tmp_path)
+    out = tmp_path / "out"
+    assert main(["identify", str(recording), "--config", str(config), "--out", str(out),
+                 "--quiet"]) == 0
+    report = json.loads((out / "recording.json").read_text())
+    assert report["n_rows"] == 600_000 and len(report["segments"]) == 1
+    assert report["issues"] == [] and report["rates"]["source"] == "estimated"
+    gp = rg.gp.SparseUniversalKriging.load(out / "gp.npz")
+    assert gp.inducing_points_.shape[0] == 100
+    assert np.all(bench.nrmse(sim, gp) < 0.05)  # the friction identified from the recording
