@@ -6,7 +6,7 @@ Data flows one way: configuration -> :func:`simulate` (plant, estimator, control
 
 __version__ = "0.1.0"
 
-from rehabgp.control import FeedbackLinearization
+from rehabgp.control import Compensator, FeedbackLinearization
 from rehabgp.dynamics import SCENARIOS, Scenario, make_scenario
 from rehabgp.estimators import FiniteTimeEstimator, IdentificationSamples, IntegrateAndDump
 from rehabgp.gp import UniversalKriging
@@ -27,6 +27,7 @@ from rehabgp.sim import (
 __all__ = [
     "SCENARIOS",
     "AnalyticPlant",
+    "Compensator",
     "FeedbackLinearization",
     "FiniteTimeEstimator",
     "IdentificationSamples",

@@ -29,6 +29,7 @@ __all__ = [
     "FormatError",
     "atomic_write",
     "clean_stale_temporaries",
+    "container_format",
     "load_container",
     "rewrite_npz_deterministic",
     "save_container",
@@ -294,3 +295,30 @@ def load_container(path: str | Path, kind: str, max_version: int,
         raise FormatError(f"{path}: corrupt or unreadable file ({exc})") from None
     return metadata, arrays
 
+
+
+def container_format(path: str | Path) -> str | None:
+    """The format name in the header of a :func:`save_container` file, or None if it has no
+    header (another npz, for example a legacy format); checked as :func:`load_container`.
+
+    Raises
+    ------
+    FormatError
+        If the file is missing, not an npz, or its header is not a table.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FormatError(f"{path}: no such file")
+    try:
+        check_npz_members(path)
+        with np.load(path, allow_pickle=False) as data:
+            if "header" not in data.files:
+                return None
+            header = json.loads(str(data["header"]))
+    except FormatError:
+        raise
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError, KeyError) as exc:
+        raise FormatError(f"{path}: corrupt or unreadable file ({exc})") from None
+    if not isinstance(header, dict):
+        raise FormatError(f"{path}: not a rehabgp file (header is not a table)")
+    return header.get("format")

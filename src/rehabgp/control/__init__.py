@@ -11,11 +11,13 @@ from rehabgp.control.compensation import (
     OracleCompensation,
     make_compensation,
 )
+from rehabgp.control.compensator import Compensator, compensator_step
 from rehabgp.control.feedback_linearization import FeedbackLinearization, ZeroTorque
 
 __all__ = [
     "COMPENSATIONS",
     "GP_COMPENSATIONS",
+    "Compensator",
     "ConfidentGPCompensation",
     "EstimatorCompensation",
     "FeedbackLinearization",
@@ -24,5 +26,6 @@ __all__ = [
     "OnlineGPCompensation",
     "OracleCompensation",
     "ZeroTorque",
+    "compensator_step",
     "make_compensation",
 ]

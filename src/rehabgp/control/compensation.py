@@ -30,6 +30,9 @@ __all__ = [
     "NoCompensation",
     "OnlineGPCompensation",
     "OracleCompensation",
+    "check_features",
+    "confidence_weight",
+    "feature_value",
     "make_compensation",
     "noise_std",
 ]
@@ -54,13 +57,25 @@ def _oracle_value(t, y, est, h, p, s, out):  # pragma: no cover - compiled
 
 
 @njit(cache=True, error_model="numpy")
+def feature_value(code, t, q1, q2, qd1, qd2):  # pragma: no cover - compiled
+    """The GP input of feature ``code`` (the index in :data:`GP_FEATURES`)."""
+    if code == 0:
+        return t
+    if code == 1:
+        return q1
+    if code == 2:
+        return q2
+    return qd1 if code == 3 else qd2
+
+
+@njit(cache=True, error_model="numpy")
 def _gp_input(t, y, p, s):  # pragma: no cover - compiled
     """The tick's GP input written into the scratch ``s``; returns (z, work, mean, std) views."""
     feat = p.features
     d, nw = feat.shape[0], p.n_work
     z, work = s[:d], s[d:d + nw]
     for j in range(d):
-        z[j] = t if feat[j] == 0 else y[feat[j] - 1]
+        z[j] = feature_value(feat[j], t, y[0], y[1], y[2], y[3])
     return z, work, s[d + nw:d + nw + 2], s[d + nw + 2:d + nw + 4]
 
 
@@ -111,6 +126,19 @@ def _confident_value(t, y, est, h, p, s, out):  # pragma: no cover - compiled
     for j in range(2):
         out[j] = held[1 + j] * mean[j]
         out[2 + j] = held[3 + j]
+
+
+def check_features(features, name: str = "gp_features") -> tuple[str, ...]:
+    """``features`` checked: distinct names of :data:`GP_FEATURES`, at least one."""
+    if isinstance(features, str) or not hasattr(features, "__iter__"):
+        raise TypeError(f"{name} must be a sequence of names from {GP_FEATURES}, got "
+                        f"{describe(features)}")
+    features = tuple(features)
+    for f in features:
+        check_choice(f"{name} entry", f, GP_FEATURES)
+    if not features or len(set(features)) != len(features):
+        raise ValueError(f"{name} must be distinct names, got {features}")
+    return features
 
 
 class NoCompensation(Compensation):
@@ -168,11 +196,7 @@ class GPCompensation(Compensation):
     name = "gp"
 
     def __init__(self, gp, features=("t", "q1", "q2"), with_std: bool = False) -> None:
-        features = tuple(features)
-        for f in features:
-            check_choice("gp_features entry", f, GP_FEATURES)
-        if not features or len(set(features)) != len(features):
-            raise ValueError(f"gp_features must be distinct names, got {features}")
+        features = check_features(features)
         if gp is None:
             raise ValueError(f"compensation={self.name!r} needs a fitted gp")
         if not isinstance(with_std, bool | np.bool_):

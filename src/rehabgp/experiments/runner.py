@@ -16,6 +16,7 @@ from rehabgp import __version__
 from rehabgp._io import atomic_write, rewrite_npz_deterministic, save_container
 from rehabgp._outputs import check_output, output_transaction
 from rehabgp.control import GP_COMPENSATIONS
+from rehabgp.control.compensator import INFO_KEY, compensator_info
 from rehabgp.experiments.config import load_config
 from rehabgp.experiments.figures import (
     control_figures,
@@ -207,7 +208,10 @@ def _write_experiment(cfg: dict, setup, out: Path, quiet: bool) -> tuple[dict, d
                        "train": ident.train, "test": ident.test, "test_mean": ident.mean,
                        "test_std": ident.std})
         arrays.update({f"ident_{k}": v for k, v in _decimate(ident.result, 10).items()})
-        ident.gp.save(out / "gp.npz")
+        # what rehabgp.Compensator.load needs besides the model (docs/compensator.md)
+        info = compensator_info(cfg["identification"]["features"], setup.params,
+                                cfg["control"]["confidence"])
+        ident.gp.save(out / "gp.npz", info={INFO_KEY: info})
         # UniversalKriging.save stamps the zip with the current time and mode 0600
         rewrite_npz_deterministic(out / "gp.npz")
     if "control" in tasks:

@@ -10,7 +10,7 @@ callable from numba-compiled loops.
 from .base import MEMORY_LIMIT, FastPredictor
 from .kriging import UniversalKriging
 from .point import PointModel, point_mean, point_mean_std, point_workspace, predict_mean_point
-from .sparse import SparseUniversalKriging, make_gp
+from .sparse import SparseUniversalKriging, load_gp, make_gp
 from .trend import polynomial_basis
 
 __all__ = [
@@ -19,6 +19,7 @@ __all__ = [
     "PointModel",
     "SparseUniversalKriging",
     "UniversalKriging",
+    "load_gp",
     "make_gp",
     "point_mean",
     "point_mean_std",

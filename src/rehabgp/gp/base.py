@@ -8,6 +8,7 @@ validation of inputs and hyperparameters live here once.
 
 from __future__ import annotations
 
+import json
 import warnings
 from numbers import Integral
 
@@ -552,7 +553,7 @@ class KrigingBase:
             meta[k] = v
         return {"params": meta, "y1d": bool(self._y1d)}
 
-    def save(self, path):
+    def save(self, path, info: dict | None = None):
         """Save the fitted model to ``path`` (an npz container, exactly that name), atomically.
 
         The file holds the format name and version, the constructor arguments, the training data,
@@ -561,19 +562,45 @@ class KrigingBase:
         stored as None. Missing parent folders are created; the file is written to a temporary
         file in the same folder and moved into place.
 
+        Parameters
+        ----------
+        path : str or Path
+        info : dict, optional
+            JSON-serialisable description of how the model is meant to be used, stored in the
+            metadata and returned by :meth:`read_info` (the pipeline stores what
+            :class:`rehabgp.Compensator` needs: the GP's input features, the nominal robot
+            parameters and the confidence thresholds). Files without it stay readable.
+
         Raises
         ------
         ValueError
-            Unfitted model or callable trend (not serialisable).
+            Unfitted model, callable trend (not serialisable), or ``info`` not a JSON table.
         """
         self._check_fitted()
         if self._trend_code < 0:
             raise ValueError("save() needs a named trend; a callable trend cannot be saved")
+        meta = self._meta()
+        if info is not None:
+            if not isinstance(info, dict):
+                raise TypeError(f"info must be a dict, got {describe(info)}")
+            try:
+                meta["info"] = json.loads(json.dumps(info, allow_nan=False))
+            except (TypeError, ValueError) as exc:
+                raise ValueError(f"info must be JSON-serialisable: {exc}") from None
         arrays = {"X": self.X_train_, "Y": self.y_train_, "x_shift": self._x_shift,
                   "x_scale": self._x_scale, "y_shift": self._y_shift, "y_scale": self._y_scale,
                   "omega_s": self._omega_s, "lam": self._lam - self._jitter,
                   "log_likelihood": np.atleast_1d(self.log_likelihood_), **self._extra_arrays()}
-        return save_container(path, self._FORMAT, self._FORMAT_VERSION, self._meta(), arrays)
+        return save_container(path, self._FORMAT, self._FORMAT_VERSION, meta, arrays)
+
+    @classmethod
+    def read_info(cls, path) -> dict:
+        """The ``info`` table stored by :meth:`save` (empty if none was given)."""
+        meta, _ = cls._read(path)
+        info = meta.get("info", {})
+        if not isinstance(info, dict):
+            raise FormatError(f"{path}: the stored info is not a table")
+        return info
 
     @classmethod
     def load(cls, path):

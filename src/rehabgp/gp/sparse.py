@@ -27,13 +27,14 @@ import numpy as np
 from scipy import linalg
 from scipy.linalg import lapack
 
+from .._io import FormatError, container_format
 from .._validation import as_array, check_choice, check_int
 from .base import DEFAULT_NUGGET_BOUNDS, KrigingBase
 from .factor import cholesky_corr, concentrated, loglik
 from .kernels import corr_cross, grad_cross, wsqdist
 from .kriging import UniversalKriging
 
-__all__ = ["SparseUniversalKriging", "make_gp"]
+__all__ = ["SparseUniversalKriging", "load_gp", "make_gp"]
 
 FORMAT_NAME = "rehabgp.gp.SparseUniversalKriging"
 INDUCING = ("kmeans++", "random")
@@ -285,3 +286,22 @@ def make_gp(method: str = "exact", n_inducing: int = N_INDUCING, **common):
     return SparseUniversalKriging(n_inducing=check_int("n_inducing", n_inducing, low=1),
                                   **common)
 
+
+
+def load_gp(path):
+    """A model saved by ``save`` whichever class wrote it (exact or sparse), and its ``info``.
+
+    Returns ``(gp, info)``; ``info`` is the table given to ``save`` (empty if none).
+
+    Raises
+    ------
+    rehabgp._io.FormatError
+        (a ``ValueError``) The file is missing, corrupt or not a saved GP.
+    """
+    kind = container_format(path)
+    classes = {cls._FORMAT: cls for cls in (UniversalKriging, SparseUniversalKriging)}
+    if kind is not None and kind not in classes:
+        raise FormatError(f"{path}: expected a saved GP ({' or '.join(map(repr, classes))}), "
+                          f"got {kind!r}")
+    cls = classes.get(kind, UniversalKriging)  # no header: a legacy exact-model file
+    return cls.load(path), cls.read_info(path)

@@ -1,0 +1,390 @@
+"""A deployable GP compensator for a user's own controller (issue 14, points 4-5).
+
+``Compensator.load("gp.npz").step(t, q, qd)`` returns the torque to *add* to the user's
+torque, ``tau_comp = -M(q) c`` with ``c = w * mean`` the learned unknown dynamics h at
+(t, q, qd) (rad/s^2, ``w = 1`` in the "mean" mode, the confidence weight of
+:func:`~rehabgp.control.compensation.confidence_weight` in the "confident" mode) and ``M`` the
+nominal inertia matrix. It is the compensation term of the feedback linearisation
+``tau = M (u - p - c)`` (SPEC section 6): with the plant ``qdd = p + M^-1 tau + h``, adding
+``-M c`` cancels ``h`` where ``c = h``.
+
+Everything is evaluated by the compiled, allocation-free point predictor of
+:mod:`rehabgp.gp.point`; :func:`compensator_step` is the one kernel, callable from a user's
+numba loop with :attr:`Compensator.model`. The model's arrays are packed once into one
+read-only float64 array, so that the Python-level :meth:`Compensator.step` passes two arrays
+and four values to the compiled code (numba resolves the types of a named tuple of 20 arrays
+on every call from Python, which alone costs about 20 us).
+
+docs/compensator.md documents the API, the export format and the measured latencies.
+"""
+
+from __future__ import annotations
+
+import inspect
+import json
+import math
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+from numba import njit
+
+from rehabgp._io import FormatError, atomic_write, write_npz
+from rehabgp._validation import check_choice, describe
+from rehabgp.control.compensation import (
+    GP_FEATURES,
+    ConfidentGPCompensation,
+    check_features,
+    confidence_weight,
+    feature_value,
+    noise_std,
+)
+from rehabgp.gp.point import PointModel, point_mean, point_mean_std, point_workspace
+from rehabgp.gp.sparse import load_gp
+from rehabgp.gp.trend import TREND_CODES
+from rehabgp.robot import RobotParams
+from rehabgp.robot import kernels as K
+
+__all__ = ["EXPORT_FORMAT", "INFO_KEY", "MODES", "OUT_FIELDS", "Compensator",
+           "CompensatorModel", "compensator_info", "compensator_step"]
+
+#: the compensation laws: the GP mean, or the mean weighted by the GP's confidence
+MODES = ("mean", "confident")
+#: the entries of the ``out`` buffer of :func:`compensator_step`, in order
+OUT_FIELDS = ("tau1", "tau2", "std1", "std2", "mean1", "mean2", "w1", "w2")
+#: key of the compensator's table in the ``info`` of a saved GP (``gp.save(path, info=...)``)
+INFO_KEY = "compensator"
+#: name and version of :meth:`Compensator.export` files
+EXPORT_FORMAT, EXPORT_VERSION = "rehabgp.compensator", 1
+_INFO_FIELDS = ("features", "robot_params", "confidence")
+_DEFAULT_CONFIDENCE = (inspect.signature(ConfidentGPCompensation.__init__)
+                       .parameters["confidence"].default)
+_OUT = len(OUT_FIELDS)
+_HEADER = 8  # [1 (tag), m, d, p, m2, trend_code, confident, with_std]
+_TREND_NAMES = {v: k for k, v in TREND_CODES.items()}
+_UNITS = {"t": "s", "q1": "rad", "q2": "rad", "qd1": "rad/s", "qd2": "rad/s"}
+
+
+class CompensatorModel(NamedTuple):
+    """What :func:`compensator_step` evaluates (views of one read-only float64 array)."""
+
+    gp: PointModel  #: the GP's compiled point model (latent std)
+    features: np.ndarray  #: (d,) GP input codes: index in GP_FEATURES (as floats)
+    mv: np.ndarray  #: (8,) nominal robot model vector (RobotParams.packed)
+    s_min: np.ndarray  #: (2,) std at and below which the mean is applied in full (confident)
+    s_max: np.ndarray  #: (2,) std at and above which nothing is applied (confident)
+    flags: np.ndarray  #: (2,) [confident mode, with std] as 0.0 / 1.0
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def compensator_step(model, work, t, q1, q2, qd1, qd2, out):  # pragma: no cover - compiled
+    """The compensation torque at (t, q, qd), allocation-free; fills ``out`` (8,).
+
+    ``out = [tau1, tau2, std1, std2, mean1, mean2, w1, w2]``: ``tau = -M(q) (w * mean)`` in
+    N m is what to add to the controller's torque; ``mean`` and ``std`` (latent) are the GP's
+    prediction of h in rad/s^2 (std NaN without ``with_std``); ``w`` the weights (1 in the
+    "mean" mode). ``work`` is the buffer of :meth:`Compensator.workspace` (overwritten).
+    """
+    gp = model.gp
+    feat = model.features
+    d = feat.shape[0]
+    z, w = work[:d], work[d:]
+    for j in range(d):
+        z[j] = feature_value(feat[j], t, q1, q2, qd1, qd2)
+    std, mean = out[2:4], out[4:6]
+    if model.flags[1] != 0.0:
+        point_mean_std(gp, z, w, mean, std)
+    else:
+        point_mean(gp, z, w, mean)
+        std[0], std[1] = math.nan, math.nan
+    for j in range(2):
+        out[6 + j] = (confidence_weight(std[j], model.s_min[j], model.s_max[j])
+                      if model.flags[0] != 0.0 else 1.0)
+    m1, m2 = K.mass_times(model.mv, q2, out[6] * mean[0], out[7] * mean[1])
+    out[0], out[1] = -m1, -m2
+
+
+@njit(cache=True, nogil=True)
+def _unpack(mb):  # pragma: no cover - compiled
+    """The :class:`CompensatorModel` of views into the packed array ``mb`` (the one layout:
+    the header, then the PointModel fields in order, then the compensator's)."""
+    m, d, p, m2, n = int(mb[1]), int(mb[2]), int(mb[3]), int(mb[4]), 2
+    o = _HEADER
+    centers = mb[o:o + m * d].reshape((m, d))
+    o += m * d
+    x_shift, x_scale = mb[o:o + d], mb[o + d:o + 2 * d]
+    o += 2 * d
+    omega = mb[o:o + n * d].reshape((n, d))
+    o += n * d
+    alpha = mb[o:o + n * m].reshape((n, m))
+    o += n * m
+    beta = mb[o:o + n * p].reshape((n, p))
+    o += n * p
+    y_shift, y_scale = mb[o:o + n], mb[o + n:o + 2 * n]
+    o += 2 * n
+    L1 = mb[o:o + n * m * m].reshape((n, m, m))
+    o += n * m * m
+    L2 = mb[o:o + n * m2 * m2].reshape((n, m2, m2))
+    o += n * m2 * m2
+    c2 = mb[o:o + n]
+    o += n
+    Ft = mb[o:o + n * m * p].reshape((n, m, p))
+    o += n * m * p
+    G = mb[o:o + n * p * p].reshape((n, p, p))
+    o += n * p * p
+    sigma2, noise = mb[o:o + n], mb[o + n:o + 2 * n]
+    o += 2 * n
+    centers_t = mb[o:o + d * m].reshape((d, m))
+    o += d * m
+    gp = PointModel(centers, x_shift, x_scale, omega, alpha, beta, int(mb[5]), y_shift,
+                    y_scale, L1, L2, c2, Ft, G, sigma2, noise, centers_t)
+    return CompensatorModel(gp, mb[o:o + d], mb[o + d:o + d + 8], mb[o + d + 8:o + d + 10],
+                            mb[o + d + 10:o + d + 12], mb[6:8])
+
+
+@njit(cache=True, nogil=True)
+def _packed_step(mb, sb, t, q, qd):  # pragma: no cover - compiled
+    """:func:`compensator_step` on the packed model ``mb`` and state ``sb = [out, work]``."""
+    if len(q) != 2 or len(qd) != 2:
+        return False
+    compensator_step(_unpack(mb), sb[_OUT:], t, q[0], q[1], qd[0], qd[1], sb[:_OUT])
+    return True
+
+
+def compensator_info(features, params: RobotParams, confidence=_DEFAULT_CONFIDENCE) -> dict:
+    """The table a saved GP carries for :meth:`Compensator.load` (``info={INFO_KEY: ...}``).
+
+    ``features``: the GP's inputs in training order; ``params``: the nominal robot model the
+    torque is computed with; ``confidence``: ``(k_min, k_max)`` of the "confident" mode.
+    """
+    if not isinstance(params, RobotParams):
+        raise TypeError(f"params must be a RobotParams, got {describe(params)}")
+    return {"features": list(check_features(features, "features")),
+            "robot_params": params.to_dict(),
+            "confidence": list(ConfidentGPCompensation.check_confidence(confidence))}
+
+
+class Compensator:
+    """GP compensation torque for a user's controller, evaluated allocation-free.
+
+    ``step(t, q, qd)`` returns ``(tau_comp, std)``: ``tau_comp`` (2,) in N m, to be *added*
+    to the controller's torque, is ``-M(q) (w * mean)`` with ``mean`` the GP's prediction of
+    the unknown dynamics h (rad/s^2) at the GP inputs ``features`` of (t, q, qd), ``M`` the
+    nominal inertia matrix of ``params`` and ``w`` 1 ("mean" mode) or the per-joint confidence
+    weight ``clip((s_max - std) / (s_max - s_min), 0, 1)`` ("confident" mode, the law of
+    :class:`~rehabgp.control.compensation.ConfidentGPCompensation`, here with the std of every
+    call); ``std`` (2,) is the GP's latent predictive std of h in rad/s^2. Everything is
+    checked here, once; ``step`` only checks that q and qd have two entries.
+
+    Not thread-safe per instance: ``step`` writes the instance's buffers, and the two arrays
+    it returns are those buffers (overwritten by the next call; copy them to keep them). The
+    compiled code releases the GIL, so instances in different threads run concurrently: use
+    one per thread (:meth:`copy` shares the read-only model and gives new buffers).
+
+    Parameters
+    ----------
+    gp : UniversalKriging or SparseUniversalKriging
+        Fitted two-output GP of h (named trend).
+    features : sequence of str
+        The GP's inputs from ``("t", "q1", "q2", "qd1", "qd2")`` in training order.
+    params : RobotParams
+        Nominal robot model for ``M(q)``.
+    mode : {"mean", "confident"}
+    confidence : (float, float)
+        ``(k_min, k_max)``, ``0 <= k_min < k_max``: ``s_min, s_max`` in units of the noise
+        std of the GP's training targets (``noise_std``), as in ``gp_confident``.
+    with_std : bool
+        Evaluate the std (O(m^2) sparse, O(n^2) exact); without it ``std`` is NaN, which the
+        "confident" mode does not allow.
+    """
+
+    def __init__(self, gp, features=("t", "q1", "q2"), params: RobotParams | None = None,
+                 mode: str = "mean", confidence=_DEFAULT_CONFIDENCE,
+                 with_std: bool = True) -> None:
+        if not hasattr(gp, "point_model"):
+            raise TypeError(f"gp must be a fitted UniversalKriging or SparseUniversalKriging, "
+                            f"got {describe(gp)}")
+        info = compensator_info(features, params, confidence)
+        self.mode = check_choice("mode", mode, MODES)
+        if not isinstance(with_std, bool | np.bool_):
+            raise TypeError(f"with_std must be a bool, got {describe(with_std)}")
+        if self.mode == "confident" and not with_std:
+            raise ValueError("mode='confident' needs with_std=True (the weight is a function "
+                             "of the std)")
+        pm = gp.point_model()
+        d, n_out = pm.centers.shape[1], pm.alpha.shape[0]
+        if n_out != 2:
+            raise ValueError(f"gp must have 2 outputs (h of joints 1 and 2), got {n_out}")
+        if d != len(info["features"]):
+            raise ValueError(f"gp was trained on {d} input(s) but features has "
+                             f"{len(info['features'])}: {tuple(info['features'])}")
+        self.gp, self.params, self.with_std = gp, params, bool(with_std)
+        self.features = tuple(info["features"])
+        self.confidence = tuple(info["confidence"])
+        sn = noise_std(gp)
+        self.s_min_, self.s_max_ = self.confidence[0] * sn, self.confidence[1] * sn
+        self._mb = self._pack(pm)
+        self._model = _unpack(self._mb)
+        for name, want, got in zip(PointModel._fields, pm, self._model.gp):
+            if not np.array_equal(want, got) or np.shape(want) != np.shape(got):
+                raise AssertionError(f"packing of PointModel.{name} is inconsistent")
+        self._new_buffers()
+
+    def _pack(self, pm: PointModel) -> np.ndarray:
+        m, d = pm.centers.shape
+        head = [1.0, m, d, pm.beta.shape[1], pm.L2.shape[1], pm.trend_code,
+                float(self.mode == "confident"), float(self.with_std)]
+        codes = [float(GP_FEATURES.index(f)) for f in self.features]
+        parts = [np.asarray(head, float)]
+        parts += [np.ravel(a) for name, a in zip(PointModel._fields, pm) if name != "trend_code"]
+        parts += [np.asarray(codes), self.params.packed(), self.s_min_, self.s_max_]
+        mb = np.ascontiguousarray(np.concatenate(parts))
+        if not np.all(np.isfinite(mb)):
+            raise ValueError("the GP's arrays are not finite")
+        mb.flags.writeable = False
+        return mb
+
+    def _new_buffers(self) -> None:
+        d = len(self.features)
+        self._sb = np.zeros(_OUT + d + point_workspace(self._model.gp).shape[0])
+        self._result = (self._sb[0:2], self._sb[2:4])
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def load(cls, path, *, features=None, params: RobotParams | None = None,
+             mode: str = "mean", confidence=None, with_std: bool = True) -> Compensator:
+        """A compensator from a saved GP (``gp.npz`` of the pipeline, or any ``gp.save``).
+
+        ``features``, ``params`` and ``confidence`` default to those stored in the file's
+        ``info`` (the pipeline stores them; see :func:`compensator_info`). Given ``features``
+        must equal the stored ones; given ``params`` replace the stored nominal model (for
+        example a calibrated one). A file without them (saved without ``info``) needs
+        ``features`` and ``params``.
+
+        Raises
+        ------
+        rehabgp._io.FormatError
+            Missing, corrupt or foreign file, or a malformed compensator table.
+        ValueError, TypeError
+            Arguments (or what the file stores) that the constructor rejects.
+        """
+        gp, info = load_gp(path)
+        stored = info.get(INFO_KEY, {})
+        if not isinstance(stored, dict) or set(stored) - set(_INFO_FIELDS):
+            raise FormatError(f"{path}: malformed {INFO_KEY!r} info (expected a table with "
+                              f"{', '.join(_INFO_FIELDS)}), got {describe(stored)}")
+        if features is None:
+            features = stored.get("features")
+            if features is None:
+                raise ValueError(f"{path} does not store the GP's input features: pass "
+                                 f"features=... (names from {GP_FEATURES})")
+        elif "features" in stored and tuple(features) != tuple(stored["features"]):
+            raise ValueError(f"features {tuple(features)} differ from those the GP in {path} "
+                             f"was trained on: {tuple(stored['features'])}")
+        if params is None:
+            if "robot_params" not in stored:
+                raise ValueError(f"{path} does not store the nominal robot parameters: pass "
+                                 f"params=RobotParams(...)")
+            try:
+                params = RobotParams.from_dict(stored["robot_params"])
+            except (TypeError, ValueError) as exc:
+                raise FormatError(f"{path}: stored robot_params are invalid: {exc}") from None
+        if confidence is None:
+            confidence = stored.get("confidence", _DEFAULT_CONFIDENCE)
+        return cls(gp, features, params, mode, confidence, with_std)
+
+    def copy(self) -> Compensator:
+        """The same compensator with its own buffers (shares the read-only model): one per
+        thread."""
+        other = object.__new__(type(self))
+        other.__dict__.update(self.__dict__)
+        other._new_buffers()
+        return other
+
+    # ------------------------------------------------------------------ evaluation
+    def step(self, t, q, qd):
+        """``(tau_comp, std)`` at time ``t`` (s) and measured ``q`` (rad), ``qd`` (rad/s).
+
+        ``q`` and ``qd``: float64 arrays of shape (2,) or tuples of two floats. Returns two
+        views (2,) of this instance's buffer, overwritten by the next call: the torque to add
+        (N m) and the latent std of h (rad/s^2; NaN without ``with_std``). The full result of
+        the call is :attr:`out`.
+        """
+        if not _packed_step(self._mb, self._sb, t, q, qd):
+            raise ValueError(f"q and qd must have 2 entries, got {len(q)} and {len(qd)}")
+        return self._result
+
+    @property
+    def out(self) -> np.ndarray:
+        """The last call's ``[tau1, tau2, std1, std2, mean1, mean2, w1, w2]`` (a view)."""
+        return self._sb[:_OUT]
+
+    @property
+    def model(self) -> CompensatorModel:
+        """The :class:`CompensatorModel` for :func:`compensator_step` in a numba loop."""
+        return self._model
+
+    @property
+    def kernel(self):
+        """:func:`compensator_step`, the compiled kernel (``kernel(model, work, t, q1, q2,
+        qd1, qd2, out)``)."""
+        return compensator_step
+
+    def workspace(self) -> tuple[np.ndarray, np.ndarray]:
+        """New ``(work, out)`` buffers for :func:`compensator_step` with :attr:`model`."""
+        return np.zeros(self._sb.shape[0] - _OUT), np.zeros(_OUT)
+
+    def __repr__(self) -> str:
+        return (f"Compensator({type(self.gp).__name__}, features={self.features}, "
+                f"mode={self.mode!r}, with_std={self.with_std})")
+
+    # ------------------------------------------------------------------ export
+    def export_dict(self) -> dict:
+        """The parameters as documented in docs/compensator.md (arrays as ndarrays)."""
+        gp = self._model.gp
+        d = len(self.features)
+        return {
+            "format": EXPORT_FORMAT, "format_version": EXPORT_VERSION,
+            "model": "sparse" if gp.L2.shape[1] else "exact",
+            "kernel": "squared_exponential", "trend": _TREND_NAMES[gp.trend_code],
+            "mode": self.mode, "with_std": self.with_std, "features": list(self.features),
+            "units": {"inputs": [_UNITS[f] for f in self.features], "h": "rad/s^2",
+                      "tau": "N m"},
+            "n_outputs": 2, "n_inputs": d, "n_centers": gp.centers.shape[0],
+            "n_trend": gp.beta.shape[1],
+            "robot_params": self.params.to_dict(),
+            "mass_theta": self.params.theta()[:3],
+            **{k: np.array(getattr(gp, k)) for k in ("centers", "x_shift", "x_scale", "omega",
+                                                     "alpha", "beta", "y_shift", "y_scale",
+                                                     "sigma2", "noise", "c2", "L1", "L2", "Ft",
+                                                     "G")},
+            "s_min": np.array(self.s_min_), "s_max": np.array(self.s_max_),
+        }
+
+    def export(self, path) -> Path:
+        """Write the parameters to ``path`` (``.json`` or ``.npz``), atomically.
+
+        The layout is documented in docs/compensator.md: enough for a C or C++ controller to
+        evaluate the mean, the std and the torque. JSON keeps every float exactly (shortest
+        round-trip repr); the npz holds each array as a member and the other fields as UTF-8
+        JSON in the uint8 member ``header``.
+        """
+        path = Path(path)
+        suffix = path.suffix.lower()
+        if suffix not in (".json", ".npz"):
+            raise ValueError(f"path must end in .json or .npz, got {str(path)!r}")
+        doc = self.export_dict()
+        arrays = {k: v for k, v in doc.items() if isinstance(v, np.ndarray)}
+        if suffix == ".json":
+            text = json.dumps({k: (v.tolist() if isinstance(v, np.ndarray) else v)
+                               for k, v in doc.items()}, allow_nan=False)
+            return atomic_write(path, lambda tmp: tmp.write_text(text + "\n"))
+        head = {k: v for k, v in doc.items() if k not in arrays}
+        payload = {"header": np.frombuffer(json.dumps(head).encode(), dtype=np.uint8),
+                   **arrays}
+
+        def write(tmp: Path) -> None:
+            with open(tmp, "wb") as fh:
+                write_npz(fh, payload)
+
+        return atomic_write(path, write)
