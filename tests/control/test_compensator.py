@@ -355,3 +355,28 @@ def test_json_export_is_exact(gp, tmp_path):
     for k, v in b.items():
         if isinstance(v, np.ndarray):
             np.testing.assert_array_equal(a[k].reshape(v.shape), v)
+
+
+@pytest.mark.slow
+def test_udp_example_runs(tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    X, Y = _data(120)
+    X[:, 1:] *= 0.2  # (t, q1, q2): the example's GP inputs
+    gp = SparseUniversalKriging(n_inducing=20, n_restarts=0, random_state=0).fit(X, Y)
+    path = tmp_path / "gp.npz"
+    gp.save(path, info={INFO_KEY: compensator_info(("t", "q1", "q2"), PARAMS)})
+    script = Path(__file__).parents[2] / "examples" / "udp_compensator.py"
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
+    out = subprocess.run([sys.executable, str(script), str(path), "--seconds", "0.3",
+                          "--rate", "500", "--mode", "confident"], capture_output=True,
+                         text=True, timeout=300, env=env, cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    lines = out.stdout.splitlines()
+    assert "150 ticks at 500 Hz over UDP on 127.0.0.1" in out.stdout
+    for what in ("compute (FL + step)", "UDP round trip", "tick lateness"):
+        line = next(x for x in lines if x.strip().startswith(what))
+        assert "median" in line and "p99" in line and "nan" not in line
+    assert "mode='confident'" in out.stdout

@@ -130,6 +130,25 @@ def test_own_run_outputs(own_run):
         assert png.read_bytes()[:8] == PNG_MAGIC
 
 
+def test_gp_npz_loads_as_a_compensator(own_run):
+    import rehabgp as rg
+    from rehabgp.gp import load_gp
+
+    _, out = own_run
+    config = json.loads((out / "config.json").read_text())
+    comp = rg.Compensator.load(out / "gp.npz")
+    assert list(comp.features) == config["identification"]["features"]
+    assert comp.params == rg.RobotParams.default()  # the nominal model: [robot] preset
+    assert list(comp.confidence) == config["control"]["confidence"]
+    gp, _ = load_gp(out / "gp.npz")
+    comp.step(1.0, (0.05, -0.02), (0.1, 0.0))
+    values = dict(zip(("t", "q1", "q2", "qd1", "qd2"), (1.0, 0.05, -0.02, 0.1, 0.0)))
+    X = np.array([[values[f] for f in comp.features]])
+    mean, std = gp.predict(X, return_std=True)
+    np.testing.assert_allclose(comp.out[4:6], mean[0], rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(comp.out[2:4], std[0], rtol=1e-7, atol=1e-12)
+
+
 def test_forecast_split_tests_on_the_last_windows(own_run):
     _, out = own_run
     meta, arrays = load_container(out / "data.npz", "rehabgp.experiment", 1)
