@@ -83,7 +83,7 @@ def per_call(fn, args, calls):
 
 @numba.njit
 def _kernel_loop(model, work, out, t, q, qd, reps):
-    for r in range(reps):
+    for _ in range(reps):
         for i in range(t.shape[0]):
             compensator_step(model, work, t[i], q[i, 0], q[i, 1], qd[i, 0], qd[i, 1], out)
 

@@ -3,11 +3,12 @@
 The stand-in robot is another process on 127.0.0.1: for every torque packet it integrates the
 plant (rehabgp's robot model plus the paper's eq. 35 as the unknown dynamics, RK4 at 10 kHz)
 over one control period and answers with the new state. The controller runs at ``--rate``
-Hz on a wall-clock schedule (a tick that overruns its period is counted, and the loop resumes
-at the next free slot; the robot is lockstep, one period per packet): at each tick it applies the feedback linearisation of the nominal
-model *without* compensation plus ``Compensator.step``'s torque, sends it and waits for the
-state. It reports the compute time of the step, the UDP round trip and the tick's wake-up
-lateness against its schedule (jitter), as percentiles, the overruns and the tracking error.
+Hz on a wall-clock schedule (a tick that overruns its period is counted, and the loop
+resumes at the next free slot; the robot is lockstep, one period per packet): each tick
+applies the feedback linearisation of the nominal model *without* compensation plus
+``Compensator.step``'s torque, sends it and waits for the state. It reports the compute time
+of the step, the UDP round trip and the tick's wake-up lateness against its schedule
+(jitter), as percentiles, the overruns and the tracking error.
 
     python examples/udp_compensator.py                  # fits a small sparse GP first
     python examples/udp_compensator.py gp.npz --seconds 5 --rate 1000
@@ -106,7 +107,7 @@ def control(comp, seconds: float, rate: float, port: int, compensate: bool = Tru
     period = 1.0 / rate
     ref = rg.paper_reference()
     coeffs, mv = ref.coeffs(), comp.params.packed()
-    n_ticks = int(round(seconds * rate))
+    n_ticks = round(seconds * rate)
     compute, rtt, late = (np.empty(n_ticks) for _ in range(3))
     log = np.empty((n_ticks, 3))  # t, q1, q2 after each tick
     x, t = np.zeros(4), 0.0
@@ -132,7 +133,7 @@ def control(comp, seconds: float, rate: float, port: int, compensate: bool = Tru
             s0 = clock()
             compute[k] = s0 - c0
             sock.send(TORQUE.pack(k, tau1, tau2))
-            tick, t, *state = STATE.unpack(sock.recv(64))
+            _, t, *state = STATE.unpack(sock.recv(64))
             rtt[k] = clock() - s0
             x[:] = state
             log[k] = t, x[0], x[1]

@@ -4,6 +4,7 @@ evaluated by an independent NumPy implementation of docs/compensator.md."""
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import threading
@@ -80,7 +81,7 @@ def test_tuples_and_without_std(gp):
     comp = rg.Compensator(gp, FEATURES, PARAMS, with_std=False)
     t, q, qd, X = _points(5)
     for i in range(t.size):
-        tau, s = comp.step(float(t[i]), tuple(q[i]), tuple(qd[i]))
+        _, s = comp.step(float(t[i]), tuple(q[i]), tuple(qd[i]))
         assert np.all(np.isnan(s))
         np.testing.assert_allclose(comp.out[4:6], gp.predict(X[i:i + 1])[0], rtol=1e-9)
 
@@ -95,6 +96,7 @@ def test_confident_mode_is_the_gp_confident_law(gp):
     assert np.any(w == 0) and np.any(w == 1) and np.any((w > 0) & (w < 1))
     for i in range(t.size):
         tau, s = comp.step(t[i], q[i], qd[i])
+        np.testing.assert_allclose(s, std[i], rtol=1e-7, atol=1e-12)
         np.testing.assert_allclose(comp.out[6:8], w[i], rtol=1e-7, atol=1e-9)
         np.testing.assert_allclose(tau, -_mass(q[i, 1]) @ (w[i] * comp.out[4:6]),
                                    rtol=1e-7, atol=1e-9)
@@ -158,7 +160,7 @@ def test_allocation_free(gp):
         if not was_enabled:
             _nrt_python.memsys_disable_stats()
     d = [(b.alloc - a.alloc, b.free - a.free, b.mi_alloc - a.mi_alloc)
-         for a, b in zip(counts, counts[1:])]
+         for a, b in itertools.pairwise(counts)]
     assert d[0] == d[1]  # 1 call or 400 calls of the kernel: the same (argument wrapping)
     assert d[2] == (4 * t.size,) * 3 and d[3] == (2 * t.size,) * 3
     # and the Python side does not accumulate memory over many calls

@@ -112,16 +112,38 @@ def _mean_one(model, j, z, zs, kv, b):  # pragma: no cover - compiled
 def _lower_solve_sq(T, j, x):  # pragma: no cover - compiled
     """Solve ``T[j] y = x`` in place (``T[j]`` lower triangular); return ``y^T y``.
 
-    fastmath lets the inner dot product vectorise (reassociation only; round-off level).
+    Four rows at a time: their dot products with the solved part share one pass over it
+    (four independent reductions instead of one chain per row), then the 4x4 diagonal block
+    is substituted. fastmath lets the inner loop vectorise (reassociation only; round-off
+    level). Measured 15-20 % faster than row by row at m = 100.
     """
+    n = x.shape[0]
     acc = 0.0
-    for i in range(x.shape[0]):
+    i = 0
+    while i + 3 < n:
+        s0, s1, s2, s3 = x[i], x[i + 1], x[i + 2], x[i + 3]
+        for k in range(i):
+            xk = x[k]
+            s0 -= T[j, i, k] * xk
+            s1 -= T[j, i + 1, k] * xk
+            s2 -= T[j, i + 2, k] * xk
+            s3 -= T[j, i + 3, k] * xk
+        a = s0 / T[j, i, i]
+        b = (s1 - T[j, i + 1, i] * a) / T[j, i + 1, i + 1]
+        c = (s2 - T[j, i + 2, i] * a - T[j, i + 2, i + 1] * b) / T[j, i + 2, i + 2]
+        d = (s3 - T[j, i + 3, i] * a - T[j, i + 3, i + 1] * b
+             - T[j, i + 3, i + 2] * c) / T[j, i + 3, i + 3]
+        x[i], x[i + 1], x[i + 2], x[i + 3] = a, b, c, d
+        acc += a * a + b * b + c * c + d * d
+        i += 4
+    while i < n:
         s = x[i]
         for k in range(i):
             s -= T[j, i, k] * x[k]
         s /= T[j, i, i]
         x[i] = s
         acc += s * s
+        i += 1
     return acc
 
 
