@@ -14,8 +14,9 @@ points inside the data: ``Compensator.step(t, q, qd)`` from Python with mean and
 "confident" mode, so the std is used), ``calls`` calls per model (default 10^5), and
 scikit-learn's ``predict(x, return_std=True)`` on one point, ``baseline_calls`` calls (default
 10^4: it is about 100 times slower). Also printed: the same kernel called from a numba loop
-(``compensator_step``; no Python in between), as the floor of the Python call. BLAS runs on
-one thread for every method.
+(``compensator_step``; no Python in between; best of 5 loops over the 1000 points, mean per
+call), as the floor of the Python call, and the exact model's "mean" mode without the std.
+BLAS runs on one thread for every method.
 
 Usage::
 
@@ -125,21 +126,26 @@ def main(argv=None):
                                         random_state=0).fit(X, Y)
         skl = sklearn_fixed(exact, X, Y)
         fit_s = time.perf_counter() - started
+        step_args = [(float(tq[i]), qq[i], qdq[i]) for i in range(tq.size)]
+        cases = {  # name: (label, compensator)
+            "exact": (f"Compensator.step exact n={N}",
+                      rg.Compensator(exact, FEATURES, params, mode="confident")),
+            "exact_mean": ("  the same, mean only (no std)",
+                           rg.Compensator(exact, FEATURES, params, with_std=False)),
+            "sparse": (f"Compensator.step sparse m={M_SPARSE}",
+                       rg.Compensator(sparse, FEATURES, params, mode="confident")),
+        }
         results = {}
-        for name, gp in (("exact", exact), ("sparse", sparse)):
-            comp = rg.Compensator(gp, FEATURES, params, mode="confident")
-            step_args = [(float(tq[i]), qq[i], qdq[i]) for i in range(tq.size)]
+        for name, (label, comp) in cases.items():
             # the step is the model's prediction (checked on the query points)
-            mean, std = gp.predict(Xq[:50], return_std=True)
+            mean, std = comp.gp.predict(Xq[:50], return_std=True)
             for i in range(50):
                 comp.step(*step_args[i])
                 assert np.allclose(comp.out[4:6], mean[i], rtol=1e-8, atol=1e-10)
-                assert np.allclose(comp.out[2:4], std[i], rtol=1e-6, atol=1e-10)
-            lat = per_call(comp.step, step_args, args.calls)
-            results[name] = stats(lat)
+                assert not comp.with_std or np.allclose(comp.out[2:4], std[i], rtol=1e-6,
+                                                        atol=1e-10)
+            results[name] = stats(per_call(comp.step, step_args, args.calls))
             k = kernel_us(comp, tq, qq, qdq, reps=2 if name == "exact" else 20)
-            label = (f"Compensator.step exact n={N}" if name == "exact"
-                     else f"Compensator.step sparse m={M_SPARSE}")
             print(f"{label:34s}" + "".join(f"{v:9.2f}" for v in results[name]) + f"{k:12.2f}")
         sk_args = [(Xq[i:i + 1],) for i in range(tq.size)]
         lat = per_call(lambda x: skl.predict(x, return_std=True), sk_args, args.baseline_calls)
