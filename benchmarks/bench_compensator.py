@@ -14,8 +14,8 @@ points inside the data: ``Compensator.step(t, q, qd)`` from Python with mean and
 "confident" mode, so the std is used), ``calls`` calls per model (default 10^5), and
 scikit-learn's ``predict(x, return_std=True)`` on one point, ``baseline_calls`` calls (default
 10^4: it is about 100 times slower). Also printed: the same kernel called from a numba loop
-(``compensator_step``; no Python in between; best of 5 loops over the 1000 points, mean per
-call), as the floor of the Python call, and the exact model's "mean" mode without the std.
+(``compensator_step``; no Python in between; the fastest of 200 timed chunks of 100 calls,
+per call), as the floor of the Python call, and the exact model's "mean" mode without the std.
 BLAS runs on one thread for every method.
 
 Usage::
@@ -83,21 +83,23 @@ def per_call(fn, args, calls):
 
 
 @numba.njit
-def _kernel_loop(model, work, out, t, q, qd, reps):
-    for _ in range(reps):
-        for i in range(t.shape[0]):
-            compensator_step(model, work, t[i], q[i, 0], q[i, 1], qd[i, 0], qd[i, 1], out)
+def _kernel_loop(model, work, out, t, q, qd):
+    for i in range(t.shape[0]):
+        compensator_step(model, work, t[i], q[i, 0], q[i, 1], qd[i, 0], qd[i, 1], out)
 
 
-def kernel_us(comp, t, q, qd, reps=20):
-    """Best of 5 of the mean per-call time of the kernel inside a numba loop (us)."""
+def kernel_us(comp, t, q, qd, chunk=100, repeats=200):
+    """The kernel inside a numba loop: the fastest of ``repeats`` timed chunks of ``chunk``
+    calls, per call (us); short chunks, so that some run without being preempted."""
     work, out = comp.workspace()
-    _kernel_loop(comp.model, work, out, t, q, qd, 1)
+    _kernel_loop(comp.model, work, out, t[:chunk], q[:chunk], qd[:chunk])
     best = np.inf
-    for _ in range(5):
+    for r in range(repeats):
+        i = (r * chunk) % (t.size - chunk + 1)
+        args = (t[i:i + chunk], q[i:i + chunk], qd[i:i + chunk])
         t0 = time.perf_counter()
-        _kernel_loop(comp.model, work, out, t, q, qd, reps)
-        best = min(best, (time.perf_counter() - t0) / (reps * t.size))
+        _kernel_loop(comp.model, work, out, *args)
+        best = min(best, (time.perf_counter() - t0) / chunk)
     return best * 1e6
 
 
@@ -118,7 +120,7 @@ def main(argv=None):
     params = rg.RobotParams.default()
     print(f"n = {N}, d = 3, 2 outputs; sparse m = {M_SPARSE}; step: {args.calls} calls, "
           f"scikit-learn: {args.baseline_calls} calls; latencies in us")
-    print(f"{'model':34s}{'median':>9s}{'p99':>9s}{'p99.9':>9s}{'numba loop':>12s}")
+    print(f"{'model':34s}{'median':>9s}{'p99':>9s}{'p99.9':>9s}{'numba (min)':>12s}")
     with threadpool_limits(1):
         started = time.perf_counter()
         exact = UniversalKriging(n_restarts=0, random_state=0).fit(X, Y)
@@ -145,7 +147,7 @@ def main(argv=None):
                 assert not comp.with_std or np.allclose(comp.out[2:4], std[i], rtol=1e-6,
                                                         atol=1e-10)
             results[name] = stats(per_call(comp.step, step_args, args.calls))
-            k = kernel_us(comp, tq, qq, qdq, reps=2 if name == "exact" else 20)
+            k = kernel_us(comp, tq, qq, qdq, repeats=20 if name == "exact" else 200)
             print(f"{label:34s}" + "".join(f"{v:9.2f}" for v in results[name]) + f"{k:12.2f}")
         sk_args = [(Xq[i:i + 1],) for i in range(tq.size)]
         lat = per_call(lambda x: skl.predict(x, return_std=True), sk_args, args.baseline_calls)
