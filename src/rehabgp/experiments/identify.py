@@ -198,7 +198,7 @@ def _write_identify(plan: IdentifyPlan, out: Path) -> dict:
     cfg = plan.cfg
     title = cfg["experiment"]["name"]
     ident = run_identify(plan.prepared, cfg, plan.setup, plan.sampler)
-    arrays = write_identification(ident, out)
+    arrays = write_identification(ident, out, cfg, plan.setup.params)
     for k in ("ident_q", "ident_qd", "ident_h"):  # the truth a recording does not have
         arrays.pop(k)
     arrays["ident_y"] = ident.result.y[::10]

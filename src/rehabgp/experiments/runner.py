@@ -16,6 +16,7 @@ from rehabgp import __version__
 from rehabgp._io import atomic_write, rewrite_npz_deterministic, save_container
 from rehabgp._outputs import check_output, output_transaction
 from rehabgp.control import GP_COMPENSATIONS
+from rehabgp.control.compensator import INFO_KEY, compensator_info
 from rehabgp.experiments.config import load_config
 from rehabgp.experiments.figures import (
     control_figures,
@@ -96,15 +97,19 @@ def _decimate(res, every: int) -> dict:
             "tau": res.tau[::every], "h": res.h[::every], "h_hat": res.h_hat[::every]}
 
 
-def write_identification(ident, out: Path) -> dict:
-    """Save an identification's GP as ``out/gp.npz`` (deterministic bytes); return its arrays
-    for ``data.npz``: samples, split, test predictions and the run decimated by 10."""
+def write_identification(ident, out: Path, cfg: dict, params) -> dict:
+    """Save an identification's GP as ``out/gp.npz`` (deterministic bytes, with what
+    :meth:`rehabgp.Compensator.load` needs besides the model: features, the nominal robot
+    ``params`` and the confidence thresholds of ``cfg``); return its arrays for ``data.npz``:
+    samples, split, test predictions and the run decimated by 10."""
     s = ident.samples
     arrays = {"samples_t": s.t, "samples_X": s.X, "samples_Y": s.Y, "samples_H": s.H,
               "train": ident.train, "test": ident.test, "test_mean": ident.mean,
               "test_std": ident.std}
     arrays.update({f"ident_{k}": v for k, v in _decimate(ident.result, 10).items()})
-    ident.gp.save(out / "gp.npz")
+    info = compensator_info(cfg["identification"]["features"], params,
+                            cfg["control"]["confidence"])
+    ident.gp.save(out / "gp.npz", info={INFO_KEY: info})
     # UniversalKriging.save stamps the zip with the current time and mode 0600
     rewrite_npz_deterministic(out / "gp.npz")
     return arrays
@@ -222,7 +227,7 @@ def _write_experiment(cfg: dict, setup, out: Path, quiet: bool) -> tuple[dict, d
         ident = run_identification(cfg, setup, progress=progress)
         metrics.update(ident.metrics)
         timing.update(ident.timing)
-        arrays.update(write_identification(ident, out))
+        arrays.update(write_identification(ident, out, cfg, setup.params))
     if "control" in tasks:
         control = run_control(cfg, ident.gp if ident else None, setup, progress=progress)
         metrics.update(control.metrics)
