@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import copy
+import pickle
+
 import numpy as np
 import pytest
 from gp_helpers import design, smooth3d
@@ -15,7 +18,7 @@ from rehabgp.gp import (
     point_mean_std,
     point_workspace,
 )
-from rehabgp.gp.factor import backward_solve, chol_drop_leading, forward_solve
+from rehabgp.gp.factor import backward_solve, chol_drop_leading, forward_solve, packed_size
 
 TRENDS = ["constant", "linear", "quadratic"]
 
@@ -91,20 +94,97 @@ def test_update_with_a_duplicate_sample_fails_and_leaves_the_model_unchanged():
     _same(model, fresh, Xt, rtol=1e-7)
 
 
-def test_triangular_solves_on_the_live_block_of_a_buffer():
+def test_single_sample_duplicate_fails_before_any_change():
+    X, y = _data(30, 25)
+    Xt = _data(6, 26)[0]
+    model = UniversalKriging(nugget=0.0, omega0=[0.5, 0.5, 0.5], optimize=False).fit(X, y)
+    model.update(X[:1] + 0.3, y[:1])
+    before = model.predict(Xt, return_std=True), model.log_likelihood_, model.mu_
+    with pytest.raises(ValueError, match=r"sample 31 .*not positive definite"):
+        model.update(X[7:8], y[7:8])
+    assert model.X_train_.shape == (31, 3)
+    for a, b in zip((*model.predict(Xt, return_std=True), model.log_likelihood_, model.mu_),
+                    (*before[0], *before[1:])):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_update_rejects_nonfinite_samples_before_any_change():
+    X, y = _data(30, 27)
+    model = UniversalKriging(optimize=False, max_samples=30).fit(X, y)
+    for Xn, yn, name in ((np.array([[0.1, np.nan, 1.0]]), [0.5], "X_new"),
+                         (X[:2] + 0.1, [0.5, np.inf], "Y_new")):
+        with pytest.raises(ValueError, match=name + " must contain only finite values"):
+            model.update(Xn, yn)  # the budget would drop the oldest samples first
+        np.testing.assert_array_equal(model.X_train_, X)
+    with pytest.raises(TypeError, match="X_new must be array-like"):
+        model.update([["a", "b", "c"]], [1.0])
+    model.update([[0.1, 1.2, 1.0]], [0.5])  # lists are converted
+    np.testing.assert_array_equal(model.X_train_[-1], [0.1, 1.2, 1.0])
+
+
+def test_update_with_a_callable_trend_equals_fresh_fit():
+    X, y = _data(60, 28)
+    Xt = _data(10, 29)[0]
+
+    def trend(Z):
+        return np.column_stack([np.ones(len(Z)), np.sin(Z[:, 0])])
+
+    model = UniversalKriging(trend=trend, random_state=0, n_restarts=0).fit(X[:40], y[:40])
+    for i in range(40, 60, 5):
+        model.update(X[i : i + 5], y[i : i + 5])
+    fresh = UniversalKriging(trend=trend, omega0=model.omega_, nugget=model.nugget_,
+                             optimize=False).fit(X, y)
+    _same(model, fresh, Xt)
+
+
+def test_point_model_after_single_updates_equals_a_fresh_fit():
+    X, y = _data(75, 30)
+    Xt = _data(8, 31)[0]
+    model = UniversalKriging(trend="linear", random_state=0, n_restarts=0).fit(X[:40], y[:40])
+    for i in range(40, 75):  # the capacity doubles at 41; no prediction in between
+        model.update(X[i : i + 1], y[i : i + 1])
+    pm = model.point_model()
+    fresh = UniversalKriging(trend="linear", omega0=model.omega_, nugget=model.nugget_,
+                             optimize=False).fit(X, y)
+    ref_m, ref_s = fresh.predict(Xt, return_std=True)
+    work, mo, so = point_workspace(pm), np.empty(1), np.empty(1)
+    for z, rm, rs in zip(Xt, ref_m, ref_s):
+        point_mean_std(pm, z, work, mo, so)
+        np.testing.assert_allclose(mo[0], rm, rtol=1e-8, atol=1e-8 * np.abs(ref_m).max())
+        np.testing.assert_allclose(so[0], rs, rtol=1e-8, atol=1e-8 * ref_s.max())
+
+
+def test_updated_model_copies_pickles_and_saves(tmp_path):
+    X, y = _data(50, 32)
+    Xt = _data(6, 33)[0]
+    model = UniversalKriging(random_state=0, n_restarts=0).fit(X[:45], y[:45])
+    model.update(X[45:], y[45:])  # the attributes that follow the samples are rebuilt lazily
+    copies = [copy.deepcopy(model), pickle.loads(pickle.dumps(model))]
+    model.save(tmp_path / "m.rgp")
+    copies.append(UniversalKriging.load(tmp_path / "m.rgp"))
+    for c in copies:
+        _same(c, model, Xt, rtol=1e-12)
+        np.testing.assert_array_equal(c.X_train_, X)
+    with pytest.raises(AttributeError, match="no attribute 'mu'"):
+        model.mu  # only the listed attributes are rebuilt
+
+
+@pytest.mark.parametrize("n", [40, 43])  # a multiple of the 4-row blocks, and a remainder
+def test_triangular_solves_on_the_live_rows_of_a_packed_buffer(n):
     rng = np.random.default_rng(2)
-    A = rng.standard_normal((40, 40))
-    L = np.linalg.cholesky(A @ A.T + 40 * np.eye(40))
-    buf = np.full((64, 64), np.nan)
-    buf[:40, :40] = L
+    A = rng.standard_normal((n, n))
+    L = np.linalg.cholesky(A @ A.T + n * np.eye(n))
+    buf = np.full(packed_size(64), np.nan)  # rows beyond the live n are never read
+    buf[: packed_size(n)] = np.concatenate([L[i, : i + 1] for i in range(n)])
     b = rng.standard_normal(64)
     x = b.copy()
-    forward_solve(buf, 40, x)
-    np.testing.assert_allclose(x[:40], np.linalg.solve(L, b[:40]), rtol=1e-12)
-    np.testing.assert_array_equal(x[40:], b[40:])
+    forward_solve(buf, n, x)
+    np.testing.assert_allclose(x[:n], np.linalg.solve(L, b[:n]), rtol=1e-12)
+    np.testing.assert_array_equal(x[n:], b[n:])
     x = b.copy()
-    backward_solve(buf, 40, x)
-    np.testing.assert_allclose(x[:40], np.linalg.solve(L.T, b[:40]), rtol=1e-12)
+    backward_solve(buf, n, x)
+    np.testing.assert_allclose(x[:n], np.linalg.solve(L.T, b[:n]), rtol=1e-12)
+    np.testing.assert_array_equal(x[n:], b[n:])
 
 
 @pytest.mark.parametrize("budget", [60, 20])  # drop by rank-one updates / windowed refactor

@@ -4,7 +4,8 @@ Everything here works in the model's scaled units and trusts its arguments. One 
 factorisation per likelihood evaluation gives the value and the gradient together
 (:func:`concentrated`); :func:`gls` is the closed-form trend/variance step of a factorisation;
 :class:`Stream` keeps the factors of a model in growable buffers and appends one sample in one
-triangular solve; :func:`chol_drop_leading` removes the oldest samples from a factor.
+triangular solve on a packed copy of the factor; :func:`chol_drop_leading` removes the oldest
+samples from a factor.
 """
 
 from __future__ import annotations
@@ -18,10 +19,11 @@ from scipy import linalg
 from scipy.linalg import lapack
 from threadpoolctl import ThreadpoolController
 
-from .kernels import corr_sym, grad_log_omega, wsqdist
+from .kernels import corr_sym, exp_neg, grad_log_omega, wsqdist_t
+from .trend import basis_dot
 
 __all__ = ["BLAS_THREADS", "Factor", "Stream", "backward_solve", "chol_drop_leading",
-           "concentrated", "factorize", "forward_solve", "gls"]
+           "concentrated", "factorize", "forward_solve", "gls", "nonfinite", "packed_size"]
 
 LOG_2PI_1 = 1.0 + math.log(2.0 * math.pi)
 #: jitter ladder tried (added to the diagonal of K) when the Cholesky factorisation fails
@@ -179,42 +181,113 @@ def chol_drop_leading(L, k):
 
 
 # ---------------------------------------------------------------------------- streaming
-@numba.njit(cache=True, fastmath=True)
-def forward_solve(L, n, x):  # pragma: no cover - compiled
-    """``x[:n] <- L[:n, :n]^-1 x[:n]`` in place, ``L`` a row-major buffer with a lower factor.
+def packed_size(n: int) -> int:
+    """Doubles of a packed lower triangle of order ``n`` (row ``i`` at offset ``i (i + 1) / 2``)."""
+    return n * (n + 1) // 2
 
-    Works on the live ``n x n`` block of a larger buffer without copying it (row ``i`` of the
-    block is contiguous); fastmath lets the dot products vectorise (reassociation only).
+
+@numba.njit(cache=True, fastmath={"reassoc", "contract"}, error_model="numpy")
+def forward_solve(P, n, x):  # pragma: no cover - compiled
+    """``x[:n] <- L^-1 x[:n]`` in place, ``L`` the packed factor ``P`` (rows stored one after
+    another: row ``i`` is ``P[i (i + 1) / 2 :][: i + 1]``).
+
+    Memory bound (the factor is read once, 4 MB at n = 1000), so the rows are read four at a
+    time, in one pass over ``x[:i]`` with four dot products (four contiguous streams; the packed
+    rows follow each other without gaps), then the 4 x 4 diagonal block is solved.
+    Reassociation lets the dot products vectorise (round-off level differences only).
     """
-    for i in range(n):
-        s = 0.0
+    i = 0
+    while i + 4 <= n:
+        o0 = i * (i + 1) // 2
+        o1 = o0 + i + 1
+        o2 = o1 + i + 2
+        o3 = o2 + i + 3
+        s0 = s1 = s2 = s3 = 0.0
         for k in range(i):
-            s += L[i, k] * x[k]
-        x[i] = (x[i] - s) / L[i, i]
+            xk = x[k]
+            s0 += P[o0 + k] * xk
+            s1 += P[o1 + k] * xk
+            s2 += P[o2 + k] * xk
+            s3 += P[o3 + k] * xk
+        x0 = (x[i] - s0) / P[o0 + i]
+        x1 = (x[i + 1] - s1 - P[o1 + i] * x0) / P[o1 + i + 1]
+        x2 = (x[i + 2] - s2 - P[o2 + i] * x0 - P[o2 + i + 1] * x1) / P[o2 + i + 2]
+        x3 = (x[i + 3] - s3 - P[o3 + i] * x0 - P[o3 + i + 1] * x1
+              - P[o3 + i + 2] * x2) / P[o3 + i + 3]
+        x[i], x[i + 1], x[i + 2], x[i + 3] = x0, x1, x2, x3
+        i += 4
+    for r in range(i, n):
+        o = r * (r + 1) // 2
+        s = 0.0
+        for k in range(r):
+            s += P[o + k] * x[k]
+        x[r] = (x[r] - s) / P[o + r]
 
 
-@numba.njit(cache=True, fastmath=True)
-def backward_solve(L, n, x):  # pragma: no cover - compiled
-    """``x[:n] <- L[:n, :n]^-T x[:n]`` in place (row-oriented: one contiguous axpy per row)."""
+@numba.njit(cache=True, fastmath={"reassoc", "contract"}, error_model="numpy")
+def backward_solve(P, n, x):  # pragma: no cover - compiled
+    """``x[:n] <- L^-T x[:n]`` in place, ``L`` packed as in :func:`forward_solve` (one
+    contiguous axpy per row, last row first)."""
     for i in range(n - 1, -1, -1):
-        xi = x[i] / L[i, i]
+        o = i * (i + 1) // 2
+        xi = x[i] / P[o + i]
         x[i] = xi
         for k in range(i):
-            x[k] -= xi * L[i, k]
+            x[k] -= xi * P[o + k]
 
 
 @numba.njit(cache=True)
-def _new_row(L, Xs, n, omega, lam):  # pragma: no cover - compiled
-    """Row ``n`` of the factor with sample ``Xs[n]`` appended, written to ``L[n, :n]``.
+def nonfinite(Xn, Yn):  # pragma: no cover - compiled
+    """1 when the (k, d) array ``Xn`` holds a NaN or inf, else 2 when the (k, m) ``Yn`` does,
+    else 0 (cheaper than numpy's ``isfinite(...).all()`` on a few values)."""
+    for v in Xn.flat:
+        if not math.isfinite(v):
+            return 1
+    for v in Yn.flat:
+        if not math.isfinite(v):
+            return 2
+    return 0
 
-    ``l = L^-1 r`` with ``r`` the sample's correlations to the first ``n`` samples (one forward
-    solve, O(n^2)); returns the squared pivot ``1 + lam - l^T l``. The live block is untouched.
+
+@numba.njit(cache=True)
+def _stage(Xn, Yn, x_shift, x_scale, y_shift, y_scale, trend_code, X, Xs, Xt, B, Y, Ys,
+           n0):  # pragma: no cover - compiled
+    """Write the ``k`` (finite) new samples into rows ``n0 .. n0 + k`` of the data buffers.
+
+    Scaled inputs ``Xs`` and their transpose ``Xt`` (d, cap), the named trend basis ``B``
+    (``trend_code < 0``: left to the caller), outputs ``Y`` and scaled ``Ys``.
     """
-    row = L[n]
-    z = Xs[n]
+    k, d = Xn.shape
+    for i in range(k):
+        r = n0 + i
+        for a in range(d):
+            X[r, a] = Xn[i, a]
+            v = (Xn[i, a] - x_shift[a]) / x_scale[a]
+            Xs[r, a] = v
+            Xt[a, r] = v
+        for a in range(Yn.shape[1]):
+            Y[r, a] = Yn[i, a]
+            Ys[r, a] = (Yn[i, a] - y_shift[a]) / y_scale[a]
+        if trend_code >= 0:
+            basis_dot(Xn[i], x_shift, x_scale, trend_code, x_shift[:0], B[r])
+
+
+@numba.njit(cache=True, fastmath={"reassoc", "contract"}, error_model="numpy")
+def _new_row(P, Xt, n, omega, lam):  # pragma: no cover - compiled
+    """Row ``n`` of the factor with sample ``n`` (column ``n`` of ``Xt``) appended, written
+    to the packed slot ``P[n (n + 1) / 2 :][: n]``; returns the squared pivot
+    ``1 + lam - l^T l``.
+
+    ``l = L^-1 r`` with ``r`` the sample's correlations to the first ``n`` samples (distances
+    accumulated per dimension over contiguous rows of ``Xt``, :func:`exp_neg`: vectorised),
+    then one forward solve (O(n^2), the cost of an update). The live factor is untouched.
+    """
+    o = n * (n + 1) // 2
+    row = P[o : o + n]
+    wsqdist_t(Xt, omega, Xt[:, n], row)
     for i in range(n):
-        row[i] = math.exp(-wsqdist(Xs[i], z, omega))
-    forward_solve(L, n, row)
+        row[i] = exp_neg(-row[i])
+    forward_solve(P, n, row)
     s = 0.0
     for i in range(n):
         s += row[i] * row[i]
@@ -222,8 +295,9 @@ def _new_row(L, Xs, n, omega, lam):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True)
-def _commit_row(L, Q, w, R, c, rho, beta, B, ys, n, d2):  # pragma: no cover - compiled
-    """Finish appending sample ``n`` whose factor row ``L[n, :n]`` and pivot ``d2`` are known.
+def _commit_row(P, L, Q, w, R, c, rho, beta, B, ys, n, d2):  # pragma: no cover - compiled
+    """Finish appending sample ``n`` whose packed factor row (:func:`_new_row`) and squared
+    pivot ``d2`` are known; copy the row into the square factor ``L`` too.
 
     New rows of ``Q = L^-1 B`` and ``w = L^-1 y`` in O(n p); the triangular ``R`` with
     ``R^T R = Q^T Q`` and ``c = R^-T Q^T w`` by ``p`` Givens rotations (the QR factorisation of
@@ -231,14 +305,17 @@ def _commit_row(L, Q, w, R, c, rho, beta, B, ys, n, d2):  # pragma: no cover - c
     ``rho = w - Q beta`` (O(n p)). Returns ``sigma2 = rho^T rho / (n + 1)``.
     """
     p = Q.shape[1]
+    o = n * (n + 1) // 2
     dn = math.sqrt(d2)
-    L[n, n] = dn
+    P[o + n] = dn
+    for i in range(n + 1):
+        L[n, i] = P[o + i]
     q = np.empty(p)
     for a in range(p):
         q[a] = B[n, a]
     wn = ys[n]
     for i in range(n):
-        li = L[n, i]
+        li = P[o + i]
         wn -= li * w[i]
         for a in range(p):
             q[a] -= li * Q[i, a]
@@ -274,36 +351,86 @@ def _commit_row(L, Q, w, R, c, rho, beta, B, ys, n, d2):  # pragma: no cover - c
     return ss / (n + 1)
 
 
+@numba.njit(cache=True)
+def _append(P, L, Q, w, R, c, beta, rho, sigma2, logdet, Xt, B, Ys, n0, k, omega, lam,
+            d2):  # pragma: no cover - compiled
+    """Append the staged samples ``n0 .. n0 + k`` to the factors of every output.
+
+    Per sample, the new factor rows of all outputs first (:func:`_new_row`, pivots in ``d2``
+    (m,)), then, if every pivot is positive beyond round-off, their commits
+    (:func:`_commit_row`). Returns ``(i, j)``: ``(-1, -1)`` when all went in, else the sample
+    ``i`` and output ``j`` whose pivot ``d2[j]`` failed; the state is then as before the call
+    (``R, c, beta, sigma2, logdet`` restored, ``rho`` recomputed on the ``n0`` samples).
+    """
+    m = lam.shape[0]
+    saved = (R.copy(), c.copy(), beta.copy(), sigma2.copy(), logdet.copy())
+    eps = np.finfo(np.float64).eps
+    for i in range(k):
+        n = n0 + i
+        for j in range(m):
+            d2[j] = _new_row(P[j], Xt, n, omega[j], lam[j])
+        for j in range(m):
+            v = d2[j]
+            if not (math.isfinite(v) and v > (n + 1) * eps * (1.0 + lam[j])):
+                if i == 0:  # nothing committed yet
+                    return i, j
+                R[:] = saved[0]
+                c[:] = saved[1]
+                beta[:] = saved[2]
+                sigma2[:] = saved[3]
+                logdet[:] = saved[4]
+                for jj in range(m):
+                    for r in range(n0):
+                        s = w[jj, r]
+                        for a in range(beta.shape[1]):
+                            s -= Q[jj, r, a] * beta[jj, a]
+                        rho[jj, r] = s
+                return i, j
+        for j in range(m):
+            sigma2[j] = _commit_row(P[j], L[j], Q[j], w[j], R[j], c[j], rho[j], beta[j], B,
+                                    Ys[:, j], n, d2[j])
+            logdet[j] += math.log(d2[j])
+    return -1, -1
+
+
 class Stream:
     """The factors of every output of an exact model in growable buffers (appends in O(n^2)).
 
-    Per output ``j`` (``n`` live samples, capacity ``cap`` rows): ``L[j]`` (cap, cap) the lower
-    Cholesky factor of ``K = R + lam I`` in its leading ``n x n`` block, ``Q[j] = L^-1 B`` and
-    ``w[j] = L^-1 y`` (first ``n`` rows), the QR factor ``R[j]`` of ``Q`` (``G = R^T``) with
-    ``c[j] = R^-T Q^T w``, ``beta``, ``rho = w - Q beta``, ``sigma2``, ``logdet``; the data
-    (original and scaled inputs, trend basis, original and scaled outputs) in buffers of the same
-    capacity. ``alpha = L^-T rho`` is computed lazily (:meth:`alpha`): appending a sample costs
-    one forward solve per output, and the backward solve runs only when a prediction needs it.
+    Per output ``j`` (``n`` live samples, capacity ``cap`` rows): the lower Cholesky factor of
+    ``K = R + lam I`` twice, packed row after row in ``P[j]`` (what an append reads: one
+    contiguous stream, :func:`forward_solve`) and square in the leading ``n x n`` block of
+    ``L[j]`` (cap, cap) (upper triangle zero; what predictions and :func:`chol_drop_leading`
+    read); ``Q[j] = L^-1 B`` and ``w[j] = L^-1 y`` (first ``n`` rows), the QR factor ``R[j]``
+    of ``Q`` (``G = R^T``) with ``c[j] = R^-T Q^T w``, ``beta``, ``rho = w - Q beta``,
+    ``sigma2``, ``logdet``; the data (original and scaled inputs, the latter also transposed in
+    ``Xt`` (d, cap), trend basis, original and scaled outputs) in buffers of the same capacity.
+    ``alpha = L^-T rho`` is computed lazily (:meth:`alpha`): appending a sample costs one
+    forward solve per output, and the backward solve runs only when a prediction needs it.
     Growth doubles the capacity (amortised O(n^2) per sample, bounded by ``max_cap``).
     """
 
-    __slots__ = ("B", "L", "Q", "R", "X", "Xs", "Y", "Ys", "_alpha", "_alpha_n", "beta", "c",
-                 "logdet", "max_cap", "n", "rho", "sigma2", "w")
+    __slots__ = ("B", "L", "P", "Q", "R", "X", "Xs", "Xt", "Y", "Ys", "_alpha", "_alpha_n",
+                 "_d2", "beta", "c", "logdet", "max_cap", "n", "rho", "sigma2", "w")
 
     def __init__(self, facs, X, Xs, B, Y, Ys, max_cap):
         n, m, p = X.shape[0], len(facs), B.shape[1]
         self.n, self.max_cap = n, max_cap
         self.L = np.zeros((m, n, n))
+        self.P = np.empty((m, packed_size(n)))
         self.Q, self.w, self.rho = np.empty((m, n, p)), np.empty((m, n)), np.empty((m, n))
         self.X, self.Xs, self.B, self.Y, self.Ys = X.copy(), Xs.copy(), B.copy(), Y.copy(), \
             Ys.copy()
+        self.Xt = np.ascontiguousarray(Xs.T)
         self.R = np.stack([f.G.T for f in facs])
         self.beta = np.stack([f.beta for f in facs])
         self.c = np.einsum("jab,jb->ja", self.R, self.beta)
         self.sigma2 = np.array([f.sigma2 for f in facs])
         self.logdet = np.array([f.logdet for f in facs])
+        self._d2 = np.empty(m)
+        rows = np.tril_indices(n)
         for j, f in enumerate(facs):
             self.L[j] = f.L
+            self.P[j] = f.L[rows]  # row-major order: row after row
             self.Q[j], self.rho[j] = f.Ft, f.rho
             self.w[j] = f.rho + f.Ft @ f.beta
         self._alpha = np.stack([f.alpha for f in facs])
@@ -325,51 +452,45 @@ class Stream:
         L[:, :k, :k] = self.L[:, :k, :k]
         self.L = L
 
-        def grow(a, axis):
+        def grow(a, axis, size=new, keep=k):
             shape = list(a.shape)
-            shape[axis] = new
+            shape[axis] = size
             out = np.empty(shape, dtype=a.dtype)
-            index = (slice(None),) * axis + (slice(0, k),)
+            index = (slice(None),) * axis + (slice(0, keep),)
             out[index] = a[index]
             return out
 
+        self.P = grow(self.P, 1, packed_size(new), packed_size(k))
+        self.Xt = grow(self.Xt, 1)
         self.Q, self.w, self.rho, self._alpha = (grow(a, 1) for a in (self.Q, self.w, self.rho,
                                                                       self._alpha))
         self.X, self.Xs, self.B, self.Y, self.Ys = (grow(a, 0) for a in (self.X, self.Xs,
                                                                          self.B, self.Y, self.Ys))
 
-    def append(self, X, Xs, B, Y, Ys, omega, lam) -> None:
-        """Append samples one by one at fixed ``omega`` (m, d) and ``lam`` (m,), O(k n^2).
+    def stage(self, X, Y, x_shift, x_scale, y_shift, y_scale, trend_code) -> None:
+        """Write new finite samples (original units) into the data buffers after the live rows.
 
-        Raises ``numpy.linalg.LinAlgError`` when a pivot is not positive beyond round-off (a
-        sample duplicates earlier ones at this nugget); the state is then rolled back to before
-        the call.
+        Makes room first; the named trend basis is evaluated (``trend_code < 0``: the caller
+        fills ``B``). The live state is unchanged until :meth:`append`.
         """
         self.reserve(self.n + X.shape[0])
-        n0, saved = self.n, [a.copy() for a in (self.R, self.c, self.beta, self.sigma2,
-                                                 self.logdet)]
-        eps = np.finfo(float).eps
-        for i in range(X.shape[0]):
-            n = self.n
-            self.X[n], self.Xs[n], self.B[n], self.Y[n], self.Ys[n] = X[i], Xs[i], B[i], Y[i], \
-                Ys[i]
-            d2 = [_new_row(self.L[j], self.Xs, n, omega[j], lam[j]) for j in range(len(lam))]
-            for j, v in enumerate(d2):
-                if not (np.isfinite(v) and v > (n + 1) * eps * (1.0 + lam[j])):
-                    self.L[:, n0 : n + 1, :] = 0.0
-                    self.R, self.c, self.beta, self.sigma2, self.logdet = saved
-                    self.n = n0
-                    for jj in range(len(lam)):
-                        self.rho[jj, :n0] = self.w[jj, :n0] - self.Q[jj, :n0] @ self.beta[jj]
-                    raise np.linalg.LinAlgError(
-                        f"appending sample {n} leaves a pivot of {v:.3g} for output {j} (not "
-                        "positive definite)")
-            for j, v in enumerate(d2):
-                self.sigma2[j] = _commit_row(self.L[j], self.Q[j], self.w[j], self.R[j],
-                                             self.c[j], self.rho[j], self.beta[j], self.B,
-                                             self.Ys[:, j], n, v)
-                self.logdet[j] += math.log(v)
-            self.n = n + 1
+        _stage(X, Y, x_shift, x_scale, y_shift, y_scale, trend_code, self.X, self.Xs,
+                      self.Xt, self.B, self.Y, self.Ys, self.n)
+
+    def append(self, k, omega, lam) -> None:
+        """Append the ``k`` staged samples at fixed ``omega`` (m, d) and ``lam`` (m,), O(k n^2).
+
+        Raises ``numpy.linalg.LinAlgError`` when a pivot is not positive beyond round-off (a
+        sample duplicates earlier ones at this nugget); the state is then as before the call.
+        """
+        i, j = _append(self.P, self.L, self.Q, self.w, self.R, self.c, self.beta, self.rho,
+                       self.sigma2, self.logdet, self.Xt, self.B, self.Ys, self.n, k, omega,
+                       lam, self._d2)
+        if i >= 0:
+            raise np.linalg.LinAlgError(
+                f"appending sample {self.n + i} leaves a pivot of {self._d2[j]:.3g} for output "
+                f"{j} (not positive definite)")
+        self.n += k
 
     def alpha(self) -> np.ndarray:
         """``alpha = K^-1 (y - B beta) = L^-T rho`` of every output (m, n), computed when stale."""
@@ -378,6 +499,6 @@ class Stream:
             for j in range(self._alpha.shape[0]):
                 a = self._alpha[j]
                 a[:n] = self.rho[j, :n]
-                backward_solve(self.L[j], n, a)
+                backward_solve(self.P[j], n, a)
             self._alpha_n = n
         return self._alpha[:, :n]

@@ -18,7 +18,8 @@ from llvmlite import ir
 from numba.core import types
 from numba.extending import intrinsic
 
-__all__ = ["corr_cross", "corr_sym", "exp_neg", "grad_cross", "grad_log_omega", "wsqdist"]
+__all__ = ["corr_cross", "corr_sym", "exp_neg", "grad_cross", "grad_log_omega", "wsqdist",
+           "wsqdist_t"]
 
 _LOG2E = 1.4426950408889634
 #: ln 2 split in two (Cody-Waite): k * _LN2_HI is exact for |k| < 2^20
@@ -96,6 +97,27 @@ def wsqdist(a, b, w):  # pragma: no cover - compiled
         t = a[k] - b[k]
         s += w[k] * t * t
     return s
+
+
+@numba.njit(cache=True)
+def wsqdist_t(At, w, z, out):  # pragma: no cover - compiled
+    """``out[i] = sum_k w_k (At[k, i] - z_k)^2`` for the first ``out.size`` columns of ``At``.
+
+    ``At`` (d, >= m) holds points as columns: the distances are accumulated per dimension over
+    contiguous rows (the loops vectorise), in the order of :func:`wsqdist`, so with the same
+    rounding.
+    """
+    m = out.shape[0]
+    for k in range(At.shape[0]):
+        wk, zk, row = w[k], z[k], At[k]
+        if k == 0:
+            for i in range(m):
+                t = row[i] - zk
+                out[i] = wk * t * t
+        else:
+            for i in range(m):
+                t = row[i] - zk
+                out[i] += wk * t * t
 
 
 @numba.njit(cache=True)

@@ -35,14 +35,27 @@ from .factor import (
     concentrated,
     factorize,
     loglik,
+    nonfinite,
 )
 
 __all__ = ["UniversalKriging"]
+
+
+def _float_array(name: str, value) -> np.ndarray:
+    """``value`` as a float64 array (no copy, no check beyond the type for one already)."""
+    if type(value) is np.ndarray and value.dtype == np.float64:
+        return value
+    return as_array(name, value, allow_nonfinite=True)
 
 FORMAT_NAME = "rehabgp.gp.UniversalKriging"
 #: 2: the shared rehabgp container (``rehabgp._io``) and ``omega0``/``omega_bounds``; version-1
 #: files (plain npz with ``theta0``/``theta_bounds``) still load
 FORMAT_VERSION = 2
+#: attributes that follow the live samples: :meth:`UniversalKriging.update` drops them and the
+#: first access rebuilds them from the stream (``UniversalKriging.__getattr__``)
+_LIVE = frozenset({"X_train_", "y_train_", "mu_", "sigma2_", "log_likelihood_", "_Xs", "_B",
+                   "_Ys", "_centers", "_alpha", "_beta", "_L1", "_L2", "_c2", "_ft", "_gchol",
+                   "_sigma2_s"})
 
 
 class UniversalKriging(KrigingBase):
@@ -238,8 +251,8 @@ class UniversalKriging(KrigingBase):
 
     def _store(self, omega_s, facs: list[Factor]) -> None:
         """Put the factors of every output (on the current data) into a fresh :class:`Stream`."""
-        m = len(facs)
-        max_cap = int(math.sqrt(self._limit() / (8.0 * (m + 2))))
+        m = len(facs)  # the stream holds 1.5 factors per output (square and packed)
+        max_cap = int(math.sqrt(self._limit() / (8.0 * (1.5 * m + 2))))
         if self.max_samples is not None:
             max_cap = min(max_cap, int(self.max_samples))
         self._stream = Stream(facs, self.X_train_, self._Xs, self._B, self.y_train_, self._Ys,
@@ -248,7 +261,8 @@ class UniversalKriging(KrigingBase):
         self._publish(np.array([f.lam for f in facs]), np.array([f.jitter for f in facs]))
 
     def _publish(self, lam=None, jitter=None) -> None:
-        """Expose the stream's live blocks as the data and prediction arrays (views, no copy).
+        """Expose the stream's live blocks as the data and prediction arrays (views, no copy)
+        and set the attributes derived from them (``mu_``, ``sigma2_``, ``log_likelihood_``).
 
         With ``lam`` and ``jitter`` (after a factorisation) the hyperparameters are set too.
         """
@@ -267,6 +281,18 @@ class UniversalKriging(KrigingBase):
 
     def _weights(self) -> np.ndarray:
         return self._stream.alpha()
+
+    def __getattr__(self, name):
+        """Rebuild the attributes that follow the samples (``_LIVE``) after :meth:`update`.
+
+        Called only when an attribute is missing: :meth:`update` drops them, and the first
+        access publishes them all from the stream (:meth:`_publish`, O(m p) plus views).
+        """
+        state = self.__dict__
+        if name in _LIVE and "_stream" in state:
+            self._publish()
+            return state[name]
+        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
 
     # ------------------------------------------------------------------ streaming
     def update(self, X_new, Y_new, max_samples: int | None = None) -> UniversalKriging:
@@ -307,12 +333,19 @@ class UniversalKriging(KrigingBase):
         """
         self._check_fitted()
         d, m = self.n_features_in_, self.n_outputs_
-        X_new = as_array("X_new", X_new, ndim=2)
-        if X_new.shape[1] != d:
+        X_new = _float_array("X_new", X_new)
+        if X_new.ndim != 2 or X_new.shape[1] != d:
             raise ValueError(f"X_new must have shape (k, {d}), got {X_new.shape}")
         k = X_new.shape[0]
         shape = (k,) if self._y1d else (k, m)
-        Y_new = as_array("Y_new", Y_new, shape=shape).reshape(k, m)
+        Y_new = _float_array("Y_new", Y_new)
+        if Y_new.shape != shape:
+            raise ValueError(f"Y_new must have shape {shape}, got {Y_new.shape}")
+        Y_new = Y_new.reshape(k, m)
+        bad = nonfinite(X_new, Y_new)
+        if bad:
+            raise ValueError(f"{('X_new', 'Y_new')[bad - 1]} must contain only finite values "
+                             "(found NaN or inf)")
         budget = self.max_samples if max_samples is None else check_int(
             "max_samples", max_samples, low=2)
         n_old = self._stream.n
@@ -336,14 +369,18 @@ class UniversalKriging(KrigingBase):
                 self._store(omega_s, [Factor(chol_drop_leading(L_old[j], drop), self._B,
                                              self._Ys[:, j], float(lam[j]), float(jitter[j]))
                                       for j in range(m)])
-        Xs_new = np.ascontiguousarray((X_new - self._x_shift) / self._x_scale)
+        st = self._stream
+        st.stage(X_new, Y_new, *shifts, self._trend_code)
+        if self._trend_code < 0:
+            st.B[st.n : st.n + k] = self._basis(X_new, st.Xs[st.n : st.n + k])
         try:  # compiled code only: no BLAS thread limit needed
-            self._stream.append(X_new, Xs_new, self._basis(X_new, Xs_new), Y_new,
-                                (Y_new - self._y_shift) / self._y_scale, omega_s, lam)
+            st.append(k, omega_s, lam)
         except np.linalg.LinAlgError as exc:
             raise ValueError(f"{exc} (new samples duplicate old ones?); call refit() or use a "
                              "larger nugget") from None
-        self._publish()
+        if "_Xs" in self.__dict__:  # published: drop what follows the samples (see __getattr__)
+            for name in _LIVE:
+                self.__dict__.pop(name, None)
         return self
 
     # ------------------------------------------------------------------ likelihood

@@ -26,7 +26,7 @@ from typing import NamedTuple
 import numba
 import numpy as np
 
-from .kernels import exp_neg
+from .kernels import exp_neg, wsqdist_t
 from .trend import basis_dot
 
 __all__ = ["PointModel", "point_mean", "point_mean_std", "point_workspace",
@@ -64,26 +64,6 @@ def point_workspace(model: PointModel) -> np.ndarray:
     return np.empty(model.centers.shape[1] + model.centers.shape[0] + model.beta.shape[1])
 
 
-@numba.njit(cache=True)
-def _sqdist_t(centers_t, w, zs, kv):  # pragma: no cover - compiled
-    """``kv[i] = sum_k w_k (centers_i,k - zs_k)^2`` from the (d, m) transpose of the centres.
-
-    Accumulated per dimension over contiguous rows (the loops vectorise) in the order of
-    :func:`~rehabgp.gp.kernels.wsqdist`, so with the same rounding.
-    """
-    m = centers_t.shape[1]
-    for k in range(centers_t.shape[0]):
-        wk, zk, row = w[k], zs[k], centers_t[k]
-        if k == 0:
-            for i in range(m):
-                t = row[i] - zk
-                kv[i] = wk * t * t
-        else:
-            for i in range(m):
-                t = row[i] - zk
-                kv[i] += wk * t * t
-
-
 @numba.njit(cache=True, fastmath={"reassoc", "contract"})
 def _exp_dot(alpha, kv):  # pragma: no cover - compiled
     """``kv <- exp(-kv)`` (the correlations) and return ``alpha^T kv``, in one vectorised pass.
@@ -103,7 +83,7 @@ def _exp_dot(alpha, kv):  # pragma: no cover - compiled
 def _mean_one(model, j, z, zs, kv, b):  # pragma: no cover - compiled
     """Scaled mean of output ``j`` at ``z`` (scaled: ``zs``); leaves ``k`` in ``kv`` and
     ``b(zs)`` in ``b``."""
-    _sqdist_t(model.centers_t, model.omega[j], zs, kv)
+    wsqdist_t(model.centers_t, model.omega[j], zs, kv)
     return _exp_dot(model.alpha[j], kv) + basis_dot(z, model.x_shift, model.x_scale,
                                                     model.trend_code, model.beta[j], b)
 
