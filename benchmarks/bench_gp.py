@@ -16,9 +16,11 @@ factorisations 50-100x; rehabgp uses one thread internally, see
    inducing points) against GPyTorch SGPR (InducingPointKernel, the same m, Adam lr 0.1, 100
    iterations), with rehabgp's exact fit at n = 4000 as the accuracy reference, and the coverage
    of the 95 % interval of noisy held-out samples.
-3. Streaming: ``update`` with one sample at n = 1000 (steady state, and amortised over 1000
-   updates including the buffer growth) against its floor (one BLAS ``dtrsv`` on the 4 MB
-   factor: the new row of the Cholesky factor is one triangular solve) and a fresh
+3. Streaming: ``update`` with one sample at n = 1000 (best and median of 5 x 39 single
+   updates at n = 1001-1040, and amortised over 200 updates including the buffer growth)
+   against its floors, timed interleaved with it: one BLAS ``dtrsv`` on the 4 MB factor (the
+   new row of the Cholesky factor is one triangular solve), the update's own compiled forward
+   solve, and one pass reading the factor (the memory-bandwidth bound); and a fresh
    ``optimize=False`` fit.
 4. Single-point latency from a numba loop: exact mean at n = 1000 and sparse mean + std
    (m = 100, d = 4), against scikit-learn's ``predict`` on one point.
@@ -27,11 +29,13 @@ Usage::
 
     python benchmarks/bench_gp.py            # full run (~15 minutes on 2 cores)
     python benchmarks/bench_gp.py --quick    # n in {250, 1000}; sparse n = 5000 only
+    python benchmarks/bench_gp.py --latency-only  # sections 3 and the exact mean of 4 only
 
 The last line is ``fit_speedup_vs_sklearn_n1000=.. predict_us_n1000=..
 fit_speedup_vs_sklearn_n2000=.. sparse_fit_s_n20000=.. update_us_n1000=.. dtrsv_floor_us_n1000=..
-predict_std_us=..``
-(latencies: best of 7 repeats of 10 000 calls).
+predict_std_us=.. update_median_us_n1000=.. dtrsv_floor_median_us_n1000=..
+read_floor_median_us_n1000=..`` (point latencies: best of 7 repeats of 10 000 calls; update
+and floors: best, and the medians where named).
 """
 
 from __future__ import annotations
@@ -231,11 +235,27 @@ def per_call_us(fn, Z, reps, *args, repeats=7):
     return min(times), float(np.median(times))
 
 
-def streaming(ours, Xt, reps=40):
-    """Update cost at n = 1000: steady state (best / median of ``reps`` single-sample updates
-    after the first one has grown the buffers), amortised over 200 updates from a fresh fit,
-    the floor (one BLAS ``dtrsv`` on the n = 1000 factor, interleaved with the updates) and a
-    fresh fit on n = 1001."""
+@numba.njit(fastmath={"reassoc", "contract"})
+def _read_all(a, size):
+    """Sum of ``a[:size]``: one vectorised pass, the time to stream the bytes in."""
+    s = 0.0
+    for i in range(size):
+        s += a[i]
+    return s
+
+
+def streaming(ours, models=5, reps=40):
+    """Update cost at n = 1000 and its floors, microseconds (best / median).
+
+    On each of ``models`` fresh ``optimize=False`` fits at n = 1000, one update grows the
+    buffers, then ``reps - 1`` single-sample updates (n 1001 .. 1000 + reps) are timed one by
+    one, each interleaved with the floors on the same factor: one BLAS ``dtrsv`` (a Fortran copy
+    of the factor), the compiled packed forward solve the update runs
+    (``rehabgp.gp.factor.forward_solve``) and one pass reading the packed triangle (the memory
+    bandwidth bound: its bytes must come in once per update). Also: the update followed by
+    reading ``sigma2_`` (which rebuilds the lazily published attributes), the amortised cost of
+    200 updates from a fresh fit (buffer growth included) and a fresh fit on n = 1001.
+    """
     X, y = ours.X_train_, ours.y_train_[:, 0]
 
     def fresh(Xf, yf):
@@ -244,29 +264,62 @@ def streaming(ours, Xt, reps=40):
 
     rng = np.random.default_rng(1)
     Znew, ynew = rng.uniform(-1.0, 1.0, (200, X.shape[1])), rng.standard_normal(200)
+    fresh(X[:50], y[:50]).update(Znew[:1], ynew[:1])  # load the compiled code outside the timings
     model = fresh(X, y)
-    Lf = np.asfortranarray(model._L1[0])
     t0 = time.perf_counter()
     for i in range(200):
         model.update(Znew[i : i + 1], ynew[i : i + 1])
     amort = (time.perf_counter() - t0) / 200 * 1e6
-    model = fresh(X, y)
-    model.update(Znew[:1], ynew[:1])
-    upd, flo = [], []
-    for i in range(1, reps):
-        x = np.ones(1000)
-        t0 = time.perf_counter()
-        blas.dtrsv(Lf, x, lower=1, overwrite_x=1)
-        flo.append(time.perf_counter() - t0)
-        t0 = time.perf_counter()
-        model.update(Znew[i : i + 1], ynew[i : i + 1])
-        upd.append(time.perf_counter() - t0)
+    t = {k: [] for k in ("update", "dtrsv", "solve", "read", "update+publish")}
+    rate = []  # GB/s of the read pass
+    for rep in range(models):
+        model = fresh(X, y)
+        Lf = np.asfortranarray(model._L1[0])
+        model.update(Znew[:1], ynew[:1])
+        st = model._stream
+        publish = rep % 2 == 1  # alternate models time the update with the attribute refresh
+        for i in range(1, reps):
+            n = st.n
+            x = np.ones(1000)
+            t0 = time.perf_counter()
+            blas.dtrsv(Lf, x, lower=1, overwrite_x=1)
+            t["dtrsv"].append(time.perf_counter() - t0)
+            x = np.ones(n)
+            t0 = time.perf_counter()
+            factor.forward_solve(st.P[0], n, x)
+            t["solve"].append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            _read_all(st.P[0], factor.packed_size(n))
+            t["read"].append(time.perf_counter() - t0)
+            rate.append(8.0 * factor.packed_size(n) / t["read"][-1] / 1e9)
+            t0 = time.perf_counter()
+            model.update(Znew[i : i + 1], ynew[i : i + 1])
+            if publish:
+                _ = model.sigma2_  # the lazy attribute refresh is part of this timing
+            t["update+publish" if publish else "update"].append(time.perf_counter() - t0)
     _, t_fresh = timed(fresh, np.vstack([X, Znew[:1]]), np.append(y, ynew[0]))
+    stats = {k: (min(v) * 1e6, float(np.median(v)) * 1e6) for k, v in t.items()}
+    return stats, float(np.median(rate)), amort, t_fresh
 
-    def stats(t):
-        return min(t) * 1e6, float(np.median(t)) * 1e6
 
-    return stats(upd), amort, stats(flo), t_fresh
+def report_streaming(ours):
+    """Print section 3 (:func:`streaming`); returns its stats and the update and dtrsv pairs."""
+    st, rate, amort, t_fresh = streaming(ours)
+    upd, floor = st["update"], st["dtrsv"]
+    print("\n3. streaming update at n=1000-1040 (one sample), microseconds (best / median):")
+    print(f"  rehabgp update (one row of the factor + GLS) : {upd[0]:10.0f} / {upd[1]:.0f}")
+    print(f"  the same, then reading sigma2_ (lazy refresh): {st['update+publish'][0]:10.0f} / "
+          f"{st['update+publish'][1]:.0f}")
+    print(f"  amortised, 200 updates from the fit (n 1000-1200, buffer growth included): "
+          f"{amort:.0f}")
+    print(f"  floor: one BLAS dtrsv, n=1000 (4 MB factor)  : {floor[0]:10.0f} / {floor[1]:.0f}")
+    print(f"  floor: the update's packed forward solve     : {st['solve'][0]:10.0f} / "
+          f"{st['solve'][1]:.0f}")
+    print(f"  floor: one pass reading the packed factor    : {st['read'][0]:10.0f} / "
+          f"{st['read'][1]:.0f}   ({rate:.1f} GB/s, median)")
+    print(f"  fresh optimize=False fit on n=1001           : {t_fresh * 1e6:10.0f}")
+
+    return st, upd, floor
 
 
 def row(cells):
@@ -355,13 +408,34 @@ def main(argv=None):
     ap.add_argument("--no-smt", action="store_true", help="skip SMT entirely")
     ap.add_argument("--no-gpytorch", action="store_true", help="skip GPyTorch entirely")
     ap.add_argument("--blas-threads", type=int, default=1, help="BLAS threads for all methods")
+    ap.add_argument("--latency-only", action="store_true",
+                    help="only rehabgp at n=1000: the streaming update (section 3) and the exact "
+                         "one-point mean (under a minute)")
     args = ap.parse_args(argv)
     factor.BLAS_THREADS = args.blas_threads
     gpt = (None, "--no-gpytorch") if args.no_gpytorch else _gpytorch()
     if gpt[0] is not None:
         gpt[0][0].set_num_threads(args.blas_threads)
     with threadpool_limits(args.blas_threads, user_api="blas"):
-        run(args, gpt)
+        (latency_only if args.latency_only else run)(args, gpt)
+
+
+def exact_mean_us(ours, Xt):
+    """Best / median microseconds of the exact one-point mean from a numba loop."""
+    Z = np.ascontiguousarray(Xt[:200])
+    pm = ours.point_model()
+    return per_call_us(_mean_loop, Z, 50, pm, point_workspace(pm), np.empty(1))
+
+
+def latency_only(args, gpt):
+    X, y, Xt, _, _ = make_data(1000, seed=1000)
+    ours = fit_ours(X, y)
+    st, upd, floor = report_streaming(ours)
+    mean = exact_mean_us(ours, Xt)
+    print(f"\nexact n=1000 one-point mean, microseconds: {mean[0]:.2f} / {mean[1]:.2f}")
+    print(f"update_us_n1000={upd[0]:.0f} update_median_us_n1000={upd[1]:.0f} "
+          f"dtrsv_floor_us_n1000={floor[0]:.0f} dtrsv_floor_median_us_n1000={floor[1]:.0f} "
+          f"read_floor_median_us_n1000={st['read'][1]:.0f} predict_us_n1000={mean[0]:.2f}")
 
 
 def run(args, gpt):
@@ -372,18 +446,11 @@ def run(args, gpt):
     sparse = sparse_table(args, gpt)
 
     ours, gpr, Xt, speed1000 = exact[1000]
-    upd, amort, floor, t_fresh = streaming(ours, Xt)
-    print("\n3. streaming update at n=1000 (one sample), microseconds (best / median):")
-    print(f"  rehabgp update (one row of the factor + GLS) : {upd[0]:10.0f} / {upd[1]:.0f}")
-    print(f"  amortised, 200 updates from the fit (n 1000-1200, buffer growth included): "
-          f"{amort:.0f}")
-    print(f"  floor: one BLAS dtrsv, n=1000 (4 MB factor)  : {floor[0]:10.0f} / {floor[1]:.0f}")
-    print(f"  fresh optimize=False fit on n=1001           : {t_fresh * 1e6:10.0f}")
-
+    st, upd, floor = report_streaming(ours)
     Z = np.ascontiguousarray(Xt[:200])
     pm = ours.point_model()
     w, mo, so = point_workspace(pm), np.empty(1), np.empty(1)
-    mean_exact = per_call_us(_mean_loop, Z, 50, pm, w, mo)
+    mean_exact = exact_mean_us(ours, Xt)
     mean_compat = per_call_us(_compat_loop, Z, 20, pm, w, mo)
     std_exact = per_call_us(_std_loop, Z, 2, pm, w, mo, so, repeats=3)
     sp = sparse[max(sparse)][0]
@@ -412,7 +479,9 @@ def run(args, gpt):
     print(f"fit_speedup_vs_sklearn_n1000={speed1000:.2f} predict_us_n1000={mean_exact[0]:.2f} "
           f"fit_speedup_vs_sklearn_n2000={speed2000:.2f} sparse_fit_s_n20000={t20k:.2f} "
           f"update_us_n1000={upd[0]:.0f} dtrsv_floor_us_n1000={floor[0]:.0f} "
-          f"predict_std_us={std_sp[0]:.2f}")
+          f"predict_std_us={std_sp[0]:.2f} update_median_us_n1000={upd[1]:.0f} "
+          f"dtrsv_floor_median_us_n1000={floor[1]:.0f} read_floor_median_us_n1000="
+          f"{st['read'][1]:.0f}")
 
 
 if __name__ == "__main__":

@@ -272,8 +272,10 @@ class UniversalKriging(KrigingBase):
         self.X_train_, self.y_train_ = st.X[:n], st.Y[:n]
         self._centers = self._Xs
         ll = np.array([loglik(st.sigma2[j], st.logdet[j], n) for j in range(m)])
-        arrays = (None, st.beta.copy(), st.L[:, :n, :n], np.zeros((m, 0, 0)), np.zeros(m),
-                  st.Q[:, :n], np.transpose(st.R, (0, 2, 1)).copy(), st.sigma2.copy())
+        # views of the stream's state (an update drops them, see __getattr__); sigma2 is
+        # copied because _set_arrays zeroes it for degenerate outputs
+        arrays = (None, st.beta, st.L[:, :n, :n], np.zeros((m, 0, 0)), np.zeros(m),
+                  st.Q[:, :n], np.transpose(st.R, (0, 2, 1)), st.sigma2.copy())
         if lam is None:
             self._set_arrays(ll, arrays)
         else:
