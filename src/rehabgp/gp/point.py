@@ -79,13 +79,21 @@ def _exp_dot(alpha, kv):  # pragma: no cover - compiled
     return s
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def _mean_one(model, j, z, zs, kv, b):  # pragma: no cover - compiled
     """Scaled mean of output ``j`` at ``z`` (scaled: ``zs``); leaves ``k`` in ``kv`` and
-    ``b(zs)`` in ``b``."""
-    wsqdist_t(model.centers_t, model.omega[j], zs, kv)
-    return _exp_dot(model.alpha[j], kv) + basis_dot(z, model.x_shift, model.x_scale,
-                                                    model.trend_code, model.beta[j], b)
+    ``b(zs)`` in ``b``. Inlined, with the arrays it reads as arguments of :func:`_mean_arrays`:
+    a call per output taking the 17-array model cost 0.2-0.3 us of the 2.5 us mean at
+    n = 1000 (measured)."""
+    return _mean_arrays(model.centers_t, model.omega[j], model.alpha[j], model.beta[j],
+                        model.trend_code, model.x_shift, model.x_scale, z, zs, kv, b)
+
+
+@numba.njit(cache=True, inline="always")
+def _mean_arrays(centers_t, omega, alpha, beta, trend_code, x_shift, x_scale, z, zs, kv,
+                 b):  # pragma: no cover - compiled
+    wsqdist_t(centers_t, omega, zs, kv)
+    return _exp_dot(alpha, kv) + basis_dot(z, x_shift, x_scale, trend_code, beta, b)
 
 
 @numba.njit(cache=True, fastmath=True)
