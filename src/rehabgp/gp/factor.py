@@ -186,6 +186,16 @@ def packed_size(n: int) -> int:
     return n * (n + 1) // 2
 
 
+@numba.njit(cache=True)
+def _pack(L, P):  # pragma: no cover - compiled
+    """The rows of the lower triangle of ``L`` (n, n) one after another into ``P``."""
+    o = 0
+    for i in range(L.shape[0]):
+        for k in range(i + 1):
+            P[o + k] = L[i, k]
+        o += i + 1
+
+
 @numba.njit(cache=True, fastmath={"reassoc", "contract"}, error_model="numpy")
 def forward_solve(P, n, x):  # pragma: no cover - compiled
     """``x[:n] <- L^-1 x[:n]`` in place, ``L`` the packed factor ``P`` (rows stored one after
@@ -412,28 +422,33 @@ class Stream:
     __slots__ = ("B", "L", "P", "Q", "R", "X", "Xs", "Xt", "Y", "Ys", "_alpha", "_alpha_n",
                  "_d2", "beta", "c", "logdet", "max_cap", "n", "rho", "sigma2", "w")
 
-    def __init__(self, facs, X, Xs, B, Y, Ys, max_cap):
+    def __init__(self, facs, X, Xs, B, Y, Ys, max_cap, cap=0):
         n, m, p = X.shape[0], len(facs), B.shape[1]
+        cap = max(n, cap)  # rows allocated now
         self.n, self.max_cap = n, max_cap
-        self.L = np.zeros((m, n, n))
-        self.P = np.empty((m, packed_size(n)))
-        self.Q, self.w, self.rho = np.empty((m, n, p)), np.empty((m, n)), np.empty((m, n))
-        self.X, self.Xs, self.B, self.Y, self.Ys = X.copy(), Xs.copy(), B.copy(), Y.copy(), \
-            Ys.copy()
-        self.Xt = np.ascontiguousarray(Xs.T)
+        self.L = np.zeros((m, cap, cap))
+        self.P = np.empty((m, packed_size(cap)))
+        self.Q, self.w, self.rho = np.empty((m, cap, p)), np.empty((m, cap)), np.empty((m, cap))
+        self._alpha = np.empty((m, cap))
+
+        def rows(a):
+            out = np.empty((cap, *a.shape[1:]))
+            out[:n] = a
+            return out
+
+        self.X, self.Xs, self.B, self.Y, self.Ys = (rows(a) for a in (X, Xs, B, Y, Ys))
+        self.Xt = np.ascontiguousarray(self.Xs.T)
         self.R = np.stack([f.G.T for f in facs])
         self.beta = np.stack([f.beta for f in facs])
         self.c = np.einsum("jab,jb->ja", self.R, self.beta)
         self.sigma2 = np.array([f.sigma2 for f in facs])
         self.logdet = np.array([f.logdet for f in facs])
         self._d2 = np.empty(m)
-        rows = np.tril_indices(n)
         for j, f in enumerate(facs):
-            self.L[j] = f.L
-            self.P[j] = f.L[rows]  # row-major order: row after row
-            self.Q[j], self.rho[j] = f.Ft, f.rho
-            self.w[j] = f.rho + f.Ft @ f.beta
-        self._alpha = np.stack([f.alpha for f in facs])
+            self.L[j, :n, :n] = f.L
+            _pack(f.L, self.P[j])
+            self.Q[j, :n], self.rho[j, :n], self._alpha[j, :n] = f.Ft, f.rho, f.alpha
+            self.w[j, :n] = f.rho + f.Ft @ f.beta
         self._alpha_n = n
 
     @property

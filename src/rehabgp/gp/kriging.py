@@ -249,14 +249,16 @@ class UniversalKriging(KrigingBase):
             facs.append(fac)
         self._store(omega_s, facs)
 
-    def _store(self, omega_s, facs: list[Factor]) -> None:
-        """Put the factors of every output (on the current data) into a fresh :class:`Stream`."""
+    def _store(self, omega_s, facs: list[Factor], spare: int = 0) -> None:
+        """Put the factors of every output (on the current data) into a fresh :class:`Stream`
+        with room for ``spare`` more samples."""
         m = len(facs)  # the stream holds 1.5 factors per output (square and packed)
         max_cap = int(math.sqrt(self._limit() / (8.0 * (1.5 * m + 2))))
         if self.max_samples is not None:
             max_cap = min(max_cap, int(self.max_samples))
+        n = self._Xs.shape[0]
         self._stream = Stream(facs, self.X_train_, self._Xs, self._B, self.y_train_, self._Ys,
-                              max_cap)
+                              max_cap, min(n + spare, max(n, max_cap)))
         self._omega_s = np.array(omega_s, dtype=float)
         self._publish(np.array([f.lam for f in facs]), np.array([f.jitter for f in facs]))
 
@@ -301,13 +303,16 @@ class UniversalKriging(KrigingBase):
         """Add samples at the current hyperparameters (no re-optimisation; see :meth:`refit`).
 
         Each sample appends one row to the Cholesky factor of every output: one forward
-        triangular solve ``l = L^-1 r`` on the live block of a capacity-doubling buffer
-        (O(n^2), memory bound: about the time of one BLAS ``dtrsv``), one row of ``L^-1 B`` and
-        ``L^-1 y`` (O(n p)), a Givens update of the QR factor of ``L^-1 B`` (O(p^2)) and the
-        residual (O(n p)) give the trend coefficients, ``sigma2_`` and the log-likelihood; the
-        weights ``alpha`` of the mean (one backward solve) are computed at the next prediction.
-        The model equals a fresh ``optimize=False`` fit on the kept samples with the same
-        ``omega_`` and ``nugget_`` (to round-off).
+        triangular solve ``l = L^-1 r`` on a packed row-major copy of the factor in a
+        capacity-doubling buffer (O(n^2), memory bound: the 4 MB triangle at n = 1000 is read
+        once, about the time of one BLAS ``dtrsv``), one row of ``L^-1 B`` and ``L^-1 y``
+        (O(n p)), a Givens update of the QR factor of ``L^-1 B`` (O(p^2)) and the residual
+        (O(n p)) give the trend coefficients, ``sigma2_`` and the log-likelihood, all in one
+        compiled call. The weights ``alpha`` of the mean (one backward solve) are computed at
+        the next prediction, and the attributes that follow the samples (``X_train_``,
+        ``y_train_``, ``mu_``, ``sigma2_``, ``log_likelihood_``) are rebuilt at their first
+        access after the update. The model equals a fresh ``optimize=False`` fit on the kept
+        samples with the same ``omega_`` and ``nugget_`` (to round-off).
 
         Parameters
         ----------
@@ -318,9 +323,10 @@ class UniversalKriging(KrigingBase):
             Budget for this call (None: the constructor's ``max_samples``). When exceeded, the
             oldest samples are dropped first: ``drop`` rank-one updates of the trailing block
             of the factor and a fresh GLS step (O(drop n^2 + n^2 p), no refactorisation, but
-            the buffers are rebuilt: 6-7 ms at n = 1000, measured), then the new samples are
-            appended as above; when every old sample goes, the model is refactorised on the
-            newest ``max_samples`` samples (O(n^3)).
+            the buffers are rebuilt: 12-20 ms at n = 1000 on the loaded 2-core development
+            host, measured), then the new samples are appended as above; when every old
+            sample goes, the model is refactorised on the newest ``max_samples`` samples
+            (O(n^3)).
 
         Returns
         -------
@@ -370,7 +376,7 @@ class UniversalKriging(KrigingBase):
             with _blas_threads():
                 self._store(omega_s, [Factor(chol_drop_leading(L_old[j], drop), self._B,
                                              self._Ys[:, j], float(lam[j]), float(jitter[j]))
-                                      for j in range(m)])
+                                      for j in range(m)], spare=k)
         st = self._stream
         st.stage(X_new, Y_new, *shifts, self._trend_code)
         if self._trend_code < 0:
