@@ -35,14 +35,27 @@ from .factor import (
     concentrated,
     factorize,
     loglik,
+    nonfinite,
 )
 
 __all__ = ["UniversalKriging"]
+
+
+def _float_array(name: str, value) -> np.ndarray:
+    """``value`` as a float64 array (no copy, no check beyond the type for one already)."""
+    if type(value) is np.ndarray and value.dtype == np.float64:
+        return value
+    return as_array(name, value, allow_nonfinite=True)
 
 FORMAT_NAME = "rehabgp.gp.UniversalKriging"
 #: 2: the shared rehabgp container (``rehabgp._io``) and ``omega0``/``omega_bounds``; version-1
 #: files (plain npz with ``theta0``/``theta_bounds``) still load
 FORMAT_VERSION = 2
+#: attributes that follow the live samples: :meth:`UniversalKriging.update` drops them and the
+#: first access rebuilds them from the stream (``UniversalKriging.__getattr__``)
+_LIVE = frozenset({"X_train_", "y_train_", "mu_", "sigma2_", "log_likelihood_", "_Xs", "_B",
+                   "_Ys", "_centers", "_alpha", "_beta", "_L1", "_L2", "_c2", "_ft", "_gchol",
+                   "_sigma2_s"})
 
 
 class UniversalKriging(KrigingBase):
@@ -236,19 +249,22 @@ class UniversalKriging(KrigingBase):
             facs.append(fac)
         self._store(omega_s, facs)
 
-    def _store(self, omega_s, facs: list[Factor]) -> None:
-        """Put the factors of every output (on the current data) into a fresh :class:`Stream`."""
-        m = len(facs)
-        max_cap = int(math.sqrt(self._limit() / (8.0 * (m + 2))))
+    def _store(self, omega_s, facs: list[Factor], spare: int = 0) -> None:
+        """Put the factors of every output (on the current data) into a fresh :class:`Stream`
+        with room for ``spare`` more samples."""
+        m = len(facs)  # the stream holds 1.5 factors per output (square and packed)
+        max_cap = int(math.sqrt(self._limit() / (8.0 * (1.5 * m + 2))))
         if self.max_samples is not None:
             max_cap = min(max_cap, int(self.max_samples))
+        n = self._Xs.shape[0]
         self._stream = Stream(facs, self.X_train_, self._Xs, self._B, self.y_train_, self._Ys,
-                              max_cap)
+                              max_cap, min(n + spare, max(n, max_cap)))
         self._omega_s = np.array(omega_s, dtype=float)
         self._publish(np.array([f.lam for f in facs]), np.array([f.jitter for f in facs]))
 
     def _publish(self, lam=None, jitter=None) -> None:
-        """Expose the stream's live blocks as the data and prediction arrays (views, no copy).
+        """Expose the stream's live blocks as the data and prediction arrays (views, no copy)
+        and set the attributes derived from them (``mu_``, ``sigma2_``, ``log_likelihood_``).
 
         With ``lam`` and ``jitter`` (after a factorisation) the hyperparameters are set too.
         """
@@ -258,8 +274,10 @@ class UniversalKriging(KrigingBase):
         self.X_train_, self.y_train_ = st.X[:n], st.Y[:n]
         self._centers = self._Xs
         ll = np.array([loglik(st.sigma2[j], st.logdet[j], n) for j in range(m)])
-        arrays = (None, st.beta.copy(), st.L[:, :n, :n], np.zeros((m, 0, 0)), np.zeros(m),
-                  st.Q[:, :n], np.transpose(st.R, (0, 2, 1)).copy(), st.sigma2.copy())
+        # views of the stream's state (an update drops them, see __getattr__); sigma2 is
+        # copied because _set_arrays zeroes it for degenerate outputs
+        arrays = (None, st.beta, st.L[:, :n, :n], np.zeros((m, 0, 0)), np.zeros(m),
+                  st.Q[:, :n], np.transpose(st.R, (0, 2, 1)), st.sigma2.copy())
         if lam is None:
             self._set_arrays(ll, arrays)
         else:
@@ -268,18 +286,33 @@ class UniversalKriging(KrigingBase):
     def _weights(self) -> np.ndarray:
         return self._stream.alpha()
 
+    def __getattr__(self, name):
+        """Rebuild the attributes that follow the samples (``_LIVE``) after :meth:`update`.
+
+        Called only when an attribute is missing: :meth:`update` drops them, and the first
+        access publishes them all from the stream (:meth:`_publish`, O(m p) plus views).
+        """
+        state = self.__dict__
+        if name in _LIVE and "_stream" in state:
+            self._publish()
+            return state[name]
+        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
+
     # ------------------------------------------------------------------ streaming
     def update(self, X_new, Y_new, max_samples: int | None = None) -> UniversalKriging:
         """Add samples at the current hyperparameters (no re-optimisation; see :meth:`refit`).
 
         Each sample appends one row to the Cholesky factor of every output: one forward
-        triangular solve ``l = L^-1 r`` on the live block of a capacity-doubling buffer
-        (O(n^2), memory bound: about the time of one BLAS ``dtrsv``), one row of ``L^-1 B`` and
-        ``L^-1 y`` (O(n p)), a Givens update of the QR factor of ``L^-1 B`` (O(p^2)) and the
-        residual (O(n p)) give the trend coefficients, ``sigma2_`` and the log-likelihood; the
-        weights ``alpha`` of the mean (one backward solve) are computed at the next prediction.
-        The model equals a fresh ``optimize=False`` fit on the kept samples with the same
-        ``omega_`` and ``nugget_`` (to round-off).
+        triangular solve ``l = L^-1 r`` on a packed row-major copy of the factor in a
+        capacity-doubling buffer (O(n^2), memory bound: the 4 MB triangle at n = 1000 is read
+        once, about the time of one BLAS ``dtrsv``), one row of ``L^-1 B`` and ``L^-1 y``
+        (O(n p)), a Givens update of the QR factor of ``L^-1 B`` (O(p^2)) and the residual
+        (O(n p)) give the trend coefficients, ``sigma2_`` and the log-likelihood, all in one
+        compiled call. The weights ``alpha`` of the mean (one backward solve) are computed at
+        the next prediction, and the attributes that follow the samples (``X_train_``,
+        ``y_train_``, ``mu_``, ``sigma2_``, ``log_likelihood_``) are rebuilt at their first
+        access after the update. The model equals a fresh ``optimize=False`` fit on the kept
+        samples with the same ``omega_`` and ``nugget_`` (to round-off).
 
         Parameters
         ----------
@@ -290,9 +323,10 @@ class UniversalKriging(KrigingBase):
             Budget for this call (None: the constructor's ``max_samples``). When exceeded, the
             oldest samples are dropped first: ``drop`` rank-one updates of the trailing block
             of the factor and a fresh GLS step (O(drop n^2 + n^2 p), no refactorisation, but
-            the buffers are rebuilt: 6-7 ms at n = 1000, measured), then the new samples are
-            appended as above; when every old sample goes, the model is refactorised on the
-            newest ``max_samples`` samples (O(n^3)).
+            the buffers are rebuilt: 12-20 ms at n = 1000 on the loaded 2-core development
+            host, measured), then the new samples are appended as above; when every old
+            sample goes, the model is refactorised on the newest ``max_samples`` samples
+            (O(n^3)).
 
         Returns
         -------
@@ -307,12 +341,19 @@ class UniversalKriging(KrigingBase):
         """
         self._check_fitted()
         d, m = self.n_features_in_, self.n_outputs_
-        X_new = as_array("X_new", X_new, ndim=2)
-        if X_new.shape[1] != d:
+        X_new = _float_array("X_new", X_new)
+        if X_new.ndim != 2 or X_new.shape[1] != d:
             raise ValueError(f"X_new must have shape (k, {d}), got {X_new.shape}")
         k = X_new.shape[0]
         shape = (k,) if self._y1d else (k, m)
-        Y_new = as_array("Y_new", Y_new, shape=shape).reshape(k, m)
+        Y_new = _float_array("Y_new", Y_new)
+        if Y_new.shape != shape:
+            raise ValueError(f"Y_new must have shape {shape}, got {Y_new.shape}")
+        Y_new = Y_new.reshape(k, m)
+        bad = nonfinite(X_new, Y_new)
+        if bad:
+            raise ValueError(f"{('X_new', 'Y_new')[bad - 1]} must contain only finite values "
+                             "(found NaN or inf)")
         budget = self.max_samples if max_samples is None else check_int(
             "max_samples", max_samples, low=2)
         n_old = self._stream.n
@@ -335,15 +376,19 @@ class UniversalKriging(KrigingBase):
             with _blas_threads():
                 self._store(omega_s, [Factor(chol_drop_leading(L_old[j], drop), self._B,
                                              self._Ys[:, j], float(lam[j]), float(jitter[j]))
-                                      for j in range(m)])
-        Xs_new = np.ascontiguousarray((X_new - self._x_shift) / self._x_scale)
+                                      for j in range(m)], spare=k)
+        st = self._stream
+        st.stage(X_new, Y_new, *shifts, self._trend_code)
+        if self._trend_code < 0:
+            st.B[st.n : st.n + k] = self._basis(X_new, st.Xs[st.n : st.n + k])
         try:  # compiled code only: no BLAS thread limit needed
-            self._stream.append(X_new, Xs_new, self._basis(X_new, Xs_new), Y_new,
-                                (Y_new - self._y_shift) / self._y_scale, omega_s, lam)
+            st.append(k, omega_s, lam)
         except np.linalg.LinAlgError as exc:
             raise ValueError(f"{exc} (new samples duplicate old ones?); call refit() or use a "
                              "larger nugget") from None
-        self._publish()
+        if "_Xs" in self.__dict__:  # published: drop what follows the samples (see __getattr__)
+            for name in _LIVE:
+                self.__dict__.pop(name, None)
         return self
 
     # ------------------------------------------------------------------ likelihood
