@@ -32,8 +32,44 @@ def test_compiled_sampler_equals_integrate_and_dump_of_the_log(dynamics):
               est=rg.FiniteTimeEstimator(xi0=[1.0, -1.0]))
     ticks = rg.IntegrateAndDump(50.0).window_ticks(1e-3)
     ref = integrate_and_dump(res.log[:, list(L.SAMPLE_SOURCE)], ticks)
-    assert res.samples.shape == ref.shape == (50, 9)
-    np.testing.assert_allclose(res.samples, ref, rtol=1e-12, atol=1e-12)
+    assert res.samples.shape == ref.shape == (50, 11)
+    mean = ~np.array(L.SAMPLE_FIRST)
+    np.testing.assert_allclose(res.samples[:, mean], ref[:, mean], rtol=1e-12, atol=1e-12)
+    # psi at each window's first tick
+    np.testing.assert_allclose(res.samples[:, L.SAMPLE_PSI], res.psi[::ticks], rtol=1e-12,
+                               atol=1e-12)
+
+
+def test_corrected_target_is_the_finite_difference_of_the_measured_rate():
+    """mean(h_hat) - (psi_end - psi_start) / T_w is, by h_hat - h = psi' of the discrete FTE,
+    the window mean of (y_qd[k+1] - y_qd[k]) / dt_c - p(y_k) - M(y_k)^-1 tau_k: recomputed
+    here from the log with the robot kernels, with sensor noise, to round-off."""
+    res = run(1.0, sensor=rg.Sensor(noise_qd=1e-3, noise_q=1e-4),
+              est=rg.FiniteTimeEstimator(nu=30.0, xi0=[1.0, -1.0]))
+    sampler = rg.IntegrateAndDump(50.0, target="corrected")
+    s = sampler.samples(res, discard_before=None)
+    assert len(s) == 49  # the last window has no next tick in the log
+    mv = res.nominal_params.packed()
+    minv_tau = np.array([K.solve_mass(mv, q2, t1, t2) for q2, (t1, t2) in
+                         zip(res.y[:, 1], res.tau, strict=True)])
+    fd = np.diff(res.y[:, 2:], axis=0) / 1e-3 - (nominal_drift(res) + minv_tau)[:-1]
+    ref = integrate_and_dump(fd, 20)
+    np.testing.assert_allclose(s.Y, ref[:49], rtol=0, atol=1e-9 * np.abs(ref).max())
+    # the chatter residue (psi_end - psi_start) / T_w is gone: far closer to the true h
+    raw = rg.IntegrateAndDump(50.0).samples(res, discard_before=None)
+    late = s.t > 0.3
+    err = np.sqrt(np.mean((s.Y - s.H)[late] ** 2))
+    assert err < 0.1 * np.sqrt(np.mean((raw.Y[:49] - raw.H[:49])[late] ** 2))
+
+
+def test_corrected_target_needs_the_fte():
+    from rehabgp.estimators import DisturbanceObserver
+
+    res = run(0.2, est=DisturbanceObserver())
+    with pytest.raises(ValueError, match="finite-time estimator"):
+        rg.IntegrateAndDump(50.0, target="corrected").samples(res)
+    with pytest.raises(ValueError, match="target"):
+        rg.IntegrateAndDump(50.0, target="psi")
 
 
 def test_discard_before():

@@ -17,7 +17,6 @@ from rehabgp.control import (
     OnlineGPCompensation,
     make_compensation,
 )
-from rehabgp.control.compensation import noise_std
 from rehabgp.experiments import validate_config
 from rehabgp.experiments.config import CHOICES, ConfigError
 from rehabgp.experiments.metrics import window_bias
@@ -106,7 +105,8 @@ def _config(dynamics: str, tmp_path, **control) -> dict:
         "simulation": {"dt": 1e-4, "control_dt": 1e-3},
         "estimator": {"nu": 60.0},
         "identification": {"T": 20.0, "excitation": "designed", "passes": 2,
-                           "sample_rate": 10.0, "features": list(STATE),
+                           "sample_rate": 10.0, "target": "corrected",
+                           "features": list(STATE),
                            "test_fraction": 0.2,
                            "envelope": {"q_max": Q_MAX, "qd_max": QD_MAX, "period": 20.0}},
         "gp": {"trend": "linear", "n_restarts": 1},
@@ -127,22 +127,28 @@ def _ratios(ex: dict, key: str, comp: str) -> np.ndarray:
     return np.array(ex[key][comp]) / np.array(ex[key]["none"])
 
 
-@pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="issue 9 targets not met on held-out dynamics yet "
-                   "(measured: knee_resistance inside joint 2 gp 0.29 of none; cuff_spring "
-                   "inside joint 2 0.29, larger coverage95 0.44-0.65); see README")
-@pytest.mark.parametrize("dynamics", ["knee_resistance", "cuff_spring"])
-def test_targets_on_held_out_dynamics(dynamics, tmp_path):
-    cfg = _config(dynamics, tmp_path,
+@pytest.fixture(scope="module", params=["knee_resistance", "cuff_spring"])
+def held_out(request, tmp_path_factory):
+    """Identification and control on a held-out dynamics: ``(name, per-exercise metrics)``."""
+    cfg = _config(request.param, tmp_path_factory.mktemp(request.param),
                   compensations=["none", "gp", "gp_confident", "gp_online"])
     setup = check_experiment(cfg)
     ident = run_identification(cfg, setup)
     per = run_control(cfg, ident.gp, setup).metrics["control"]["exercises"]
     for name, ex in per.items():  # the measured numbers, shown with pytest -s
-        print(dynamics, name, {c: _ratios(ex, "rms_error", c).round(3).tolist()
-                               for c in ("gp", "gp_confident", "gp_online")},
+        print(request.param, name, {c: _ratios(ex, "rms_error", c).round(3).tolist()
+                                    for c in ("gp", "gp_confident", "gp_online")},
               "online last half", _ratios(ex, "rms_error_last_half", "gp_online").round(3),
               "coverage95", np.round(ex["coverage95"]["gp"], 3))
+    return request.param, per
+
+
+@pytest.mark.slow
+def test_tracking_targets_on_held_out_dynamics(held_out):
+    """Issue 9's tracking targets: inside the envelope gp and gp_confident at most 0.15 of
+    none; outside it gp_confident never above none and gp_online at most 0.3 of none over the
+    last half of the exercise."""
+    _, per = held_out
     inside = per["inside"]
     for comp in ("gp", "gp_confident"):
         assert np.all(_ratios(inside, "rms_error", comp) <= 0.15), (comp, inside["rms_error"])
@@ -150,6 +156,19 @@ def test_targets_on_held_out_dynamics(dynamics, tmp_path):
         ex = per[name]
         assert np.all(_ratios(ex, "rms_error", "gp_confident") <= 1.0), (name, ex)
         assert np.all(_ratios(ex, "rms_error_last_half", "gp_online") <= 0.3), (name, ex)
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="issue 9 coverage target not met on held-out dynamics "
+                   "(measured coverage95 of the unseen exercises' samples: knee_resistance "
+                   "0.37 / 0.77 inside, 0.60 / 0.28 larger, 0.60 / 0.01 faster; cuff_spring "
+                   "0.51 / 1.0, 0.79 / 0.71, 0.49 / 0.68): with corrected targets the GP's "
+                   "noise is ~1e-3 rad/s^2 and the window bias and the O(dt_c) term of the "
+                   "discrete loop, which differ between exercises, exceed it; see README")
+def test_coverage_on_held_out_dynamics(held_out):
+    """Issue 9's calibration target: coverage95 of the GP on every unseen exercise's samples
+    within 0.85-0.99."""
+    _, per = held_out
     for name, ex in per.items():
         cov = np.array(ex["coverage95"]["gp"])
         assert np.all((cov >= 0.85) & (cov <= 0.99)), (name, cov)
@@ -180,11 +199,17 @@ def test_confident_reduces_exactly_to_none_when_unsure(small_gp):
 
 
 def test_confident_weights_follow_the_std(small_gp):
-    comp = ConfidentGPCompensation(small_gp, STATE, confidence=(1.0, 2.0))
-    np.testing.assert_allclose(comp.s_min, noise_std(small_gp))
-    w_in, sd_in = comp.weights(np.zeros((1, 4)))
-    w_out, sd_out = comp.weights(np.full((1, 4), 3.0))
-    assert np.all(sd_out > sd_in) and np.all(w_in == 1.0) and np.all(w_out == 0.0)
+    """w = 1 where the mean is at least 2 stds from zero, 0 where zero is within 1 std, linear
+    in std / |mean| in between: checked against the GP's own predictions."""
+    comp = ConfidentGPCompensation(small_gp, STATE, confidence=(0.5, 1.0))
+    X = np.array([[0.25, 0.0, 0.25, 0.0], [3.0, 3.0, 3.0, 3.0], [0.0, 0.1, 0.0, 0.1]])
+    w, sd = comp.weights(X)
+    mean, sd_ref = small_gp.predict(X, return_std=True)
+    np.testing.assert_array_equal(sd, sd_ref)
+    ratio = sd / np.abs(mean)
+    np.testing.assert_allclose(w, np.clip((1.0 - ratio) / 0.5, 0.0, 1.0))
+    assert np.all(w[0] == 1.0) and np.all(ratio[0] < 0.5)  # inside the data, clear of zero
+    assert np.all(w[1] < 1.0) and np.all(sd[1] > 10 * sd[0])  # far: unsure
 
 
 def test_online_admission_and_budget(small_gp):
@@ -200,6 +225,7 @@ def test_online_admission_and_budget(small_gp):
 
 @pytest.mark.parametrize("kwargs, match", [
     ({"confidence": (2.0, 1.0)}, "confidence"),
+    ({"confidence": (-0.5, 1.0)}, "confidence"),
     ({"segment": 0.0}, "segment"),
     ({"max_samples": 1}, "max_samples"),
     ({"admit_error": -1.0}, "admit_error"),

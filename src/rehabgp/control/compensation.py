@@ -87,9 +87,13 @@ def _gp_value(t, y, est, h, p, s, out):  # pragma: no cover - compiled
 
 
 @njit(cache=True, error_model="numpy")
-def confidence_weight(std, s_min, s_max):  # pragma: no cover - compiled
-    """``clip((s_max - std) / (s_max - s_min), 0, 1)``: 1 where the GP is sure, 0 where not."""
-    w = (s_max - std) / (s_max - s_min)
+def confidence_weight(mean, std, k_min, k_max):  # pragma: no cover - compiled
+    """``clip((k_max |m| - std) / ((k_max - k_min) |m|), 0, 1)``: 1 where the std is at most
+    ``k_min |m|``, 0 where it is at least ``k_max |m|`` (and at ``m = 0``)."""
+    a = abs(mean)
+    if not a > 0.0:
+        return 0.0
+    w = (k_max * a - std) / ((k_max - k_min) * a)
     return min(1.0, max(0.0, w))
 
 
@@ -102,7 +106,7 @@ def _confident_value(t, y, est, h, p, s, out):  # pragma: no cover - compiled
     if held[0] <= 0.0:
         point_mean_std(p.gp.model, z, work, mean, std)
         for j in range(2):
-            held[1 + j] = confidence_weight(std[j], p.s_min[j], p.s_max[j])
+            held[1 + j] = confidence_weight(mean[j], std[j], p.k_min, p.k_max)
             held[3 + j] = std[j]
         held[0] = p.std_every
     else:
@@ -218,56 +222,54 @@ class ConfidentParams(NamedTuple):
     """Parameters of the confidence-weighted GP compensation kernel."""
 
     gp: GPParams
-    s_min: np.ndarray  #: (2,) std at and below which the mean is applied in full
-    s_max: np.ndarray  #: (2,) std at and above which nothing is applied
+    k_min: float  #: std / |mean| at and below which the mean is applied in full
+    k_max: float  #: std / |mean| at and above which nothing is applied
     std_every: float  #: control ticks between evaluations of the std (held in between)
 
 
 class ConfidentGPCompensation(GPCompensation):
-    """The GP mean weighted by the GP's confidence at the current state, per joint.
+    """The GP mean weighted by the GP's confidence in it at the current state, per joint.
 
-    ``c_j = w_j m_j`` with ``w_j = clip((s_max_j - std_j) / (s_max_j - s_min_j), 0, 1)``, where
-    ``m`` and ``std`` are the predictive mean and latent std at the tick's input, and
-    ``s_min_j = confidence[0] sigma_n_j``, ``s_max_j = confidence[1] sigma_n_j`` scale with the
-    noise std ``sigma_n`` of the training targets (:func:`noise_std`). ``out[2:4]`` is the std,
-    so the weight can be recomputed from a run (:meth:`weights`). The mean is evaluated at
-    every tick (O(n d)); the std, which costs O(n^2) for the exact model and changes on the
-    scale of the length scales, every ``std_every`` ticks, the weight held in between.
+    ``c_j = w_j m_j`` with ``w_j = clip((k_max |m_j| - std_j) / ((k_max - k_min) |m_j|), 0, 1)``
+    (0 at ``m_j = 0``), where ``m`` and ``std`` are the predictive mean and latent std at the
+    tick's input and ``(k_min, k_max) = confidence``. ``out[2:4]`` is the std, so the weight can
+    be recomputed from a run (:meth:`weights`). The mean is evaluated at every tick (O(n d));
+    the std, which costs O(n^2) for the exact model and changes on the scale of the length
+    scales, every ``std_every`` ticks, the weight held in between.
 
-    Why this law. Inside the data the latent std is a fraction of ``sigma_n`` (it falls like
-    ``sigma_n / sqrt(local sample count)``), the mean is trustworthy and ``w = 1``: the
-    compensation is the "gp" one. Far from the data the std rises to the prior std and the mean
-    reverts to the trend, which is an extrapolation nothing supports; there ``w = 0`` and
-    ``c = 0`` *exactly*, so the controller is the uncompensated feedback linearisation of the
-    nominal model, whose closed loop ``e'' + k2 e' + k1 e = h`` is the baseline being compared
-    against. A GP that is wrong far from its data is exactly one whose std there is large (the
-    std is the model's own measure of how far the data are, in the length scales it learned), so
-    the weighting removes the term where it could do harm and keeps it where it was validated;
-    in between, the blend is continuous in the state, so the torque has no jumps. Out of the
-    envelope this is therefore never worse than no compensation in the regime where the GP's
-    std is calibrated (checked by the coverage95 of the unseen exercises' samples).
+    Why this law. The GP's posterior says h is ``m +- std``; the compensation is worth
+    applying where that interval is clear of zero, i.e. where the model is sure that there is
+    something to cancel and of its sign. With the default ``(0.5, 1.0)`` the mean is applied in
+    full while it is at least two stds from zero (its 95 % interval, 1.96 std, excludes "no
+    compensation") and not at all once zero is within one std; in between the blend is
+    continuous in the state (also through ``m = 0``, where ``c = w m`` is 0 either way), so the
+    torque has no jumps. With ``w = 0`` the law is *exactly* the uncompensated feedback
+    linearisation of the nominal model, whose closed loop ``e'' + k2 e' + k1 e = h`` is the
+    baseline being compared against. Far from the data the std rises to the prior std (plus
+    the trend's uncertainty) and the term is removed unless the mean stands out of it; where
+    ``w < 1`` near a zero of h the term given up is at most ``k_max std``, the model's own
+    error scale. The thresholds are relative to the mean, not to the targets' noise: with
+    accurate targets (``IntegrateAndDump(target="corrected")``) the noise std is tiny and a
+    noise-relative threshold would back off everywhere but on the training points. The law is
+    only as good as the std's calibration (checked by the coverage95 of unseen exercises).
 
     Parameters
     ----------
     gp, features
         As :class:`GPCompensation`.
     confidence : (float, float)
-        ``(k_min, k_max)`` with ``0 <= k_min < k_max``: the thresholds in units of the noise
-        std of the training targets.
+        ``(k_min, k_max)`` with ``0 <= k_min < k_max``: the thresholds on ``std / |mean|``.
     std_every : int
         Control ticks between evaluations of the std (>= 1).
     """
 
     name = "gp_confident"
 
-    def __init__(self, gp, features=("t", "q1", "q2"), confidence=(1.0, 2.0),
+    def __init__(self, gp, features=("t", "q1", "q2"), confidence=(0.5, 1.0),
                  std_every: int = 10) -> None:
         super().__init__(gp, features, with_std=True)
-        k = np.array(self.check_confidence(confidence))
-        self.confidence = (float(k[0]), float(k[1]))
+        self.confidence = self.check_confidence(confidence)
         self.std_every = check_int("std_every", std_every, low=1)
-        sn = noise_std(gp)
-        self.s_min, self.s_max = k[0] * sn, k[1] * sn
 
     @staticmethod
     def check_confidence(confidence) -> tuple[float, float]:
@@ -282,8 +284,7 @@ class ConfidentGPCompensation(GPCompensation):
         return {"value": _confident_value}
 
     def params(self, ctx=None) -> ConfidentParams:
-        return ConfidentParams(super().params(ctx), self.s_min.copy(), self.s_max.copy(),
-                               float(self.std_every))
+        return ConfidentParams(super().params(ctx), *self.confidence, float(self.std_every))
 
     def state_size(self) -> int:
         # the GP scratch, then the held [countdown, w1, w2, std1, std2]
@@ -296,9 +297,12 @@ class ConfidentGPCompensation(GPCompensation):
         state and time of its logged ticks).
         """
         X = as_array("X", X, shape=(None, len(self.features)))
-        _, std = self.gp.predict(X, return_std=True)
-        std = np.asarray(std).reshape(X.shape[0], 2)
-        w = np.clip((self.s_max - std) / (self.s_max - self.s_min), 0.0, 1.0)
+        mean, std = self.gp.predict(X, return_std=True)
+        mean, std = (np.asarray(a).reshape(X.shape[0], 2) for a in (mean, std))
+        k_min, k_max = self.confidence
+        a = np.abs(mean)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            w = np.where(a > 0, np.clip((k_max * a - std) / ((k_max - k_min) * a), 0, 1), 0.0)
         return w, std
 
     def to_dict(self) -> dict:
@@ -339,7 +343,7 @@ class OnlineGPCompensation(ConfidentGPCompensation):
 
     name = "gp_online"
 
-    def __init__(self, gp, features=("t", "q1", "q2"), confidence=(1.0, 2.0),
+    def __init__(self, gp, features=("t", "q1", "q2"), confidence=(0.5, 1.0),
                  segment: float = 0.5, max_samples: int = 600, admit_error: float = 2.0,
                  admit_std: float = 1.0, refit_every: int = 0) -> None:
         if gp is not None and not hasattr(gp, "update"):

@@ -14,11 +14,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rehabgp._validation import as_array, check_real
-from rehabgp.sim.layout import SAMPLE_COLUMNS, SAMPLE_H, SAMPLE_HHAT, SAMPLE_T
+from rehabgp._validation import as_array, check_choice, check_real
+from rehabgp.sim.layout import SAMPLE_COLUMNS, SAMPLE_H, SAMPLE_HHAT, SAMPLE_PSI, SAMPLE_T
 
 __all__ = [
     "FEATURES",
+    "TARGETS",
     "IdentificationSamples",
     "IntegrateAndDump",
     "integrate_and_dump",
@@ -28,6 +29,10 @@ __all__ = [
 #: feature names and their column in the simulator's sample table
 FEATURES = {name: SAMPLE_COLUMNS.index(col) for name, col in
             (("t", "t"), ("q1", "y_q1"), ("q2", "y_q2"), ("qd1", "y_qd1"), ("qd2", "y_qd2"))}
+
+#: what a sample's target is: the window mean of the estimator output (the paper), or that mean
+#: corrected by the change of the FTE's error state psi across the window
+TARGETS = ("estimate", "corrected")
 
 
 @dataclass(frozen=True)
@@ -66,13 +71,28 @@ class IntegrateAndDump:
     rate : float
         Sampling rate in Hz (> 0); the window ``1 / rate`` must be a whole number of control
         periods.
+    target : {"estimate", "corrected"}
+        The sample's target. ``"estimate"`` (the paper): the window mean of the estimator
+        output. ``"corrected"`` (finite-time estimator only): that mean minus the change of the
+        estimator's error state ``psi = xi - qd`` across the window divided by its length.
+        Since the FTE's output satisfies ``h_hat - h = psi'`` exactly (both variants), the
+        window mean of ``h_hat`` is the window mean of h plus ``(psi_end - psi_start) / T_w``:
+        a residue of the chatter of up to ``2 x band / T_w`` that no averaging removes (about
+        0.8 rad/s^2 with ``nu = 60`` at 1 kHz and 0.1 s windows). Subtracting it leaves the
+        window mean of h as the discrete loop sees it (the measured rate's change over the
+        window against the nominal model), up to the measurement noise of the rate at the two
+        window edges, ``sqrt(2) std(qd noise) / T_w``. A window needs the next one's first
+        tick (or the result's last logged row at that tick): the last window of a run is
+        dropped otherwise.
     """
 
     rate: float = 50.0
+    target: str = "estimate"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "rate", check_real("rate", self.rate, low=0.0,
                                                     low_inclusive=False))
+        object.__setattr__(self, "target", check_choice("target", self.target, TARGETS))
 
     def window_ticks(self, control_dt: float) -> int:
         """Number of control ticks per window; raises if it is not a whole number."""
@@ -117,6 +137,10 @@ class IntegrateAndDump:
                 raise ValueError(f"unknown feature {f!r}; known: {list(FEATURES)}")
             cols.append(FEATURES[f])
         s = result.samples
+        dtc = result.control_dt
+        hhat = s[:, SAMPLE_HHAT]
+        if self.target == "corrected":
+            s, hhat = self._corrected(result, s)
         if isinstance(discard_before, str):
             if discard_before != "bound":
                 raise ValueError(f"discard_before must be a time in s, 'bound' or None, got "
@@ -124,18 +148,40 @@ class IntegrateAndDump:
             discard_before = float(result.t[0]) + result.estimator.convergence_bound(result)
         if discard_before is not None:
             discard_before = check_real("discard_before", discard_before)
-            dtc = result.control_dt
-            # a sample's time is the mean of its ticks' times: the window starts
-            # (ticks - 1) / 2 control periods earlier
-            start = s[:, SAMPLE_T] - 0.5 * (self.window_ticks(dtc) - 1) * dtc
-            s = s[start >= discard_before - 1e-6 * dtc]
+            keep = self._starts(s, dtc) >= discard_before - 1e-6 * dtc
+            s, hhat = s[keep], hhat[keep]
         return IdentificationSamples(t=s[:, SAMPLE_T].copy(), X=s[:, cols].copy(),
-                                     Y=s[:, SAMPLE_HHAT].copy(), H=s[:, SAMPLE_H].copy(),
+                                     Y=hhat.copy(), H=s[:, SAMPLE_H].copy(),
                                      features=tuple(features))
+
+    def _starts(self, s: np.ndarray, dtc: float) -> np.ndarray:
+        # a sample's time is the mean of its ticks' times: the window starts
+        # (ticks - 1) / 2 control periods earlier
+        return s[:, SAMPLE_T] - 0.5 * (self.window_ticks(dtc) - 1) * dtc
+
+    def _corrected(self, result, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The windows that have an end value of psi, and their corrected targets."""
+        from rehabgp.estimators.fte import FiniteTimeEstimator
+
+        if not isinstance(result.estimator, FiniteTimeEstimator):
+            raise ValueError(f"target='corrected' needs the finite-time estimator's psi, got "
+                             f"{type(result.estimator).__name__}")
+        dtc = result.control_dt
+        window = self.window_ticks(dtc) * dtc
+        psi_end = np.full((s.shape[0], 2), np.nan)
+        starts = self._starts(s, dtc)
+        # the next window's first tick ends this one, when it is the next window
+        nxt = np.abs(starts[1:] - starts[:-1] - window) <= 1e-6 * dtc
+        psi_end[:-1][nxt] = s[1:, SAMPLE_PSI][nxt]
+        if s.shape[0] and abs(result.t[-1] - starts[-1] - window) <= 1e-6 * dtc:
+            psi_end[-1] = result.psi[-1]  # a run that logged the tick after its last window
+        ok = np.isfinite(psi_end[:, 0])
+        hhat = s[ok][:, SAMPLE_HHAT] - (psi_end[ok] - s[ok][:, SAMPLE_PSI]) / window
+        return s[ok], hhat
 
     def to_dict(self) -> dict:
         """JSON-serialisable description for metadata."""
-        return {"type": "IntegrateAndDump", "rate": self.rate}
+        return {"type": "IntegrateAndDump", "rate": self.rate, "target": self.target}
 
 
 def _signal_and_window(signal, window) -> tuple[np.ndarray, int]:

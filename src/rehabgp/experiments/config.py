@@ -25,7 +25,7 @@ from rehabgp.control import (
 from rehabgp.estimators import ESTIMATOR_TYPES
 from rehabgp.estimators.eso import MEASUREMENTS
 from rehabgp.estimators.fte import VARIANTS, FiniteTimeEstimator
-from rehabgp.estimators.sampling import FEATURES, IntegrateAndDump
+from rehabgp.estimators.sampling import FEATURES, TARGETS, IntegrateAndDump
 from rehabgp.gp import UniversalKriging, make_gp
 from rehabgp.gp.sparse import GP_METHODS
 from rehabgp.gp.trend import TREND_CODES
@@ -58,6 +58,7 @@ CONSTRUCTOR_ARGS: dict[tuple[str, str], tuple] = {
     **{("estimator", k): (FiniteTimeEstimator, k)
        for k in ("kd", "nu", "eps", "power", "variant", "boundary_layer", "xi0")},
     ("identification", "sample_rate"): (IntegrateAndDump, "rate"),
+    ("identification", "target"): (IntegrateAndDump, "target"),
     ("identification", "features"): (IntegrateAndDump.samples, "features"),
     ("identification", "log_every"): (simulate, "log_every"),
     **{("gp", k): (UniversalKriging, k)
@@ -120,7 +121,8 @@ _SCHEMA: dict[str, dict] = {
                                      "xi0")},
                   **{kind: _estimator_table(kind) for kind in ESTIMATOR_TABLES}},
     "identification": {"T": 40.0, "excitation": "tracking", "reference": None,
-                       "envelope": None, "passes": 1, "sample_rate": _C, "features": _C,
+                       "envelope": None, "passes": 1, "sample_rate": _C, "target": _C,
+                       "features": _C,
                        "split": "random",
                        "test_fraction": 0.3, "log_every": _C},
     "gp": {k: _C for k in ("trend", "nugget", "n_restarts", "normalize", "omega_bounds",
@@ -166,6 +168,7 @@ CHOICES = {
     ("estimator.eso", "measurement"): MEASUREMENTS,
     ("identification", "excitation"): ("tracking", "designed"),
     ("identification", "features"): tuple(FEATURES),
+    ("identification", "target"): TARGETS,
     ("identification", "split"): ("random", "forecast"),
     ("gp", "trend"): tuple(TREND_CODES),
     ("gp", "method"): GP_METHODS,

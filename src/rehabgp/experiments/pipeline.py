@@ -120,7 +120,7 @@ def run_identification(cfg: dict, setup: Setup | None = None,
     setup = build_setup(cfg) if setup is None else setup
     ident = cfg["identification"]
     features = ident["features"]
-    sampler = IntegrateAndDump(ident["sample_rate"])
+    sampler = _sampler(cfg)
     parts = []
     for _ in range(ident["passes"]):
         comp = "none"
@@ -170,6 +170,12 @@ def run_identification(cfg: dict, setup: Setup | None = None,
     timing = {"fit_seconds": fit_seconds,
               "simulation_wall_seconds": result.wall_seconds}
     return IdentificationOutcome(result, samples, train, test, gp, mean, std, metrics, timing)
+
+
+def _sampler(cfg: dict) -> IntegrateAndDump:
+    """The integrate-and-dump sampler of ``[identification]``."""
+    ident = cfg["identification"]
+    return IntegrateAndDump(ident["sample_rate"], ident["target"])
 
 
 def _stack(parts: list) -> tuple:
@@ -315,7 +321,7 @@ def run_control(cfg: dict, gp: UniversalKriging | None, setup: Setup | None = No
     setup = build_setup(cfg) if setup is None else setup
     ctl, c = cfg["control"], cfg["controller"]
     features = cfg["identification"]["features"]
-    sampler = IntegrateAndDump(cfg["identification"]["sample_rate"]) if gp is not None else None
+    sampler = _sampler(cfg) if gp is not None else None
     online = {k: ctl[f"online_{k}"] for k in ("segment", "max_samples", "admit_error",
                                                "admit_std", "refit_every")}
     options = {"gp_confident": {"confidence": ctl["confidence"]},

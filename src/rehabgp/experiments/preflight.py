@@ -292,7 +292,11 @@ def check_experiment(cfg: dict, *, allow_outside: bool = False, allow_import: bo
 
     if "identification" in tasks:
         sampler = _build(where, "identification", IntegrateAndDump, {"rate": "sample_rate"},
-                         rate=ident["sample_rate"])
+                         rate=ident["sample_rate"], target=ident["target"])
+        if sampler.target == "corrected" and not isinstance(estimator, FiniteTimeEstimator):
+            raise ConfigError(f"{where}: [identification] target = 'corrected' needs "
+                              f"[estimator] type = 'fte' (it uses the FTE's psi), got "
+                              f"{cfg['estimator']['type']!r}")
         window = _build(where, "identification", sampler.window_ticks,
                         {"sampler rate": "sample_rate"}, control_dt=control_dt)
         _check_sample_count(where, cfg, estimator, ident_ticks // window, control_dt)

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["COUNTERS", "LOG_COLUMNS", "SAMPLE_COLUMNS", "SAMPLE_SOURCE"]
+__all__ = ["COUNTERS", "LOG_COLUMNS", "SAMPLE_COLUMNS", "SAMPLE_FIRST", "SAMPLE_SOURCE"]
 
 #: one row per logged control tick, at the tick's time before the plant advances
 LOG_COLUMNS = (
@@ -17,8 +17,11 @@ LOG_COLUMNS = (
     "tau_cmd1", "tau_cmd2", "h1", "h2", "h_hat1", "h_hat2", "psi1", "psi2", "flag",
     "fault", "alarm",
 )
-#: integrate-and-dump window averages
-SAMPLE_COLUMNS = ("t", "y_q1", "y_q2", "y_qd1", "y_qd2", "h_hat1", "h_hat2", "h1", "h2")
+#: integrate-and-dump window averages; the last two hold the estimator's diagnostic output (the
+#: FTE's psi) at the window's FIRST tick, not its mean (``SAMPLE_FIRST``): consecutive windows'
+#: values give the change of psi across a window (``IntegrateAndDump(target="corrected")``)
+SAMPLE_COLUMNS = ("t", "y_q1", "y_q2", "y_qd1", "y_qd2", "h_hat1", "h_hat2", "h1", "h2",
+                  "psi1", "psi2")
 
 
 def _at(columns, first: str, n: int = 1):
@@ -45,10 +48,13 @@ LOG_SIZE = len(LOG_COLUMNS)
 #: log column averaged into each sample column, in order
 SAMPLE_SOURCE = tuple(LOG_COLUMNS.index(c) for c in SAMPLE_COLUMNS)
 SAMPLE_SIZE = len(SAMPLE_COLUMNS)
+#: per sample column: True where the window's first value is kept instead of the mean
+SAMPLE_FIRST = tuple(c in ("psi1", "psi2") for c in SAMPLE_COLUMNS)
 SAMPLE_T = _at(SAMPLE_COLUMNS, "t")
 SAMPLE_Y = _at(SAMPLE_COLUMNS, "y_q1", 4)
 SAMPLE_HHAT = _at(SAMPLE_COLUMNS, "h_hat1", 2)
 SAMPLE_H = _at(SAMPLE_COLUMNS, "h1", 2)
+SAMPLE_PSI = _at(SAMPLE_COLUMNS, "psi1", 2)
 
 #: counters of the loop workspace (a numpy record, fields by name in compiled code)
 COUNTERS = np.dtype([

@@ -66,6 +66,7 @@ from rehabgp.sim.layout import (
     L_TAU_CMD,
     L_X,
     L_Y,
+    SAMPLE_FIRST,
     SAMPLE_SIZE,
     SAMPLE_SOURCE,
 )
@@ -141,8 +142,12 @@ def _record(m, d, fault, alarm):  # pragma: no cover - compiled
     every = m.sample_every
     if every > 0:
         acc = d.acc
+        first = c.acc_n == 0
         for j in range(SAMPLE_SIZE):
-            acc[j] += row[SAMPLE_SOURCE[j]]
+            if not SAMPLE_FIRST[j]:
+                acc[j] += row[SAMPLE_SOURCE[j]]
+            elif first:  # kept as a sum so that the dump's division returns it
+                acc[j] = row[SAMPLE_SOURCE[j]] * every
         c.acc_n += 1
         if c.acc_n == every:
             if c.samp < d.samples.shape[0]:

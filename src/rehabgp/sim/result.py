@@ -40,7 +40,7 @@ class SimulationResult:
     ----------
     log : ndarray, shape (n, 22)
         All logged columns, named by :attr:`columns`.
-    samples : ndarray, shape (m, 9) or None
+    samples : ndarray, shape (m, 11) or None
         Integrate-and-dump window averages (``SAMPLE_COLUMNS``) when a sampler ran.
     metadata : dict
         Parameters, configuration, seed and package version of the run.
