@@ -163,8 +163,9 @@ def test_tracking_targets_on_held_out_dynamics(held_out):
                    "(measured coverage95 of the unseen exercises' samples: knee_resistance "
                    "0.37 / 0.77 inside, 0.60 / 0.28 larger, 0.60 / 0.01 faster; cuff_spring "
                    "0.51 / 1.0, 0.79 / 0.71, 0.49 / 0.68): with corrected targets the GP's "
-                   "noise is ~1e-3 rad/s^2 and the window bias and the O(dt_c) term of the "
-                   "discrete loop, which differ between exercises, exceed it; see README")
+                   "noise std is ~1e-3 rad/s^2 and its std is overconfident at the exercises' "
+                   "states (window bias growing with speed, extrapolation out of the "
+                   "envelope; a GP on the true window means does no better); see README")
 def test_coverage_on_held_out_dynamics(held_out):
     """Issue 9's calibration target: coverage95 of the GP on every unseen exercise's samples
     within 0.85-0.99."""
@@ -277,6 +278,12 @@ def test_config_builds_exercises_and_excitation():
     assert list(setup.exercises) == ["slow"]
     q, _, _ = setup.excitation(np.linspace(0, 20, 20001))
     np.testing.assert_allclose(np.abs(q).max(axis=0), Q_MAX, rtol=1e-2)
+    cfg = validate_config({"identification": {"target": "corrected"},
+                           "estimator": {"type": "ndob"}})
+    with pytest.raises(ConfigError, match="target = 'corrected' needs \\[estimator\\] type"):
+        check_experiment(cfg)
+    with pytest.raises(ConfigError, match="target"):
+        validate_config({"identification": {"target": "psi"}})
     cfg = validate_config({"control": {"online_segment": 0.3}})
     with pytest.raises(ConfigError, match="online_segment"):
         check_experiment({**cfg, "experiment": {**cfg["experiment"],
