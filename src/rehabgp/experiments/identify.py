@@ -29,6 +29,7 @@ from rehabgp.experiments.pipeline import (
     IdentificationOutcome,
     Setup,
     fit_and_predict,
+    sampler_from_config,
     fit_summary,
     join_results,
     split_samples,
@@ -122,7 +123,7 @@ def plan_identify(recording, cfg: dict, spec: RecordingSpec, out, *, force: bool
     except ValueError as exc:
         raise ConfigError(f"{where}: at the recording's estimator period {period:.4g} s: "
                           f"{exc}") from None
-    sampler = IntegrateAndDump(ident["sample_rate"])
+    sampler = sampler_from_config(cfg)
     try:
         window = sampler.window_ticks(period)
     except ValueError as exc:
@@ -158,7 +159,7 @@ def run_identify(prepared: PreparedRecording, cfg: dict, setup: Setup,
     """
     ident = cfg["identification"]
     features = ident["features"]
-    sampler = IntegrateAndDump(ident["sample_rate"]) if sampler is None else sampler
+    sampler = sampler_from_config(cfg) if sampler is None else sampler
     started = time.perf_counter()
     results, parts, bounds = [], [], []
     for seg in prepared.segments:

@@ -124,7 +124,7 @@ def run_identification(cfg: dict, setup: Setup | None = None,
     setup = build_setup(cfg) if setup is None else setup
     ident = cfg["identification"]
     features = ident["features"]
-    sampler = IntegrateAndDump(ident["sample_rate"])
+    sampler = sampler_from_config(cfg)
     parts = []
     for _ in range(ident["passes"]):
         comp = "none"
@@ -196,6 +196,11 @@ def fit_summary(gp, train: np.ndarray, test: np.ndarray, cfg: dict) -> dict:
 def stack_samples(parts: list, features) -> IdentificationSamples:
     """One :class:`IdentificationSamples` of several runs' (passes', segments') samples."""
     return IdentificationSamples(*_stack(parts), features=tuple(features))
+
+def sampler_from_config(cfg: dict) -> IntegrateAndDump:
+    """The integrate-and-dump sampler of ``[identification]``."""
+    ident = cfg["identification"]
+    return IntegrateAndDump(ident["sample_rate"], ident["target"])
 
 
 def _stack(parts: list) -> tuple:
@@ -341,7 +346,7 @@ def run_control(cfg: dict, gp: UniversalKriging | None, setup: Setup | None = No
     setup = build_setup(cfg) if setup is None else setup
     ctl, c = cfg["control"], cfg["controller"]
     features = cfg["identification"]["features"]
-    sampler = IntegrateAndDump(cfg["identification"]["sample_rate"]) if gp is not None else None
+    sampler = sampler_from_config(cfg) if gp is not None else None
     online = {k: ctl[f"online_{k}"] for k in ("segment", "max_samples", "admit_error",
                                                "admit_std", "refit_every")}
     options = {"gp_confident": {"confidence": ctl["confidence"]},
