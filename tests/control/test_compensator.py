@@ -319,7 +319,10 @@ def _evaluate(doc, z, q2):
         std[j] = doc["y_scale"][j] * np.sqrt(max(var, 0.0) * doc["sigma2"][j])
     wt = np.ones(2)
     if doc["mode"] == "confident":
-        wt = np.clip((doc["s_max"] - std) / (doc["s_max"] - doc["s_min"]), 0, 1)
+        a = np.abs(mean)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            wt = np.where(a > 0, np.clip((doc["k_max"] * a - std)
+                                         / ((doc["k_max"] - doc["k_min"]) * a), 0, 1), 0.0)
     th1, th2, th3 = doc["mass_theta"]
     c2 = np.cos(q2)
     M = np.array([[th1 + th2 + 2 * th3 * c2, th2 + th3 * c2], [th2 + th3 * c2, th2]])

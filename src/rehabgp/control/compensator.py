@@ -37,7 +37,6 @@ from rehabgp.control.compensation import (
     check_features,
     confidence_weight,
     feature_value,
-    noise_std,
 )
 from rehabgp.gp.point import PointModel, point_mean, point_mean_std, point_workspace
 from rehabgp.gp.sparse import load_gp
@@ -71,8 +70,8 @@ class CompensatorModel(NamedTuple):
     gp: PointModel  #: the GP's compiled point model (latent std)
     features: np.ndarray  #: (d,) GP input codes: index in GP_FEATURES (as floats)
     mv: np.ndarray  #: (8,) nominal robot model vector (RobotParams.packed)
-    s_min: np.ndarray  #: (2,) std at and below which the mean is applied in full (confident)
-    s_max: np.ndarray  #: (2,) std at and above which nothing is applied (confident)
+    k_min: np.ndarray  #: (2,) std / |mean| at and below which the mean is applied in full
+    k_max: np.ndarray  #: (2,) std / |mean| at and above which nothing is applied (confident)
     flags: np.ndarray  #: (2,) [confident mode, with std] as 0.0 / 1.0
 
 
@@ -98,7 +97,7 @@ def compensator_step(model, work, t, q1, q2, qd1, qd2, out):  # pragma: no cover
         point_mean(gp, z, w, mean)
         std[0], std[1] = math.nan, math.nan
     for j in range(2):
-        out[6 + j] = (confidence_weight(std[j], model.s_min[j], model.s_max[j])
+        out[6 + j] = (confidence_weight(mean[j], std[j], model.k_min[j], model.k_max[j])
                       if model.flags[0] != 0.0 else 1.0)
     m1, m2 = K.mass_times(model.mv, q2, out[6] * mean[0], out[7] * mean[1])
     out[0], out[1] = -m1, -m2
@@ -171,8 +170,9 @@ class Compensator:
     to the controller's torque, is ``-M(q) (w * mean)`` with ``mean`` the GP's prediction of
     the unknown dynamics h (rad/s^2) at the GP inputs ``features`` of (t, q, qd), ``M`` the
     nominal inertia matrix of ``params`` and ``w`` 1 ("mean" mode) or the per-joint confidence
-    weight ``clip((s_max - std) / (s_max - s_min), 0, 1)`` ("confident" mode, the law of
-    :class:`~rehabgp.control.compensation.ConfidentGPCompensation`, here with the std of every
+    weight ``clip((k_max |mean| - std) / ((k_max - k_min) |mean|), 0, 1)`` ("confident"
+    mode, the law of :class:`~rehabgp.control.compensation.ConfidentGPCompensation`, here
+    with the std of every
     call); ``std`` (2,) is the GP's latent predictive std of h in rad/s^2. Everything is
     checked here, once; ``step`` only checks that q and qd have two entries.
 
@@ -191,8 +191,8 @@ class Compensator:
         Nominal robot model for ``M(q)``.
     mode : {"mean", "confident"}
     confidence : (float, float)
-        ``(k_min, k_max)``, ``0 <= k_min < k_max``: ``s_min, s_max`` in units of the noise
-        std of the GP's training targets (``noise_std``), as in ``gp_confident``.
+        ``(k_min, k_max)``, ``0 <= k_min < k_max``: the thresholds on ``std / |mean|``, as
+        in ``gp_confident``.
     with_std : bool
         Evaluate the std (O(m^2) sparse, O(n^2) exact); without it ``std`` is NaN, which the
         "confident" mode does not allow.
@@ -221,8 +221,7 @@ class Compensator:
         self.gp, self.params, self.with_std = gp, params, bool(with_std)
         self.features = tuple(info["features"])
         self.confidence = tuple(info["confidence"])
-        sn = noise_std(gp)
-        self.s_min_, self.s_max_ = self.confidence[0] * sn, self.confidence[1] * sn
+        self.k_min_, self.k_max_ = np.full(2, self.confidence[0]), np.full(2, self.confidence[1])
         self._mb = self._pack(pm)
         self._model = _unpack(self._mb)
         for name, want, got in zip(PointModel._fields, pm, self._model.gp):
@@ -237,7 +236,7 @@ class Compensator:
         codes = [float(GP_FEATURES.index(f)) for f in self.features]
         parts = [np.asarray(head, float)]
         parts += [np.ravel(a) for name, a in zip(PointModel._fields, pm) if name != "trend_code"]
-        parts += [np.asarray(codes), self.params.packed(), self.s_min_, self.s_max_]
+        parts += [np.asarray(codes), self.params.packed(), self.k_min_, self.k_max_]
         mb = np.ascontiguousarray(np.concatenate(parts))
         if not np.all(np.isfinite(mb)):
             raise ValueError("the GP's arrays are not finite")
@@ -358,7 +357,7 @@ class Compensator:
                                                      "alpha", "beta", "y_shift", "y_scale",
                                                      "sigma2", "noise", "c2", "L1", "L2", "Ft",
                                                      "G")},
-            "s_min": np.array(self.s_min_), "s_max": np.array(self.s_max_),
+            "k_min": np.array(self.k_min_), "k_max": np.array(self.k_max_),
         }
 
     def export(self, path) -> Path:

@@ -29,9 +29,9 @@ from rehabgp.experiments.pipeline import (
     IdentificationOutcome,
     Setup,
     fit_and_predict,
-    sampler_from_config,
     fit_summary,
     join_results,
+    sampler_from_config,
     split_samples,
     stack_samples,
 )
