@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 import rehabgp as rg
+from rehabgp.sim import layout as L
 from rehabgp.sim.runner import CHUNK_MIN_TICKS
 
 FL = rg.FeedbackLinearization
@@ -119,7 +120,7 @@ def test_hour_long_run_at_10khz_fits_in_bounded_memory():
                     controller=FL(), estimator=rg.FiniteTimeEstimator(),
                     sampler=rg.IntegrateAndDump(1.0))
     assert len(r) == 3600 and r.log.nbytes < 1e6
-    assert r.samples.shape == (3600, 9)
+    assert r.samples.shape == (3600, L.SAMPLE_SIZE)
     assert r.metadata["status"] == "ok"
 
 
