@@ -36,7 +36,7 @@ from rehabgp.sim import Sensor, simulate
 from rehabgp.sim.plants import METHODS
 
 __all__ = ["CONSTRUCTOR_ARGS", "DEFAULTS", "ESTIMATOR_TABLES", "EXPERIMENT_OVERRIDES",
-           "ConfigError", "load_config", "validate_config"]
+           "ConfigError", "load_config", "read_toml", "validate_config"]
 
 
 class ConfigError(ValueError):
@@ -418,10 +418,15 @@ def load_config(path: str | Path) -> dict:
         If the file is missing, is not valid TOML, or fails validation.
     """
     path = Path(path)
+    return validate_config(read_toml(path), where=str(path), base_dir=path.resolve().parent)
+
+
+def read_toml(path: Path) -> dict:
+    """The tables of the TOML file ``path``; :class:`ConfigError` naming the file if it is
+    missing or not valid TOML."""
     if not path.is_file():
         raise ConfigError(f"{path}: no such configuration file")
     try:
-        data = tomllib.loads(path.read_text())
+        return tomllib.loads(path.read_text())
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise ConfigError(f"{path}: not valid TOML ({exc})") from None
-    return validate_config(data, where=str(path), base_dir=path.resolve().parent)

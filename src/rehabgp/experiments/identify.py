@@ -13,7 +13,6 @@ without the fields that need the true h, plus ``recording.json`` (the cleaning r
 from __future__ import annotations
 
 import time
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -22,7 +21,7 @@ from rehabgp._io import save_container
 from rehabgp._outputs import check_output, output_transaction
 from rehabgp._preflight import check_budget
 from rehabgp.estimators import IntegrateAndDump
-from rehabgp.experiments.config import ConfigError, validate_config
+from rehabgp.experiments.config import ConfigError, read_toml, validate_config
 from rehabgp.experiments.figures import identification_figures
 from rehabgp.experiments.metrics import sample_metrics
 from rehabgp.experiments.pipeline import (
@@ -63,12 +62,7 @@ def load_identify_config(path) -> tuple[dict, RecordingSpec]:
     Raises :class:`ConfigError` naming the file and the key.
     """
     path = Path(path)
-    if not path.is_file():
-        raise ConfigError(f"{path}: no such configuration file")
-    try:
-        data = tomllib.loads(path.read_text())
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+    data = read_toml(path)
     table = data.pop("recording", {})
     cfg = validate_config(data, where=str(path), base_dir=path.resolve().parent)
     try:
