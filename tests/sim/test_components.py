@@ -349,20 +349,31 @@ def test_ctrl_c_stops_a_long_run_within_a_second_and_keeps_the_partial_result(tm
     import time
 
     out = tmp_path / "out"
-    # compile (or load) the CLI's loop here first, so the child loads it from the disk cache
-    rg.simulate(0.01, 1e-4, dynamics="eq35", controller=FL(), estimator=rg.FiniteTimeEstimator(),
-                control_dt=1e-3)
+    args = ["--dt", "1e-4", "--control-dt", "1e-3", "--quiet"]
+    # a short run of the same command first, in a process of its own: the long run then loads
+    # its compiled loop from the disk cache (whatever this process compiled before)
+    warm = subprocess.run([sys.executable, "-m", "rehabgp.cli", "simulate", "--T", "0.01",
+                           *args, "--out", str(tmp_path / "warm")], capture_output=True,
+                          text=True, timeout=600)
+    assert warm.returncode == 0, warm.stderr
+    # a background job of a non-interactive shell inherits SIGINT ignored, and Python keeps an
+    # ignored SIGINT ignored: give the child the default, as a terminal's Ctrl-C finds it
     proc = subprocess.Popen([sys.executable, "-m", "rehabgp.cli", "simulate", "--T", "2000",
-                             "--dt", "1e-4", "--control-dt", "1e-3", "--out", str(out),
-                             "--quiet"], stderr=subprocess.PIPE, text=True)
-    deadline = time.perf_counter() + 120.0
-    while not any(tmp_path.glob(".out.tmp-*")) and time.perf_counter() < deadline:
-        time.sleep(0.1)  # the staging folder appears once the checks passed and the run starts
-    time.sleep(2.0)  # load the loop from the cache and simulate a while
-    sent = time.perf_counter()
-    proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=30)
-    waited = time.perf_counter() - sent
+                             *args, "--out", str(out)], stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    try:
+        deadline = time.perf_counter() + 120.0
+        while not any(tmp_path.glob(".out.tmp-*")) and time.perf_counter() < deadline:
+            time.sleep(0.1)  # the staging folder appears once the checks passed and the run starts
+        time.sleep(2.0)  # load the loop from the cache and simulate a while
+        sent = time.perf_counter()
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+        waited = time.perf_counter() - sent
+    finally:
+        if proc.poll() is None:  # never leave a 2000 s run behind a failed test
+            proc.kill()
+            proc.wait()
     assert proc.returncode == 130, err
     assert waited < 2.5, waited  # ~0.5 s on an idle machine; writing the partial result included
     assert "interrupted" in err and "partial result" in err, err
