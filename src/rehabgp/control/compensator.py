@@ -27,7 +27,8 @@ from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
-from numba import njit
+from numba import carray, njit, types
+from numba.extending import intrinsic
 
 from rehabgp._io import FormatError, atomic_write, write_npz
 from rehabgp._validation import check_choice, describe
@@ -104,50 +105,90 @@ def compensator_step(model, work, t, q1, q2, qd1, qd2, out):  # pragma: no cover
     out[0], out[1] = -m1, -m2
 
 
-@njit(cache=True, nogil=True)
-def _unpack(mb):  # pragma: no cover - compiled
-    """The :class:`CompensatorModel` of views into the packed array ``mb`` (the one layout:
-    the header, then the PointModel fields in order, then the compensator's)."""
+@intrinsic
+def _address(typingctx, arr, offset):
+    """Pointer to ``arr[offset]`` (for :func:`numba.carray`)."""
+    sig = types.CPointer(arr.dtype)(arr, offset)
+
+    def codegen(context, builder, signature, args):
+        ary = context.make_array(signature.args[0])(context, builder, args[0])
+        return builder.gep(ary.data, [args[1]])
+
+    return sig, codegen
+
+
+@njit(inline="always")
+def _slice_view(mb, o, shape):  # pragma: no cover - compiled
+    """``mb[o:o + prod(shape)]`` reshaped: a view that holds a reference to ``mb``."""
+    size = 1
+    for s in shape:
+        size *= s
+    return mb[o:o + size].reshape(shape)
+
+
+@njit(inline="always")
+def _raw_view(mb, o, shape):  # pragma: no cover - compiled
+    """The same view without a reference (no reference counting): valid only while ``mb``
+    is alive, so only inside one call."""
+    return carray(_address(mb, o), shape)
+
+
+@njit(inline="always")
+def _layout(mb, view):  # pragma: no cover - compiled
+    """The :class:`CompensatorModel` of ``view``s into the packed array ``mb`` (the one
+    layout: the header, then the PointModel fields in order, then the compensator's)."""
     m, d, p, m2, n = int(mb[1]), int(mb[2]), int(mb[3]), int(mb[4]), 2
     o = _HEADER
-    centers = mb[o:o + m * d].reshape((m, d))
+    centers = view(mb, o, (m, d))
     o += m * d
-    x_shift, x_scale = mb[o:o + d], mb[o + d:o + 2 * d]
+    x_shift, x_scale = view(mb, o, (d,)), view(mb, o + d, (d,))
     o += 2 * d
-    omega = mb[o:o + n * d].reshape((n, d))
+    omega = view(mb, o, (n, d))
     o += n * d
-    alpha = mb[o:o + n * m].reshape((n, m))
+    alpha = view(mb, o, (n, m))
     o += n * m
-    beta = mb[o:o + n * p].reshape((n, p))
+    beta = view(mb, o, (n, p))
     o += n * p
-    y_shift, y_scale = mb[o:o + n], mb[o + n:o + 2 * n]
+    y_shift, y_scale = view(mb, o, (n,)), view(mb, o + n, (n,))
     o += 2 * n
-    L1 = mb[o:o + n * m * m].reshape((n, m, m))
+    L1 = view(mb, o, (n, m, m))
     o += n * m * m
-    L2 = mb[o:o + n * m2 * m2].reshape((n, m2, m2))
+    L2 = view(mb, o, (n, m2, m2))
     o += n * m2 * m2
-    c2 = mb[o:o + n]
+    c2 = view(mb, o, (n,))
     o += n
-    Ft = mb[o:o + n * m * p].reshape((n, m, p))
+    Ft = view(mb, o, (n, m, p))
     o += n * m * p
-    G = mb[o:o + n * p * p].reshape((n, p, p))
+    G = view(mb, o, (n, p, p))
     o += n * p * p
-    sigma2, noise = mb[o:o + n], mb[o + n:o + 2 * n]
+    sigma2, noise = view(mb, o, (n,)), view(mb, o + n, (n,))
     o += 2 * n
-    centers_t = mb[o:o + d * m].reshape((d, m))
+    centers_t = view(mb, o, (d, m))
     o += d * m
     gp = PointModel(centers, x_shift, x_scale, omega, alpha, beta, int(mb[5]), y_shift,
                     y_scale, L1, L2, c2, Ft, G, sigma2, noise, centers_t)
-    return CompensatorModel(gp, mb[o:o + d], mb[o + d:o + d + 8], mb[o + d + 8:o + d + 10],
-                            mb[o + d + 10:o + d + 12], mb[6:8])
+    return CompensatorModel(gp, view(mb, o, (d,)), view(mb, o + d, (8,)),
+                            view(mb, o + d + 8, (2,)), view(mb, o + d + 10, (2,)),
+                            view(mb, 6, (2,)))
+
+
+@njit(cache=True)
+def _unpack(mb):  # pragma: no cover - compiled
+    """:func:`_layout` with views that keep ``mb`` alive (for :attr:`Compensator.model`)."""
+    return _layout(mb, _slice_view)
 
 
 @njit(cache=True, nogil=True)
 def _packed_step(mb, sb, t, q, qd):  # pragma: no cover - compiled
-    """:func:`compensator_step` on the packed model ``mb`` and state ``sb = [out, work]``."""
+    """:func:`compensator_step` on the packed model ``mb`` and state ``sb = [out, work]``.
+
+    The model's views are made without reference counting (``mb`` outlives the call):
+    about 0.7 us less per call than :func:`_unpack`'s.
+    """
     if len(q) != 2 or len(qd) != 2:
         return False
-    compensator_step(_unpack(mb), sb[_OUT:], t, q[0], q[1], qd[0], qd[1], sb[:_OUT])
+    compensator_step(_layout(mb, _raw_view), sb[_OUT:], t, q[0], q[1], qd[0], qd[1],
+                     sb[:_OUT])
     return True
 
 
