@@ -13,10 +13,11 @@ Timed, one call at a time with ``time.perf_counter_ns`` around it, cycling over 
 points inside the data: ``Compensator.step(t, q, qd)`` from Python with mean and std (the
 "confident" mode, so the std is used), ``calls`` calls per model (default 10^5), and
 scikit-learn's ``predict(x, return_std=True)`` on one point, ``baseline_calls`` calls (default
-10^4: it is about 100 times slower). Also printed: the same kernel called from a numba loop
+10^4: it is about 50-100 times slower). Also printed: the same kernel called from a numba loop
 (``compensator_step``; no Python in between; the fastest of 200 timed chunks of 100 calls,
-per call), as the floor of the Python call, and the exact model's "mean" mode without the std.
-BLAS runs on one thread for every method.
+of 50 chunks of 10 calls for the exact model's std, per call), as the floor of the Python
+call, and the exact model's "mean" mode without the std. BLAS runs on one thread for every
+method.
 
 Usage::
 
@@ -147,7 +148,8 @@ def main(argv=None):
                 assert not comp.with_std or np.allclose(comp.out[2:4], std[i], rtol=1e-6,
                                                         atol=1e-10)
             results[name] = stats(per_call(comp.step, step_args, args.calls))
-            k = kernel_us(comp, tq, qq, qdq, repeats=20 if name == "exact" else 200)
+            k = (kernel_us(comp, tq, qq, qdq, chunk=10, repeats=50) if name == "exact"
+                 else kernel_us(comp, tq, qq, qdq))
             print(f"{label:34s}" + "".join(f"{v:9.2f}" for v in results[name]) + f"{k:12.2f}")
         sk_args = [(Xq[i:i + 1],) for i in range(tq.size)]
         lat = per_call(lambda x: skl.predict(x, return_std=True), sk_args, args.baseline_calls)
