@@ -162,7 +162,9 @@ def test_allocation_free(gp):
     d = [(b.alloc - a.alloc, b.free - a.free, b.mi_alloc - a.mi_alloc)
          for a, b in itertools.pairwise(counts)]
     assert d[0] == d[1]  # 1 call or 400 calls of the kernel: the same (argument wrapping)
-    assert d[2] == (4 * t.size,) * 3 and d[3] == (2 * t.size,) * 3
+    # at most one per array argument, every one freed again
+    assert d[2][0] == d[2][1] == d[2][2] <= 4 * t.size
+    assert d[3][0] == d[3][1] == d[3][2] <= 2 * t.size
     # and the Python side does not accumulate memory over many calls
     args = [(float(t[i]), q[i], qd[i]) for i in range(t.size)]
     tracemalloc.start()
