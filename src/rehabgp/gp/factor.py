@@ -416,7 +416,8 @@ class Stream:
     ``Xt`` (d, cap), trend basis, original and scaled outputs) in buffers of the same capacity.
     ``alpha = L^-T rho`` is computed lazily (:meth:`alpha`): appending a sample costs one
     forward solve per output, and the backward solve runs only when a prediction needs it.
-    Growth doubles the capacity (amortised O(n^2) per sample, bounded by ``max_cap``).
+    Growth doubles the capacity (amortised O(n^2) per sample, bounded by ``max_cap``); ``cap``
+    at construction allocates room for more samples than the factors hold.
     """
 
     __slots__ = ("B", "L", "P", "Q", "R", "X", "Xs", "Xt", "Y", "Ys", "_alpha", "_alpha_n",
