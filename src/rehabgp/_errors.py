@@ -19,6 +19,9 @@ class UserCodeError(ValueError):
         self.function = function
         self.time = time
 
+    def __reduce__(self):  # picklable with its attributes (it crosses worker processes)
+        return type(self), (str(self), self.function, self.time)
+
 
 class OutputError(ValueError):
     """An output folder cannot be used: not a folder, not writable, already holding a run

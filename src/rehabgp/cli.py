@@ -127,11 +127,20 @@ def _plan_simulate(args: argparse.Namespace):
     return run
 
 
+def _workers(args: argparse.Namespace) -> int | None:
+    if args.workers is not None and args.workers < 1:
+        raise CliError(f"--workers must be >= 1, got {args.workers}")
+    return args.workers
+
+
 def _plan_reproduce(args: argparse.Namespace):
     from rehabgp.experiments.runner import plan_reproduce
 
+    workers = _workers(args)
     plan = plan_reproduce(args.example, args.out, force=args.force, **_limits(args))
-    return lambda: plan.run(quiet=args.quiet, print_summary=not args.quiet)
+    # without --workers, ExperimentPlan.run's default
+    given = {} if workers is None else {"workers": workers}
+    return lambda: plan.run(quiet=args.quiet, print_summary=not args.quiet, **given)
 
 
 def _plan_run(args: argparse.Namespace):
@@ -157,11 +166,9 @@ def _plan_identify(args: argparse.Namespace):
 def _plan_sweep(args: argparse.Namespace):
     from rehabgp.sweep import load_sweep, plan_sweep
 
-    if args.workers is not None and args.workers < 1:
-        raise CliError(f"--workers must be >= 1, got {args.workers}")
     spec = load_sweep(args.config)
     plan = plan_sweep(spec, args.out, force=args.force, confirm=args.yes,
-                      workers=args.workers, scheduler=args.scheduler, **_limits(args))
+                      workers=_workers(args), scheduler=args.scheduler, **_limits(args))
 
     def run() -> None:
         from rehabgp.sweep.core import markdown_table, table_rows
@@ -289,9 +296,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="reproduce the paper's examples and the shipped experiments (figures, data and "
         "metrics.json)",
         description="Run the shipped configurations: example1 (continuous dynamics, eq. 35), "
-        "example2 (discontinuous, eq. 36), example3 (control with the identified model), all "
-        "(these three), generalization (identification on a designed excitation, control on "
-        "unseen exercises: generalization_friction and generalization_human_force) or patient "
+        "example2 (discontinuous, eq. 36), example3 (control with the identified model), "
+        "generalization (identification on a designed excitation, control on unseen "
+        "exercises: generalization_friction and generalization_human_force), all (these) or "
+        "patient "
         "(a spastic knee following an EMG-derived reference, supervisor active). Writes "
         "DIR/<configuration>/ with metrics.json, timing.json, the data (npz) and PNG figures, "
         "and prints a summary table.",
@@ -300,6 +308,9 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("example", choices=("example1", "example2", "example3", "generalization",
                                          "patient", "all"),
                      help="which reproduction to run")
+    rep.add_argument("--workers", type=int, default=None, metavar="N",
+                     help="run the configurations on N processes at once (default 1: one "
+                     "after the other; the outputs do not depend on it)")
     rep.set_defaults(plan=_plan_reproduce)
 
     run = sub.add_parser(

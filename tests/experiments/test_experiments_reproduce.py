@@ -22,11 +22,12 @@ pytestmark = pytest.mark.slow
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 OUTPUT_KEYS = {"rmse", "nrmse", "r2", "coverage95", "msll"}
 COMPENSATIONS = ("none", "fte", "gp", "oracle")
+GENERALIZATION = ("generalization_friction", "generalization_human_force")
 
 
 @pytest.fixture(scope="module")
 def repro(tmp_path_factory):
-    """Run all three examples once; returns (root folder, metrics by example)."""
+    """Run ``reproduce all`` once; returns (root folder, metrics by configuration)."""
     root = tmp_path_factory.mktemp("reproduce")
     metrics = reproduce("all", root, quiet=True, print_summary=False)
     return root, metrics
@@ -49,7 +50,7 @@ def _is_png(path: Path) -> bool:
 
 def test_reproduce_returns_metrics_written_to_disk(repro):
     root, metrics = repro
-    assert set(metrics) == {"example1", "example2", "example3"}
+    assert set(metrics) == {"example1", "example2", "example3", *GENERALIZATION}
     for name, m in metrics.items():
         assert _strict_json(root / name / "metrics.json") == m
         assert m["experiment"] == name
@@ -108,11 +109,50 @@ def test_example3_control_schema_and_targets(repro):
         assert rough["gp"][j] < 0.1 * rough["fte"][j]
 
 
+def _ratio(ex: dict, key: str, comp: str) -> np.ndarray:
+    return np.array(ex[key][comp]) / np.array(ex[key]["none"])
+
+
+@pytest.mark.parametrize("name", GENERALIZATION)
+def test_generalization_tracking_targets(repro, name):
+    """Issue 9, measured by the shipped reproduction: inside the envelope gp and gp_confident
+    at most 0.15 of none; outside it gp_confident never above none and gp_online at most 0.3
+    of none over the exercise's last half."""
+    _, metrics = repro
+    exercises = metrics[name]["control"]["exercises"]
+    assert list(exercises) == ["inside", "larger", "faster"]
+    for comp in ("gp", "gp_confident"):
+        assert np.all(_ratio(exercises["inside"], "rms_error", comp) <= 0.15), comp
+    for ex in ("larger", "faster"):
+        assert np.all(_ratio(exercises[ex], "rms_error", "gp_confident") <= 1.0), ex
+        assert np.all(_ratio(exercises[ex], "rms_error_last_half", "gp_online") <= 0.3), ex
+    for ex in exercises.values():
+        assert set(ex["backoff_fraction"]) == {"gp_confident", "gp_online"}
+        assert all(0.0 <= b <= 1.0 for b in ex["backoff_fraction"]["gp_confident"])
+        assert ex["online"]["gp_online"]["n_admitted"] <= ex["online"]["gp_online"]["n_offered"]
+
+
+@pytest.mark.parametrize("name", GENERALIZATION)
+@pytest.mark.xfail(strict=True, reason="issue 9 coverage target not met by the shipped "
+                   "reproduction (measured coverage95 of the gp runs' samples, joints 1 / 2: "
+                   "friction 0.84 / 0.92 inside, 0.32 / 0.85 larger, 0.39 / 0.59 faster; "
+                   "human_force 1.0 / 1.0, 0.89 / 0.84, 0.80 / 0.84); see README")
+def test_generalization_coverage_target(repro, name):
+    """Issue 9's calibration target: coverage95 of the identified GP on every unseen
+    exercise's samples within 0.85-0.99."""
+    _, metrics = repro
+    for ex in metrics[name]["control"]["exercises"].values():
+        cov = np.array(ex["coverage95"]["gp"])
+        assert np.all((cov >= 0.85) & (cov <= 0.99))
+
+
 @pytest.mark.parametrize("name, figures", [
     ("example1", ["identification.png", "torques.png"]),
     ("example2", ["identification.png", "torques.png"]),
     ("example3", ["joint1.png", "joint2.png", "torques.png",
                   "identification/identification.png", "identification/torques.png"]),
+    *((name, ["exercises.png", "gp_std.png", "joint1.png", "identification/identification.png"])
+      for name in GENERALIZATION),
 ])
 def test_figures_are_png(repro, name, figures):
     root, _ = repro

@@ -139,7 +139,8 @@ def held_out(request, tmp_path_factory):
         print(request.param, name, {c: _ratios(ex, "rms_error", c).round(3).tolist()
                                     for c in ("gp", "gp_confident", "gp_online")},
               "online last half", _ratios(ex, "rms_error_last_half", "gp_online").round(3),
-              "coverage95", np.round(ex["coverage95"]["gp"], 3))
+              "coverage95", np.round(ex["coverage95"]["gp"], 3), "prequential",
+              np.round(ex["online"]["gp_online"]["coverage95_prequential"], 3))
     return request.param, per
 
 
@@ -162,10 +163,11 @@ def test_tracking_targets_on_held_out_dynamics(held_out):
 @pytest.mark.xfail(strict=True, reason="issue 9 coverage target not met on held-out dynamics "
                    "(measured coverage95 of the unseen exercises' samples: knee_resistance "
                    "0.37 / 0.77 inside, 0.60 / 0.28 larger, 0.60 / 0.01 faster; cuff_spring "
-                   "0.51 / 1.0, 0.79 / 0.71, 0.49 / 0.68): with corrected targets the GP's "
-                   "noise std is ~1e-3 rad/s^2 and its std is overconfident at the exercises' "
-                   "states (window bias growing with speed, extrapolation out of the "
-                   "envelope; a GP on the true window means does no better); see README")
+                   "0.51 / 1.0, 0.79 / 0.71, 0.49 / 0.68; prequential, gp_online: knee 0.57 / "
+                   "0.87, 0.85 / 0.85, 0.73 / 0.58, cuff 0.67 / 1.0, 0.91 / 1.0, 0.77 / 0.83): "
+                   "the GP's std is overconfident at states the excitation did not visit "
+                   "(extrapolation out of the envelope, window bias growing with speed; a GP "
+                   "on the true window means does no better); see README")
 def test_coverage_on_held_out_dynamics(held_out):
     """Issue 9's calibration target: coverage95 of the GP on every unseen exercise's samples
     within 0.85-0.99."""

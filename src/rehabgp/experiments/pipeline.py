@@ -264,10 +264,14 @@ class OnlineRun:
     trace: tuple  #: (t, w, std) as :func:`confidence_trace`, each segment with its model
     n_admitted: int
     n_offered: int
+    #: per output, share of the samples of windows centred after ``coverage_start`` inside the
+    #: 95 % interval (noise included) of the model the segment ran with, before it learned
+    #: them: the calibration of the std the controller acted on (NaN without such samples)
+    coverage95_prequential: list = field(default_factory=list)
 
 
 def run_online(T: float, controller: FeedbackLinearization, estimator, sampler: IntegrateAndDump,
-               sim_kwargs: dict, features) -> OnlineRun:
+               sim_kwargs: dict, features, coverage_start: float = 0.0) -> OnlineRun:
     """Run an exercise while the GP learns from it, in segments of ``comp.segment`` s.
 
     ``controller.compensation`` is an :class:`OnlineGPCompensation`. Each segment is simulated
@@ -277,7 +281,9 @@ def run_online(T: float, controller: FeedbackLinearization, estimator, sampler: 
     (fixed hyperparameters, at most ``max_samples`` kept, oldest dropped first), and the
     compensation is rebuilt on the updated model for the next segment. Refits, if asked, happen
     between segments. Segment ``i`` seeds its sensor noise with ``seed + i``; the model is a
-    copy, the controller's own GP is not changed.
+    copy, the controller's own GP is not changed. Before a segment's samples are learned, those
+    of windows centred at or after ``coverage_start`` are scored against the model the segment
+    ran with (:attr:`OnlineRun.coverage95_prequential`).
 
     Implementation: chained :func:`rehabgp.simulate` calls. A segment runs one extra control
     tick whose logged row is the exact state at the segment's end (the log holds the state at
@@ -296,7 +302,7 @@ def run_online(T: float, controller: FeedbackLinearization, estimator, sampler: 
     dtc = kw["control_dt"] if kw.get("control_dt") is not None else kw.get("dt", 1e-4)
     n_seg = round(T / comp.segment)
     est_data = estimator.to_dict()
-    traces, parts = [], []
+    traces, parts, covered = [], [], []
     n_admitted = n_offered = 0
     for i in range(n_seg):
         seg_comp = comp.with_gp(gp)
@@ -312,6 +318,10 @@ def run_online(T: float, controller: FeedbackLinearization, estimator, sampler: 
         tr = confidence_trace(seg_comp, res)
         traces.append(tuple(a[tr[0] < res.t[-1]] for a in tr))  # not the extra tick
         data = sampler.samples(res, discard_before="bound", features=features)
+        scored = data.t >= coverage_start
+        if scored.any():
+            mean, sd = gp.predict(data.X[scored], return_std=True, include_noise=True)
+            covered.append(np.abs(data.Y[scored] - mean) <= 1.96 * sd)
         keep = seg_comp.admit(data.X, data.Y)
         n_offered += len(data)
         n_admitted += int(keep.sum())
@@ -321,7 +331,8 @@ def run_online(T: float, controller: FeedbackLinearization, estimator, sampler: 
             gp.refit()
     result = join_results(parts, T)
     trace = tuple(np.concatenate([tr[k] for tr in traces]) for k in range(3))
-    return OnlineRun(result, gp, trace, n_admitted, n_offered)
+    coverage = np.concatenate(covered).mean(axis=0).tolist() if covered else [float("nan")] * 2
+    return OnlineRun(result, gp, trace, n_admitted, n_offered, coverage)
 
 
 def join_results(parts: list, T: float, drop_last: bool = True) -> SimulationResult:
@@ -368,11 +379,13 @@ def run_control(cfg: dict, gp: UniversalKriging | None, setup: Setup | None = No
                                                compensation=compensation)
             if comp == "gp_online":
                 run = run_online(ctl["T"], controller, setup.estimator, sampler,
-                                 setup.sim_kwargs, features)
+                                 setup.sim_kwargs, features,
+                                 coverage_start=ctl["metric_start"] + 0.5 / sampler.rate)
                 res, traces[ex_name][comp] = run.result, run.trace
                 m_ex.setdefault("online", {})[comp] = {
                     "n_admitted": run.n_admitted, "n_offered": run.n_offered,
-                    "n_samples_final": int(run.gp.X_train_.shape[0])}
+                    "n_samples_final": int(run.gp.X_train_.shape[0]),
+                    "coverage95_prequential": run.coverage95_prequential}
             else:
                 res = simulate(ctl["T"], controller=controller, estimator=setup.estimator,
                                sampler=sampler, progress=progress, **setup.sim_kwargs)

@@ -15,6 +15,8 @@ import numpy as np
 from rehabgp import __version__
 from rehabgp._io import atomic_write, rewrite_npz_deterministic, save_container
 from rehabgp._outputs import check_output, output_transaction
+from rehabgp._parallel import process_map
+from rehabgp._validation import check_int
 from rehabgp.control import GP_COMPENSATIONS
 from rehabgp.control.compensator import INFO_KEY, compensator_info
 from rehabgp.experiments.config import load_config
@@ -42,9 +44,9 @@ REPRODUCTIONS = {
 }
 #: every shipped configuration
 EXAMPLES = tuple(c for configs in REPRODUCTIONS.values() for c in configs)
-#: what ``reproduce all`` runs: the paper's examples (the Quickstart's main job); the other
-#: reproductions take minutes and run by name
-ALL = ("example1", "example2", "example3")
+#: what ``reproduce all`` runs (the Quickstart's main job): the paper's examples and the
+#: generalisation experiment; the patient's reproduction takes minutes and runs by name
+ALL = ("example1", "example2", "example3", *REPRODUCTIONS["generalization"])
 
 
 def example_config_path(name: str) -> Path:
@@ -133,29 +135,60 @@ class ExperimentPlan:
     #: (name, configuration, setup, subfolder or "" for the output folder itself)
     entries: list = field(default_factory=list)
     scope: list | None = None
+    #: the options of :func:`check_experiment` the entries passed with (a worker process
+    #: builds its setup again with them)
+    checks: dict = field(default_factory=dict)
 
     def planned(self) -> list[str]:
         """Every output file, relative to :attr:`out`."""
         return [str(Path(sub) / f) for _, cfg, _, sub in self.entries
                 for f in planned_outputs(cfg)]
 
-    def run(self, quiet: bool = False, print_summary: bool = True) -> dict:
+    def run(self, quiet: bool = False, print_summary: bool = True, workers: int = 1) -> dict:
         """Run every entry into a temporary folder and move the outputs into :attr:`out` when
         all have finished; returns the metrics by name. A failure leaves :attr:`out` as it
-        was."""
+        was.
+
+        ``workers`` > 1 runs the entries on that many processes at once (at most one per
+        entry); the outputs are the same bytes as a serial run's, only ``timing.json``
+        differs. Worth it on real cores: on a 2-vCPU cloud machine two at once each ran about
+        twice as slow (``benchmarks/README.md``).
+        """
+        workers = min(check_int("workers", workers, low=1), len(self.entries))
         results, timing = {}, {}
         started = time.perf_counter()
         with output_transaction(self.out, self.force, self.planned(), self.scope) as staging:
-            for name, cfg, setup, sub in self.entries:
-                if not quiet and sub:
-                    print(f"running {name} ...", file=sys.stderr, flush=True)
-                results[name], timing[name] = _write_experiment(cfg, setup, staging / sub,
-                                                                quiet)
+            if workers == 1:
+                for name, cfg, setup, sub in self.entries:
+                    if not quiet and sub:
+                        print(f"running {name} ...", file=sys.stderr, flush=True)
+                    results[name], timing[name] = _write_experiment(cfg, setup, staging / sub,
+                                                                    quiet)
+            else:
+                if not quiet:
+                    print(f"running {', '.join(e[0] for e in self.entries)} on {workers} "
+                          f"processes ...", file=sys.stderr, flush=True)
+                jobs = [(cfg, staging / sub, self.checks) for _, cfg, _, sub in self.entries]
+                done = {}
+                for i, (metrics, wall) in process_map(_run_entry, jobs, workers):
+                    done[i] = metrics, wall
+                    if not quiet:
+                        print(f"  {self.entries[i][0]} done ({wall['wall_seconds']:.1f} s)",
+                              file=sys.stderr, flush=True)
+                for i, (name, *_) in enumerate(self.entries):  # in the plan's order
+                    results[name], timing[name] = done[i]
         if print_summary:
             print(summary_table(results, timing))
             if len(self.entries) > 1 or self.entries[0][3]:
                 print(f"total {time.perf_counter() - started:.1f} s; outputs in {self.out}")
         return results
+
+
+def _run_entry(job: tuple) -> tuple[dict, dict]:
+    """One entry of a plan in a worker process: its setup built again from the configuration
+    (deterministic), its outputs written into its staging subfolder."""
+    cfg, folder, checks = job
+    return _write_experiment(cfg, check_experiment(cfg, **checks), folder, quiet=True)
 
 
 def plan_experiment(cfg: dict, out: str | Path, *, force: bool = False,
@@ -167,9 +200,11 @@ def plan_experiment(cfg: dict, out: str | Path, *, force: bool = False,
     Raises :class:`ConfigError`, :class:`rehabgp._errors.OutputError` or, for user code that
     fails when loaded, :class:`rehabgp._errors.UserCodeError`.
     """
-    setup = check_experiment(cfg, allow_outside=allow_outside, allow_import=allow_import,
-                             max_steps=max_steps, max_log_bytes=max_log_bytes)
-    plan = ExperimentPlan(Path(out), force, [(cfg["experiment"]["name"], cfg, setup, "")])
+    checks = {"allow_outside": allow_outside, "allow_import": allow_import,
+              "max_steps": max_steps, "max_log_bytes": max_log_bytes}
+    setup = check_experiment(cfg, **checks)
+    plan = ExperimentPlan(Path(out), force, [(cfg["experiment"]["name"], cfg, setup, "")],
+                          checks=checks)
     check_output(plan.out, force, plan.planned())
     return plan
 
@@ -186,10 +221,11 @@ def plan_reproduce(example: str, out: str | Path, *, force: bool = False,
         raise ValueError(f"unknown reproduction {example!r}; known: "
                          f"{', '.join(REPRODUCTIONS)}, all")
     names = ALL if example == "all" else REPRODUCTIONS[example]
-    plan = ExperimentPlan(Path(out), force, scope=list(names))
+    checks = {"max_steps": max_steps, "max_log_bytes": max_log_bytes}
+    plan = ExperimentPlan(Path(out), force, scope=list(names), checks=checks)
     for name in names:
         cfg = load_config(example_config_path(name))
-        setup = check_experiment(cfg, max_steps=max_steps, max_log_bytes=max_log_bytes)
+        setup = check_experiment(cfg, **checks)
         plan.entries.append((name, cfg, setup, name))
     check_output(plan.out, force, plan.planned())
     return plan
@@ -309,7 +345,9 @@ def reproduce(example: str, out: str | Path, quiet: bool = False,
 
     Each example is :func:`run_experiment` on its shipped configuration
     (:func:`example_config_path`); ``options`` are those of :func:`plan_reproduce`
-    (``force``, ``max_steps``, ``max_log_bytes``). Returns the metrics by example.
+    (``force``, ``max_steps``, ``max_log_bytes``) and ``workers`` (:meth:`ExperimentPlan.run`).
+    Returns the metrics by example.
     """
-    return plan_reproduce(example, out, **options).run(quiet=quiet,
-                                                       print_summary=print_summary)
+    workers = options.pop("workers", 1)
+    return plan_reproduce(example, out, **options).run(quiet=quiet, print_summary=print_summary,
+                                                       workers=workers)

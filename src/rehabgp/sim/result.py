@@ -317,3 +317,6 @@ class SimulationDiverged(RuntimeError):
         self.time = time
         self.state = state
         self.result = result
+
+    def __reduce__(self):  # picklable with its attributes (it crosses worker processes)
+        return type(self), (str(self), self.time, self.state, self.result)

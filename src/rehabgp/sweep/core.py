@@ -8,13 +8,11 @@ import hashlib
 import itertools
 import json
 import math
-import multiprocessing
 import os
 import sys
 import time
 import tomllib
 import warnings
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -23,6 +21,7 @@ import numpy as np
 from rehabgp import __version__
 from rehabgp._io import atomic_write
 from rehabgp._outputs import _Lock, _write_manifest, check_output, read_manifest
+from rehabgp._parallel import process_map
 from rehabgp.estimators import ESTIMATOR_TYPES
 from rehabgp.estimators._common import observed_convergence_time
 from rehabgp.experiments.config import ConfigError, load_config, validate_config
@@ -347,22 +346,8 @@ def _serial(tasks, workers, scheduler):
 
 
 def _processes(tasks, workers, scheduler):
-    ctx = multiprocessing.get_context("spawn")
-    pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx)
-    pending = {pool.submit(execute_runs, g) for g in _groups(tasks)}
-    try:
-        while pending:
-            # a timed wait, so that Ctrl-C / SIGTERM reach the main thread promptly
-            finished, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
-            for fut in finished:
-                yield from fut.result()
-    except BaseException:
-        # stop at once: the finished runs are saved, the running ones are redone on resume
-        for proc in list(getattr(pool, "_processes", {}).values()):
-            proc.terminate()
-        pool.shutdown(wait=False, cancel_futures=True)
-        raise
-    pool.shutdown()
+    for _, records in process_map(execute_runs, _groups(tasks), workers):
+        yield from records
 
 
 def _dask(tasks, workers, scheduler):

@@ -1,0 +1,37 @@
+"""Independent pieces of work on local processes (the sweep's "processes" backend and
+``reproduce``'s experiments)."""
+
+from __future__ import annotations
+
+import multiprocessing
+from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
+__all__ = ["process_map"]
+
+
+def process_map(func: Callable, items: Iterable, workers: int) -> Iterator[tuple[int, object]]:
+    """Yield ``(i, func(items[i]))`` in the order the calls finish, computed on ``workers``
+    fresh ("spawn") processes.
+
+    ``func`` must be importable by name and ``items`` and results picklable. Spawned, not
+    forked: a worker starts from a clean interpreter (no copied locks or threads) on every
+    platform, and loads the compiled code from numba's disk cache. An exception in a call is
+    re-raised here; on any exception (Ctrl-C, SIGTERM included) the workers are terminated at
+    once and the pending calls are cancelled.
+    """
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
+    futures = {pool.submit(func, item): i for i, item in enumerate(items)}
+    pending = set(futures)
+    try:
+        while pending:
+            # a timed wait, so that Ctrl-C / SIGTERM reach the main thread promptly
+            finished, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
+            for fut in finished:
+                yield futures[fut], fut.result()
+    except BaseException:
+        for proc in list((getattr(pool, "_processes", None) or {}).values()):
+            proc.terminate()
+        pool.shutdown(wait=False, cancel_futures=True)
+        raise
+    pool.shutdown()
