@@ -136,7 +136,7 @@ def test_generalization_tracking_targets(repro, name):
 @pytest.mark.xfail(strict=True, reason="issue 9 coverage target not met by the shipped "
                    "reproduction (measured coverage95 of the gp runs' samples, joints 1 / 2: "
                    "friction 0.84 / 0.92 inside, 0.32 / 0.85 larger, 0.39 / 0.59 faster; "
-                   "human_force 1.0 / 1.0, 0.89 / 0.84, 0.80 / 0.84); see README")
+                   "human_force 1.0 / 1.0, 0.89 / 0.84, 0.80 / 0.84); see docs/generalization.md")
 def test_generalization_coverage_target(repro, name):
     """Issue 9's calibration target: coverage95 of the identified GP on every unseen
     exercise's samples within 0.85-0.99."""

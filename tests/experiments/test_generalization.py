@@ -167,7 +167,7 @@ def test_tracking_targets_on_held_out_dynamics(held_out):
                    "0.87, 0.85 / 0.85, 0.73 / 0.58, cuff 0.67 / 1.0, 0.91 / 1.0, 0.77 / 0.83): "
                    "the GP's std is overconfident at states the excitation did not visit "
                    "(extrapolation out of the envelope, window bias growing with speed; a GP "
-                   "on the true window means does no better); see README")
+                   "on the true window means does no better); see docs/generalization.md")
 def test_coverage_on_held_out_dynamics(held_out):
     """Issue 9's calibration target: coverage95 of the GP on every unseen exercise's samples
     within 0.85-0.99."""
