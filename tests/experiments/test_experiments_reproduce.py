@@ -146,6 +146,18 @@ def test_generalization_coverage_target(repro, name):
         assert np.all((cov >= 0.85) & (cov <= 0.99))
 
 
+@pytest.mark.parametrize("name", GENERALIZATION)
+def test_generalization_calibrated_coverage_target(repro, name):
+    """Issue 9's calibration target with the std calibrated online (ConformalScale): within
+    0.85-0.99 on every unseen exercise, for the identified GP and for gp_online's model."""
+    _, metrics = repro
+    for ex in metrics[name]["control"]["exercises"].values():
+        for cov in (ex["coverage95_calibrated"]["gp"],
+                    ex["online"]["gp_online"]["coverage95_calibrated"]):
+            assert np.all((np.array(cov) >= 0.85) & (np.array(cov) <= 0.99)), cov
+        assert all(s > 0 for s in ex["std_scale"]["gp"])
+
+
 @pytest.mark.parametrize("name, figures", [
     ("example1", ["identification.png", "torques.png"]),
     ("example2", ["identification.png", "torques.png"]),

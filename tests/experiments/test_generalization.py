@@ -140,7 +140,9 @@ def held_out(request, tmp_path_factory):
                                     for c in ("gp", "gp_confident", "gp_online")},
               "online last half", _ratios(ex, "rms_error_last_half", "gp_online").round(3),
               "coverage95", np.round(ex["coverage95"]["gp"], 3), "prequential",
-              np.round(ex["online"]["gp_online"]["coverage95_prequential"], 3))
+              np.round(ex["online"]["gp_online"]["coverage95_prequential"], 3),
+              "calibrated", np.round(ex["coverage95_calibrated"]["gp"], 3), "online",
+              np.round(ex["online"]["gp_online"]["coverage95_calibrated"], 3))
     return request.param, per
 
 
@@ -169,12 +171,24 @@ def test_tracking_targets_on_held_out_dynamics(held_out):
                    "(extrapolation out of the envelope, window bias growing with speed; a GP "
                    "on the true window means does no better); see docs/generalization.md")
 def test_coverage_on_held_out_dynamics(held_out):
-    """Issue 9's calibration target: coverage95 of the GP on every unseen exercise's samples
-    within 0.85-0.99."""
+    """The identified GP's own std: coverage95 on every unseen exercise's samples within
+    0.85-0.99 (not met: see the calibrated coverage below)."""
     _, per = held_out
     for name, ex in per.items():
         cov = np.array(ex["coverage95"]["gp"])
         assert np.all((cov >= 0.85) & (cov <= 0.99)), (name, cov)
+
+
+@pytest.mark.slow
+def test_calibrated_coverage_on_held_out_dynamics(held_out):
+    """Issue 9's calibration target with the std calibrated online (ConformalScale, each
+    sample scored before it is used): coverage95 within 0.85-0.99 on every unseen exercise,
+    for the identified GP on the gp runs and for the learning model of gp_online."""
+    _, per = held_out
+    for name, ex in per.items():
+        for cov in (ex["coverage95_calibrated"]["gp"],
+                    ex["online"]["gp_online"]["coverage95_calibrated"]):
+            assert np.all((np.array(cov) >= 0.85) & (np.array(cov) <= 0.99)), (name, cov)
 
 
 # --- confidence-weighted and online compensation ------------------------------------------

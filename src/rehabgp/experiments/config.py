@@ -69,7 +69,7 @@ CONSTRUCTOR_ARGS: dict[tuple[str, str], tuple] = {
        for k in inspect.signature(SafetySupervisor).parameters},
     ("control", "confidence"): (ConfidentGPCompensation, "confidence"),
     **{("control", f"online_{k}"): (OnlineGPCompensation, k)
-       for k in ("segment", "max_samples", "admit_error", "admit_std", "refit_every")},
+       for k in OnlineGPCompensation.OPTIONS},
 }
 
 #: the one place where an experiment deliberately departs from a constructor default
@@ -130,8 +130,7 @@ _SCHEMA: dict[str, dict] = {
     "controller": {"k1": _C, "k2": _C, "reference": _C},
     "control": {"T": 10.0, "compensations": list(COMPENSATIONS), "metric_start": 2.0,
                 "exercises": None, "confidence": _C,
-                **{f"online_{k}": _C for k in ("segment", "max_samples", "admit_error",
-                                                "admit_std", "refit_every")}},
+                **{f"online_{k}": _C for k in OnlineGPCompensation.OPTIONS}},
     "limits": {"max_steps": MAX_STEPS, "max_log_bytes": MAX_LOG_BYTES},
     # the controller's reference: [controller.reference] / eq. 37, or derived from EMG
     "reference": {"source": "multisine", "emg": {}},

@@ -28,7 +28,7 @@ from rehabgp.emg import EMGReference
 from rehabgp.estimators import IdentificationSamples, IntegrateAndDump
 from rehabgp.experiments.clinical import clinical_metrics
 from rehabgp.experiments.metrics import identification_metrics, tracking_metrics, window_bias
-from rehabgp.gp import UniversalKriging
+from rehabgp.gp import ConformalScale, UniversalKriging
 from rehabgp.robot import RobotParams
 from rehabgp.signals import MultiSine, SampledReference
 from rehabgp.sim import Sensor, SimulationResult, simulate
@@ -268,6 +268,10 @@ class OnlineRun:
     #: 95 % interval (noise included) of the model the segment ran with, before it learned
     #: them: the calibration of the std the controller acted on (NaN without such samples)
     coverage95_prequential: list = field(default_factory=list)
+    #: the same with the std calibrated online (:class:`ConformalScale`; NaN without it)
+    coverage95_calibrated: list = field(default_factory=list)
+    #: the calibration's final factor on the std, per output (1 without it)
+    std_scale: list = field(default_factory=list)
 
 
 def run_online(T: float, controller: FeedbackLinearization, estimator, sampler: IntegrateAndDump,
@@ -304,8 +308,9 @@ def run_online(T: float, controller: FeedbackLinearization, estimator, sampler: 
     est_data = estimator.to_dict()
     traces, parts, covered = [], [], []
     n_admitted = n_offered = 0
+    cal = ConformalScale(2, 0.95, comp.calibration_rate) if comp.calibration_rate else None
     for i in range(n_seg):
-        seg_comp = comp.with_gp(gp)
+        seg_comp = comp.with_gp(gp, None if cal is None else cal.scale_)
         ctrl = FeedbackLinearization(controller.k1, controller.k2, controller.reference,
                                      compensation=seg_comp)
         est = type(estimator).from_dict(est_data)
@@ -319,9 +324,10 @@ def run_online(T: float, controller: FeedbackLinearization, estimator, sampler: 
         traces.append(tuple(a[tr[0] < res.t[-1]] for a in tr))  # not the extra tick
         data = sampler.samples(res, discard_before="bound", features=features)
         scored = data.t >= coverage_start
-        if scored.any():
-            mean, sd = gp.predict(data.X[scored], return_std=True, include_noise=True)
-            covered.append(np.abs(data.Y[scored] - mean) <= 1.96 * sd)
+        mean, sd = gp.predict(data.X, return_std=True, include_noise=True)
+        covered.append((np.abs(data.Y - mean) <= 1.96 * sd)[scored])
+        if cal is not None:
+            cal.update(data.Y, mean, sd, score=scored)
         keep = seg_comp.admit(data.X, data.Y)
         n_offered += len(data)
         n_admitted += int(keep.sum())
@@ -331,8 +337,11 @@ def run_online(T: float, controller: FeedbackLinearization, estimator, sampler: 
             gp.refit()
     result = join_results(parts, T)
     trace = tuple(np.concatenate([tr[k] for tr in traces]) for k in range(3))
-    coverage = np.concatenate(covered).mean(axis=0).tolist() if covered else [float("nan")] * 2
-    return OnlineRun(result, gp, trace, n_admitted, n_offered, coverage)
+    hits = np.concatenate(covered)
+    coverage = hits.mean(axis=0).tolist() if hits.size else [float("nan")] * 2
+    calibrated = cal.coverage() if cal is not None else [float("nan")] * 2
+    scale = cal.scale_.tolist() if cal is not None else [1.0, 1.0]
+    return OnlineRun(result, gp, trace, n_admitted, n_offered, coverage, calibrated, scale)
 
 
 def join_results(parts: list, T: float, drop_last: bool = True) -> SimulationResult:
@@ -358,8 +367,7 @@ def run_control(cfg: dict, gp: UniversalKriging | None, setup: Setup | None = No
     ctl, c = cfg["control"], cfg["controller"]
     features = cfg["identification"]["features"]
     sampler = sampler_from_config(cfg) if gp is not None else None
-    online = {k: ctl[f"online_{k}"] for k in ("segment", "max_samples", "admit_error",
-                                               "admit_std", "refit_every")}
+    online = {k: ctl[f"online_{k}"] for k in OnlineGPCompensation.OPTIONS}
     options = {"gp_confident": {"confidence": ctl["confidence"]},
                "gp_online": {"confidence": ctl["confidence"], **online}}
     supervisor = setup.sim_kwargs.get("supervisor")
@@ -385,7 +393,9 @@ def run_control(cfg: dict, gp: UniversalKriging | None, setup: Setup | None = No
                 m_ex.setdefault("online", {})[comp] = {
                     "n_admitted": run.n_admitted, "n_offered": run.n_offered,
                     "n_samples_final": int(run.gp.X_train_.shape[0]),
-                    "coverage95_prequential": run.coverage95_prequential}
+                    "coverage95_prequential": run.coverage95_prequential,
+                    "coverage95_calibrated": run.coverage95_calibrated,
+                    "std_scale": run.std_scale}
             else:
                 res = simulate(ctl["T"], controller=controller, estimator=setup.estimator,
                                sampler=sampler, progress=progress, **setup.sim_kwargs)
@@ -399,9 +409,12 @@ def run_control(cfg: dict, gp: UniversalKriging | None, setup: Setup | None = No
                                                   ctl["metric_start"],
                                                   safety=supervisor is not None)
         if gp is not None:
-            m_ex["coverage95"] = {comp: _coverage(gp, sampler, res, features,
-                                                  ctl["metric_start"])
-                                  for comp, res in runs[ex_name].items()}
+            for comp, res in runs[ex_name].items():
+                cov = _coverage(gp, sampler, res, features, ctl["metric_start"],
+                                ctl["online_calibration_rate"])
+                for key, value in zip(("coverage95", "coverage95_calibrated", "std_scale"),
+                                      cov):
+                    m_ex.setdefault(key, {})[comp] = value
     first = next(iter(setup.exercises))
     keys = ("rms_error", "max_abs_torque", "torque_roughness")
     metrics = {"control": {**{k: per_exercise[first][k] for k in keys},
@@ -429,12 +442,27 @@ def _exercise_metrics(m_ex: dict, comp: str, res: SimulationResult, reference: M
             m_ex.setdefault("weight_mean", {})[comp] = w.mean(axis=0).tolist()
 
 
-def _coverage(gp, sampler: IntegrateAndDump, res: SimulationResult, features,
-              start: float) -> list[float]:
-    """Fraction of a run's samples (windows after ``start``) inside the identified GP's 95 %
-    interval for a new sample (noise included): observable on a real robot, no true h needed."""
-    data = sampler.samples(res, discard_before=start, features=features)
-    if len(data) == 0:
-        return [float("nan")] * 2
+def _coverage(gp, sampler: IntegrateAndDump, res: SimulationResult, features, start: float,
+              rate: float) -> tuple[list, list, list]:
+    """How the identified GP's 95 % interval for a new sample (noise included) covers a run's
+    samples of windows starting after ``start``: observable on a real robot, no true h needed.
+
+    Returns ``(coverage, calibrated, scale)``: the share inside the GP's own interval; the
+    share inside it calibrated online at ``rate`` (:class:`ConformalScale` over the run's
+    samples in time order, each scored before it moves the scale; the windows before
+    ``start`` only move it; NaN at ``rate = 0``), and the calibration's final factor on the
+    std.
+    """
+    data = sampler.samples(res, discard_before="bound", features=features)
+    scored = sampler.samples(res, discard_before=start, features=features).t
+    scored = np.isin(data.t, scored)
+    nan = [float("nan")] * 2
+    if not scored.any():
+        return nan, nan, [1.0, 1.0]
     mean, sd = gp.predict(data.X, return_std=True, include_noise=True)
-    return np.mean(np.abs(data.Y - mean) <= 1.96 * sd, axis=0).tolist()
+    coverage = np.mean((np.abs(data.Y - mean) <= 1.96 * sd)[scored], axis=0).tolist()
+    if not rate:
+        return coverage, nan, [1.0, 1.0]
+    cal = ConformalScale(2, 0.95, rate)
+    cal.update(data.Y, mean, sd, score=scored)
+    return coverage, cal.coverage(), cal.scale_.tolist()

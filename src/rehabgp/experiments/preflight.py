@@ -242,8 +242,7 @@ def check_experiment(cfg: dict, *, allow_outside: bool = False, allow_import: bo
         for ex in ctl["exercises"]}
     _build(where, "control", ConfidentGPCompensation.check_confidence,
            confidence=ctl["confidence"])
-    online = {k: ctl[f"online_{k}"] for k in ("segment", "max_samples", "admit_error",
-                                               "admit_std", "refit_every")}
+    online = {k: ctl[f"online_{k}"] for k in OnlineGPCompensation.OPTIONS}
     _build(where, "control", OnlineGPCompensation.check_options,
            {k: f"online_{k}" for k in online}, **online)
     g = cfg["gp"]

@@ -4,10 +4,12 @@
 :class:`SparseUniversalKriging` approximates it with inducing points for large n; :func:`make_gp`
 builds either from configuration keys. :mod:`rehabgp.gp.point` holds the allocation-free
 compiled point predictors (:class:`PointModel`, :func:`point_mean`, :func:`point_mean_std`)
-callable from numba-compiled loops.
+callable from numba-compiled loops; :class:`ConformalScale` keeps a predictive std's intervals
+calibrated online.
 """
 
 from .base import MEMORY_LIMIT, FastPredictor
+from .calibration import ConformalScale
 from .kriging import UniversalKriging
 from .point import PointModel, point_mean, point_mean_std, point_workspace, predict_mean_point
 from .sparse import SparseUniversalKriging, load_gp, make_gp
@@ -15,6 +17,7 @@ from .trend import polynomial_basis
 
 __all__ = [
     "MEMORY_LIMIT",
+    "ConformalScale",
     "FastPredictor",
     "PointModel",
     "SparseUniversalKriging",
