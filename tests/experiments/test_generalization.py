@@ -200,6 +200,33 @@ def small_gp():
     return rg.UniversalKriging(n_restarts=0, random_state=0).fit(X, Y)
 
 
+def test_std_scale_multiplies_the_std_in_weights_and_in_the_compiled_kernel(small_gp):
+    features = ("q1", "q2", "qd1", "qd2")
+    plain = ConfidentGPCompensation(small_gp, features, std_every=1)
+    scaled = ConfidentGPCompensation(small_gp, features, std_every=1, std_scale=[3.0, 0.5])
+    X = np.random.default_rng(1).uniform(-0.4, 0.4, size=(20, 4))
+    _, std = plain.weights(X)
+    w, std_s = scaled.weights(X)
+    np.testing.assert_allclose(std_s, std * [3.0, 0.5], rtol=1e-12)
+    # in the compiled kernel: a huge scale backs off everywhere (the uncompensated loop), a
+    # tiny one never (the plain GP mean), bit for bit
+    ref = rg.MultiSine([0.2, 0.2], [2.0, 2.0])
+
+    def tau(comp):
+        return rg.simulate(0.3, dt=1e-4, control_dt=1e-3, dynamics="friction",
+                           controller=rg.FeedbackLinearization(reference=ref,
+                                                               compensation=comp)).tau
+
+    huge = ConfidentGPCompensation(small_gp, features, std_every=1, std_scale=[1e9, 1e9])
+    tiny = ConfidentGPCompensation(small_gp, features, std_every=1, std_scale=[1e-9, 1e-9])
+    np.testing.assert_array_equal(tau(huge), tau("none"))
+    np.testing.assert_array_equal(tau(tiny), tau(rg.control.GPCompensation(small_gp, features)))
+    assert not np.array_equal(tau(plain), tau("none"))
+    assert scaled.to_dict()["std_scale"] == [3.0, 0.5]
+    with pytest.raises(ValueError, match="std_scale must be > 0"):
+        ConfidentGPCompensation(small_gp, features, std_scale=[1.0, 0.0])
+
+
 def test_confident_reduces_exactly_to_none_when_unsure(small_gp):
     """With every std above s_max the weight is 0 and the loop is the uncompensated one,
     bit for bit."""

@@ -1,13 +1,11 @@
-"""ConformalScale (online calibration of a predictive std) and its use by the confident GP
-compensation (``std_scale``)."""
+"""ConformalScale: online calibration of a predictive std (its use by the confident GP
+compensation, ``std_scale``, is tested in tests/experiments/test_generalization.py)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-import rehabgp as rg
-from rehabgp.control import ConfidentGPCompensation
 from rehabgp.gp import ConformalScale
 
 
@@ -74,38 +72,3 @@ def test_update_validates():
     with pytest.raises(ValueError, match="y must be finite|non-finite|NaN"):
         cal.update(np.full((1, 2), np.nan), np.zeros((1, 2)), np.ones((1, 2)))
     assert cal.coverage() == [pytest.approx(float("nan"), nan_ok=True)] * 2
-
-
-@pytest.fixture(scope="module")
-def gp():
-    rng = np.random.default_rng(0)
-    X = rng.uniform(-0.3, 0.3, size=(60, 4))
-    Y = np.column_stack([np.sin(3 * X[:, 0]), X[:, 2] ** 2]) + 0.01 * rng.normal(size=(60, 2))
-    return rg.UniversalKriging(n_restarts=0, random_state=0).fit(X, Y)
-
-
-def test_std_scale_multiplies_the_std_in_weights_and_in_the_compiled_kernel(gp):
-    features = ("q1", "q2", "qd1", "qd2")
-    plain = ConfidentGPCompensation(gp, features, std_every=1)
-    scaled = ConfidentGPCompensation(gp, features, std_every=1, std_scale=[3.0, 0.5])
-    X = np.random.default_rng(1).uniform(-0.4, 0.4, size=(20, 4))
-    _, std = plain.weights(X)
-    w, std_s = scaled.weights(X)
-    np.testing.assert_allclose(std_s, std * [3.0, 0.5], rtol=1e-12)
-    # in the compiled kernel: a huge scale backs off everywhere (the uncompensated loop), a
-    # tiny one never (the plain GP mean), bit for bit
-    ref = rg.MultiSine([0.2, 0.2], [2.0, 2.0])
-
-    def tau(comp):
-        return rg.simulate(0.3, dt=1e-4, control_dt=1e-3, dynamics="friction",
-                           controller=rg.FeedbackLinearization(reference=ref,
-                                                               compensation=comp)).tau
-
-    huge = ConfidentGPCompensation(gp, features, std_every=1, std_scale=[1e9, 1e9])
-    tiny = ConfidentGPCompensation(gp, features, std_every=1, std_scale=[1e-9, 1e-9])
-    np.testing.assert_array_equal(tau(huge), tau("none"))
-    np.testing.assert_array_equal(tau(tiny), tau(rg.control.GPCompensation(gp, features)))
-    assert not np.array_equal(tau(plain), tau("none"))
-    assert scaled.to_dict()["std_scale"] == [3.0, 0.5]
-    with pytest.raises(ValueError, match="std_scale must be > 0"):
-        ConfidentGPCompensation(gp, features, std_scale=[1.0, 0.0])
