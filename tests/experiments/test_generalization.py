@@ -206,7 +206,7 @@ def test_std_scale_multiplies_the_std_in_weights_and_in_the_compiled_kernel(smal
     scaled = ConfidentGPCompensation(small_gp, features, std_every=1, std_scale=[3.0, 0.5])
     X = np.random.default_rng(1).uniform(-0.4, 0.4, size=(20, 4))
     _, std = plain.weights(X)
-    w, std_s = scaled.weights(X)
+    _, std_s = scaled.weights(X)
     np.testing.assert_allclose(std_s, std * [3.0, 0.5], rtol=1e-12)
     # in the compiled kernel: a huge scale backs off everywhere (the uncompensated loop), a
     # tiny one never (the plain GP mean), bit for bit

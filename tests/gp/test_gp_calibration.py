@@ -69,6 +69,6 @@ def test_update_validates():
         cal.update(np.zeros((3, 2)), np.zeros((2, 2)), np.ones((3, 2)))
     with pytest.raises(ValueError, match="std must be >= 0"):
         cal.update(np.zeros((1, 2)), np.zeros((1, 2)), -np.ones((1, 2)))
-    with pytest.raises(ValueError, match="y must be finite|non-finite|NaN"):
+    with pytest.raises(ValueError, match="y must contain only finite values"):
         cal.update(np.full((1, 2), np.nan), np.zeros((1, 2)), np.ones((1, 2)))
     assert cal.coverage() == [pytest.approx(float("nan"), nan_ok=True)] * 2
