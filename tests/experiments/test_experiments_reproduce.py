@@ -163,7 +163,8 @@ def test_generalization_calibrated_coverage_target(repro, name):
     ("example2", ["identification.png", "torques.png"]),
     ("example3", ["joint1.png", "joint2.png", "torques.png",
                   "identification/identification.png", "identification/torques.png"]),
-    *((name, ["exercises.png", "gp_std.png", "joint1.png", "identification/identification.png"])
+    *((name, ["exercises.png", "gp_std.png", "coverage.png", "joint1.png",
+              "identification/identification.png"])
       for name in GENERALIZATION),
 ])
 def test_figures_are_png(repro, name, figures):

@@ -186,6 +186,8 @@ def exercise_figures(outcome, out: Path, title: str) -> list[Path]:
     fig.suptitle(f"{title}: tracking error per exercise")
     fig.tight_layout()
     paths = [save_figure(fig, out / "exercises.png")]
+    if "coverage95" in per[names[0]]:
+        paths.append(_coverage_figure(plt, per, out, title))
     last = names[-1]
     traces = outcome.traces.get(last, {})
     if traces:
@@ -207,3 +209,27 @@ def exercise_figures(outcome, out: Path, title: str) -> list[Path]:
         fig.tight_layout()
         paths.append(save_figure(fig, out / "gp_std.png"))
     return paths
+
+
+def _coverage_figure(plt, per: dict, out: Path, title: str) -> Path:
+    """``coverage.png``: per exercise and joint, the share of the gp run's samples inside the
+    identified GP's 95 % interval, its own and calibrated online, against 0.95."""
+    names = list(per)
+    comp = "gp" if "gp" in per[names[0]]["coverage95"] else next(iter(per[names[0]]["coverage95"]))
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.6), sharey=True)
+    x = np.arange(len(names))
+    for j, ax in enumerate(axes):
+        for k, (key, label) in enumerate((("coverage95", "GP's own std"),
+                                          ("coverage95_calibrated", "calibrated online"))):
+            vals = [per[n][key][comp][j] for n in names]
+            ax.bar(x + (k - 0.5) * 0.38, vals, 0.38, label=label)
+        ax.axhline(0.95, color="k", lw=0.8, ls="--")
+        ax.set_xticks(x, names, fontsize=8)
+        ax.set_ylim(0.0, 1.05)
+        ax.set_title(f"joint {j + 1}", fontsize=9)
+        ax.grid(alpha=0.3, axis="y")
+    axes[0].set_ylabel(f"share of the {comp!r} run's samples\ninside the 95 % interval")
+    axes[1].legend(fontsize=8, loc="lower right")
+    fig.suptitle(f"{title}: coverage of the unseen exercises' samples")
+    fig.tight_layout()
+    return save_figure(fig, out / "coverage.png")

@@ -68,7 +68,8 @@ def planned_outputs(cfg: dict) -> list[str]:
                 c in GP_COMPENSATIONS for c in cfg["control"]["compensations"]):
             files.append("gp_std.png")
         if "identification" in tasks:
-            files += ["identification/identification.png", "identification/torques.png"]
+            files += ["identification/identification.png", "identification/torques.png",
+                      "coverage.png"]
     else:
         files.append("identification.png")
     if cfg["reference"]["source"] == "emg":
@@ -151,8 +152,8 @@ class ExperimentPlan:
 
         ``workers`` > 1 runs the entries on that many processes at once (at most one per
         entry); the outputs are the same bytes as a serial run's, only ``timing.json``
-        differs. Worth it on real cores: on a 2-vCPU cloud machine two at once each ran about
-        twice as slow (``benchmarks/README.md``).
+        differs. Worth it on real cores: on the 2-vCPU development machine two at once each ran
+        about twice as slow once compiled (README, "Command line"), and compiled faster.
         """
         workers = min(check_int("workers", workers, low=1), len(self.entries))
         results, timing = {}, {}
