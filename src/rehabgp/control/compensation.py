@@ -359,10 +359,6 @@ class OnlineGPCompensation(ConfidentGPCompensation):
     dropped first (the identification data go first, so the model follows the exercise being
     done). With ``refit_every > 0`` the hyperparameters are re-estimated after every
     ``refit_every``-th segment, between segments (seeded, so deterministic); 0 never refits.
-    With ``calibration_rate > 0`` the GP's std is also calibrated as the samples come
-    (:class:`rehabgp.gp.ConformalScale` at that rate, each segment's samples scored before the
-    model learns them) and the next segment's weights use the calibrated std (``std_scale``):
-    where the model turns out to be wrong more often than its std says, it backs off sooner.
 
     Parameters
     ----------
@@ -379,48 +375,37 @@ class OnlineGPCompensation(ConfidentGPCompensation):
         Admission thresholds (> 0), in predictive stds and in noise stds.
     refit_every : int
         Segments between hyperparameter refits (>= 0; 0: never).
-    calibration_rate : float
-        Rate of the online calibration of the std (>= 0; 0: none, the GP's own std).
-    std_scale : array-like of shape (2,), optional
-        As :class:`ConfidentGPCompensation` (the calibration reached so far).
     """
 
     name = "gp_online"
     #: the online-learning settings (``[control] online_<name>`` in a configuration)
-    OPTIONS = ("segment", "max_samples", "admit_error", "admit_std", "refit_every",
-               "calibration_rate")
+    OPTIONS = ("segment", "max_samples", "admit_error", "admit_std", "refit_every")
 
     def __init__(self, gp, features=("t", "q1", "q2"), confidence=(0.5, 1.0),
                  segment: float = 0.5, max_samples: int = 600, admit_error: float = 2.0,
-                 admit_std: float = 1.0, refit_every: int = 0, calibration_rate: float = 1.0,
-                 std_scale=None) -> None:
+                 admit_std: float = 1.0, refit_every: int = 0) -> None:
         if gp is not None and not hasattr(gp, "update"):
             raise TypeError(f"compensation 'gp_online' needs a GP with update() "
                             f"(UniversalKriging, [gp] method = 'exact'), got {describe(gp)}")
-        super().__init__(gp, features, confidence, std_scale=std_scale)
-        opts = self.check_options(segment, max_samples, admit_error, admit_std, refit_every,
-                                  calibration_rate)
+        super().__init__(gp, features, confidence)
+        opts = self.check_options(segment, max_samples, admit_error, admit_std, refit_every)
         self.segment, self.max_samples, self.admit_error, self.admit_std, \
-            self.refit_every, self.calibration_rate = opts
+            self.refit_every = opts
 
     @staticmethod
-    def check_options(segment, max_samples, admit_error, admit_std, refit_every,
-                      calibration_rate=1.0) -> tuple:
+    def check_options(segment, max_samples, admit_error, admit_std, refit_every) -> tuple:
         """The online-learning settings checked (ValueError / TypeError naming the argument)."""
         return (check_real("segment", segment, low=0.0, low_inclusive=False),
                 check_int("max_samples", max_samples, low=2),
                 check_real("admit_error", admit_error, low=0.0, low_inclusive=False),
                 check_real("admit_std", admit_std, low=0.0, low_inclusive=False),
-                check_int("refit_every", refit_every, low=0),
-                check_real("calibration_rate", calibration_rate, low=0.0))
+                check_int("refit_every", refit_every, low=0))
 
-    def with_gp(self, gp, std_scale=None) -> OnlineGPCompensation:
-        """The same settings on another fitted model (the next segment's) and, if given,
-        another calibration of its std."""
+    def with_gp(self, gp) -> OnlineGPCompensation:
+        """The same settings on another fitted model (the next segment's)."""
         return OnlineGPCompensation(gp, self.features, self.confidence, self.segment,
                                     self.max_samples, self.admit_error, self.admit_std,
-                                    self.refit_every, self.calibration_rate,
-                                    self.std_scale if std_scale is None else std_scale)
+                                    self.refit_every)
 
     def admit(self, X, Y) -> np.ndarray:
         """Boolean mask (n,) of the samples ``(X, Y)`` worth adding: unsure or wrong there."""
@@ -435,7 +420,7 @@ class OnlineGPCompensation(ConfidentGPCompensation):
     def to_dict(self) -> dict:
         return {**super().to_dict(), "segment": self.segment, "max_samples": self.max_samples,
                 "admit_error": self.admit_error, "admit_std": self.admit_std,
-                "refit_every": self.refit_every, "calibration_rate": self.calibration_rate}
+                "refit_every": self.refit_every}
 
 
 #: registry of the compensation names accepted by FeedbackLinearization and the config

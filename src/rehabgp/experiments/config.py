@@ -26,7 +26,7 @@ from rehabgp.estimators import ESTIMATOR_TYPES
 from rehabgp.estimators.eso import MEASUREMENTS
 from rehabgp.estimators.fte import VARIANTS, FiniteTimeEstimator
 from rehabgp.estimators.sampling import FEATURES, TARGETS, IntegrateAndDump
-from rehabgp.gp import UniversalKriging, make_gp
+from rehabgp.gp import ConformalScale, UniversalKriging, make_gp
 from rehabgp.gp.sparse import GP_METHODS
 from rehabgp.gp.trend import TREND_CODES
 from rehabgp.robot import RobotParams
@@ -68,6 +68,7 @@ CONSTRUCTOR_ARGS: dict[tuple[str, str], tuple] = {
     **{("safety", k): (SafetySupervisor, k)
        for k in inspect.signature(SafetySupervisor).parameters},
     ("control", "confidence"): (ConfidentGPCompensation, "confidence"),
+    ("control", "calibration_rate"): (ConformalScale, "rate"),
     **{("control", f"online_{k}"): (OnlineGPCompensation, k)
        for k in OnlineGPCompensation.OPTIONS},
 }
@@ -129,7 +130,7 @@ _SCHEMA: dict[str, dict] = {
                            "method", "n_inducing")},
     "controller": {"k1": _C, "k2": _C, "reference": _C},
     "control": {"T": 10.0, "compensations": list(COMPENSATIONS), "metric_start": 2.0,
-                "exercises": None, "confidence": _C,
+                "exercises": None, "confidence": _C, "calibration_rate": _C,
                 **{f"online_{k}": _C for k in OnlineGPCompensation.OPTIONS}},
     "limits": {"max_steps": MAX_STEPS, "max_log_bytes": MAX_LOG_BYTES},
     # the controller's reference: [controller.reference] / eq. 37, or derived from EMG
@@ -201,6 +202,7 @@ KINDS = {
     ("control", "exercises"): "list of tables",
     ("control", "confidence"): "pair",
     ("control", "online_segment"): "positive",
+    ("control", "calibration_rate"): "positive",
 }
 #: keys of [controller.reference] and of [robot.params] / [plant.params], from the classes
 _REFERENCE_KEYS = tuple(inspect.signature(MultiSine).parameters)

@@ -268,14 +268,15 @@ class OnlineRun:
     #: 95 % interval (noise included) of the model the segment ran with, before it learned
     #: them: the calibration of the std the controller acted on (NaN without such samples)
     coverage95_prequential: list = field(default_factory=list)
-    #: the same with the std calibrated online (:class:`ConformalScale`; NaN without it)
+    #: the same with the std calibrated online (:class:`ConformalScale`)
     coverage95_calibrated: list = field(default_factory=list)
-    #: the calibration's final factor on the std, per output (1 without it)
+    #: the calibration's final factor on the std, per output
     std_scale: list = field(default_factory=list)
 
 
 def run_online(T: float, controller: FeedbackLinearization, estimator, sampler: IntegrateAndDump,
-               sim_kwargs: dict, features, coverage_start: float = 0.0) -> OnlineRun:
+               sim_kwargs: dict, features, coverage_start: float = 0.0,
+               calibration_rate: float = 1.0) -> OnlineRun:
     """Run an exercise while the GP learns from it, in segments of ``comp.segment`` s.
 
     ``controller.compensation`` is an :class:`OnlineGPCompensation`. Each segment is simulated
@@ -287,7 +288,9 @@ def run_online(T: float, controller: FeedbackLinearization, estimator, sampler: 
     between segments. Segment ``i`` seeds its sensor noise with ``seed + i``; the model is a
     copy, the controller's own GP is not changed. Before a segment's samples are learned, those
     of windows centred at or after ``coverage_start`` are scored against the model the segment
-    ran with (:attr:`OnlineRun.coverage95_prequential`).
+    ran with (:attr:`OnlineRun.coverage95_prequential`), and against its std calibrated online
+    at ``calibration_rate`` (:class:`ConformalScale`; every sample moves the scale). The
+    calibration is measured, not acted on: the weights use the model's own std.
 
     Implementation: chained :func:`rehabgp.simulate` calls. A segment runs one extra control
     tick whose logged row is the exact state at the segment's end (the log holds the state at
@@ -308,9 +311,9 @@ def run_online(T: float, controller: FeedbackLinearization, estimator, sampler: 
     est_data = estimator.to_dict()
     traces, parts, covered = [], [], []
     n_admitted = n_offered = 0
-    cal = ConformalScale(2, 0.95, comp.calibration_rate) if comp.calibration_rate else None
+    cal = ConformalScale(2, 0.95, calibration_rate)
     for i in range(n_seg):
-        seg_comp = comp.with_gp(gp, None if cal is None else cal.scale_)
+        seg_comp = comp.with_gp(gp)
         ctrl = FeedbackLinearization(controller.k1, controller.k2, controller.reference,
                                      compensation=seg_comp)
         est = type(estimator).from_dict(est_data)
@@ -326,8 +329,7 @@ def run_online(T: float, controller: FeedbackLinearization, estimator, sampler: 
         scored = data.t >= coverage_start
         mean, sd = gp.predict(data.X, return_std=True, include_noise=True)
         covered.append((np.abs(data.Y - mean) <= 1.96 * sd)[scored])
-        if cal is not None:
-            cal.update(data.Y, mean, sd, score=scored)
+        cal.update(data.Y, mean, sd, score=scored)
         keep = seg_comp.admit(data.X, data.Y)
         n_offered += len(data)
         n_admitted += int(keep.sum())
@@ -339,9 +341,8 @@ def run_online(T: float, controller: FeedbackLinearization, estimator, sampler: 
     trace = tuple(np.concatenate([tr[k] for tr in traces]) for k in range(3))
     hits = np.concatenate(covered)
     coverage = hits.mean(axis=0).tolist() if hits.size else [float("nan")] * 2
-    calibrated = cal.coverage() if cal is not None else [float("nan")] * 2
-    scale = cal.scale_.tolist() if cal is not None else [1.0, 1.0]
-    return OnlineRun(result, gp, trace, n_admitted, n_offered, coverage, calibrated, scale)
+    return OnlineRun(result, gp, trace, n_admitted, n_offered, coverage, cal.coverage(),
+                     cal.scale_.tolist())
 
 
 def join_results(parts: list, T: float, drop_last: bool = True) -> SimulationResult:
@@ -388,7 +389,8 @@ def run_control(cfg: dict, gp: UniversalKriging | None, setup: Setup | None = No
             if comp == "gp_online":
                 run = run_online(ctl["T"], controller, setup.estimator, sampler,
                                  setup.sim_kwargs, features,
-                                 coverage_start=ctl["metric_start"] + 0.5 / sampler.rate)
+                                 coverage_start=ctl["metric_start"] + 0.5 / sampler.rate,
+                                 calibration_rate=ctl["calibration_rate"])
                 res, traces[ex_name][comp] = run.result, run.trace
                 m_ex.setdefault("online", {})[comp] = {
                     "n_admitted": run.n_admitted, "n_offered": run.n_offered,
@@ -411,7 +413,7 @@ def run_control(cfg: dict, gp: UniversalKriging | None, setup: Setup | None = No
         if gp is not None:
             for comp, res in runs[ex_name].items():
                 cov = _coverage(gp, sampler, res, features, ctl["metric_start"],
-                                ctl["online_calibration_rate"])
+                                ctl["calibration_rate"])
                 for key, value in zip(("coverage95", "coverage95_calibrated", "std_scale"),
                                       cov):
                     m_ex.setdefault(key, {})[comp] = value
@@ -450,8 +452,7 @@ def _coverage(gp, sampler: IntegrateAndDump, res: SimulationResult, features, st
     Returns ``(coverage, calibrated, scale)``: the share inside the GP's own interval; the
     share inside it calibrated online at ``rate`` (:class:`ConformalScale` over the run's
     samples in time order, each scored before it moves the scale; the windows before
-    ``start`` only move it; NaN at ``rate = 0``), and the calibration's final factor on the
-    std.
+    ``start`` only move it), and the calibration's final factor on the std.
     """
     data = sampler.samples(res, discard_before="bound", features=features)
     scored = sampler.samples(res, discard_before=start, features=features).t
@@ -461,8 +462,6 @@ def _coverage(gp, sampler: IntegrateAndDump, res: SimulationResult, features, st
         return nan, nan, [1.0, 1.0]
     mean, sd = gp.predict(data.X, return_std=True, include_noise=True)
     coverage = np.mean((np.abs(data.Y - mean) <= 1.96 * sd)[scored], axis=0).tolist()
-    if not rate:
-        return coverage, nan, [1.0, 1.0]
     cal = ConformalScale(2, 0.95, rate)
     cal.update(data.Y, mean, sd, score=scored)
     return coverage, cal.coverage(), cal.scale_.tolist()

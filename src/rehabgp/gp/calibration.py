@@ -40,8 +40,10 @@ class ConformalScale:
         ``(1 + level) / 2`` (1.96 for 0.95); in (0, 1).
     rate : float
         Step of ``log scale`` (> 0): a miss multiplies the scale by ``exp(rate * level)``
-        (1.61 at 0.5 and 0.95), a hit by ``exp(-rate * (1 - level))`` (0.975). Larger adapts
-        faster and holds the coverage closer over a short run, with a choppier scale.
+        (2.59 at 1 and 0.95), a hit by ``exp(-rate * (1 - level))`` (0.951). Larger adapts
+        faster and holds the coverage closer over a short run, with a choppier scale: the
+        default 1 keeps the bound above at most 0.04 over 60 samples while
+        ``|log scale| <= 1.4``.
 
     Attributes
     ----------
@@ -52,7 +54,7 @@ class ConformalScale:
         their interval.
     """
 
-    def __init__(self, n_outputs: int = 2, level: float = 0.95, rate: float = 0.5) -> None:
+    def __init__(self, n_outputs: int = 2, level: float = 0.95, rate: float = 1.0) -> None:
         self.n_outputs = check_int("n_outputs", n_outputs, low=1)
         self.level = check_real("level", level, low=0.0, high=1.0, low_inclusive=False,
                                 high_inclusive=False)
