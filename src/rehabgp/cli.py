@@ -134,13 +134,16 @@ def _workers(args: argparse.Namespace) -> int | None:
 
 
 def _plan_reproduce(args: argparse.Namespace):
+    from rehabgp._parallel import available_cores
     from rehabgp.experiments.runner import plan_reproduce
 
     workers = _workers(args)
     plan = plan_reproduce(args.example, args.out, force=args.force, **_limits(args))
-    # without --workers, ExperimentPlan.run's default
-    given = {} if workers is None else {"workers": workers}
-    return lambda: plan.run(quiet=args.quiet, print_summary=not args.quiet, **given)
+    if workers is None:
+        # the command line runs in parallel by default (the library's default is serial: a
+        # spawned worker re-imports a calling script, which needs a __main__ guard)
+        workers = min(len(plan.entries), available_cores())
+    return lambda: plan.run(quiet=args.quiet, print_summary=not args.quiet, workers=workers)
 
 
 def _plan_run(args: argparse.Namespace):
@@ -309,8 +312,9 @@ def build_parser() -> argparse.ArgumentParser:
                                          "patient", "all"),
                      help="which reproduction to run")
     rep.add_argument("--workers", type=int, default=None, metavar="N",
-                     help="run the configurations on N processes at once (default 1: one "
-                     "after the other; the outputs do not depend on it)")
+                     help="run the configurations on N processes at once (default: one per "
+                     "available core, at most one per configuration; 1 runs them one after "
+                     "the other in this process; the outputs do not depend on it)")
     rep.set_defaults(plan=_plan_reproduce)
 
     run = sub.add_parser(

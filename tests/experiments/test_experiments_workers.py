@@ -90,3 +90,25 @@ def test_cli_refuses_a_bad_worker_count_in_one_line(tmp_path, capsys, value):
     err = capsys.readouterr().err.splitlines()
     assert err == [f"rehabgp: error: --workers must be >= 1, got {value}"]
     assert not (tmp_path / "o").exists()
+
+
+def test_cli_runs_a_reproduction_on_the_available_cores_by_default(tmp_path, monkeypatch):
+    """The command line's default is one process per available core, at most one per
+    configuration; --workers 1 runs serially (the library's default)."""
+    import rehabgp._parallel as parallel
+
+    seen = []
+
+    def run(self, quiet=False, print_summary=True, workers=1):
+        seen.append((len(self.entries), workers))
+        return {}
+
+    monkeypatch.setattr(ExperimentPlan, "run", run)
+    monkeypatch.setattr(parallel, "available_cores", lambda: 8)
+    out = str(tmp_path / "o")
+    assert main(["reproduce", "generalization", "--out", out, "--quiet"]) == 0
+    assert main(["reproduce", "example1", "--out", out, "--quiet"]) == 0
+    assert main(["reproduce", "all", "--out", out, "--quiet", "--workers", "1"]) == 0
+    monkeypatch.setattr(parallel, "available_cores", lambda: 2)
+    assert main(["reproduce", "all", "--out", out, "--quiet"]) == 0
+    assert seen == [(2, 2), (1, 1), (5, 1), (5, 2)]

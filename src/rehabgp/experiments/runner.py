@@ -150,10 +150,10 @@ class ExperimentPlan:
         all have finished; returns the metrics by name. A failure leaves :attr:`out` as it
         was.
 
-        ``workers`` > 1 runs the entries on that many processes at once (at most one per
-        entry); the outputs are the same bytes as a serial run's, only ``timing.json``
-        differs. Worth it on real cores: on the 2-vCPU development machine two at once each ran
-        about twice as slow once compiled (README, "Command line"), and compiled faster.
+        ``workers`` > 1 runs the entries on that many spawned processes at once (at most one
+        per entry); the outputs are the same bytes as a serial run's, only ``timing.json``
+        differs. A script that calls this with ``workers > 1`` needs the usual
+        ``if __name__ == "__main__":`` guard (a spawned worker imports the calling script).
         """
         workers = min(check_int("workers", workers, low=1), len(self.entries))
         results, timing = {}, {}
