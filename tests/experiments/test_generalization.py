@@ -301,6 +301,18 @@ def test_online_validates(small_gp, kwargs, match):
         OnlineGPCompensation(small_gp, STATE, **kwargs)
 
 
+@pytest.mark.parametrize("T, error, match", [
+    (0.1, ValueError, "whole number"), (1.2, ValueError, "whole number"),
+    (-1.0, ValueError, "T must be > 0"), ("2", TypeError, "T must be a real number")])
+def test_run_online_validates_the_duration(small_gp, T, error, match):
+    from rehabgp.experiments.pipeline import run_online
+
+    ctrl = rg.FeedbackLinearization(compensation=OnlineGPCompensation(small_gp, STATE))
+    with pytest.raises(error, match=match):
+        run_online(T, ctrl, rg.FiniteTimeEstimator(), rg.IntegrateAndDump(10.0),
+                   {"dt": 1e-4, "control_dt": 1e-3, "q0": [0, 0], "qd0": [0, 0]}, STATE)
+
+
 def test_online_needs_an_updatable_gp(small_gp):
     sparse = SparseUniversalKriging(n_restarts=0, n_inducing=10, random_state=0)
     sparse.fit(small_gp.X_train_, small_gp.y_train_)

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from rehabgp._validation import check_real
 from rehabgp.control import (
     GP_COMPENSATIONS,
     ConfidentGPCompensation,
@@ -302,12 +303,16 @@ def run_online(T: float, controller: FeedbackLinearization, estimator, sampler: 
     if not isinstance(comp, OnlineGPCompensation):
         raise TypeError(f"controller.compensation must be an OnlineGPCompensation, got "
                         f"{type(comp).__name__}")
+    T = check_real("T", T, low=0.0, low_inclusive=False)
+    n_seg = round(T / comp.segment)
+    if n_seg < 1 or abs(n_seg * comp.segment - T) > 1e-9 * T:
+        raise ValueError(f"T = {T} s must be a whole number (>= 1) of the compensation's "
+                         f"segments of {comp.segment} s")
     gp = copy.deepcopy(comp.gp)
     kw = dict(sim_kwargs)
     q0, qd0 = np.asarray(kw.pop("q0"), float), np.asarray(kw.pop("qd0"), float)
     seed, t0 = kw.pop("seed", 0), kw.pop("t0", 0.0)
     dtc = kw["control_dt"] if kw.get("control_dt") is not None else kw.get("dt", 1e-4)
-    n_seg = round(T / comp.segment)
     est_data = estimator.to_dict()
     traces, parts, covered = [], [], []
     n_admitted = n_offered = 0
