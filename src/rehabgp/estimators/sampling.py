@@ -148,16 +148,21 @@ class IntegrateAndDump:
             discard_before = float(result.t[0]) + result.estimator.convergence_bound(result)
         if discard_before is not None:
             discard_before = check_real("discard_before", discard_before)
-            keep = self._starts(s, dtc) >= discard_before - 1e-6 * dtc
+            keep = self.starts_after(s[:, SAMPLE_T], dtc, discard_before)
             s, hhat = s[keep], hhat[keep]
         return IdentificationSamples(t=s[:, SAMPLE_T].copy(), X=s[:, cols].copy(),
                                      Y=hhat.copy(), H=s[:, SAMPLE_H].copy(),
                                      features=tuple(features))
 
-    def _starts(self, s: np.ndarray, dtc: float) -> np.ndarray:
+    def starts_after(self, t, control_dt: float, start: float) -> np.ndarray:
+        """Mask of the samples of times ``t`` (:attr:`IdentificationSamples.t`) whose window
+        starts at or after ``start`` (s), at control period ``control_dt``."""
+        return self._starts(np.asarray(t, float), control_dt) >= start - 1e-6 * control_dt
+
+    def _starts(self, t: np.ndarray, dtc: float) -> np.ndarray:
         # a sample's time is the mean of its ticks' times: the window starts
         # (ticks - 1) / 2 control periods earlier
-        return s[:, SAMPLE_T] - 0.5 * (self.window_ticks(dtc) - 1) * dtc
+        return t - 0.5 * (self.window_ticks(dtc) - 1) * dtc
 
     def _corrected(self, result, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The windows that have an end value of psi, and their corrected targets."""
@@ -169,7 +174,7 @@ class IntegrateAndDump:
         dtc = result.control_dt
         window = self.window_ticks(dtc) * dtc
         psi_end = np.full((s.shape[0], 2), np.nan)
-        starts = self._starts(s, dtc)
+        starts = self._starts(s[:, SAMPLE_T], dtc)
         # the next window's first tick ends this one, when it is the next window
         nxt = np.abs(starts[1:] - starts[:-1] - window) <= 1e-6 * dtc
         psi_end[:-1][nxt] = s[1:, SAMPLE_PSI][nxt]

@@ -265,7 +265,7 @@ class OnlineRun:
     trace: tuple  #: (t, w, std) as :func:`confidence_trace`, each segment with its model
     n_admitted: int
     n_offered: int
-    #: per output, share of the samples of windows centred after ``coverage_start`` inside the
+    #: per output, share of the samples of windows starting after ``coverage_start`` inside the
     #: 95 % interval (noise included) of the model the segment ran with, before it learned
     #: them: the calibration of the std the controller acted on (NaN without such samples)
     coverage95_prequential: list = field(default_factory=list)
@@ -288,7 +288,7 @@ def run_online(T: float, controller: FeedbackLinearization, estimator, sampler: 
     compensation is rebuilt on the updated model for the next segment. Refits, if asked, happen
     between segments. Segment ``i`` seeds its sensor noise with ``seed + i``; the model is a
     copy, the controller's own GP is not changed. Before a segment's samples are learned, those
-    of windows centred at or after ``coverage_start`` are scored against the model the segment
+    of windows starting at or after ``coverage_start`` are scored against the model the segment
     ran with (:attr:`OnlineRun.coverage95_prequential`), and against its std calibrated online
     at ``calibration_rate`` (:class:`ConformalScale`; every sample moves the scale). The
     calibration is measured, not acted on: the weights use the model's own std.
@@ -331,10 +331,8 @@ def run_online(T: float, controller: FeedbackLinearization, estimator, sampler: 
         tr = confidence_trace(seg_comp, res)
         traces.append(tuple(a[tr[0] < res.t[-1]] for a in tr))  # not the extra tick
         data = sampler.samples(res, discard_before="bound", features=features)
-        scored = data.t >= coverage_start
-        mean, sd = gp.predict(data.X, return_std=True, include_noise=True)
-        covered.append((np.abs(data.Y - mean) <= 1.96 * sd)[scored])
-        cal.update(data.Y, mean, sd, score=scored)
+        covered.append(_score(gp, data, sampler.starts_after(data.t, dtc, coverage_start),
+                              cal))
         keep = seg_comp.admit(data.X, data.Y)
         n_offered += len(data)
         n_admitted += int(keep.sum())
@@ -394,7 +392,7 @@ def run_control(cfg: dict, gp: UniversalKriging | None, setup: Setup | None = No
             if comp == "gp_online":
                 run = run_online(ctl["T"], controller, setup.estimator, sampler,
                                  setup.sim_kwargs, features,
-                                 coverage_start=ctl["metric_start"] + 0.5 / sampler.rate,
+                                 coverage_start=ctl["metric_start"],
                                  calibration_rate=ctl["calibration_rate"])
                 res, traces[ex_name][comp] = run.result, run.trace
                 m_ex.setdefault("online", {})[comp] = {
@@ -460,13 +458,18 @@ def _coverage(gp, sampler: IntegrateAndDump, res: SimulationResult, features, st
     ``start`` only move it), and the calibration's final factor on the std.
     """
     data = sampler.samples(res, discard_before="bound", features=features)
-    scored = sampler.samples(res, discard_before=start, features=features).t
-    scored = np.isin(data.t, scored)
-    nan = [float("nan")] * 2
+    scored = sampler.starts_after(data.t, res.control_dt, start)
     if not scored.any():
-        return nan, nan, [1.0, 1.0]
-    mean, sd = gp.predict(data.X, return_std=True, include_noise=True)
-    coverage = np.mean((np.abs(data.Y - mean) <= 1.96 * sd)[scored], axis=0).tolist()
+        return [float("nan")] * 2, [float("nan")] * 2, [1.0, 1.0]
     cal = ConformalScale(2, 0.95, rate)
-    cal.update(data.Y, mean, sd, score=scored)
+    coverage = _score(gp, data, scored, cal).mean(axis=0).tolist()
     return coverage, cal.coverage(), cal.scale_.tolist()
+
+
+def _score(gp, data: IdentificationSamples, scored: np.ndarray, cal: ConformalScale):
+    """Score the samples ``data`` against ``gp``'s interval for a new sample (noise included):
+    returns the mask (scored samples, 2) of those inside the GP's own interval, and lets
+    ``cal`` score them against its calibrated one (every sample moves its scale)."""
+    mean, sd = gp.predict(data.X, return_std=True, include_noise=True)
+    cal.update(data.Y, mean, sd, score=scored)
+    return (np.abs(data.Y - mean) <= cal.z * sd)[scored]
