@@ -253,8 +253,9 @@ def _size(n: int) -> str:
 
 
 def load_container(path: str | Path, kind: str, max_version: int,
-                   max_bytes: int = MAX_LOAD_BYTES) -> tuple[dict, dict]:
-    """Load a container written by :func:`save_container`; returns ``(metadata, arrays)``.
+                   max_bytes: int = MAX_LOAD_BYTES, with_version: bool = False) -> tuple:
+    """Load a container written by :func:`save_container`; returns ``(metadata, arrays)``, or
+    ``(metadata, arrays, version)`` with ``with_version`` (for a reader of several versions).
 
     Every member's declared shape and dtype are checked against ``max_bytes`` before it is read.
 
@@ -293,7 +294,7 @@ def load_container(path: str | Path, kind: str, max_version: int,
     except (OSError, ValueError, zipfile.BadZipFile, EOFError, KeyError) as exc:
         # json.JSONDecodeError is a ValueError; np.load raises ValueError on non-npz data
         raise FormatError(f"{path}: corrupt or unreadable file ({exc})") from None
-    return metadata, arrays
+    return (metadata, arrays, version) if with_version else (metadata, arrays)
 
 
 

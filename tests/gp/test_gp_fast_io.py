@@ -257,20 +257,15 @@ def test_load_foreign_and_future_files(fitted, tmp_path):
         UniversalKriging.load(foreign)
     path = tmp_path / "gp.npz"
     model.save(path)
-    meta, arrays = load_container(path, "rehabgp.gp.UniversalKriging", 2)
+    meta, arrays = load_container(path, "rehabgp.gp.UniversalKriging", 3)
     kind = "rehabgp.gp.UniversalKriging"
     save_container(tmp_path / "v99.npz", kind, 99, meta, arrays)
     with pytest.raises(FormatError, match=r"unsupported .* format version 99"):
         UniversalKriging.load(tmp_path / "v99.npz")
-    save_container(tmp_path / "bad.npz", kind, 2, meta,
+    save_container(tmp_path / "bad.npz", kind, 3, meta,
                    {**arrays, "omega_s": arrays["omega_s"][:, :2]})
-    with pytest.raises(FormatError, match=r"omega_s must have shape \(2, 3\)"):
-        UniversalKriging.load(tmp_path / "bad.npz")
-    tampered = {**arrays, "Y": arrays["Y"] + 1.0}
-    tampered["Y"][0, 0] += 5.0
-    save_container(tmp_path / "tampered.npz", kind, 2, meta, tampered)
-    with pytest.raises(FormatError, match=r"stored log-likelihood does not match"):
-        UniversalKriging.load(tmp_path / "tampered.npz")
+    with pytest.raises(FormatError, match=r"do not match their digest"):
+        UniversalKriging.load(tmp_path / "bad.npz")  # more in test_gp_persistence.py
     (tmp_path / "text.npz").write_text("hello")
     with pytest.raises(FormatError, match=r"corrupt or unreadable"):
         UniversalKriging.load(tmp_path / "text.npz")
@@ -278,25 +273,6 @@ def test_load_foreign_and_future_files(fitted, tmp_path):
     # parent folders are created as for SimulationResult.save
     model.save(tmp_path / "a" / "b" / "gp.npz")
     assert (tmp_path / "a" / "b" / "gp.npz").is_file()
-
-
-def test_load_format_version_1_with_theta_names(fitted, tmp_path):
-    """Files written before the Omega rename (plain npz, theta0/theta_bounds) still load."""
-    model, Xt = fitted
-    rs = model.random_state
-    v1 = {"format": np.array("rehabgp.gp.UniversalKriging"), "format_version": np.array(1),
-          "trend": np.array(model.trend), "theta0": np.array(np.nan),
-          "theta_bounds": np.array([1e-5, 1e3]), "nugget": np.array(-1.0),
-          "nugget_bounds": np.array(model.nugget_bounds), "optimize": np.array(True),
-          "n_restarts": np.array(1), "normalize": np.array(True), "random_state": np.array(rs),
-          "y1d": np.array(False), "X": model.X_train_, "Y": model.y_train_,
-          "x_shift": model._x_shift, "x_scale": model._x_scale, "y_shift": model._y_shift,
-          "y_scale": model._y_scale, "omega_s": model._omega_s,
-          "lam": model._lam - model._jitter, "log_likelihood": model.log_likelihood_}
-    np.savez(tmp_path / "v1.npz", **v1)
-    loaded = UniversalKriging.load(tmp_path / "v1.npz")
-    assert loaded.omega_bounds == (1e-5, 1e3) and loaded.omega0 is None
-    np.testing.assert_array_equal(loaded.predict(Xt), model.predict(Xt))
 
 
 @pytest.mark.parametrize("d", [1, 2, 4, 5, 7])

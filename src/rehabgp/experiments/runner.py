@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from rehabgp import __version__
-from rehabgp._io import atomic_write, rewrite_npz_deterministic, save_container
+from rehabgp._io import atomic_write, save_container
 from rehabgp._outputs import check_output, output_transaction
 from rehabgp._parallel import process_map
 from rehabgp._validation import check_int
@@ -112,9 +112,7 @@ def write_identification(ident, out: Path, cfg: dict, params) -> dict:
     arrays.update({f"ident_{k}": v for k, v in _decimate(ident.result, 10).items()})
     info = compensator_info(cfg["identification"]["features"], params,
                             cfg["control"]["confidence"])
-    ident.gp.save(out / "gp.npz", info={INFO_KEY: info})
-    # UniversalKriging.save stamps the zip with the current time and mode 0600
-    rewrite_npz_deterministic(out / "gp.npz")
+    ident.gp.save(out / "gp.npz", info={INFO_KEY: info})  # deterministic bytes already
     return arrays
 
 

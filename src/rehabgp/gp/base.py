@@ -8,6 +8,7 @@ validation of inputs and hyperparameters live here once.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import warnings
 from numbers import Integral
@@ -70,7 +71,7 @@ class KrigingBase:
 
     _PARAMS: tuple = _COMMON
     _FORMAT = ""
-    _FORMAT_VERSION = 2
+    _FORMAT_VERSION = 3
     #: L-BFGS-B's relative-reduction stopping tolerance (scipy's default)
     _FTOL = 2.220446049250313e-09
 
@@ -370,30 +371,41 @@ class KrigingBase:
             best = min(best, refine(x), key=lambda r: r.fun)
         return best
 
-    def _set_outputs(self, omega_s, lam, jitter, ll, arrays) -> None:
+    def _set_outputs(self, omega_s, lam, jitter, ll, arrays, fitted=None) -> None:
         """Store the hyperparameters, the per-output prediction arrays and the fitted attributes.
 
-        ``arrays`` and ``ll`` as :meth:`_set_arrays`.
+        ``arrays``, ``ll`` and ``fitted`` as :meth:`_set_arrays`.
         """
         self._omega_s, self._lam, self._jitter = omega_s, lam, jitter
-        out = self._out
-        self.omega_ = out(omega_s / self._x_scale**2)
-        self.nugget_, self.jitter_ = out(lam.copy()), out(jitter)
-        self._set_arrays(ll, arrays)
+        if fitted is None:
+            out = self._out
+            self.omega_ = out(omega_s / self._x_scale**2)
+            self.nugget_, self.jitter_ = out(lam.copy()), out(jitter)
+        else:
+            self.omega_, self.nugget_, self.jitter_ = (fitted[k] for k in
+                                                       ("omega_", "nugget_", "jitter_"))
+        self._set_arrays(ll, arrays, fitted)
 
     def _out(self, a):
         """A per-output array as reported: its first entry for a model fitted with 1-D ``Y``."""
         return (float(a[0]) if a.ndim == 1 else a[0].copy()) if self._y1d else a
 
-    def _set_arrays(self, ll, arrays) -> None:
+    def _set_arrays(self, ll, arrays, fitted=None) -> None:
         """Store the prediction arrays and the attributes that change with the data.
 
         ``arrays = (alpha, beta, L1, L2, c2, Ft, G, sigma2)`` in scaled units (``alpha`` may be
         None when the subclass computes it lazily in :meth:`_weights`); ``ll`` (n_out,) the
         scaled log-likelihood (``inf`` marks a degenerate output, whose ``sigma2`` becomes 0).
+        ``fitted``: the stored fitted attributes and ``sigma2_s`` of a loaded model, taken as
+        they are instead of being derived (``ll`` and ``arrays[-1]`` are then unused).
         """
         (self._alpha, self._beta, self._L1, self._L2, self._c2, self._ft, self._gchol,
          sigma2_s) = arrays
+        if fitted is not None:
+            self._sigma2_s = fitted["sigma2_s"]
+            self.mu_, self.sigma2_, self.log_likelihood_ = (fitted[k] for k in
+                                                            ("mu_", "sigma2_", "log_likelihood_"))
+            return
         sigma2_s[~np.isfinite(ll)] = 0.0
         self._sigma2_s = sigma2_s
         n = self._Ys.shape[0]
@@ -556,11 +568,15 @@ class KrigingBase:
     def save(self, path, info: dict | None = None):
         """Save the fitted model to ``path`` (an npz container, exactly that name), atomically.
 
-        The file holds the format name and version, the constructor arguments, the training data,
-        the scaling and the fitted hyperparameters; the factorisations are recomputed on load
-        (and the stored log-likelihood re-checked). A ``numpy.random.Generator`` random_state is
-        stored as None. Missing parent folders are created; the file is written to a temporary
-        file in the same folder and moved into place.
+        The file (format version 3) holds the format name and version, the constructor
+        arguments and every fitted array that :meth:`predict`, ``update`` and
+        :meth:`point_model` use, as they are in memory (the data, the scaling, the
+        hyperparameters, the factors and weights, the fitted attributes), with a SHA-256
+        digest of them: :meth:`load` copies them back and recomputes nothing, so the loaded
+        model predicts bit for bit what this one predicts, on any CPU. A
+        ``numpy.random.Generator`` random_state is stored as None. Missing parent folders are
+        created; the file is written to a temporary file in the same folder and moved into
+        place.
 
         Parameters
         ----------
@@ -587,16 +603,17 @@ class KrigingBase:
                 meta["info"] = json.loads(json.dumps(info, allow_nan=False))
             except (TypeError, ValueError) as exc:
                 raise ValueError(f"info must be JSON-serialisable: {exc}") from None
-        arrays = {"X": self.X_train_, "Y": self.y_train_, "x_shift": self._x_shift,
-                  "x_scale": self._x_scale, "y_shift": self._y_shift, "y_scale": self._y_scale,
-                  "omega_s": self._omega_s, "lam": self._lam - self._jitter,
-                  "log_likelihood": np.atleast_1d(self.log_likelihood_), **self._extra_arrays()}
-        return save_container(path, self._FORMAT, self._FORMAT_VERSION, meta, arrays)
+        arrays = self._state()
+        meta["digest"] = _digest(meta, arrays)
+        # stored, not deflated: factors are noise-like bits (deflate saved 4 % of 8 MB at
+        # n = 1000 and took 30 times as long, 0.73 s against 0.024 s, measured)
+        return save_container(path, self._FORMAT, self._FORMAT_VERSION, meta, arrays,
+                              compress=False)
 
     @classmethod
     def read_info(cls, path) -> dict:
         """The ``info`` table stored by :meth:`save` (empty if none was given)."""
-        meta, _ = cls._read(path)
+        meta = cls._read(path)[0]
         info = meta.get("info", {})
         if not isinstance(info, dict):
             raise FormatError(f"{path}: the stored info is not a table")
@@ -604,7 +621,15 @@ class KrigingBase:
 
     @classmethod
     def load(cls, path):
-        """Load a model written by :meth:`save`.
+        """Load a model written by :meth:`save` (any format version).
+
+        Version 3 (this release): the stored arrays are checked (names, shapes, finiteness,
+        digest) and copied back, nothing is recomputed. Versions 1 and 2 stored only the data,
+        the scaling and the hyperparameters: the model is refactorised at those
+        hyperparameters (as ``fit(optimize=False)`` would) and its log-likelihood checked
+        against the stored one to within the round-off of a refactorisation (see
+        ``_restore_refactorised``), so it predicts what the saved model predicted to
+        round-off, not bit for bit.
 
         Raises
         ------
@@ -612,22 +637,88 @@ class KrigingBase:
             (a ``ValueError``) The file is missing, corrupt, of another kind, of an unknown
             format version, or internally inconsistent.
         """
-        meta, arrays = cls._read(path)
+        meta, arrays, version = cls._read(path)
         try:
             params = {k: (tuple(v) if isinstance(v, list) and k.endswith("bounds") else v)
                       for k, v in meta["params"].items()}
             model = cls(**params)
             model._check_hyper()
-            model._restore(arrays, bool(meta["y1d"]))
+            y1d = bool(meta["y1d"])
+            if version >= 3:
+                if meta.get("digest") != _digest(meta, arrays):
+                    raise ValueError("the stored arrays do not match their digest (the file "
+                                     "was altered after it was saved)")
+                model._restore(arrays, y1d)
+            else:
+                model._restore_refactorised(arrays, y1d)
         except (KeyError, ValueError, TypeError, IndexError) as exc:
             raise FormatError(f"{path}: not a valid {cls._FORMAT} file: {exc}") from None
         return model
 
     @classmethod
     def _read(cls, path):
-        return load_container(path, cls._FORMAT, cls._FORMAT_VERSION)
+        """``(metadata, arrays, format_version)`` of a saved model."""
+        return load_container(path, cls._FORMAT, cls._FORMAT_VERSION, with_version=True)
+
+    # format 3: every fitted array, copied back by _restore
+    def _state(self) -> dict:
+        """Every fitted array (format 3): the shared ones here, the model's own from
+        :meth:`_model_state`; the fitted attributes under their own names."""
+        state = {"X": self.X_train_, "Y": self.y_train_, "Xs": self._Xs, "B": self._B,
+                 "Ys": self._Ys, "x_shift": self._x_shift, "x_scale": self._x_scale,
+                 "y_shift": self._y_shift, "y_scale": self._y_scale, "omega_s": self._omega_s,
+                 "lam_s": self._lam, "jitter_s": self._jitter, "sigma2_s": self._sigma2_s}
+        state.update({k: np.asarray(getattr(self, k)) for k in _FITTED})
+        state.update(self._model_state())
+        return state
+
+    def _state_shapes(self, n, d, m, p, y1d, data) -> dict:
+        """The shape of every array of :meth:`_state` (sizes from ``n, d, m, p`` and, for the
+        model's own, from ``data``)."""
+        one = (lambda *s: s) if y1d else (lambda *s: (m, *s))
+        return {"X": (n, d), "Y": (n, m), "Xs": (n, d), "B": (n, p), "Ys": (n, m),
+                "x_shift": (d,), "x_scale": (d,), "y_shift": (m,), "y_scale": (m,),
+                "omega_s": (m, d), "lam_s": (m,), "jitter_s": (m,), "sigma2_s": (m,),
+                "omega_": one(d), "nugget_": one(), "jitter_": one(), "mu_": one(p),
+                "sigma2_": one(), "log_likelihood_": one(), **self._model_shapes(n, d, m, p, data)}
 
     def _restore(self, data: dict, y1d: bool) -> None:
+        """Copy back the arrays of :meth:`_state` after checking their names and shapes."""
+        n, d = np.shape(data["X"]) if np.ndim(data["X"]) == 2 else (-1, -1)
+        m = np.shape(data["Y"])[1] if np.ndim(data["Y"]) == 2 else -1
+        p = np.shape(data["B"])[1] if np.ndim(data["B"]) == 2 else -1
+        if min(n, d, m, p) < 1:
+            raise ValueError("X, Y and B must be non-empty 2-D arrays")
+        shapes = self._state_shapes(n, d, m, p, y1d, data)
+        if set(data) != set(shapes):
+            raise ValueError(f"arrays missing: {sorted(set(shapes) - set(data))}, unknown: "
+                             f"{sorted(set(data) - set(shapes))}")
+        arr = {k: np.require(as_array(k, data[k], shape=s,
+                                      allow_nonfinite=k == "log_likelihood_"), requirements="C")
+               for k, s in shapes.items()}
+        if np.any(arr["x_scale"] <= 0) or np.any(arr["y_scale"] <= 0):
+            raise ValueError("scales must be > 0")
+        self._y1d = y1d
+        self._trend_code = TREND_CODES[self.trend]
+        if polynomial_basis(np.zeros((1, d)), self._trend_code).shape[1] != p:
+            raise ValueError(f"B must have as many columns as the {self.trend} trend has "
+                             f"basis functions for d={d}, got {p}")
+        self._x_shift, self._x_scale = arr["x_shift"], arr["x_scale"]
+        self._y_shift, self._y_scale = arr["y_shift"], arr["y_scale"]
+        self._Xs, self._B, self._p, self._Ys = arr["Xs"], arr["B"], p, arr["Ys"]
+        self.X_train_, self.y_train_ = arr["X"], arr["Y"]
+        self.n_features_in_, self.n_outputs_ = d, m
+        fitted = {k: float(arr[k]) if arr[k].ndim == 0 else arr[k] for k in _FITTED}
+        fitted["sigma2_s"] = arr["sigma2_s"]
+        self._restore_model(arr, fitted)
+
+    # formats 1 and 2: data, scaling and hyperparameters only
+    def _restore_refactorised(self, data: dict, y1d: bool) -> None:
+        """Rebuild a format-1 or -2 model: refactorise at the stored hyperparameters.
+
+        Those files hold the data, the scaling, the hyperparameters (the nugget without the
+        jitter, which the factorisation finds again) and the log-likelihood, which is checked.
+        """
         X = as_array("X", data["X"], ndim=2)
         Y = as_array("Y", data["Y"], ndim=2)
         n, d = X.shape
@@ -642,18 +733,50 @@ class KrigingBase:
         self._trend_code = TREND_CODES[self.trend]
         self._set_data(X, Y, arr["x_shift"], arr["x_scale"], arr["y_shift"], arr["y_scale"])
         self._restore_extra(data)
-        with warnings.catch_warnings():
+        with _blas_threads(), warnings.catch_warnings():  # BLAS threads as at fit
             warnings.simplefilter("ignore", RuntimeWarning)  # jitter, if any, was warned at fit
             self._finalize(arr["omega_s"], arr["lam"])
+        # The refactorisation reproduces the fit's log-likelihood only to round-off, which
+        # grows with the conditioning: two backward-stable Cholesky factorisations of
+        # K = R + lam I (another BLAS blocking, SIMD width or FMA) differ by |dK| ~ n eps |K|,
+        # |K| <= n + lam, which moves log|K| and n log sigma2_hat by up to about
+        # n kappa n eps with kappa(K) <= (n + lam) / lam (R is positive semi-definite with
+        # entries <= 1). So a file saved with a tiny nugget (jitter) is checked loosely, as
+        # its numbers allow; 1e-8 relative covers the rest.
         ll_new = np.atleast_1d(self.log_likelihood_)
-        if not np.allclose(ll_new, arr["log_likelihood"], rtol=1e-8, atol=1e-8, equal_nan=True):
+        lam = np.maximum(self._lam, 1e-300)
+        tol = 1e-8 * (1.0 + np.abs(arr["log_likelihood"])) + \
+            n * n * (n + lam) / lam * np.finfo(float).eps
+        same = (ll_new == arr["log_likelihood"]) | (np.abs(ll_new - arr["log_likelihood"])
+                                                   <= tol)
+        if not np.all(same):
             raise ValueError("stored log-likelihood does not match the stored data")
 
-    def _extra_arrays(self) -> dict:
-        return {}
-
     def _restore_extra(self, data: dict) -> None:
-        pass
+        """The model's own arrays of a format-1 or -2 file, before the refactorisation."""
+
+    def _model_state(self) -> dict:  # pragma: no cover - every model defines it
+        raise NotImplementedError
+
+    def _model_shapes(self, n, d, m, p, data) -> dict:  # pragma: no cover - every model has it
+        raise NotImplementedError
+
+    def _restore_model(self, arr: dict, fitted: dict) -> None:  # pragma: no cover
+        raise NotImplementedError
+
+
+#: the fitted attributes, stored under their own names
+_FITTED = ("omega_", "nugget_", "jitter_", "mu_", "sigma2_", "log_likelihood_")
+
+
+def _digest(meta: dict, arrays: dict) -> str:
+    """SHA-256 of the constructor arguments and of every array's name, dtype, shape and bytes."""
+    h = hashlib.sha256(json.dumps([meta["params"], meta["y1d"]], sort_keys=True).encode())
+    for k in sorted(arrays):
+        a = np.ascontiguousarray(arrays[k])
+        h.update(f"{k}:{a.dtype.str}:{a.shape}".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
 
 
 class FastPredictor:

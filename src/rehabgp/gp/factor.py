@@ -423,14 +423,34 @@ class Stream:
     __slots__ = ("B", "L", "P", "Q", "R", "X", "Xs", "Xt", "Y", "Ys", "_alpha", "_alpha_n",
                  "_d2", "beta", "c", "logdet", "max_cap", "n", "rho", "sigma2", "w")
 
-    def __init__(self, facs, X, Xs, B, Y, Ys, max_cap, cap=0):
-        n, m, p = X.shape[0], len(facs), B.shape[1]
+    #: the arrays of :meth:`state`: per output, the packed factor ``P`` (first ``n`` rows),
+    #: ``Q``, ``w``, ``rho``, ``alpha`` (first ``n`` rows), ``R``, ``c``, ``beta``, ``sigma2``,
+    #: ``logdet``
+    STATE = ("P", "Q", "w", "rho", "alpha", "R", "c", "beta", "sigma2", "logdet")
+
+    def __init__(self, state, X, Xs, B, Y, Ys, max_cap, cap=0, L=None):
+        """A stream holding the live arrays ``state`` (:meth:`state`'s, copied, nothing
+        recomputed) and the data; ``L`` the square factor of every output (n, n), else they are
+        unpacked from ``state["P"]`` (a copy of the same numbers)."""
+        n, p = X.shape[0], B.shape[1]
+        m = state["beta"].shape[0]
         cap = max(n, cap)  # rows allocated now
         self.n, self.max_cap = n, max_cap
         self.L = np.zeros((m, cap, cap))
         self.P = np.empty((m, packed_size(cap)))
+        self.P[:, : packed_size(n)] = state["P"]
+        if L is None:
+            lower = np.tril_indices(n)  # row after row: the packing order of _pack
+            for j in range(m):
+                self.L[j, :n, :n][lower] = state["P"][j]
+        else:
+            for j, Lj in enumerate(L):
+                self.L[j, :n, :n] = Lj
         self.Q, self.w, self.rho = np.empty((m, cap, p)), np.empty((m, cap)), np.empty((m, cap))
         self._alpha = np.empty((m, cap))
+        for name, buf in (("Q", self.Q), ("w", self.w), ("rho", self.rho),
+                          ("alpha", self._alpha)):
+            buf[:, :n] = state[name]
 
         def rows(a):
             out = np.empty((cap, *a.shape[1:]))
@@ -439,18 +459,38 @@ class Stream:
 
         self.X, self.Xs, self.B, self.Y, self.Ys = (rows(a) for a in (X, Xs, B, Y, Ys))
         self.Xt = np.ascontiguousarray(self.Xs.T)
-        self.R = np.stack([f.G.T for f in facs])
-        self.beta = np.stack([f.beta for f in facs])
-        self.c = np.einsum("jab,jb->ja", self.R, self.beta)
-        self.sigma2 = np.array([f.sigma2 for f in facs])
-        self.logdet = np.array([f.logdet for f in facs])
+        self.R, self.c, self.beta, self.sigma2, self.logdet = (
+            np.array(state[k], dtype=float) for k in ("R", "c", "beta", "sigma2", "logdet"))
         self._d2 = np.empty(m)
-        for j, f in enumerate(facs):
-            self.L[j, :n, :n] = f.L
-            _pack(f.L, self.P[j])
-            self.Q[j, :n], self.rho[j, :n], self._alpha[j, :n] = f.Ft, f.rho, f.alpha
-            self.w[j, :n] = f.rho + f.Ft @ f.beta
         self._alpha_n = n
+
+    @classmethod
+    def from_factors(cls, facs, X, Xs, B, Y, Ys, max_cap, cap=0) -> Stream:
+        """The stream of :class:`Factor` s ``facs`` (one per output) on the data."""
+        n = X.shape[0]
+        P = np.empty((len(facs), packed_size(n)))
+        for j, f in enumerate(facs):
+            _pack(f.L, P[j])
+        R = np.stack([f.G.T for f in facs])
+        beta = np.stack([f.beta for f in facs])
+        state = {"P": P, "Q": np.stack([f.Ft for f in facs]),
+                 "w": np.stack([f.rho + f.Ft @ f.beta for f in facs]),
+                 "rho": np.stack([f.rho for f in facs]),
+                 "alpha": np.stack([f.alpha for f in facs]), "R": R,
+                 "c": np.einsum("jab,jb->ja", R, beta), "beta": beta,
+                 "sigma2": np.array([f.sigma2 for f in facs]),
+                 "logdet": np.array([f.logdet for f in facs])}
+        return cls(state, X, Xs, B, Y, Ys, max_cap, cap, L=[f.L for f in facs])
+
+    def state(self) -> dict:
+        """The live arrays (:attr:`STATE`, copies) from which :meth:`__init__` rebuilds this
+        stream exactly; ``alpha`` is brought up to date first (what a prediction would do)."""
+        n = self.n
+        alpha = self.alpha()
+        live = {"P": self.P[:, : packed_size(n)], "Q": self.Q[:, :n], "w": self.w[:, :n],
+                "rho": self.rho[:, :n], "alpha": alpha, "R": self.R, "c": self.c,
+                "beta": self.beta, "sigma2": self.sigma2, "logdet": self.logdet}
+        return {k: np.array(live[k]) for k in self.STATE}
 
     @property
     def cap(self) -> int:

@@ -48,9 +48,10 @@ def _float_array(name: str, value) -> np.ndarray:
     return as_array(name, value, allow_nonfinite=True)
 
 FORMAT_NAME = "rehabgp.gp.UniversalKriging"
-#: 2: the shared rehabgp container (``rehabgp._io``) and ``omega0``/``omega_bounds``; version-1
-#: files (plain npz with ``theta0``/``theta_bounds``) still load
-FORMAT_VERSION = 2
+#: 3: every fitted array stored and copied back on load (bit for bit); 2: the shared rehabgp
+#: container (``rehabgp._io``) with the data and hyperparameters only (refactorised on load);
+#: 1: plain npz with ``theta0``/``theta_bounds`` (read by :func:`_read_v1`, then as 2)
+FORMAT_VERSION = 3
 #: attributes that follow the live samples: :meth:`UniversalKriging.update` drops them and the
 #: first access rebuilds them from the stream (``UniversalKriging.__getattr__``)
 _LIVE = frozenset({"X_train_", "y_train_", "mu_", "sigma2_", "log_likelihood_", "_Xs", "_B",
@@ -249,31 +250,38 @@ class UniversalKriging(KrigingBase):
             facs.append(fac)
         self._store(omega_s, facs)
 
+    def _max_cap(self, m: int) -> int:
+        """Most samples the stream of ``m`` outputs may hold (memory limit, ``max_samples``)."""
+        max_cap = int(math.sqrt(self._limit() / (8.0 * (1.5 * m + 2))))  # 1.5 factors/output
+        if self.max_samples is not None:
+            max_cap = min(max_cap, int(self.max_samples))
+        return max_cap
+
     def _store(self, omega_s, facs: list[Factor], spare: int = 0) -> None:
         """Put the factors of every output (on the current data) into a fresh :class:`Stream`
         with room for ``spare`` more samples."""
-        m = len(facs)  # the stream holds 1.5 factors per output (square and packed)
-        max_cap = int(math.sqrt(self._limit() / (8.0 * (1.5 * m + 2))))
-        if self.max_samples is not None:
-            max_cap = min(max_cap, int(self.max_samples))
+        max_cap = self._max_cap(len(facs))
         n = self._Xs.shape[0]
-        self._stream = Stream(facs, self.X_train_, self._Xs, self._B, self.y_train_, self._Ys,
-                              max_cap, min(n + spare, max(n, max_cap)))
+        self._stream = Stream.from_factors(facs, self.X_train_, self._Xs, self._B,
+                                           self.y_train_, self._Ys, max_cap,
+                                           min(n + spare, max(n, max_cap)))
         self._omega_s = np.array(omega_s, dtype=float)
         self._publish(np.array([f.lam for f in facs]), np.array([f.jitter for f in facs]))
 
-    def _publish(self, lam=None, jitter=None) -> None:
+    def _publish(self, lam=None, jitter=None, fitted=None) -> None:
         """Expose the stream's live blocks as the data and prediction arrays (views, no copy)
         and set the attributes derived from them (``mu_``, ``sigma2_``, ``log_likelihood_``).
 
-        With ``lam`` and ``jitter`` (after a factorisation) the hyperparameters are set too.
+        With ``lam`` and ``jitter`` (after a factorisation) the hyperparameters are set too;
+        with ``fitted`` (a loaded model) the fitted attributes are those given.
         """
         st = self._stream
         n, m = st.n, st.beta.shape[0]
         self._Xs, self._B, self._Ys = st.Xs[:n], st.B[:n], st.Ys[:n]
         self.X_train_, self.y_train_ = st.X[:n], st.Y[:n]
         self._centers = self._Xs
-        ll = np.array([loglik(st.sigma2[j], st.logdet[j], n) for j in range(m)])
+        ll = None if fitted is not None else np.array(
+            [loglik(st.sigma2[j], st.logdet[j], n) for j in range(m)])
         # views of the stream's state (an update drops them, see __getattr__); sigma2 is
         # copied because _set_arrays zeroes it for degenerate outputs
         arrays = (None, st.beta, st.L[:, :n, :n], np.zeros((m, 0, 0)), np.zeros(m),
@@ -281,7 +289,7 @@ class UniversalKriging(KrigingBase):
         if lam is None:
             self._set_arrays(ll, arrays)
         else:
-            self._set_outputs(self._omega_s, lam, jitter, ll, arrays)
+            self._set_outputs(self._omega_s, lam, jitter, ll, arrays, fitted)
 
     def _weights(self) -> np.ndarray:
         return self._stream.alpha()
@@ -437,6 +445,32 @@ class UniversalKriging(KrigingBase):
         return (value, g) if return_gradient else value
 
     # ------------------------------------------------------------------ persistence
+    def _model_state(self) -> dict:
+        st = self._stream
+        return {**{f"stream_{k}": v for k, v in st.state().items()},
+                "stream_capacity": np.array(st.cap, dtype=np.int64)}
+
+    def _model_shapes(self, n, d, m, p, data) -> dict:
+        shapes = {"P": (m, n * (n + 1) // 2), "Q": (m, n, p), "w": (m, n), "rho": (m, n),
+                  "alpha": (m, n), "R": (m, p, p), "c": (m, p), "beta": (m, p), "sigma2": (m,),
+                  "logdet": (m,)}
+        return {**{f"stream_{k}": shapes[k] for k in Stream.STATE}, "stream_capacity": ()}
+
+    def _restore_model(self, arr: dict, fitted: dict) -> None:
+        n, m = arr["X"].shape[0], arr["Y"].shape[1]
+        self._check_memory("UniversalKriging.load", n, 8.0 * n * n * (m + 2))
+        cap = int(arr["stream_capacity"])
+        if cap != arr["stream_capacity"] or cap < n:
+            raise ValueError(f"stream_capacity must be an integer >= n={n}, "
+                             f"got {float(arr['stream_capacity'])}")
+        max_cap = self._max_cap(m)
+        # the capacity the saved model had (within the limit): the same buffer layout
+        self._stream = Stream({k: arr[f"stream_{k}"] for k in Stream.STATE}, arr["X"],
+                              arr["Xs"], arr["B"], arr["Y"], arr["Ys"], max_cap,
+                              min(cap, max(n, max_cap)))
+        self._omega_s = arr["omega_s"]
+        self._publish(arr["lam_s"], arr["jitter_s"], fitted)
+
     @classmethod
     def _read(cls, path):
         try:
@@ -445,7 +479,7 @@ class UniversalKriging(KrigingBase):
             legacy = _read_v1(path)
             if legacy is None:
                 raise
-            return legacy
+            return (*legacy, 1)
 
 
 def _read_v1(path):

@@ -259,8 +259,25 @@ class SparseUniversalKriging(KrigingBase):
                           np.zeros(m_out), ll, arrays)
         self.inducing_points_ = self._Z * self._x_scale + self._x_shift
 
-    def _extra_arrays(self) -> dict:
-        return {"inducing_s": self._Z}
+    _PREDICTION = ("alpha", "beta", "L1", "L2", "c2", "Ft", "G")
+
+    def _model_state(self) -> dict:
+        arrays = (self._alpha, self._beta, self._L1, self._L2, self._c2, self._ft, self._gchol)
+        return {"inducing_s": self._Z, "inducing_points_": self.inducing_points_,
+                **dict(zip(self._PREDICTION, arrays))}
+
+    def _model_shapes(self, n, d, m, p, data) -> dict:
+        z = data.get("inducing_s")
+        k = np.shape(z)[0] if np.ndim(z) == 2 and 0 < np.shape(z)[0] <= n else 1
+        return {"inducing_s": (k, d), "inducing_points_": (k, d), "alpha": (m, k),
+                "beta": (m, p), "L1": (m, k, k), "L2": (m, k, k), "c2": (m,), "Ft": (m, k, p),
+                "G": (m, p, p)}
+
+    def _restore_model(self, arr: dict, fitted: dict) -> None:
+        self._Z = self._centers = arr["inducing_s"]
+        self.inducing_points_ = arr["inducing_points_"]
+        arrays = (*(arr[k] for k in self._PREDICTION), arr["sigma2_s"])
+        self._set_outputs(arr["omega_s"], arr["lam_s"], arr["jitter_s"], None, arrays, fitted)
 
     def _restore_extra(self, data: dict) -> None:
         self._Z = np.ascontiguousarray(as_array("inducing_s", data["inducing_s"], ndim=2))
