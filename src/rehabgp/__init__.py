@@ -4,7 +4,12 @@ Data flows one way: configuration -> :func:`simulate` (plant, estimator, control
 -> :class:`IntegrateAndDump` samples -> :class:`UniversalKriging` -> evaluation -> figures.
 """
 
-__version__ = "0.1.0"
+from importlib import metadata as _metadata
+
+try:  # the one place is pyproject.toml's [project] version, read from the installed metadata
+    __version__ = _metadata.version("rehabgp")
+except _metadata.PackageNotFoundError:  # pragma: no cover - a source tree that is not installed
+    __version__ = "0+unknown"
 
 from rehabgp.control import Compensator, FeedbackLinearization
 from rehabgp.dynamics import SCENARIOS, Scenario, make_scenario

@@ -420,6 +420,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         with warnings.catch_warnings():
             warnings.showwarning = _one_line_warning
+            # rehabgp's own deprecations (a renamed configuration key) are shown, once each
+            warnings.filterwarnings("default", message=r".* is deprecated since rehabgp",
+                                    category=DeprecationWarning)
             try:
                 run = args.plan(args)
             except (Exception, KeyboardInterrupt) as exc:

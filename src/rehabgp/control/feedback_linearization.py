@@ -7,6 +7,7 @@ import math
 import numpy as np
 from numba import njit
 
+from rehabgp._deprecation import moved_names
 from rehabgp._validation import check_real, describe
 from rehabgp.control.compensation import (
     GP_FEATURES,
@@ -166,3 +167,7 @@ class ZeroTorque(Controller):
 
     def kernels(self):
         return {"torque": _zero_kernel}
+
+
+# moved to rehabgp.control.compensation in 0.2
+__getattr__ = moved_names(__name__, "0.5.0", COMPENSATIONS="rehabgp.control.compensation")

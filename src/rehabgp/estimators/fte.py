@@ -13,6 +13,7 @@ import math
 import numpy as np
 from numba import njit
 
+from rehabgp._deprecation import moved_names, renamed_keywords, warn_deprecated
 from rehabgp._preflight import check_estimator_step
 from rehabgp._validation import as_array, check_choice, check_int, check_real
 from rehabgp.estimators import diagnostics as D
@@ -132,6 +133,8 @@ class FiniteTimeEstimator(Estimator):
         Initial estimator state in rad/s; by default the first measured velocity (psi0 = 0).
     """
 
+    # 0.1 spelling: p0=, q0= (``power=(p0, q0)`` since 0.2)
+    @renamed_keywords("0.5.0", p0=("power", 0), q0=("power", 1))
     def __init__(self, kd: float = 20.0, nu: float = 6.0, eps: float = 5.0, power=(3, 5),
                  variant: str = "paper", boundary_layer: float | None = None,
                  xi0=None) -> None:
@@ -316,6 +319,18 @@ class FiniteTimeEstimator(Estimator):
             band = max(band, self.boundary_layer + dtc * (s * p_max + h_max))
         return BAND_MARGIN * band + 2.0 * noise
 
+    @property
+    def p0(self) -> int:
+        """Deprecated (0.1): ``power[0]``."""
+        warn_deprecated("FiniteTimeEstimator.p0", "power[0]", "0.5.0")
+        return self.power[0]
+
+    @property
+    def q0(self) -> int:
+        """Deprecated (0.1): ``power[1]``."""
+        warn_deprecated("FiniteTimeEstimator.q0", "power[1]", "0.5.0")
+        return self.power[1]
+
     def to_dict(self) -> dict:
         """JSON-serialisable description for metadata."""
         return {
@@ -328,3 +343,9 @@ class FiniteTimeEstimator(Estimator):
     def __repr__(self) -> str:
         d = self.to_dict()
         return "FiniteTimeEstimator(" + ", ".join(f"{k}={v!r}" for k, v in d.items()) + ")"
+
+
+# moved to rehabgp.estimators.diagnostics in 0.2
+__getattr__ = moved_names(__name__, "0.5.0",
+                          SlidingConditionWarning="rehabgp.estimators.diagnostics",
+                          check_sliding_condition="rehabgp.estimators.diagnostics")

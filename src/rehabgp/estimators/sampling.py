@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from rehabgp._deprecation import deprecated_alias
 from rehabgp._validation import as_array, check_choice, check_real
 from rehabgp.sim.layout import SAMPLE_COLUMNS, SAMPLE_H, SAMPLE_HHAT, SAMPLE_PSI, SAMPLE_T
 
@@ -187,6 +188,8 @@ class IntegrateAndDump:
     def to_dict(self) -> dict:
         """JSON-serialisable description for metadata."""
         return {"type": "IntegrateAndDump", "rate": self.rate, "target": self.target}
+
+    describe = deprecated_alias("to_dict", "0.5.0", method=True)  # the 0.1 name
 
 
 def _signal_and_window(signal, window) -> tuple[np.ndarray, int]:

@@ -14,6 +14,7 @@ import tomllib
 from pathlib import Path
 
 from rehabgp._defaults import argument_default
+from rehabgp._deprecation import warn_deprecated
 from rehabgp._preflight import MAX_LOG_BYTES, MAX_STEPS
 from rehabgp.control import (
     COMPENSATIONS,
@@ -370,6 +371,36 @@ def _check_reference(where: str, name: str, ref) -> None:
         raise ConfigError(f"{where}: [{name}] needs amplitude and omega")
 
 
+#: keys renamed since 0.1, still read with a DeprecationWarning: (section, old key) -> the new
+#: key, or (new key, index) for one entry of a pair
+RENAMED_KEYS: dict[tuple[str, str], str | tuple[str, int]] = {
+    ("estimator", "p0"): ("power", 0), ("estimator", "q0"): ("power", 1),
+    ("gp", "theta_bounds"): "omega_bounds",
+}
+
+
+def _renamed(where: str, section: str, values: dict) -> dict:
+    """``values`` with the old keys of :data:`RENAMED_KEYS` under their new names (warned)."""
+    olds = [(old, t) for (sec, old), t in RENAMED_KEYS.items() if sec == section and old in values]
+    if not olds:
+        return values
+    values, made = dict(values), set()
+    for old, target in olds:
+        new, index = (target, None) if isinstance(target, str) else target
+        if new in values and new not in made:
+            raise ConfigError(f"{where}: [{section}] gives both {old} (deprecated) and {new}; "
+                              f"keep only {new}")
+        value = values.pop(old)
+        if index is not None:
+            pair = list(values.get(new, DEFAULTS[section][new]))
+            pair[index] = value
+            value = pair
+        values[new] = value
+        made.add(new)
+        warn_deprecated(f"{where}: [{section}] {old}", f"{new} = ...", "0.5.0", stacklevel=4)
+    return values
+
+
 def validate_config(data: dict, where: str = "<config>", base_dir: str | Path = ".") -> dict:
     """Merge ``data`` over the defaults and validate it.
 
@@ -397,6 +428,7 @@ def validate_config(data: dict, where: str = "<config>", base_dir: str | Path = 
     for section, values in data.items():
         if not isinstance(values, dict):
             raise ConfigError(f"{where}: [{section}] must be a table, got {values!r}")
+        values = _renamed(where, section, values)
         bad = sorted(set(values) - set(DEFAULTS[section]))
         if bad:
             raise ConfigError(f"{where}: [{section}] unknown key(s) {bad}; allowed: "

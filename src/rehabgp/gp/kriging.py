@@ -24,6 +24,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from .._deprecation import deprecated_alias, renamed_keywords, warn_deprecated
 from .._io import FormatError
 from .._validation import as_array, check_int, check_real
 from .base import DEFAULT_NUGGET_BOUNDS, KrigingBase
@@ -146,7 +147,10 @@ class UniversalKriging(KrigingBase):
     _FORMAT = FORMAT_NAME
     _FORMAT_VERSION = FORMAT_VERSION
     _sparse = False
+    theta_ = deprecated_alias("omega_", "0.5.0")  # the 0.1 name
 
+    # 0.1 spellings: theta0=, theta_bounds= (omega0=, omega_bounds= since 0.2)
+    @renamed_keywords("0.5.0", theta0="omega0", theta_bounds="omega_bounds")
     def __init__(
         self,
         *,
@@ -400,6 +404,7 @@ class UniversalKriging(KrigingBase):
         return self
 
     # ------------------------------------------------------------------ likelihood
+    @renamed_keywords("0.5.0", theta="omega")  # the 0.1 spelling
     def log_likelihood(self, omega, nugget, output: int = 0, return_gradient: bool = False):
         """Concentrated log-likelihood of the training data at given hyperparameters.
 
@@ -443,6 +448,15 @@ class UniversalKriging(KrigingBase):
                                     lam, np.empty((n, n)), gradient=return_gradient)
         value -= n * np.log(self._y_scale[j])
         return (value, g) if return_gradient else value
+
+    def compiled_std_arrays(self) -> tuple:
+        """Deprecated (0.1): ``(chol, ft, gchol, sigma2, nugget)``, copies of the factors that
+        :meth:`point_model` holds as ``L1, Ft, G, sigma2, noise`` (use that instead)."""
+        warn_deprecated("UniversalKriging.compiled_std_arrays()", "point_model()", "0.5.0")
+        self._check_compilable("compiled_std_arrays()")
+        c = np.ascontiguousarray
+        return (c(self._L1.copy()), c(self._ft.copy()), c(self._gchol.copy()),
+                c(self._sigma2_s.copy()), c(self._lam.copy()))
 
     # ------------------------------------------------------------------ persistence
     def _model_state(self) -> dict:

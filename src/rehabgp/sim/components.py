@@ -55,6 +55,7 @@ import numpy as np
 from numba import njit
 from numba.core.dispatcher import Dispatcher
 
+from rehabgp._deprecation import deprecated_alias
 from rehabgp._validation import describe
 from rehabgp.robot.params import RobotParams
 
@@ -135,6 +136,8 @@ class Component:
     def to_dict(self) -> dict:
         """JSON-serialisable description for result metadata."""
         return {"type": type(self).__name__}
+
+    describe = deprecated_alias("to_dict", "0.5.0", method=True)  # the 0.1 name
 
     def checked_kernels(self) -> dict[str, Any]:
         """:meth:`kernels`, checked to be exactly :attr:`KERNELS` and compiled."""

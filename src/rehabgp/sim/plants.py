@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from rehabgp._deprecation import deprecated_alias
 from rehabgp._validation import check_choice
 from rehabgp.robot import kernels as K
 from rehabgp.robot.params import RobotParams
@@ -65,6 +66,8 @@ class Plant:
     def to_dict(self) -> dict:
         """JSON-serialisable description for result metadata."""
         return {"type": type(self).__name__, "params": self.params.to_dict()}
+
+    describe = deprecated_alias("to_dict", "0.5.0", method=True)  # the 0.1 name
 
 
 class AnalyticPlant(Plant):

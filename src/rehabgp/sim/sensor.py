@@ -7,6 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from rehabgp._deprecation import deprecated_alias
 from rehabgp._validation import as_array, check_real
 
 __all__ = ["JointLimits", "Sensor"]
@@ -65,6 +66,8 @@ class Sensor:
         return {k: list(getattr(self, k)) for k in
                 ("noise_q", "noise_qd", "resolution_q", "resolution_qd")}
 
+    describe = deprecated_alias("to_dict", "0.5.0", method=True)  # the 0.1 name
+
 
 @dataclass(frozen=True)
 class JointLimits:
@@ -99,3 +102,5 @@ class JointLimits:
     def to_dict(self) -> dict:
         """JSON-serialisable description for metadata."""
         return {k: list(getattr(self, k)) for k in ("q_min", "q_max", "qd_max")}
+
+    describe = deprecated_alias("to_dict", "0.5.0", method=True)  # the 0.1 name

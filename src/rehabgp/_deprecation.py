@@ -1,0 +1,116 @@
+"""Old public spellings kept working with a ``DeprecationWarning`` that names the new one.
+
+The policy (CHANGELOG.md, "Deprecation policy"): a renamed or removed public name keeps working
+for at least one full minor release after the release that first warns about it; the warning
+names the new spelling and the release that may remove the old one.
+
+- :func:`renamed_keywords` maps old keyword arguments of a function or constructor to new ones;
+- :func:`deprecated_alias` is a class attribute (property or method) under an old name;
+- :func:`moved_names` serves names that moved to another module (a module ``__getattr__``).
+"""
+
+from __future__ import annotations
+
+import functools
+import importlib
+import inspect
+import warnings
+
+__all__ = ["deprecated_alias", "moved_names", "renamed_keywords", "warn_deprecated"]
+
+#: the release that may remove what 0.5.0 deprecates (see the policy above)
+REMOVAL = "0.7.0"
+
+
+def warn_deprecated(old: str, new: str, since: str, stacklevel: int = 3) -> None:
+    """Warn that ``old`` is deprecated since ``since`` in favour of ``new``."""
+    warnings.warn(f"{old} is deprecated since rehabgp {since} and will be removed in "
+                  f"{REMOVAL}; use {new} instead", DeprecationWarning, stacklevel=stacklevel)
+
+
+def renamed_keywords(since: str, **renames):
+    """Decorator: accept old keyword names of the decorated function, with a warning.
+
+    ``renames`` maps an old keyword to its new name, or to ``(new, index)`` when the old
+    keyword became one entry of a tuple-valued new one (``p0=3`` -> ``power=(3, q0)``, the
+    other entries from the new keyword's default). Giving an old keyword together with its
+    new one raises ``TypeError``.
+    """
+
+    def decorate(func):
+        sig = inspect.signature(func)
+        name = func.__qualname__.removesuffix(".__init__")
+
+        @functools.wraps(func)
+        def wrapper(*args, **kwargs):
+            old_given = [k for k in renames if k in kwargs]
+            if not old_given:
+                return func(*args, **kwargs)
+            merged: dict[str, list] = {}
+            for old in old_given:
+                target = renames[old]
+                new, index = (target, None) if isinstance(target, str) else target
+                if new in kwargs:
+                    raise TypeError(f"{name}() got both {old}= (deprecated) and {new}=; "
+                                    f"pass only {new}=")
+                value = kwargs.pop(old)
+                if index is None:
+                    kwargs[new] = value
+                    spelling = f"{new}=..."
+                else:
+                    if new not in merged:
+                        merged[new] = list(sig.parameters[new].default)
+                    merged[new][index] = value
+                    olds = [k for k, v in renames.items() if not isinstance(v, str) and
+                            v[0] == new]
+                    spelling = f"{new}=({', '.join(olds)})"
+                warn_deprecated(f"{name}({old}=...)", spelling, since)
+            kwargs.update({k: tuple(v) for k, v in merged.items()})
+            return func(*args, **kwargs)
+
+        return wrapper
+
+    return decorate
+
+
+def deprecated_alias(new: str, since: str, method: bool = False):
+    """A class attribute under an old name that warns and reads ``new``.
+
+    ``method=True``: the old name is a method calling the new method with the same arguments;
+    otherwise a read-only property returning the new attribute.
+    """
+
+    class _Alias:
+        def __set_name__(self, owner, old):
+            self.name = old
+
+        def __get__(self, obj, owner=None):
+            if obj is None:
+                return self
+            old = f"{type(obj).__name__}.{self.name}"
+            if method:
+                target = getattr(obj, new)
+
+                @functools.wraps(target)
+                def call(*args, **kwargs):
+                    warn_deprecated(f"{old}()", f"{new}()", since)
+                    return target(*args, **kwargs)
+
+                return call
+            warn_deprecated(old, new, since)
+            return getattr(obj, new)
+
+    return _Alias()
+
+
+def moved_names(module: str, since: str, **moves):
+    """A module ``__getattr__`` serving names that moved: ``moves`` maps a name to the module
+    that holds it now (``__getattr__ = moved_names(__name__, "0.2.0", X="rehabgp.other")``)."""
+
+    def __getattr__(attr):
+        if attr in moves:
+            warn_deprecated(f"{module}.{attr}", f"{moves[attr]}.{attr}", since)
+            return getattr(importlib.import_module(moves[attr]), attr)
+        raise AttributeError(f"module {module!r} has no attribute {attr!r}")
+
+    return __getattr__

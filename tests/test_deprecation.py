@@ -1,0 +1,143 @@
+"""Deprecation policy: every public spelling renamed since 0.1 still works, warns with a
+DeprecationWarning naming the new spelling, and gives what the new spelling gives; the old and
+the new spelling together are refused.
+
+Bitwise comparisons here are by construction: both spellings run the same code on the same
+inputs in this process.
+"""
+
+from __future__ import annotations
+
+import importlib
+import warnings
+
+import numpy as np
+import pytest
+
+import rehabgp as rg
+from rehabgp._deprecation import REMOVAL, renamed_keywords
+from rehabgp.experiments.config import ConfigError, validate_config
+
+
+def _data():
+    rng = np.random.default_rng(3)
+    X = rng.uniform(-1.0, 1.0, (40, 2))
+    return X, np.sin(2.0 * X[:, 0]) + X[:, 1] ** 2 + 0.01 * rng.standard_normal(40)
+
+
+def test_helper_maps_warns_and_refuses_both():
+    @renamed_keywords("0.5.0", old="new", a=("pair", 0), b=("pair", 1))
+    def f(*, new=1, pair=(2, 3)):
+        return new, pair
+
+    with pytest.warns(DeprecationWarning, match=rf"f\(old=...\) is deprecated since rehabgp "
+                                                rf"0.5.0 and will be removed in {REMOVAL}; use "
+                                                r"new=... instead"):
+        assert f(old=5) == (5, (2, 3))
+    with pytest.warns(DeprecationWarning, match=r"use pair=\(a, b\) instead"):
+        assert f(b=9) == (1, (2, 9))
+    with pytest.raises(TypeError, match=r"got both old= \(deprecated\) and new=; pass only new="):
+        f(old=5, new=6)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert f(new=4) == (4, (2, 3))  # the new spelling does not warn
+
+
+def test_universal_kriging_theta_keywords():
+    X, y = _data()
+    new = rg.UniversalKriging(omega0=[2.0, 0.5], omega_bounds=(1e-3, 1e2), n_restarts=0,
+                              random_state=0).fit(X, y)
+    with pytest.warns(DeprecationWarning, match=r"\(theta_bounds=...\).*use omega_bounds="), \
+            pytest.warns(DeprecationWarning, match=r"UniversalKriging\(theta0=...\).*use omega0="):
+        old = rg.UniversalKriging(theta0=[2.0, 0.5], theta_bounds=(1e-3, 1e2), n_restarts=0,
+                                  random_state=0)
+    assert old.get_params() == new.get_params()
+    old.fit(X, y)
+    assert old.omega_.tobytes() == new.omega_.tobytes()
+    assert old.predict(X[:5]).tobytes() == new.predict(X[:5]).tobytes()
+    with pytest.warns(DeprecationWarning, match=r"UniversalKriging.theta_ .*use omega_ instead"):
+        assert old.theta_.tobytes() == new.omega_.tobytes()
+    with pytest.warns(DeprecationWarning, match=r"log_likelihood\(theta=...\).*use omega="):
+        ll = old.log_likelihood(theta=[1.0, 1.0], nugget=1e-3)
+    assert ll == new.log_likelihood(omega=[1.0, 1.0], nugget=1e-3)
+    with pytest.raises(TypeError, match=r"got both theta0= \(deprecated\) and omega0="):
+        rg.UniversalKriging(theta0=1.0, omega0=1.0)
+    with pytest.warns(DeprecationWarning, match=r"compiled_std_arrays\(\).*use point_model\(\)"):
+        chol, ft, gchol, sigma2, nugget = new.compiled_std_arrays()
+    pm = new.point_model(include_noise=True)
+    for a, b in ((chol, pm.L1), (ft, pm.Ft), (gchol, pm.G), (sigma2, pm.sigma2),
+                 (nugget, pm.noise)):
+        assert a.tobytes() == np.ascontiguousarray(b).tobytes()
+
+
+def test_finite_time_estimator_p0_q0_keywords():
+    new = rg.FiniteTimeEstimator(kd=10.0, power=(3, 7))
+    with pytest.warns(DeprecationWarning, match=r"FiniteTimeEstimator\(q0=...\)"), \
+            pytest.warns(DeprecationWarning, match=r"FiniteTimeEstimator\(p0=...\).*"
+                                                   r"use power=\(p0, q0\) instead"):
+        old = rg.FiniteTimeEstimator(kd=10.0, p0=3, q0=7)
+    assert old.to_dict() == new.to_dict() and old.power == (3, 7)
+    with pytest.warns(DeprecationWarning, match=r"q0=...\).*use power=\(p0, q0\)"):
+        assert rg.FiniteTimeEstimator(q0=7).power == (3, 7)  # p0 from power's default
+    with pytest.raises(TypeError, match=r"got both p0= \(deprecated\) and power="):
+        rg.FiniteTimeEstimator(p0=3, power=(3, 5))
+    with pytest.raises(ValueError, match=r"power must have p0 < q0"):
+        with pytest.warns(DeprecationWarning):
+            rg.FiniteTimeEstimator(p0=7, q0=5)  # the new validation applies
+    with pytest.warns(DeprecationWarning, match=r"FiniteTimeEstimator.p0 .*use power\[0\]"):
+        assert old.p0 == 3
+    with pytest.warns(DeprecationWarning, match=r"FiniteTimeEstimator.q0 .*use power\[1\]"):
+        assert old.q0 == 7
+
+
+@pytest.mark.parametrize("make", [
+    lambda: rg.FiniteTimeEstimator(),
+    lambda: rg.FeedbackLinearization(),
+    lambda: rg.make_scenario("eq35", rg.RobotParams.default()),
+    lambda: rg.IntegrateAndDump(10.0),
+    lambda: rg.Sensor(),
+    lambda: rg.AnalyticPlant(rg.RobotParams.default()),
+], ids=["fte", "fl", "scenario", "sampler", "sensor", "plant"])
+def test_describe_is_to_dict(make):
+    obj = make()
+    name = type(obj).__name__
+    with pytest.warns(DeprecationWarning, match=rf"{name}.describe\(\) .*use to_dict\(\)"):
+        assert obj.describe() == obj.to_dict()
+
+
+def test_joint_limits_describe():
+    from rehabgp.sim.sensor import JointLimits
+
+    lim = JointLimits()
+    with pytest.warns(DeprecationWarning, match=r"JointLimits.describe\(\) .*use to_dict\(\)"):
+        assert lim.describe() == lim.to_dict()
+
+
+@pytest.mark.parametrize(("old", "name", "new"), [
+    ("rehabgp.estimators.fte", "check_sliding_condition", "rehabgp.estimators.diagnostics"),
+    ("rehabgp.estimators.fte", "SlidingConditionWarning", "rehabgp.estimators.diagnostics"),
+    ("rehabgp.control.feedback_linearization", "COMPENSATIONS", "rehabgp.control.compensation"),
+    ("rehabgp.gp.fast", "FastPredictor", "rehabgp.gp.base"),
+])
+def test_moved_names(old, name, new):
+    with pytest.warns(DeprecationWarning, match=rf"{old}.{name} .*use {new}.{name} instead"):
+        value = getattr(importlib.import_module(old), name)
+    assert value is getattr(importlib.import_module(new), name)
+    with pytest.raises(AttributeError, match=r"has no attribute 'not_a_name'"):
+        importlib.import_module(old).not_a_name
+
+
+def test_renamed_configuration_keys():
+    new = validate_config({"estimator": {"power": [3, 7]}, "gp": {"omega_bounds": [1e-3, 10.0]}})
+    with pytest.warns(DeprecationWarning) as record:
+        old = validate_config({"estimator": {"p0": 3, "q0": 7},
+                               "gp": {"theta_bounds": [1e-3, 10.0]}})
+    messages = " | ".join(str(w.message) for w in record)
+    assert "[estimator] p0 is deprecated" in messages and "use power = ..." in messages
+    assert "[gp] theta_bounds is deprecated" in messages and "use omega_bounds = ..." in messages
+    for cfg in (old, new):
+        cfg.pop("_source")
+    assert old == new
+    with pytest.raises(ConfigError, match=r"\[estimator\] gives both p0 \(deprecated\) and "
+                                          r"power; keep only power"):
+        validate_config({"estimator": {"p0": 3, "power": [3, 5]}})
