@@ -84,6 +84,15 @@ def test_version_matches_installed_metadata():
     assert version("rehabgp") == rehabgp.__version__
 
 
+def test_version_on_the_command_line_and_in_the_changelog():
+    out = subprocess.run([sys.executable, "-m", "rehabgp.cli", "--version"], capture_output=True,
+                         text=True, check=True).stdout
+    assert out.strip() == f"rehabgp {rehabgp.__version__}"
+    changelog = (ROOT / "CHANGELOG.md").read_text()
+    assert f"\n## [{rehabgp.__version__}]" in changelog and "## [Unreleased]" in changelog
+    assert "## Deprecation policy" in changelog
+
+
 # --- progress bar ---------------------------------------------------------------------------
 class FakeTTY(io.StringIO):
     def isatty(self) -> bool:
