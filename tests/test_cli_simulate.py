@@ -58,6 +58,7 @@ def test_cli_run_equals_the_api_run(first_run):
     res = rg.SimulationResult.load(first_run / "result.npz")
     api = rg.simulate(0.5, 1e-3, dynamics="eq35", controller=rg.FeedbackLinearization(),
                       estimator=rg.FiniteTimeEstimator(), control_dt=1e-3)
+    # another process, the same machine: the same compiled loop on the same inputs
     np.testing.assert_array_equal(res.log, api.log)
 
 

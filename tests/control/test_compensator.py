@@ -120,7 +120,10 @@ def test_compiled_user_loop_equals_python_step(gp):
     _user_loop(comp.model, work, out, t, q, qd, result)
     for i in range(t.size):
         comp.step(t[i], q[i], qd[i])
-        np.testing.assert_array_equal(result[i], comp.out)
+        # the same kernel compiled into two loops: its fastmath sums (gp/point.py) may be
+        # vectorised differently in each, so only round-off apart, bounded as the kernel
+        # against predict() in these tests (1e-7 relative: the std's triangular solves)
+        np.testing.assert_allclose(result[i], comp.out, rtol=1e-7, atol=1e-12)
     mean, std = gp.predict(X, return_std=True)
     np.testing.assert_allclose(result[:, 4:6], mean, rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(result[:, 2:4], std, rtol=1e-7, atol=1e-12)
@@ -205,7 +208,7 @@ def test_copies_in_threads_give_the_serial_results(gp):
         th.start()
     for th in threads:
         th.join()
-    for r in results:
+    for r in results:  # the same compiled code on the same inputs in each thread
         np.testing.assert_array_equal(r, serial)
 
 
@@ -361,7 +364,7 @@ def test_json_export_is_exact(gp, tmp_path):
     b = _read_export(comp.export(tmp_path / "c.npz"))
     for k, v in b.items():
         if isinstance(v, np.ndarray):
-            np.testing.assert_array_equal(a[k].reshape(v.shape), v)
+            np.testing.assert_array_equal(a[k].reshape(v.shape), v)  # JSON floats round-trip
 
 
 @pytest.mark.slow

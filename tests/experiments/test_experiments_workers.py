@@ -59,6 +59,8 @@ def test_workers_write_the_same_bytes_as_a_serial_run(tmp_path):
                                                       workers=2)
     assert list(parallel) == list(serial) == ["small1", "small2", "small3"]  # plan's order
     assert parallel == serial
+    # every process runs the same compiled code with the same BLAS thread limit on this
+    # machine: the same bytes by construction, whatever the CPU
     digests = _digests(tmp_path / "serial")
     assert any(k.endswith("gp.npz") for k in digests) and len(digests) > 20
     assert _digests(tmp_path / "parallel") == digests

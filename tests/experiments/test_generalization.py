@@ -229,8 +229,8 @@ def test_std_scale_multiplies_the_std_in_weights_and_in_the_compiled_kernel(smal
     _, std = plain.weights(X)
     _, std_s = scaled.weights(X)
     np.testing.assert_allclose(std_s, std * [3.0, 0.5], rtol=1e-12)
-    # in the compiled kernel: a huge scale backs off everywhere (the uncompensated loop), a
-    # tiny one never (the plain GP mean), bit for bit
+    # in the compiled kernel: a huge scale backs off everywhere (w = 0 exactly: the
+    # uncompensated loop, bit for bit), a tiny one never (w = 1 exactly: the plain GP mean)
     ref = rg.MultiSine([0.2, 0.2], [2.0, 2.0])
 
     def tau(comp):
@@ -241,7 +241,11 @@ def test_std_scale_multiplies_the_std_in_weights_and_in_the_compiled_kernel(smal
     huge = ConfidentGPCompensation(small_gp, features, std_every=1, std_scale=[1e9, 1e9])
     tiny = ConfidentGPCompensation(small_gp, features, std_every=1, std_scale=[1e-9, 1e-9])
     np.testing.assert_array_equal(tau(huge), tau("none"))
-    np.testing.assert_array_equal(tau(tiny), tau(rg.control.GPCompensation(small_gp, features)))
+    # two loops evaluate that mean (with and without the std) through fastmath kernels that
+    # may be vectorised differently in each: round-off per step (1e-15 relative), which the
+    # stable loop keeps far below 1e-9 N m over its 300 control steps
+    np.testing.assert_allclose(tau(tiny), tau(rg.control.GPCompensation(small_gp, features)),
+                               rtol=0, atol=1e-9)
     assert not np.array_equal(tau(plain), tau("none"))
     assert scaled.to_dict()["std_scale"] == [3.0, 0.5]
     with pytest.raises(ValueError, match="std_scale must be > 0"):
@@ -270,7 +274,7 @@ def test_confident_weights_follow_the_std(small_gp):
     X = np.array([[0.25, 0.0, 0.25, 0.0], [3.0, 3.0, 3.0, 3.0], [0.0, 0.1, 0.0, 0.1]])
     w, sd = comp.weights(X)
     mean, sd_ref = small_gp.predict(X, return_std=True)
-    np.testing.assert_array_equal(sd, sd_ref)
+    np.testing.assert_array_equal(sd, sd_ref)  # weights() calls predict and scales by 1.0
     ratio = sd / np.abs(mean)
     np.testing.assert_allclose(w, np.clip((1.0 - ratio) / 0.5, 0.0, 1.0))
     assert np.all(w[0] == 1.0) and np.all(ratio[0] < 0.5)  # inside the data, clear of zero

@@ -214,6 +214,7 @@ def test_save_load_roundtrip(fitted, tmp_path):
     assert sorted(os.listdir(tmp_path)) == ["gp.npz"]  # no temp file left behind
     loaded = UniversalKriging.load(path)
     assert loaded.get_params() == model.get_params()
+    # exact by construction: load copies every fitted array back (test_gp_persistence.py)
     for attr in ("omega_", "nugget_", "mu_", "sigma2_", "log_likelihood_"):
         np.testing.assert_array_equal(getattr(loaded, attr), getattr(model, attr))
     m0, s0 = model.predict(Xt, return_std=True)

@@ -331,7 +331,7 @@ def test_sparse_save_load_and_factory(tmp_path):
     assert model.inducing_points_.shape == (30, 3)
     model.save(tmp_path / "s.npz")
     loaded = SparseUniversalKriging.load(tmp_path / "s.npz")
-    np.testing.assert_array_equal(loaded.predict(Xt), model.predict(Xt))
+    np.testing.assert_array_equal(loaded.predict(Xt), model.predict(Xt))  # arrays copied back
     with pytest.raises(FormatError, match=r"expected a 'rehabgp.gp.UniversalKriging' file"):
         UniversalKriging.load(tmp_path / "s.npz")
     assert isinstance(make_gp("exact", trend="linear"), UniversalKriging)
