@@ -121,7 +121,8 @@ def test_moving_average_is_the_local_mean():
     assert m.shape == (44, 2)
     np.testing.assert_allclose(m, [x[j:j + 7].mean(axis=0) for j in range(44)], atol=1e-13)
     assert moving_average(x, 51).shape == (0, 2)
-    np.testing.assert_array_equal(integrate_and_dump(x, 7), x[:49].reshape(7, 7, 2).mean(1))
+    np.testing.assert_array_equal(integrate_and_dump(x, 7),  # the same numpy expression
+                                  x[:49].reshape(7, 7, 2).mean(1))
 
 
 # --- accuracy: derived bounds ---------------------------------------------------------------

@@ -741,8 +741,9 @@ class KrigingBase:
         # K = R + lam I (another BLAS blocking, SIMD width or FMA) differ by |dK| ~ n eps |K|,
         # |K| <= n + lam, which moves log|K| and n log sigma2_hat by up to about
         # n kappa n eps with kappa(K) <= (n + lam) / lam (R is positive semi-definite with
-        # entries <= 1). So a file saved with a tiny nugget (jitter) is checked loosely, as
-        # its numbers allow; 1e-8 relative covers the rest.
+        # entries <= 1; the sparse model's lam I + A A^T has the same bound). So a file saved
+        # with a tiny nugget (jitter) is checked loosely, as its numbers allow; 1e-8 relative
+        # covers the rest.
         ll_new = np.atleast_1d(self.log_likelihood_)
         lam = np.maximum(self._lam, 1e-300)
         tol = 1e-8 * (1.0 + np.abs(arr["log_likelihood"])) + \
