@@ -141,3 +141,15 @@ def test_renamed_configuration_keys():
     with pytest.raises(ConfigError, match=r"\[estimator\] gives both p0 \(deprecated\) and "
                                           r"power; keep only power"):
         validate_config({"estimator": {"p0": 3, "power": [3, 5]}})
+
+
+def test_the_command_line_shows_a_renamed_key_as_one_warning_line(tmp_path, capsys):
+    from rehabgp.cli import main
+
+    cfg = tmp_path / "old.toml"
+    cfg.write_text("[estimator]\np0 = 3\n\n[simulation]\ndt = -1.0\n")  # refused after the warning
+    assert main(["run", str(cfg), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert err[0] == (f"rehabgp: warning: {cfg}: [estimator] p0 is deprecated since rehabgp "
+                      f"0.5.0 and will be removed in {REMOVAL}; use power = ... instead")
+    assert err[1].startswith("rehabgp: error: ") and len(err) == 2
