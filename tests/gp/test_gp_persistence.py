@@ -144,6 +144,7 @@ gp, _ = load_gp(sys.argv[1])
 with np.load(sys.argv[2]) as f:
     Xt, Xn, Yn = f["Xt"], f["Xn"], f["Yn"]
 out = {"features": np.array(sorted(k for k, v in __cpu_features__.items() if v))}
+out.update({f"state_{k}": v for k, v in gp._state().items()})
 pm = [np.asarray(a) for a in gp.point_model()]
 res = [gp.predict(Xt), *gp.predict(Xt, return_std=True), *gp.predict(Xt[:6], return_cov=True),
        *pm]
@@ -162,11 +163,15 @@ def _dispatch_targets():
     return [t for t in mu.__cpu_dispatch__ if mu.__cpu_features__.get(t)]
 
 
+@pytest.mark.parametrize("blas", [False, True], ids=["numpy-baseline", "and-openblas-kernel"])
 @pytest.mark.parametrize("kind", ["exact", "sparse"])
-def test_load_in_a_process_with_another_numpy_cpu_dispatch(kind, tmp_path):
+def test_load_in_a_process_with_another_cpu_dispatch(kind, blas, tmp_path):
     """Saved here, loaded and used in a process whose numpy runs its baseline code only
     (every dispatch target this CPU enables switched off with NPY_DISABLE_CPU_FEATURES): the
-    loaded state and every prediction are the bits of the saved model here."""
+    loaded state and every prediction are the bits of the saved model here. With OpenBLAS's
+    kernels switched too (OPENBLAS_CORETYPE=Sandybridge: no AVX2, no FMA) the predictions may
+    round differently (their matrix products run other kernels), but the loaded state is still
+    the saved bits: loading computes nothing."""
     targets = _dispatch_targets()
     if not targets:
         pytest.skip("this CPU runs numpy's baseline code only: no other dispatch to try")
@@ -176,13 +181,21 @@ def test_load_in_a_process_with_another_numpy_cpu_dispatch(kind, tmp_path):
     Xn, Yn = _data(6, seed=48)
     np.savez(tmp_path / "q.npz", Xt=Xt, Xn=Xn, Yn=Yn)
     env = dict(os.environ, NPY_DISABLE_CPU_FEATURES=" ".join(targets))
+    if blas:
+        env["OPENBLAS_CORETYPE"] = "Sandybridge"
     subprocess.run([sys.executable, "-c", _CHILD, str(tmp_path / "m.npz"),
                     str(tmp_path / "q.npz"), str(tmp_path / "out.npz")],
                    env=env, check=True, timeout=300)
     with np.load(tmp_path / "out.npz") as f:
         child_features = set(f["features"].tolist())
-        res = [f[f"arr_{i}"] for i in range(len(f.files) - 1)]
+        state = {k[6:]: f[k] for k in f.files if k.startswith("state_")}
+        res = [f[f"arr_{i}"] for i in range(sum(k.startswith("arr_") for k in f.files))]
     assert not child_features & set(targets)  # the child really ran another dispatch
+    ref_state = model._state()
+    assert sorted(state) == sorted(ref_state)
+    _assert_bits([state[k] for k in sorted(state)], [ref_state[k] for k in sorted(state)])
+    if blas:
+        return
     ref = [model.predict(Xt), *model.predict(Xt, return_std=True),
            *model.predict(Xt[:6], return_cov=True), *[np.asarray(a) for a in model.point_model()]]
     if kind == "exact":
