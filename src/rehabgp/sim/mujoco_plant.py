@@ -90,6 +90,8 @@ class MujocoPlant(Plant):
         -------
         ndarray, shape (4,)
             New array with the state ``[q1, q2, qd1, qd2]`` at ``t + n_steps * dt``.
+            :attr:`last_qdd` becomes MuJoCo's ``qacc`` after ``mj_forward`` at ``t`` (NaN when
+            ``n_steps`` is 0).
 
         Raises
         ------
@@ -118,6 +120,7 @@ class MujocoPlant(Plant):
         d.qvel[:] = x[2:]
         d.ctrl[:] = tau
         d.qfrc_applied[:] = 0.0
+        self.last_qdd = np.full(2, np.nan)
         for i in range(n_steps):
             ti = t + i * dt
             d.time = ti
@@ -126,6 +129,9 @@ class MujocoPlant(Plant):
                 mj.mj_fwdPosition(m, d)
                 mj.mj_fullM(m, d, mass)
                 d.qfrc_applied[:] = mass @ hh
+            if i == 0:  # MuJoCo's own acceleration at t (after the steps qacc is a later one)
+                mj.mj_forward(m, d)
+                self.last_qdd = d.qacc[:2].copy()
             mj.mj_step(m, d)
         return np.concatenate([d.qpos, d.qvel]).astype(float)
 

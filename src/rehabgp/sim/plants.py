@@ -25,10 +25,21 @@ class Plant:
     A plant declares with :meth:`compiled_integration` whether the compiled loop may integrate
     it natively instead (only the analytic rigid-body equations can be). ``params`` are the
     plant's true physical parameters (they may differ from the controller's nominal model).
+
+    Attributes
+    ----------
+    last_qdd : ndarray, shape (2,)
+        The plant's own joint acceleration in rad/s^2 at the START of the last :meth:`advance`
+        call (state ``x``, torque ``tau`` held, time ``t``), for example MuJoCo's ``qacc``
+        after ``mj_forward`` at that state. The simulator takes from it the true unknown
+        dynamics ``h_true = last_qdd - p(x) - M(q)^-1 tau`` of the controller's nominal model
+        (everything that model lacks). NaN where not available (before the first call, or a
+        plant that does not report it); ``advance`` must set it on every call.
     """
 
     def __init__(self, params: RobotParams | None = None) -> None:
         self.params = params = RobotParams.coerce(params)
+        self.last_qdd = np.full(2, np.nan)
 
     def compiled_integration(self) -> bool:
         """Whether the compiled loop may integrate this plant itself (not calling advance)."""
@@ -58,7 +69,7 @@ class Plant:
         Returns
         -------
         ndarray, shape (4,)
-            State at ``t + n_steps * dt``.
+            State at ``t + n_steps * dt``. Sets :attr:`last_qdd` to the acceleration at ``t``.
         """
         raise NotImplementedError
 
@@ -92,9 +103,12 @@ class AnalyticPlant(Plant):
             a = K.acceleration(mv, s[0], s[1], s[2], s[3], t1, t2, hh[0], hh[1])
             return np.array([s[2], s[3], a[0], a[1]])
 
+        self.last_qdd = np.full(2, np.nan)
         for i in range(n_steps):
             ti = t + i * dt
             k1 = deriv(ti, state)
+            if i == 0:
+                self.last_qdd = k1[2:].copy()
             if method == "euler":
                 state = state + dt * k1
                 continue
