@@ -230,11 +230,13 @@ def test_a_version_1_file_loads_with_empty_fault_columns(tmp_path):
     from rehabgp._io import save_container
 
     r = run(Fault("spike", 0.1, DTC, channel=0, magnitude=0.3))
+    v1 = rg.SimulationResult.columns.index("fault")  # the columns a version-1 file has
     old = save_container(tmp_path / "v1.npz", "rehabgp.simulation", 1, r.metadata,
-                         {"log": r.log[:, :-2]})
+                         {"log": r.log[:, :v1]})
     back = rg.SimulationResult.load(old)
-    np.testing.assert_array_equal(back.log[:, :-2], r.log[:, :-2])
+    np.testing.assert_array_equal(back.log[:, :v1], r.log[:, :v1])
     assert back.events() == []
+    np.testing.assert_array_equal(back.h_true, r.h)  # what a version-1 file took for the truth
 
 
 def test_a_fault_injector_can_be_swapped_in_mid_run():

@@ -41,3 +41,98 @@ def test_mujoco_last_qdd_matches_the_analytic_equations():
     # two independent implementations of M, C qd and Q: they agree to round-off of accelerations
     # of order 10-100 rad/s^2 (a few hundred ulps of the 2x2 solve and MuJoCo's factorisation)
     np.testing.assert_allclose(m.last_qdd, a.last_qdd, rtol=0, atol=1e-9)
+
+
+# --- h_true in the closed loop ------------------------------------------------------------
+T, DT, DTC = 1.0, 1e-4, 1e-3
+
+
+class SteppedAnalytic(AnalyticPlant):
+    """The analytic plant forced through the Python driver (its own ``advance``)."""
+
+    def advance(self, t, x, tau, n_steps, dt, method, h):
+        return super().advance(t, x, tau, n_steps, dt, method, h)
+
+
+def _run(plant=None, scale=1.1, dynamics="eq35", compensation="none"):
+    params = rg.RobotParams.default()
+    true = params.scaled(scale)
+    if plant == "stepped":
+        plant = SteppedAnalytic(true)
+    return rg.simulate(T, DT, params=params, true_params=true, plant=plant, dynamics=dynamics,
+                       controller=rg.FeedbackLinearization(compensation=compensation),
+                       control_dt=DTC)
+
+
+def _expected(res, true, nominal, h):
+    """h_true recomputed with the numpy model: true forward dynamics minus the nominal one."""
+    rt, rn = rg.KneeRobot(true), rg.KneeRobot(nominal)
+    out = [rt.forward_dynamics(q, qd, tau, hh) - rn.forward_dynamics(q, qd, tau)
+           for q, qd, tau, hh in zip(res.q, res.qd, res.tau, h, strict=True)]
+    return np.array(out)
+
+
+def test_compiled_h_true_is_the_true_minus_the_nominal_acceleration():
+    res = _run()
+    assert res.metadata["loop"] == "compiled"
+    params = rg.RobotParams.default()
+    expected = _expected(res, params.scaled(1.1), params, res.h)
+    # numpy's 2x2 solve against the kernels' closed-form inverse on accelerations of O(10)
+    # rad/s^2: round-off of 1e-13; the mismatch term itself is O(1), far above it
+    np.testing.assert_allclose(res.h_true, expected, rtol=0, atol=1e-10)
+    assert np.max(np.abs(res.h_true - res.h)) > 0.1  # the mass mismatch is in it
+
+
+def test_without_mismatch_h_true_is_the_scenario_h():
+    res = _run(scale=1.0)
+    # (a + h) - a for nominal accelerations a of O(10) rad/s^2: a few ulps of a
+    np.testing.assert_allclose(res.h_true, res.h, rtol=0, atol=1e-12)
+
+
+def test_python_stepped_plant_gives_the_compiled_h_true():
+    a, p = _run(), _run("stepped")
+    assert (a.metadata["loop"], p.metadata["loop"]) == ("compiled", "python")
+    # the same equations: the Python RK4 in numpy and the compiled one order the operations
+    # differently (and numba may contract multiply-adds), a relative 1e-16 per step that the
+    # stable loop keeps below ~1e-11 rad over the run; h_true (O(10) rad/s^2 from states and
+    # torques that differ by as little) agrees to 1e-8
+    np.testing.assert_allclose(p.q, a.q, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(p.h_true, a.h_true, rtol=0, atol=1e-8)
+
+
+def test_mujoco_h_true_is_its_own_acceleration_against_the_nominal_model():
+    pytest.importorskip("mujoco")
+    from rehabgp.sim.mujoco_plant import MujocoPlant
+
+    params = rg.RobotParams.default()
+    res = _run(MujocoPlant(params.scaled(1.1)))
+    assert res.metadata["loop"] == "python"
+    # MuJoCo's qacc (its own M, C qd, Q) at the logged states and torques against the analytic
+    # equations there: independent implementations agreeing to round-off (see above)
+    np.testing.assert_allclose(res.h_true, _expected(res, params.scaled(1.1), params, res.h),
+                               rtol=0, atol=1e-8)
+
+
+def test_a_plant_without_acceleration_falls_back_to_h_with_a_warning():
+    class Silent(Plant):
+        def advance(self, t, x, tau, n_steps, dt, method, h):
+            return np.asarray(x, float)
+
+    with pytest.warns(UserWarning, match="reports no acceleration"):
+        res = rg.simulate(0.01, DT, plant=Silent(), dynamics="eq35", control_dt=DTC)
+    np.testing.assert_array_equal(res.h_true, res.h)
+
+
+def test_oracle_compensates_the_mass_mismatch_better_than_the_estimator():
+    def error(comp):
+        res = rg.simulate(2.0, DT, params=rg.RobotParams.default(),
+                          true_params=rg.RobotParams.default().scaled(1.1), dynamics="eq35",
+                          controller=rg.FeedbackLinearization(compensation=comp),
+                          estimator=rg.FiniteTimeEstimator(nu=30.0), control_dt=DTC)
+        late = res.t >= 1.0
+        return np.sqrt(np.mean((res.q[late] - rg.paper_reference()(res.t[late])[0]) ** 2))
+
+    from rehabgp.control import OracleCompensation
+
+    oracle, fte, late = error("oracle"), error("fte"), error(OracleCompensation(lead=0.0))
+    assert oracle < fte and oracle < late, (oracle, fte, late)

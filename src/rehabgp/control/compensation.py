@@ -5,7 +5,8 @@ Each is a :class:`~rehabgp.sim.components.Compensation` component whose ``value`
 learned GP's mean at the measured state (through its allocation-free compiled predictor), the
 GP's mean weighted by its confidence (``gp_confident``; ``gp_online`` is the same law on a model
 that keeps learning between segments of the run, see
-:func:`rehabgp.experiments.pipeline.run_online`), or the true h (an oracle, for reference only).
+:func:`rehabgp.experiments.pipeline.run_online`), or the true unknown dynamics of the previous
+tick (an oracle, for reference only).
 """
 
 from __future__ import annotations
@@ -53,7 +54,13 @@ def _estimator_value(t, y, est, h, p, s, out):  # pragma: no cover - compiled
 
 @njit(cache=True, error_model="numpy")
 def _oracle_value(t, y, est, h, p, s, out):  # pragma: no cover - compiled
-    out[0], out[1], out[2], out[3] = h[0], h[1], 0.0, 0.0
+    # h: h_true of the previous tick; s = [h_true two ticks back (2), ticks seen]
+    lead = p[0] if s[2] >= 2.0 else 0.0  # extrapolate once two known values exist
+    for j in range(2):
+        out[j] = h[j] + lead * (h[j] - s[j])
+        out[2 + j] = 0.0
+        s[j] = h[j]
+    s[2] += 1.0
 
 
 @njit(cache=True, error_model="numpy")
@@ -165,12 +172,47 @@ class EstimatorCompensation(Compensation):
 
 
 class OracleCompensation(Compensation):
-    """The true h at the tick (a reference that no real controller has)."""
+    """The true unknown dynamics ``h_true``, known one control tick late and extrapolated
+    (a reference that no real controller has).
+
+    ``h_true = qdd - p(x) - M(q)^-1 tau`` is everything the nominal model lacks, from the
+    plant's own acceleration (:attr:`rehabgp.SimulationResult.h_true`): with a model mismatch
+    it includes the inertia and gravity error, which the scenario's h does not. A tick's own
+    ``h_true`` depends on the acceleration its torque causes, so it is known only after the
+    tick: at tick k the oracle has ``h_true`` up to tick k - 1 and compensates with
+    ``h_k-1 + lead (h_k-1 - h_k-2)`` (zero at the first tick, ``h_0`` at the second).
+
+    Parameters
+    ----------
+    lead : float, default 1.5
+        Ticks of linear extrapolation past the last known value. The torque of tick k acts
+        over the whole tick, so the value it needs is h_true at the tick's middle, 1.5 ticks
+        after the last known one: with ``lead = 0`` (the plain one-tick-late value) the
+        finite-time estimator, whose output is the mean of the last tick, tracks better than
+        the oracle (``generalization_friction``: 3.4e-4 against 4.8e-4 rad on joint 2).
+        Because ``h_true`` contains ``(M_true^-1 - M^-1) tau`` and the torque contains the
+        compensation, the oracle feeds back on itself with the gain ``a = 1 - m / m_true`` per
+        direction of inertia (``c_k+1 = a c_k + ...`` for ``lead = 0``): ``lead = 1.5`` is
+        stable for ``-0.25 < a < 2/3`` (a plant 0.8 to 3 times as heavy as the nominal
+        model), ``lead = 0`` for ``|a| < 1`` (more than half as heavy).
+    """
 
     name = "oracle"
 
+    def __init__(self, lead: float = 1.5) -> None:
+        self.lead = check_real("lead", lead, low=0.0)
+
     def kernels(self):
         return {"value": _oracle_value}
+
+    def params(self, ctx=None) -> np.ndarray:
+        return np.array([self.lead])
+
+    def state_size(self) -> int:
+        return 3
+
+    def to_dict(self) -> dict:
+        return {**super().to_dict(), "lead": self.lead}
 
 
 class GPParams(NamedTuple):

@@ -112,12 +112,12 @@ def settling_time(phi: np.ndarray, dt: float, tol: float = SETTLE_TOL) -> float:
 
 
 def _window_errors(result) -> tuple[np.ndarray, np.ndarray]:
-    """Start times (from the run's start) and errors ``mean(h_hat) - mean(h)`` of windows of
+    """Start times (from the run's start) and errors ``mean(h_hat) - mean(h_true)`` of windows of
     about :data:`WINDOW` s: the sampler's windows when there are any, else sliding windows
     of the log."""
     require_estimator(result)
     if result.samples is not None and len(result.samples):
-        err = result.sample_h_hat - result.sample_h
+        err = result.sample_h_hat - result.sample_h_true
         t = result.sample_t - result.t[0]
         return t, err
     from rehabgp.estimators.sampling import moving_average
@@ -125,17 +125,18 @@ def _window_errors(result) -> tuple[np.ndarray, np.ndarray]:
     n = max(1, round(WINDOW / (result.control_dt * result.log_every)))
     if len(result) < n:
         return np.zeros(0), np.zeros((0, 2))
-    err = moving_average(result.h_hat - result.h, n)
+    err = moving_average(result.h_hat - result.h_true, n)
     return result.t[: err.shape[0]] - result.t[0], err
 
 
 def observed_convergence_time(result, tol: float | None = None) -> float:
     """Time from the start after which every window mean of ``h_hat`` stays within ``tol``
-    of the window mean of the true h (both channels).
+    of the window mean of the true unknown dynamics ``h_true`` (both channels; everything the
+    nominal model lacks, :attr:`SimulationResult.h_true`).
 
-    A simulation measure, the same for every estimator (the true h is logged): windows are
+    A simulation measure, the same for every estimator (h_true is logged): windows are
     the sampler's (integrate-and-dump) when the run had one, sliding windows of the log
-    otherwise. ``tol`` defaults to 10 % of the largest window mean of |h| (at least 1e-3
+    otherwise. ``tol`` defaults to 10 % of the largest window mean of |h_true| (at least 1e-3
     rad/s^2). Returns ``inf`` when the last window is outside, NaN without windows.
     """
     t, err = _window_errors(result)
@@ -143,9 +144,9 @@ def observed_convergence_time(result, tol: float | None = None) -> float:
         return math.nan
     if tol is None:
         if result.samples is not None and len(result.samples):
-            h = result.sample_h
+            h = result.sample_h_true
         else:
-            h = result.h
+            h = result.h_true
         tol = max(ABS_TOL, REL_TOL * float(np.max(np.abs(h))))
     tol = check_real("tol", tol, low=0.0, low_inclusive=False)
     outside = np.flatnonzero(np.max(np.abs(err), axis=1) > tol)

@@ -15,11 +15,19 @@ from dataclasses import dataclass
 import numpy as np
 
 from rehabgp._validation import as_array, check_choice, check_real
-from rehabgp.sim.layout import SAMPLE_COLUMNS, SAMPLE_H, SAMPLE_HHAT, SAMPLE_PSI, SAMPLE_T
+from rehabgp.sim.layout import (
+    SAMPLE_COLUMNS,
+    SAMPLE_H,
+    SAMPLE_HHAT,
+    SAMPLE_HTRUE,
+    SAMPLE_PSI,
+    SAMPLE_T,
+)
 
 __all__ = [
     "FEATURES",
     "TARGETS",
+    "TRUTHS",
     "IdentificationSamples",
     "IntegrateAndDump",
     "integrate_and_dump",
@@ -33,6 +41,10 @@ FEATURES = {name: SAMPLE_COLUMNS.index(col) for name, col in
 #: what a sample's target is: the window mean of the estimator output (the paper), or that mean
 #: corrected by the change of the FTE's error state psi across the window
 TARGETS = ("estimate", "corrected")
+
+#: what a sample's truth ``H`` is: the window mean of ``h_true`` (everything the nominal model
+#: lacks, what the estimator estimates) or of the scenario's h
+TRUTHS = {"h_true": SAMPLE_HTRUE, "h": SAMPLE_H}
 
 
 @dataclass(frozen=True)
@@ -48,7 +60,8 @@ class IdentificationSamples:
     Y : ndarray, shape (n, 2)
         Window averages of the estimator output, rad/s^2 (the GP targets).
     H : ndarray, shape (n, 2)
-        Window averages of the true h over the same ticks (for evaluation only).
+        Window averages of the truth over the same ticks (for evaluation only): the true unknown
+        dynamics ``h_true`` (:attr:`SimulationResult.h_true`) unless asked otherwise.
     features : tuple of str
     """
 
@@ -106,7 +119,7 @@ class IntegrateAndDump:
         return ticks
 
     def samples(self, result, discard_before: float | str | None = "bound",
-                features=("t", "q1", "q2")) -> IdentificationSamples:
+                features=("t", "q1", "q2"), truth: str = "h_true") -> IdentificationSamples:
         """Identification data from a result whose simulation ran this sampler.
 
         Parameters
@@ -122,7 +135,11 @@ class IntegrateAndDump:
             estimate has no guarantee yet; ``None`` keeps every window.
         features : sequence of str
             Names from ``("t", "q1", "q2", "qd1", "qd2")``.
+        truth : {"h_true", "h"}
+            What ``H`` averages: the true unknown dynamics (everything the nominal model lacks,
+            default) or the scenario's h (the two differ under a model mismatch).
         """
+        truth_cols = TRUTHS[check_choice("truth", truth, tuple(TRUTHS))]
         if result.samples is None:
             raise ValueError("result has no samples: run simulate(..., sampler=IntegrateAndDump())")
         if result.estimator is None:
@@ -151,7 +168,7 @@ class IntegrateAndDump:
             keep = self.starts_after(s[:, SAMPLE_T], dtc, discard_before)
             s, hhat = s[keep], hhat[keep]
         return IdentificationSamples(t=s[:, SAMPLE_T].copy(), X=s[:, cols].copy(),
-                                     Y=hhat.copy(), H=s[:, SAMPLE_H].copy(),
+                                     Y=hhat.copy(), H=s[:, truth_cols].copy(),
                                      features=tuple(features))
 
     def starts_after(self, t, control_dt: float, start: float) -> np.ndarray:

@@ -124,7 +124,7 @@ def window_bias(result, sampler, h, discard_before: float | None = None) -> list
         Drop windows that start before this time, s.
     """
     data = sampler.samples(result, discard_before=discard_before,
-                           features=("t", "q1", "q2", "qd1", "qd2"))
+                           features=("t", "q1", "q2", "qd1", "qd2"), truth="h")
     if len(data) == 0:
         raise ValueError("the run has no sample windows after discard_before")
     at = np.array([np.asarray(h(x[0], x[1:3], x[3:5]), float) for x in data.X])

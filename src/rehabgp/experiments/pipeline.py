@@ -216,7 +216,7 @@ def _finite_or_none(x: float):
 
 def _raw_chatter(result: SimulationResult, after: float) -> list[float]:
     late = result.t >= after
-    return np.sqrt(np.mean((result.h_hat[late] - result.h[late]) ** 2, axis=0)).tolist()
+    return np.sqrt(np.mean((result.h_hat[late] - result.h_true[late]) ** 2, axis=0)).tolist()
 
 
 @dataclass

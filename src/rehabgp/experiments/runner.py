@@ -97,7 +97,8 @@ def _json_safe(obj):
 
 def _decimate(res, every: int) -> dict:
     return {"t": res.t[::every], "q": res.q[::every], "qd": res.qd[::every],
-            "tau": res.tau[::every], "h": res.h[::every], "h_hat": res.h_hat[::every]}
+            "tau": res.tau[::every], "h": res.h[::every], "h_true": res.h_true[::every],
+            "h_hat": res.h_hat[::every]}
 
 
 def write_identification(ident, out: Path, cfg: dict, params) -> dict:

@@ -86,12 +86,13 @@ def segment_result(segment: Segment, estimator: Estimator, params: RobotParams,
     log[:, L.L_TAU:L.L_TAU + 2] = segment.tau[idx]
     log[:, L.L_TAU_CMD:L.L_TAU_CMD + 2] = segment.tau_cmd[idx]
     log[:, L.L_H:L.L_H + 2] = np.nan  # so is h
+    log[:, L.L_HTRUE:L.L_HTRUE + 2] = np.nan
     log[:, L.L_HHAT:L.L_HHAT + 4] = out[idx]
     every = sampler.window_ticks(period)
     # the sample columns of the simulation loop (sim/layout.py): window means, except the
     # estimator's auxiliary output (the FTE's psi) taken at each window's first tick
     ticks = np.column_stack([segment.t, segment.y, out[:, :2], np.full((n, 2), np.nan),
-                             out[:, 2:]])
+                             out[:, 2:], np.full((n, 2), np.nan)])
     samples = integrate_and_dump(ticks, every)
     samples[:, L.SAMPLE_PSI] = out[:samples.shape[0] * every:every, 2:]
     metadata = {

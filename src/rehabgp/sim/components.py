@@ -29,8 +29,9 @@ during the run); ``s`` its carried state (float64 array of :meth:`state_size` en
 one, mutable; also usable as scratch space); ``out`` a float64 array of 4 the kernel fills:
 the estimator's ``[h_hat1, h_hat2, aux1, aux2]`` (``aux`` is a diagnostic such as the FTE's
 psi, NaN when there is none) and the compensation's ``[c1, c2, std1, std2]`` (std NaN when the
-source has none); ``est`` the estimator's ``out``; ``h`` the true h at the tick (``[h1, h2]``,
-for oracles only); ``c`` the compensation's ``out``; ``tau`` the applied torque (2,);
+source has none); ``est`` the estimator's ``out``; ``h`` the true unknown dynamics ``h_true``
+of the previous tick (``[h1, h2]``, everything the nominal model lacks; for oracles only);
+``c`` the compensation's ``out``; ``tau`` the applied torque (2,);
 ``dtc`` the control period; ``flag`` an int, 0 when the supervisor left the command alone.
 An integrator's ``step`` advances the state by ``dt`` calling ``f(t, q1, q2, qd1, qd2, tau1,
 tau2, a)`` (the state derivative, a 4-tuple) with the opaque argument ``a`` it was given.

@@ -11,17 +11,19 @@ import numpy as np
 
 __all__ = ["COUNTERS", "LOG_COLUMNS", "SAMPLE_COLUMNS", "SAMPLE_FIRST", "SAMPLE_SOURCE"]
 
-#: one row per logged control tick, at the tick's time before the plant advances
+#: one row per logged control tick, at the tick's time before the plant advances; ``h`` is the
+#: scenario's unknown dynamics at the tick, ``h_true`` everything the controller's nominal model
+#: lacks, ``qdd - p(x) - M(q)^-1 tau`` from the plant's own acceleration at the tick's start
 LOG_COLUMNS = (
     "t", "q1", "q2", "qd1", "qd2", "y_q1", "y_q2", "y_qd1", "y_qd2", "tau1", "tau2",
     "tau_cmd1", "tau_cmd2", "h1", "h2", "h_hat1", "h_hat2", "psi1", "psi2", "flag",
-    "fault", "alarm",
+    "fault", "alarm", "h_true1", "h_true2",
 )
 #: integrate-and-dump window averages; the last two hold the estimator's diagnostic output (the
 #: FTE's psi) at the window's FIRST tick, not its mean (``SAMPLE_FIRST``): consecutive windows'
 #: values give the change of psi across a window (``IntegrateAndDump(target="corrected")``)
 SAMPLE_COLUMNS = ("t", "y_q1", "y_q2", "y_qd1", "y_qd2", "h_hat1", "h_hat2", "h1", "h2",
-                  "psi1", "psi2")
+                  "psi1", "psi2", "h_true1", "h_true2")
 
 
 def _at(columns, first: str, n: int = 1):
@@ -43,6 +45,7 @@ L_FLAG = _at(LOG_COLUMNS, "flag")  # supervisor intervention code, 0 = none
 # ticks since the previous logged row
 L_FAULT = _at(LOG_COLUMNS, "fault")
 L_ALARM = _at(LOG_COLUMNS, "alarm")
+L_HTRUE = _at(LOG_COLUMNS, "h_true1")
 LOG_SIZE = len(LOG_COLUMNS)
 
 #: log column averaged into each sample column, in order
@@ -55,6 +58,7 @@ SAMPLE_Y = _at(SAMPLE_COLUMNS, "y_q1", 4)
 SAMPLE_HHAT = _at(SAMPLE_COLUMNS, "h_hat1", 2)
 SAMPLE_H = _at(SAMPLE_COLUMNS, "h1", 2)
 SAMPLE_PSI = _at(SAMPLE_COLUMNS, "psi1", 2)
+SAMPLE_HTRUE = _at(SAMPLE_COLUMNS, "h_true1", 2)
 
 #: counters of the loop workspace (a numpy record, fields by name in compiled code)
 COUNTERS = np.dtype([

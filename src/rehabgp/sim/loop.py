@@ -1,11 +1,14 @@
 """The closed loop of :func:`rehabgp.simulate`, written once.
 
 One control tick (measure, estimate, compensate, command, supervise, actuate, monitor, update
-the estimator, record, sample) is :func:`control_tick`; :func:`run_chunk` strings ticks
+the estimator) is :func:`control_tick`; :func:`finish_tick` then takes the plant's own
+acceleration at the tick's start, turns it into the true unknown dynamics ``h_true`` (everything
+the nominal model lacks) and records and samples the tick. :func:`run_chunk` strings ticks
 together with the analytic plant's integrator without returning to Python; the Python driver of
-:mod:`rehabgp.sim.runner` calls the same :func:`control_tick`, :func:`tick_time` and
-:func:`check_state` around a plant that cannot be compiled (MuJoCo, or a ``Plant`` with its own
-``advance``), so both paths compute the same thing.
+:mod:`rehabgp.sim.runner` calls the same :func:`control_tick`, :func:`finish_tick`,
+:func:`tick_time` and :func:`check_state` around a plant that cannot be compiled (MuJoCo, or a
+``Plant`` with its own ``advance``, whose ``last_qdd`` it passes), so both paths compute the same
+thing.
 
 This module is a template. The names bound to ``None`` below are the component kernels
 (:mod:`rehabgp.sim.components`); :func:`rehabgp.sim.compose.compose_loop` copies this source
@@ -61,6 +64,7 @@ from rehabgp.sim.layout import (
     L_FLAG,
     L_H,
     L_HHAT,
+    L_HTRUE,
     L_T,
     L_TAU,
     L_TAU_CMD,
@@ -127,13 +131,9 @@ def advance_dynamics(t, m, d, dyn_p):  # pragma: no cover - compiled
 
 
 @njit(inline="always", error_model="numpy")
-def _record(m, d, fault, alarm):  # pragma: no cover - compiled
+def _record(m, d):  # pragma: no cover - compiled
     c = d.count[0]
     row = d.row
-    if row[L_FLAG] != 0.0:
-        c.sat += 1
-    c.fault |= fault
-    c.alarm |= alarm
     if c.tick % m.log_every == 0 and c.rec < d.log.shape[0]:
         row[L_FAULT], row[L_ALARM] = c.fault, c.alarm
         d.log[c.rec, :] = row
@@ -222,10 +222,10 @@ def _monitor(m, d, ts1, ts2, tau1, tau2, late):  # pragma: no cover - compiled
 
 @njit(inline="always", error_model="numpy")
 def control_tick(t, m, d, z, h1, h2, est_p, comp_p, ctrl_p, sup_p, flt_p):  # pragma: no cover
-    """One control tick at time ``t`` with the true unknown dynamics ``(h1, h2)`` at ``t``.
+    """One control tick at time ``t`` with the scenario's unknown dynamics ``(h1, h2)`` at ``t``.
 
-    ``z`` is the tick's row of standard normal draws (4). Fills and records ``d.row``, advances
-    the estimator and returns the torque the plant receives (always finite).
+    ``z`` is the tick's row of standard normal draws (4). Fills ``d.row``, advances the estimator
+    and returns the torque the plant receives (always finite); :func:`finish_tick` records it.
     """
     row, x, y = d.row, d.x, d.y
     k = d.count[0].tick
@@ -243,7 +243,8 @@ def control_tick(t, m, d, z, h1, h2, est_p, comp_p, ctrl_p, sup_p, flt_p):  # pr
     est_output(t, y, m.mv_nom, est_p, d.est_s, eo)
     fault |= flt_estimate(t, k, eo, flt_p, d.flt_s)
     row[L_HHAT], row[L_HHAT + 1], row[L_AUX], row[L_AUX + 1] = eo[0], eo[1], eo[2], eo[3]
-    comp_value(t, y, eo, d.h, comp_p, d.comp_s, d.comp_out)
+    # the oracle's h: h_true of the previous tick (this tick's needs the acceleration it causes)
+    comp_value(t, y, eo, d.h_true, comp_p, d.comp_s, d.comp_out)
     fault |= flt_compensation(t, k, d.comp_out, flt_p, d.flt_s)
     tc1, tc2 = ctrl_torque(t, y, d.comp_out, m.mv_nom, ctrl_p, d.ctrl_s)
     ts1, ts2, flag = sup_filter(t, y, tc1, tc2, eo, d.comp_out, sup_p, d.sup_s)
@@ -254,8 +255,33 @@ def control_tick(t, m, d, z, h1, h2, est_p, comp_p, ctrl_p, sup_p, flt_p):  # pr
     row[L_TAU], row[L_TAU + 1], row[L_TAU_CMD], row[L_TAU_CMD + 1] = tau1, tau2, tc1, tc2
     row[L_FLAG] = flag
     est_update(t, y, d.tau, m.mv_nom, est_p, d.est_s, eo, m.nsub * m.dt)
-    _record(m, d, fault | fault_tau, alarm)
+    c = d.count[0]
+    if flag != 0.0:
+        c.sat += 1
+    c.fault |= fault | fault_tau
+    c.alarm |= alarm
     return tau1, tau2
+
+
+@njit(inline="always", error_model="numpy")
+def finish_tick(m, d, qdd1, qdd2):  # pragma: no cover - compiled
+    """Record and sample the tick that :func:`control_tick` filled, with ``h_true``.
+
+    ``(qdd1, qdd2)`` is the plant's own acceleration at the tick's start (its state, the torque
+    it received, the tick's time); ``h_true = qdd - p(x) - M(q)^-1 tau`` with p and M of the
+    nominal model, i.e. the plant's acceleration minus the one the nominal model predicts. A
+    plant that reports no acceleration (NaN) leaves the scenario's h of the tick instead.
+    """
+    row = d.row
+    if math.isfinite(qdd1) and math.isfinite(qdd2):
+        a1, a2 = K.acceleration(m.mv_nom, row[L_X], row[L_X + 1], row[L_X + 2], row[L_X + 3],
+                                row[L_TAU], row[L_TAU + 1], 0.0, 0.0)
+        h1, h2 = qdd1 - a1, qdd2 - a2
+    else:
+        h1, h2 = row[L_H], row[L_H + 1]
+    d.h_true[0], d.h_true[1] = h1, h2
+    row[L_HTRUE], row[L_HTRUE + 1] = h1, h2
+    _record(m, d)
 
 
 @njit(inline="always", error_model="numpy")
@@ -286,6 +312,12 @@ def py_control_tick(t, m, d, z, h1, h2, est_p, comp_p, ctrl_p, sup_p, flt_p):  #
 
 
 @njit(cache=True, error_model="numpy")
+def py_finish_tick(m, d, qdd1, qdd2):  # pragma: no cover - compiled
+    """:func:`finish_tick` for the Python driver."""
+    finish_tick(m, d, qdd1, qdd2)
+
+
+@njit(cache=True, error_model="numpy")
 def py_advance_dynamics(t, m, d, dyn_p):  # pragma: no cover - compiled
     """:func:`advance_dynamics` for the Python driver."""
     advance_dynamics(t, m, d, dyn_p)
@@ -313,6 +345,9 @@ def run_chunk(n_ticks, m, d, noise, dyn_p, est_p, comp_p, ctrl_p, sup_p, flt_p):
         tau1, tau2 = control_tick(t, m, d, z, h1, h2, est_p, comp_p, ctrl_p, sup_p, flt_p)
         advance_dynamics(t, m, d, dyn_p)
         x1, x2, x3, x4 = x[0], x[1], x[2], x[3]
+        # the plant's acceleration at the tick's start: the integrator's first stage
+        _, _, qdd1, qdd2 = deriv(t, x1, x2, x3, x4, tau1, tau2, a)
+        finish_tick(m, d, qdd1, qdd2)
         for i in range(m.nsub):
             ts = m.t0 + (step0 + i) * m.dt
             x1, x2, x3, x4 = integ_step(deriv, ts, m.dt, x1, x2, x3, x4, tau1, tau2, a)

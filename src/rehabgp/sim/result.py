@@ -15,9 +15,13 @@ from rehabgp.sim.faults import ALARMS, CHANNELS, FAULT_KINDS
 __all__ = ["Event", "SimulationDiverged", "SimulationResult"]
 
 FORMAT = "rehabgp.simulation"
-#: version 2 added the "fault" and "alarm" log columns; a version-1 log reads them as zero
-FORMAT_VERSION = 2
+#: version 2 added the "fault" and "alarm" log columns (a version-1 log reads them as zero);
+#: version 3 the "h_true" log and sample columns (an older file reads them as its h: what the
+#: simulator then took for the truth)
+FORMAT_VERSION = 3
 _V1_COLUMNS = L.LOG_COLUMNS.index("fault")
+_V2_COLUMNS = L.LOG_COLUMNS.index("h_true1")
+_V2_SAMPLE_COLUMNS = L.SAMPLE_COLUMNS.index("h_true1")
 
 
 class Event(NamedTuple):
@@ -38,9 +42,9 @@ class SimulationResult:
 
     Attributes
     ----------
-    log : ndarray, shape (n, 22)
+    log : ndarray, shape (n, 24)
         All logged columns, named by :attr:`columns`.
-    samples : ndarray, shape (m, 11) or None
+    samples : ndarray, shape (m, 13) or None
         Integrate-and-dump window averages (``SAMPLE_COLUMNS``) when a sampler ran.
     metadata : dict
         Parameters, configuration, seed and package version of the run.
@@ -89,6 +93,19 @@ class SimulationResult:
     def h(self) -> np.ndarray:
         """True unknown dynamics at the logged instants, shape (n, 2), rad/s^2."""
         return self.log[:, L.L_H:L.L_H + 2]
+
+    @property
+    def h_true(self) -> np.ndarray:
+        """True unknown dynamics, everything the nominal model lacks, shape (n, 2), rad/s^2.
+
+        ``qdd - p(x) - M(q)^-1 tau``: the plant's own acceleration at the tick's start
+        (:attr:`rehabgp.sim.plants.Plant.last_qdd`; the analytic equations with the true
+        parameters in the compiled loop) minus what the nominal model predicts for the state
+        and the applied torque. Equals :attr:`h` up to round-off when plant and nominal model
+        agree; with a model mismatch (``true_params``) it includes the inertia and gravity
+        error. Where the plant reports no acceleration it is the scenario's h.
+        """
+        return self.log[:, L.L_HTRUE:L.L_HTRUE + 2]
 
     @property
     def h_hat(self) -> np.ndarray | None:
@@ -175,8 +192,13 @@ class SimulationResult:
 
     @property
     def sample_h(self) -> np.ndarray | None:
-        """Window means of the true h over the same ticks, shape (m, 2), rad/s^2."""
+        """Window means of the scenario's h over the same ticks, shape (m, 2), rad/s^2."""
         return self._sample_cols(L.SAMPLE_H)
+
+    @property
+    def sample_h_true(self) -> np.ndarray | None:
+        """Window means of :attr:`h_true` over the same ticks, shape (m, 2), rad/s^2."""
+        return self._sample_cols(L.SAMPLE_HTRUE)
 
     # --- typed metadata --------------------------------------------------------------------
     @property
@@ -254,12 +276,16 @@ class SimulationResult:
     def load(cls, path: str | Path) -> SimulationResult:
         """Load a file written by :meth:`save`; a corrupt or foreign file raises ValueError."""
         metadata, arrays = load_container(path, FORMAT, FORMAT_VERSION)
-        log = arrays.get("log")
+        log, samples = arrays.get("log"), arrays.get("samples")
         if log is not None and log.ndim == 2 and log.shape[1] == _V1_COLUMNS:
-            log = np.pad(log, ((0, 0), (0, len(cls.columns) - _V1_COLUMNS)))
+            log = np.pad(log, ((0, 0), (0, _V2_COLUMNS - _V1_COLUMNS)))
+        if log is not None and log.ndim == 2 and log.shape[1] == _V2_COLUMNS:
+            log = np.column_stack([log, log[:, L.L_H:L.L_H + 2]])
         if log is None or log.ndim != 2 or log.shape[1] != len(cls.columns):
             raise ValueError(f"{path}: simulation log missing or of the wrong shape")
-        return cls(log, arrays.get("samples"), metadata)
+        if samples is not None and samples.ndim == 2 and samples.shape[1] == _V2_SAMPLE_COLUMNS:
+            samples = np.column_stack([samples, samples[:, L.SAMPLE_H]])
+        return cls(log, samples, metadata)
 
     def to_csv(self, path: str | Path, columns=None) -> Path:
         """Export the log as CSV with a header row (written atomically).

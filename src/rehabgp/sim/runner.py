@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 
 import numpy as np
 
@@ -399,7 +400,7 @@ class Simulation:
         self._joint_limits, self._integrator = joint_limits, integrator
         self.n_ticks, self.control_dt, self.compiled, self.metadata = (
             n_ticks, control_dt, compiled, metadata)
-        self._status, self._wall = L.STATUS_OK, 0.0
+        self._status, self._wall, self._qdd_warned = L.STATUS_OK, 0.0, False
 
     # --- progress ------------------------------------------------------------------------
     @property
@@ -501,6 +502,13 @@ class Simulation:
             mod.py_advance_dynamics(t, m, d, p["dynamics"])
             d.x[:] = self._plant.advance(t, x, np.array(tau), nsub, dt, self._integrator.name,
                                          h_fn)
+            qdd = self._plant.last_qdd
+            if not self._qdd_warned and not np.isfinite(qdd).all():
+                self._qdd_warned = True
+                warnings.warn(f"{type(self._plant).__name__} reports no acceleration "
+                              f"(last_qdd is NaN): h_true falls back to the scenario's h",
+                              stacklevel=4)
+            mod.py_finish_tick(m, d, float(qdd[0]), float(qdd[1]))
             self._status = mod.py_check_state(m, d)
             if self._status != L.STATUS_OK:
                 return

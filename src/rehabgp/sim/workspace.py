@@ -45,7 +45,8 @@ class LoopData(NamedTuple):
 
     x: np.ndarray  #: (4,) true state
     y: np.ndarray  #: (4,) measured state
-    h: np.ndarray  #: (2,) true h at the tick
+    h: np.ndarray  #: (2,) the scenario's h at the tick
+    h_true: np.ndarray  #: (2,) h_true of the last finished tick (the oracle's source)
     tau: np.ndarray  #: (2,) applied torque
     est_out: np.ndarray  #: (4,) estimator output [h_hat, aux]
     comp_out: np.ndarray  #: (4,) compensation [c, std]
@@ -67,7 +68,8 @@ class LoopData(NamedTuple):
 def new_data(x0, states: dict, n_log: int, n_samples: int) -> LoopData:
     """A fresh workspace with the initial state and the components' initial states."""
     return LoopData(
-        x=np.array(x0, dtype=float), y=np.zeros(4), h=np.zeros(2), tau=np.zeros(2),
+        x=np.array(x0, dtype=float), y=np.zeros(4), h=np.zeros(2), h_true=np.zeros(2),
+        tau=np.zeros(2),
         est_out=np.zeros(4), comp_out=np.zeros(4), hx=np.zeros(4), row=np.zeros(LOG_SIZE),
         acc=np.zeros(SAMPLE_SIZE), count=np.zeros(1, dtype=COUNTERS),
         dyn_s=states["dynamics"], est_s=states["estimator"], comp_s=states["compensation"],
