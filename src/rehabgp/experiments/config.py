@@ -29,6 +29,7 @@ from rehabgp.estimators.sampling import FEATURES, TARGETS, IntegrateAndDump
 from rehabgp.gp import ConformalScale, UniversalKriging, make_gp
 from rehabgp.gp.sparse import GP_METHODS
 from rehabgp.gp.trend import TREND_CODES
+from rehabgp.recordings.motion import read_motion
 from rehabgp.robot import RobotParams
 from rehabgp.safety import STOP_MODES, SafetySupervisor
 from rehabgp.signals import MultiSine, design_excitation
@@ -206,6 +207,8 @@ KINDS = {
 }
 #: keys of [controller.reference] and of [robot.params] / [plant.params], from the classes
 _REFERENCE_KEYS = tuple(inspect.signature(MultiSine).parameters)
+#: keys of a recorded-motion exercise: read_motion's arguments (its duration is [control] T)
+_MOTION_KEYS = tuple(k for k in inspect.signature(read_motion).parameters if k != "duration")
 #: keys of [identification.envelope]: the designer's arguments
 _ENVELOPE_KEYS = tuple(inspect.signature(design_excitation).parameters)
 _PARAM_KEYS = tuple(RobotParams.default().to_dict())
@@ -343,7 +346,13 @@ def _check_special(where: str, cfg: dict) -> None:
                               f"made of letters, digits and _, got {name!r}")
         names.append(name)
         label = f"control.exercises.{name}"
-        _check_reference(where, label, {k: v for k, v in ex.items() if k != "name"})
+        table = {k: v for k, v in ex.items() if k != "name"}
+        if "file" in table:  # a recorded motion
+            _check_table(where, label, table, _MOTION_KEYS)
+            if "columns" not in table:
+                raise ConfigError(f"{where}: [{label}] needs columns (the two angle columns)")
+        else:
+            _check_reference(where, label, table)
     if cfg["reference"]["source"] == "emg" and cfg["controller"]["reference"] is not None:
         raise ConfigError(f"{where}: [reference] source = 'emg' derives the reference from "
                           f"EMG; remove [controller.reference]")

@@ -13,6 +13,7 @@ from __future__ import annotations
 import functools
 import importlib.util
 import math
+from pathlib import Path
 
 import numpy as np
 
@@ -25,6 +26,7 @@ from rehabgp.dynamics import make_scenario, resolve_reference
 from rehabgp.estimators import ESTIMATOR_TYPES, FiniteTimeEstimator, IntegrateAndDump, KalmanFilter
 from rehabgp.experiments.config import _PARAM_KEYS, ConfigError
 from rehabgp.gp import make_gp
+from rehabgp.recordings.motion import read_motion
 from rehabgp.robot import RobotParams
 from rehabgp.safety import SafetySupervisor
 from rehabgp.signals import MultiSine, design_excitation, paper_reference
@@ -83,8 +85,6 @@ def emg_setup(where: str, cfg: dict, seed: int):
     ``calibration_csv`` (relative to the configuration's folder), or a synthetic subject's
     trials (``T``, ``fs``, ``flexion``, ``period``, ``calibration_T``; seeded by the experiment
     seed), processed with the :class:`~rehabgp.emg.EMGPipeline` keys."""
-    from pathlib import Path
-
     from rehabgp.emg import EMGPipeline, emg_reference, read_emg_csv, synthetic_trials
     from rehabgp.emg.transformer import CSV_KEYS, SYNTHETIC_KEYS, pipeline_keys
 
@@ -237,9 +237,7 @@ def check_experiment(cfg: dict, *, allow_outside: bool = False, allow_import: bo
            k2=c["k2"], reference=reference)
     excitation = _excitation(where, cfg, reference, seed)
     exercises = {"reference": reference} if ctl["exercises"] is None else {
-        ex["name"]: _build(where, f"control.exercises.{ex['name']}", MultiSine,
-                           **{k: v for k, v in ex.items() if k != "name"})
-        for ex in ctl["exercises"]}
+        ex["name"]: _exercise(where, cfg, ex) for ex in ctl["exercises"]}
     _build(where, "control", ConfidentGPCompensation.check_confidence,
            confidence=ctl["confidence"])
     online = {k: ctl[f"online_{k}"] for k in OnlineGPCompensation.OPTIONS}
@@ -325,6 +323,17 @@ def check_experiment(cfg: dict, *, allow_outside: bool = False, allow_import: bo
     return Setup(params, true_params, cfg["plant"]["type"], dynamics, estimator, sensor,
                  reference, gp, sim_kwargs, excitation=excitation, exercises=exercises,
                  emg=emg)
+
+
+def _exercise(where: str, cfg: dict, ex: dict):
+    """One [[control.exercises]] entry: a multi-sine, or a recorded motion (``file``, relative
+    to the configuration's folder) covering [control] T."""
+    section = f"control.exercises.{ex['name']}"
+    table = {k: v for k, v in ex.items() if k != "name"}
+    if "file" not in table:
+        return _build(where, section, MultiSine, **table)
+    table["file"] = Path(cfg.get("_base_dir", ".")) / str(table["file"])
+    return _build(where, section, read_motion, duration=cfg["control"]["T"], **table)
 
 
 def _excitation(where: str, cfg: dict, reference: MultiSine, seed: int) -> MultiSine:

@@ -18,7 +18,7 @@ import numpy as np
 
 from rehabgp.recordings.spec import RecordingError, RecordingSpec
 
-__all__ = ["Table", "read_table", "resolve_format"]
+__all__ = ["Table", "read_csv_columns", "read_table", "resolve_format"]
 
 
 @dataclass
@@ -72,7 +72,7 @@ def read_table(path, spec: RecordingSpec) -> Table:
     if not path.exists():
         raise RecordingError(f"{path}: no such recording")
     fmt = resolve_format(path, spec.format)
-    reader = {"csv": _read_csv, "parquet": _read_parquet, "ros2": _read_ros2}[fmt]
+    reader = {"csv": read_csv_columns, "parquet": _read_parquet, "ros2": _read_ros2}[fmt]
     columns, rows = reader(path, spec.columns())
     return Table(columns, rows, str(path), fmt)
 
@@ -85,7 +85,13 @@ def _missing(path: Path, wanted: dict, available) -> None:
                              f"{', '.join(map(repr, available))}")
 
 
-def _read_csv(path: Path, wanted: dict) -> tuple[dict, np.ndarray]:
+def read_csv_columns(path: Path, wanted: dict) -> tuple[dict, np.ndarray]:
+    """Columns ``wanted`` (signal -> column name) of a CSV file with a header row, as float
+    arrays (NaN for an empty or non-numeric cell), and the row indices.
+
+    Raises :class:`RecordingError` for an empty file or a missing column (naming those the
+    file has).
+    """
     with open(path, newline="") as fh:
         header = next(csv.reader(fh), None)
     if not header:
