@@ -132,6 +132,34 @@ def test_generalization_tracking_targets(repro, name):
         assert ex["online"]["gp_online"]["n_admitted"] <= ex["online"]["gp_online"]["n_offered"]
 
 
+def test_oracle_is_the_best_compensation_of_every_shipped_run(repro):
+    """Issue 19: the oracle (h_true one tick late, extrapolated to the tick's middle) tracks
+    at least as well as every other compensation, on both joints of every exercise."""
+    _, metrics = repro
+    checked = 0
+    for name, m in metrics.items():
+        control = m.get("control")
+        if not control or "oracle" not in control["rms_error"]:
+            continue
+        for ex in control.get("exercises", {"reference": control}).values():
+            err = ex["rms_error"]
+            for comp, e in err.items():
+                assert np.all(np.array(err["oracle"]) <= np.array(e)), (name, comp, err)
+            checked += 1
+    assert checked == 7  # example3 and the two generalisation configurations' 3 exercises
+
+
+@pytest.mark.xfail(strict=True, reason="state features cannot represent the inertia error's "
+                   "(1 - s) qdd part of h_true: identification NRMSE against h_true 5.60 % / "
+                   "4.14 % (2.19 % / 3.84 % without that part); see docs/generalization.md")
+def test_generalization_friction_identifies_h_true(repro):
+    """Issue 19's target: with the 10 % mass mismatch, identification NRMSE against h_true
+    (everything the nominal model lacks) at most 5 % on both outputs."""
+    _, metrics = repro
+    outputs = metrics["generalization_friction"]["identification"]["outputs"]
+    assert all(o["nrmse"] <= 0.05 for o in outputs), [o["nrmse"] for o in outputs]
+
+
 @pytest.mark.parametrize("name", GENERALIZATION)
 @pytest.mark.xfail(strict=True, reason="the identified GP's own std is not calibrated on the "
                    "shipped unseen exercises (measured coverage95 of the gp runs' samples, "
