@@ -32,7 +32,7 @@ def test_compiled_sampler_equals_integrate_and_dump_of_the_log(dynamics):
               est=rg.FiniteTimeEstimator(xi0=[1.0, -1.0]))
     ticks = rg.IntegrateAndDump(50.0).window_ticks(1e-3)
     ref = integrate_and_dump(res.log[:, list(L.SAMPLE_SOURCE)], ticks)
-    assert res.samples.shape == ref.shape == (50, 11)
+    assert res.samples.shape == ref.shape == (50, L.SAMPLE_SIZE)
     mean = ~np.array(L.SAMPLE_FIRST)
     np.testing.assert_allclose(res.samples[:, mean], ref[:, mean], rtol=1e-12, atol=1e-12)
     # psi at each window's first tick
