@@ -123,7 +123,7 @@ def compose_loop(components: dict[str, Component],
     """The loop module specialised for ``components`` (kind -> component).
 
     The module has ``run_chunk`` and the Python driver's entry points ``py_tick_time``,
-    ``py_control_tick``, ``py_advance_dynamics`` and ``py_check_state`` (see
+    ``py_control_tick``, ``py_finish_tick``, ``py_advance_dynamics`` and ``py_check_state`` (see
     :mod:`rehabgp.sim.loop`). Another ``template`` (a module whose ``KERNEL_SLOTS`` maps
     ``(kind, kernel)`` to the module-level names it calls, such as the offline estimator
     driver :mod:`rehabgp.recordings.replay_template`) is specialised and cached the same way.

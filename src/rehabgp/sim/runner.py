@@ -498,7 +498,8 @@ class Simulation:
             t = mod.py_tick_time(m, d)
             x = d.x.copy()
             h1, h2 = h_fn(t, x[:2], x[2:])
-            tau = mod.py_control_tick(t, m, d, noise[k] if noisy else noise[0], h1, h2, *args)
+            *tau, fault, alarm = mod.py_control_tick(t, m, d, noise[k] if noisy else noise[0],
+                                                     h1, h2, *args)
             mod.py_advance_dynamics(t, m, d, p["dynamics"])
             d.x[:] = self._plant.advance(t, x, np.array(tau), nsub, dt, self._integrator.name,
                                          h_fn)
@@ -508,7 +509,7 @@ class Simulation:
                 warnings.warn(f"{type(self._plant).__name__} reports no acceleration "
                               f"(last_qdd is NaN): h_true falls back to the scenario's h",
                               stacklevel=4)
-            mod.py_finish_tick(m, d, float(qdd[0]), float(qdd[1]))
+            mod.py_finish_tick(m, d, float(qdd[0]), float(qdd[1]), fault, alarm)
             self._status = mod.py_check_state(m, d)
             if self._status != L.STATUS_OK:
                 return
