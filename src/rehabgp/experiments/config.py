@@ -33,6 +33,7 @@ from rehabgp.robot import RobotParams
 from rehabgp.safety import STOP_MODES, SafetySupervisor
 from rehabgp.signals import MultiSine, design_excitation
 from rehabgp.sim import Sensor, simulate
+from rehabgp.sim.myoleg import MyoLegPlant
 from rehabgp.sim.plants import METHODS
 
 __all__ = ["CONSTRUCTOR_ARGS", "DEFAULTS", "ESTIMATOR_TABLES", "EXPERIMENT_OVERRIDES",
@@ -113,7 +114,7 @@ _SCHEMA: dict[str, dict] = {
     "experiment": {"name": "experiment", "description": "", "seed": _C,
                    "tasks": ["identification"]},
     "robot": {"preset": "default", "params": None},
-    "plant": {"type": "analytic", "mass_scale": 1.0, "params": None},
+    "plant": {"type": "analytic", "mass_scale": 1.0, "params": None, "myoleg": {}},
     "dynamics": {"name": _C, "options": {}},
     "simulation": {k: _C for k in ("dt", "control_dt", "method", "q0", "qd0", "torque_limit")},
     "sensor": {k: _C for k in ("noise_q", "noise_qd", "resolution_q", "resolution_qd")},
@@ -161,7 +162,7 @@ DEFAULTS: dict[str, dict] = _defaults()
 CHOICES = {
     ("experiment", "tasks"): ("identification", "control"),
     ("robot", "preset"): ("default",),
-    ("plant", "type"): ("analytic", "mujoco"),  # what simulate(plant=...) accepts by name
+    ("plant", "type"): ("analytic", "mujoco", "myoleg"),  # what simulate(plant=...) accepts
     ("simulation", "method"): METHODS,
     ("estimator", "type"): tuple(ESTIMATOR_TYPES),
     ("estimator", "variant"): VARIANTS,
@@ -192,6 +193,7 @@ KINDS = {
     ("limits", "max_log_bytes"): "positive",
     ("robot", "params"): "table",
     ("plant", "params"): "table",
+    ("plant", "myoleg"): "table",
     ("controller", "reference"): "table",
     ("reference", "emg"): "table",
     **{("safety", k): "number or pair"
@@ -209,6 +211,10 @@ _REFERENCE_KEYS = tuple(inspect.signature(MultiSine).parameters)
 #: keys of [identification.envelope]: the designer's arguments
 _ENVELOPE_KEYS = tuple(inspect.signature(design_excitation).parameters)
 _PARAM_KEYS = tuple(RobotParams.default().to_dict())
+#: keys of [plant.myoleg]: the MyoLeg plant's options (its activations come from [reference]
+#: source = "emg"); the module imports neither MuJoCo nor myo-sim until a plant is built
+MYOLEG_KEYS = tuple(k for k in inspect.signature(MyoLegPlant).parameters
+                    if k not in ("params", "activations"))
 
 
 def _kind(value) -> str:
@@ -313,6 +319,10 @@ def _check_special(where: str, cfg: dict) -> None:
                           f"got {frac!r}")
     for section in ("robot", "plant"):
         _check_table(where, f"{section}.params", cfg[section]["params"], _PARAM_KEYS)
+    _check_table(where, "plant.myoleg", cfg["plant"]["myoleg"], MYOLEG_KEYS)
+    if cfg["plant"]["myoleg"] and cfg["plant"]["type"] != "myoleg":
+        raise ConfigError(f"{where}: [plant.myoleg] is for [plant] type = 'myoleg', got "
+                          f"{cfg['plant']['type']!r}")
     ident, ctl = cfg["identification"], cfg["control"]
     for name, ref in (("controller.reference", cfg["controller"]["reference"]),
                       ("identification.reference", ident["reference"])):

@@ -165,6 +165,27 @@ def _dynamics(where: str, cfg: dict, true_params: RobotParams, allow_outside: bo
     return h
 
 
+def _plant(where: str, cfg: dict, true_params: RobotParams, emg):
+    """The plant of ``[plant] type``: its name, or the :class:`~rehabgp.sim.myoleg.MyoLegPlant`
+    built once from ``[plant.myoleg]`` (the robot's links are the true parameters) and shared
+    by the experiment's runs; ``muscles = "emg"`` takes the EMG front end's activations."""
+    kind = cfg["plant"]["type"]
+    if kind != "myoleg":
+        return kind
+    from rehabgp.sim.myoleg import MyoLegPlant
+
+    opts = dict(cfg["plant"]["myoleg"])
+    if opts.get("muscles") == "emg":
+        if emg is None:
+            raise ConfigError(f"{where}: [plant.myoleg] muscles = 'emg' needs [reference] "
+                              f"source = 'emg' (the EMG front end's activations)")
+        every = max(1, round(emg.fs / 1000.0))
+        opts["activations"] = (emg.t[::every], emg.activation[::every, 0],
+                               emg.activation[::every, 1])
+    return _build(where, "plant.myoleg", MyoLegPlant, {k: k for k in opts}, params=true_params,
+                  **opts)
+
+
 def _names(section_T: str) -> dict:
     return {"T": f"[{section_T}] T", "dt": "[simulation] dt",
             "control_dt": "[simulation] control_dt", "kd": "[estimator] kd",
@@ -210,6 +231,10 @@ def check_experiment(cfg: dict, *, allow_outside: bool = False, allow_import: bo
     if cfg["plant"]["type"] == "mujoco" and importlib.util.find_spec("mujoco") is None:
         raise ConfigError(f"{where}: [plant] type = 'mujoco' needs the mujoco package "
                           f"(pip install 'rehabgp[mujoco]')")
+    if cfg["plant"]["type"] == "myoleg" and any(
+            importlib.util.find_spec(m) is None for m in ("mujoco", "myo_sim")):
+        raise ConfigError(f"{where}: [plant] type = 'myoleg' needs the mujoco and myo-sim "
+                          f"packages (pip install 'rehabgp[myoleg]')")
 
     limits = JointLimits()
     for key in ("q0", "qd0"):
@@ -306,6 +331,7 @@ def check_experiment(cfg: dict, *, allow_outside: bool = False, allow_import: bo
         _check_segments(where, ctl, ident["sample_rate"], control_dt)
 
     dynamics = _dynamics(where, cfg, true_params, allow_outside, allow_import, emg)
+    plant = _plant(where, cfg, true_params, emg)
     safety = cfg["safety"]
     supervisor = None
     if safety["enabled"]:
@@ -320,9 +346,9 @@ def check_experiment(cfg: dict, *, allow_outside: bool = False, allow_import: bo
     sim_kwargs = dict(dt=sim["dt"], control_dt=control_dt, method=sim["method"],
                       q0=sim["q0"], qd0=sim["qd0"], torque_limit=sim["torque_limit"],
                       supervisor=supervisor,
-                      params=params, true_params=true_params, plant=cfg["plant"]["type"],
+                      params=params, true_params=true_params, plant=plant,
                       dynamics=dynamics, sensor=sensor, seed=seed)
-    return Setup(params, true_params, cfg["plant"]["type"], dynamics, estimator, sensor,
+    return Setup(params, true_params, plant, dynamics, estimator, sensor,
                  reference, gp, sim_kwargs, excitation=excitation, exercises=exercises,
                  emg=emg)
 

@@ -44,9 +44,14 @@ def _resolve_plant(plant, true_params: RobotParams) -> Plant:
         from rehabgp.sim.mujoco_plant import MujocoPlant
 
         return MujocoPlant(true_params)
+    if plant == "myoleg":
+        from rehabgp.sim.myoleg import MyoLegPlant
+
+        return MyoLegPlant(true_params)
     if isinstance(plant, Plant):
         return plant
-    raise TypeError(f"plant must be 'analytic', 'mujoco' or a Plant, got {describe(plant)}")
+    raise TypeError(f"plant must be 'analytic', 'mujoco', 'myoleg' or a Plant, got "
+                    f"{describe(plant)}")
 
 
 def _checked_h(h):
@@ -131,8 +136,10 @@ def simulate(
         Nominal model known to the controller and estimator (default preset when omitted).
     true_params : RobotParams, optional
         Parameters of the true plant (model mismatch); ``params`` when omitted.
-    plant : {"analytic", "mujoco"} or Plant, optional
-        The plant that is integrated; the analytic plant by default.
+    plant : {"analytic", "mujoco", "myoleg"} or Plant, optional
+        The plant that is integrated; the analytic plant by default ("myoleg": a
+        :class:`~rehabgp.sim.myoleg.MyoLegPlant` with its defaults and ``true_params`` as the
+        robot's links).
     dynamics : str, Dynamics or callable
         Unknown dynamics h: a scenario name (``rehabgp.dynamics.SCENARIOS``), a
         ``"module:function"`` reference, a :class:`~rehabgp.sim.components.Dynamics`
