@@ -303,13 +303,14 @@ def build_parser() -> argparse.ArgumentParser:
         "generalization (identification on a designed excitation, control on unseen "
         "exercises: generalization_friction and generalization_human_force), all (these) or "
         "patient "
-        "(a spastic knee following an EMG-derived reference, supervisor active). Writes "
+        "(a spastic knee following an EMG-derived reference, supervisor active) or myoleg "
+        "(MyoSuite's musculoskeletal leg as the patient; the myoleg extra). Writes "
         "DIR/<configuration>/ with metrics.json, timing.json, the data (npz) and PNG figures, "
         "and prints a summary table.",
     )
     # the names of rehabgp.experiments.runner.REPRODUCTIONS (a test checks they agree)
     rep.add_argument("example", choices=("example1", "example2", "example3", "generalization",
-                                         "patient", "all"),
+                                         "patient", "myoleg", "all"),
                      help="which reproduction to run")
     rep.add_argument("--workers", type=int, default=None, metavar="N",
                      help="run the configurations on N processes at once (default: one per "

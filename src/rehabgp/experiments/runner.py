@@ -41,6 +41,8 @@ REPRODUCTIONS = {
     "generalization": ("generalization_friction", "generalization_human_force"),
     # a spastic knee following an EMG-derived reference, supervisor active (issue 12)
     "patient": ("patient",),
+    # MyoSuite's musculoskeletal leg as the patient (issue 19; the myoleg extra)
+    "myoleg": ("myoleg",),
 }
 #: every shipped configuration
 EXAMPLES = tuple(c for configs in REPRODUCTIONS.values() for c in configs)

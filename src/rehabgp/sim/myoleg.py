@@ -80,9 +80,6 @@ _MISSING = ("the MyoLeg plant needs the myo-sim package (MyoSuite's models); ins
             "'myoleg' extra: pip install 'rehabgp[myoleg]'")
 #: a muscle whose moment arm is below this on every kept degree of freedom spans none (m)
 _ZERO_ARM = 1e-9
-#: mass and inertia of a body emptied by segments = "robot" that still has degrees of freedom
-#: (the patella): small against the robot's links, large enough for a regular mass matrix
-_TINY_MASS, _TINY_INERTIA, _TINY_ARMATURE = 1e-6, 1e-9, 1e-6
 
 
 def _import_myo_sim():
@@ -170,7 +167,8 @@ def _set_inertial(body, mass: float, com, tensor) -> None:
     body.iquat = np.array([1.0, 0, 0, 0])
     body.inertia = np.zeros(3)
     body.fullinertia = np.array([tensor[0, 0], tensor[1, 1], tensor[2, 2], tensor[0, 1],
-                                 tensor[0, 2], tensor[1, 2]])
+                                 tensor[0, 2], tensor[1, 2]]) if mass > 0 else \
+        np.r_[np.nan, np.zeros(5)]  # MuJoCo's "not given": a massless welded body
 
 
 def _add_link(mj, body, link_mass: float, lc: float, inertia: float, axis, normal,
@@ -271,10 +269,13 @@ def build_myoleg_model(params: RobotParams | None = None, *, posture: str = "sea
             _hold(mj, spec, spec.body(body), angles_r, None)
         spec.option.disableflags |= mj.mjtDisableBit.mjDSBL_CONTACT
     else:
+        # pinned as stiffly as the model's own knee couplings (their solref and solimp)
+        coupling = spec.equality("knee_angle_translation2_constraint_r")
         for joint, angle in {**angles_r, **{k[:-2] + "_l": v for k, v in angles_r.items()},
                              "hip_flexion_l": 0.0, "knee_angle_l": 0.0}.items():
-            spec.add_equality(type=mj.mjtEq.mjEQ_JOINT, name1=joint,
-                              data=np.r_[angle, np.zeros(11)])
+            spec.add_equality(type=mj.mjtEq.mjEQ_JOINT, name1=joint, name=f"pin_{joint}",
+                              data=np.r_[angle, np.zeros(11)], solref=coupling.solref,
+                              solimp=coupling.solimp)
 
     femur, tibia = spec.body("femur_r"), spec.body("tibia_r")
     knee_pos = np.asarray(tibia.pos, float)
@@ -285,11 +286,23 @@ def build_myoleg_model(params: RobotParams | None = None, *, posture: str = "sea
     _add_link(mj, femur, params.m1, params.lc1, params.I1, knee_pos, hip_axis, own)
     _add_link(mj, tibia, params.m2, params.lc2, params.I2, ankle_pos, knee_axis, own)
     if not own:
-        for name in ("patella_r", "talus_r", "calcn_r", "toes_r"):
-            _set_inertial(spec.body(name), _TINY_MASS, (0, 0, 0), _TINY_INERTIA * np.eye(3))
+        if muscles:
+            raise ValueError("segments = 'robot' is the analytic plant's rigid-body system, "
+                             "without muscles; give muscles = 'none'")
+        # a pure hinge knee: the coupled tibial and patellar joints and their constraints go
+        # (the patella with them), the foot is massless; no damping, armature or limits
+        for eq in list(spec.equalities):
+            spec.delete(eq)
+        for name in ("knee_angle_translation2_r", "knee_angle_translation1_r",
+                     "knee_angle_rotation2_r", "knee_angle_rotation3_r"):
+            spec.delete(spec.joint(name))
+        spec.delete(spec.body("patella_r"))
+        for name in ("talus_r", "calcn_r", "toes_r"):
+            _set_inertial(spec.body(name), 0.0, (0, 0, 0), np.zeros((3, 3)))
         for j in spec.joints:
             j.damping = np.zeros_like(np.atleast_1d(j.damping))
-            j.armature = 0.0 if j.name in ("hip_flexion_r", "knee_angle_r") else _TINY_ARMATURE
+            j.armature = 0.0
+            j.limited = mj.mjtLimited.mjLIMITED_FALSE
     if not muscles:
         for act in list(spec.actuators):
             spec.delete(act)
@@ -378,6 +391,9 @@ def _layout(mj, model) -> dict:
     data = mj.MjData(model)
     data.qpos[:] = model.qpos0
     _couple(model, data, couplings, knee.qposadr[0], knee.dofadr[0])
+    for e in range(model.neq):  # the unreduced model's pinned joints at their angles
+        if model.eq(e).name.startswith("pin_"):
+            data.qpos[model.jnt_qposadr[model.eq_obj1id[e]]] = model.eq_data[e][0]
     mj.mj_kinematics(model, data)
     # the sagittal plane: the pelvis's upright frame (before the posture's pitch)
     upright = np.array([[0.0, 0.0, -1.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
@@ -391,7 +407,9 @@ def _layout(mj, model) -> dict:
     shank = math.atan2(*(a - k)[::-1])
     c2 = math.remainder(shank - thigh, 2 * math.pi)
     names = {model.actuator(i).name: i for i in range(model.nu)}
-    return {"hip": int(hip.id), "knee": int(knee.id),
+    pinned = [(int(model.jnt_qposadr[model.eq_obj1id[e]]), float(model.eq_data[e][0]))
+              for e in range(model.neq) if model.eq(e).name.startswith("pin_")]
+    return {"pinned": pinned, "hip": int(hip.id), "knee": int(knee.id),
             "hip_qpos": int(hip.qposadr[0]), "knee_qpos": int(knee.qposadr[0]),
             "hip_dof": int(hip.dofadr[0]), "knee_dof": int(knee.dofadr[0]),
             "motors": (names["robot_hip"], names["robot_knee"]),
@@ -495,7 +513,6 @@ class MyoLegPlant(Plant):
         r = self.reflex
         self._reflex_c = None if r is None else np.array(
             [r.gain, r.threshold, r.stretch_gain, r.stretch_ref])
-        self.last_qdd = np.full(2, np.nan)
         self._start = self._end = None
         self._buffer: list = []
 
@@ -526,6 +543,8 @@ class MyoLegPlant(Plant):
         d.qpos[lay["hip_qpos"]], d.qpos[lay["knee_qpos"]] = q
         d.qvel[lay["hip_dof"]], d.qvel[lay["knee_dof"]] = qd
         _couple(m, d, lay["coupled"], lay["knee_qpos"], lay["knee_dof"])
+        for adr, angle in lay["pinned"]:
+            d.qpos[adr] = angle
         self._buffer = []
         self._start = self._end = None
 
