@@ -603,7 +603,7 @@ class MyoLegPlant(Plant):
             else:
                 self.reset(x)
         self._start = (t, x.copy(), d.qpos.copy(), d.qvel.copy(), d.act.copy(),
-                       list(self._buffer))
+                       list(self._buffer), d.qacc_warmstart.copy())
         d.time = t
         self._excite(t, x, n_steps * dt)
         motors = lay["motors"]
@@ -623,7 +623,7 @@ class MyoLegPlant(Plant):
                 mj.mj_step(m, d, n_steps - 1)
         self.last_qdd = np.array([qacc[lay["hip_dof"]], -qacc[lay["knee_dof"]]])
         out = self.state()
-        self._end = (t + n_steps * dt, out.copy(), None, None, None, None)
+        self._end = (t + n_steps * dt, out.copy())
         return out
 
     @staticmethod
@@ -635,6 +635,7 @@ class MyoLegPlant(Plant):
         d = self.data
         d.qpos[:], d.qvel[:], d.act[:] = snap[2], snap[3], snap[4]
         self._buffer = list(snap[5])
+        d.qacc_warmstart[:] = snap[6]  # the solver's warm start: the same bits as before
 
     def to_dict(self) -> dict:
         """JSON-serialisable description: type, robot parameters, options and versions."""
