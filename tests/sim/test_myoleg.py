@@ -224,6 +224,8 @@ l1 = 0.4044
 l2 = 0.4001
 [plant]
 type = "myoleg"
+[dynamics]
+name = "zero"
 [plant.params]
 m1 = 2.0
 m2 = 1.5
