@@ -13,8 +13,10 @@ Two measurements, each side by side in the same run:
   shared: the CPU time is what one core spent), target 90 s wall on 2 cores. Run it once
   before timing: the first run compiles the loops (numba caches them on disk).
 
-Usage: ``python benchmarks/bench_myoleg.py [--skip-pipeline]``. The last line is
-``myoleg_steps_per_second=<...> myoleg_pipeline_wall_seconds=<...>
+With ``--accuracy`` it first measures what the choices cost (:func:`accuracy`), with
+``--variants`` the identification on legs, postures and patients not shipped (:func:`variants`).
+Usage: ``python benchmarks/bench_myoleg.py [--skip-pipeline] [--accuracy] [--variants]``.
+The last line is ``myoleg_steps_per_second=<...> myoleg_pipeline_wall_seconds=<...>
 analytic_pipeline_wall_seconds=<...>``. Needs the ``myoleg`` extra.
 """
 
@@ -30,7 +32,7 @@ os.environ.setdefault("NUMBA_NUM_THREADS", "1")
 
 import mujoco
 
-from rehabgp.experiments.config import load_config, validate_config
+from rehabgp.experiments.config import read_toml, validate_config
 from rehabgp.experiments.pipeline import build_setup, run_control, run_identification
 from rehabgp.experiments.runner import example_config_path
 from rehabgp.sim.mujoco_plant import MujocoPlant
@@ -64,8 +66,11 @@ def pipeline(cfg: dict) -> tuple[float, float, dict]:
 
 
 def variant(base: dict, plant: str) -> dict:
-    raw = copy.deepcopy({k: v for k, v in base.items() if not k.startswith("_")})
+    """The shipped configuration (raw TOML) with the four compensations and its three
+    multi-sine exercises, on ``plant``."""
+    raw = copy.deepcopy(base)
     raw["control"]["compensations"] = COMPENSATIONS
+    raw["control"]["exercises"] = [e for e in raw["control"]["exercises"] if "file" not in e]
     if plant != "myoleg":  # the nominal robot itself: the same loop, no leg
         raw["plant"] = {"type": plant}
         if plant == "mujoco":
@@ -73,10 +78,99 @@ def variant(base: dict, plant: str) -> dict:
     return validate_config(raw)
 
 
+def accuracy(T: float = 10.0) -> None:
+    """What the physics step, the integrator and the reduction cost: the same closed loop
+    (the shipped configuration's controller, nominal model and designed excitation, no noise)
+    on each variant, its h_true and q against the reference (the shipped reduced model at
+    dt = 1e-4), RMS over the run, relative to the reference h_true's standard deviation."""
+    import numpy as np
+
+    import rehabgp as rg
+    from rehabgp.experiments.config import load_config
+
+    cfg = load_config(example_config_path("myoleg"))
+    setup = build_setup(cfg)
+    ctrl = rg.FeedbackLinearization(30.0, 10.0, reference=setup.excitation)
+    robot = setup.true_params
+
+    def run(plant, dt):
+        return rg.simulate(T, dt, control_dt=1e-3, params=setup.params, plant=plant,
+                           controller=ctrl, q0=cfg["simulation"]["q0"], log_every=1)
+
+    wall = time.perf_counter()
+    ref = run(MyoLegPlant(robot), 1e-4)
+    ref_wall = time.perf_counter() - wall
+    scale = ref.h_true.std(axis=0)
+    print(f"\naccuracy over {T:g} s of the designed excitation (reference: shipped model, "
+          f"implicitfast, dt = 1e-4, {ref_wall:.1f} s wall; h_true std "
+          f"{scale[0]:.2f} / {scale[1]:.2f} rad/s^2)")
+    print(f"{'variant':52s}{'h_true diff [% std]':>22s}{'q diff [mrad]':>16s}{'wall s':>8s}")
+    for name, plant, dt in (
+            ("dt = 2e-4", MyoLegPlant(robot), 2e-4),
+            ("dt = 5e-4", MyoLegPlant(robot), 5e-4),
+            ("dt = 1e-3 (shipped)", MyoLegPlant(robot), 1e-3),
+            ("dt = 1e-3, Euler (implicit damping only)", MyoLegPlant(robot, integrator="euler"),
+             1e-3),
+            ("unreduced bilateral model, dt = 1e-4", MyoLegPlant(robot, reduced=False), 1e-4),
+            ("unreduced bilateral model, dt = 1e-3", MyoLegPlant(robot, reduced=False), 1e-3)):
+        wall = time.perf_counter()
+        res = run(plant, dt)
+        wall = time.perf_counter() - wall
+        dh = 100 * np.sqrt(np.mean((res.h_true - ref.h_true) ** 2, axis=0)) / scale
+        dq = 1e3 * np.sqrt(np.mean((res.q - ref.q) ** 2, axis=0))
+        print(f"{name:52s}{dh[0]:11.2f}{dh[1]:11.2f}{dq[0]:8.3f}{dq[1]:8.3f}{wall:8.1f}")
+
+
+#: legs, postures and patients not in the repository's configurations: (name, change of the
+#: shipped configuration's raw TOML)
+VARIANTS = (
+    ("shipped (seated, passive)", {}),
+    ("supine, hip flexed 29 deg", {"plant.myoleg": {"posture": "supine"}, "centre": [0.5, -1.0]}),
+    ("seated, hip adducted 0.15, rotated 0.1, ankle 0.2 rad",
+     {"plant.myoleg": {"held": {"hip_adduction": 0.15, "hip_rotation": 0.1,
+                                "ankle_angle": 0.2}}}),
+    ("seated, muscles 1.5x stronger (stiffer passive)", {"plant.myoleg": {"muscle_scale": 1.5}}),
+    ("seated, robot links 2x heavier", {"plant.params": {"m1": 4.0, "m2": 3.0, "I1": 0.06,
+                                                         "I2": 0.046}}),
+    ("seated, spastic: stretch reflex of the extensors", {"plant.myoleg": {"muscles": "reflex"}}),
+)
+
+
+def variants() -> None:
+    """Identification NRMSE against h_true on each of :data:`VARIANTS` (the shipped
+    identification otherwise)."""
+    base = read_toml(example_config_path("myoleg"))
+    print(f"\n{'identification on':56s}{'NRMSE h1 [%]':>14s}{'h2 [%]':>8s}{'cov95':>12s}")
+    for name, change in VARIANTS:
+        raw = copy.deepcopy(base)
+        raw["experiment"]["tasks"] = ["identification"]
+        for key, value in change.items():
+            if key == "centre":
+                raw["identification"]["envelope"]["centre"] = value
+                raw["simulation"]["q0"] = value
+            else:
+                section, sub = key.split(".")
+                raw[section][sub] = {**raw[section][sub], **value}
+        cfg = validate_config(raw, base_dir=example_config_path("myoleg").parent)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            out = run_identification(cfg).metrics["identification"]["outputs"]
+        print(f"{name:56s}{100 * out[0]['nrmse']:10.2f}{100 * out[1]['nrmse']:10.2f}"
+              f"{out[0]['coverage95']:8.2f}{out[1]['coverage95']:6.2f}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--skip-pipeline", action="store_true")
+    ap.add_argument("--accuracy", action="store_true",
+                    help="also measure what the step, the integrator and the reduction cost")
+    ap.add_argument("--variants", action="store_true",
+                    help="also identify on legs, postures and patients not shipped")
     args = ap.parse_args()
+    if args.accuracy:
+        accuracy()
+    if args.variants:
+        variants()
     print(f"load average before: {os.getloadavg()[0]:.2f} (1 min)")
     shipped = MyoLegPlant()
     rows = [("MyoLeg as shipped, dt = 1e-3", shipped.model, 1e-3),
@@ -92,7 +186,7 @@ def main() -> None:
         print(f"{name:66s}{rates[name]:12.0f}")
     line = f"myoleg_steps_per_second={rates[rows[0][0]]:.0f}"
     if not args.skip_pipeline:
-        base = load_config(example_config_path("myoleg"))
+        base = read_toml(example_config_path("myoleg"))
         print("\npipeline: 40 s identification + 3 exercises x 10 s x "
               f"{len(COMPENSATIONS)} compensations ({', '.join(COMPENSATIONS)})")
         print(f"{'plant':12s}{'wall s':>9s}{'cpu s':>9s}{'NRMSE h1, h2 [%]':>20s}")
