@@ -195,8 +195,10 @@ def main() -> None:
             # the compiled loops come from the disk cache (run once before timing)
             wall, cpu, m = pipeline(variant(base, plant))
             walls[plant] = wall
-            nrmse = [100 * o["nrmse"] for o in m["identification"]]
-            print(f"{plant:12s}{wall:9.1f}{cpu:9.1f}{nrmse[0]:10.2f}{nrmse[1]:10.2f}")
+            # the baselines simulate the nominal robot itself: their h_true is round-off
+            nrmse = "".join(f"{100 * o['nrmse']:10.2f}" for o in m["identification"]) \
+                if plant == "myoleg" else f"{'n/a':>10s}{'n/a':>10s}"
+            print(f"{plant:12s}{wall:9.1f}{cpu:9.1f}{nrmse}")
         line += (f" myoleg_pipeline_wall_seconds={walls['myoleg']:.1f}"
                  f" analytic_pipeline_wall_seconds={walls['analytic']:.1f}")
     print(f"load average after: {os.getloadavg()[0]:.2f} (1 min)")
