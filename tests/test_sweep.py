@@ -170,3 +170,16 @@ def test_dask_local_cluster_gives_the_serial_table(serial_out, tmp_path):
     assert strip_wall(read_rows(tmp_path / "d")) == strip_wall(read_rows(out))
     meta = json.loads((tmp_path / "d" / "sweep.json").read_text())
     assert len(meta["runs"]) == 4
+
+
+def test_a_base_file_with_optional_keys_is_taken_as_written(tmp_path):
+    """A shipped configuration as [sweep] base: its optional keys (None when validated) must
+    not reach the second validation of each run."""
+    from rehabgp.experiments.runner import example_config_path
+    from rehabgp.sweep.core import _build_runs, load_sweep
+
+    path = write(tmp_path, f'[sweep]\nbase = "{example_config_path("generalization_friction")}"'
+                           '\n[grid]\n"plant.mass_scale" = [1.0, 1.2]\n')
+    runs = _build_runs(load_sweep(path), {})
+    assert [r.cfg["plant"]["mass_scale"] for r in runs] == [1.0, 1.2]
+    assert runs[0].cfg["control"]["exercises"][0]["name"] == "inside"

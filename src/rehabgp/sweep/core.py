@@ -24,7 +24,7 @@ from rehabgp._outputs import _Lock, _write_manifest, check_output, read_manifest
 from rehabgp._parallel import process_map
 from rehabgp.estimators import ESTIMATOR_TYPES
 from rehabgp.estimators._common import observed_convergence_time
-from rehabgp.experiments.config import ConfigError, load_config, validate_config
+from rehabgp.experiments.config import ConfigError, load_config, read_toml, validate_config
 from rehabgp.robot import RobotParams
 
 __all__ = ["BACKENDS", "MAX_RUNS", "SweepError", "SweepPlan", "execute_run", "load_sweep",
@@ -220,8 +220,11 @@ def _build_runs(spec: SweepSpec, limits: dict) -> list[Run]:
 
     base: dict = {}
     if spec.sweep["base"]:
-        base_cfg = load_config(spec.base_dir / spec.sweep["base"])
-        base = {k: v for k, v in base_cfg.items() if not k.startswith("_")}
+        path = spec.base_dir / spec.sweep["base"]
+        load_config(path)  # an invalid base file fails here, naming itself
+        # its tables as written: the validated form holds None for the optional keys, which a
+        # second validation refuses
+        base = read_toml(path)
     for section, values in spec.base.items():
         if not isinstance(values, dict):
             _fail(spec.where, f"[base.{section}] must be a table")
