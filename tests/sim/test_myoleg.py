@@ -213,6 +213,13 @@ def test_configuration_errors_name_the_key():
         check_experiment(cfg)
     setup = check_experiment(validate_config({"plant": {"type": "myoleg"}}))
     assert isinstance(setup.plant, MyoLegPlant) and setup.sim_kwargs["plant"] is setup.plant
+    # the EMG front end's activations (1 kHz) become the plant's excitations
+    setup = check_experiment(validate_config({"plant": {"type": "myoleg",
+                                                        "myoleg": {"muscles": "emg"}},
+                                              "reference": {"source": "emg"}}))
+    table = setup.plant._table
+    np.testing.assert_allclose(table[:, 1], setup.emg.activation[::round(setup.emg.fs / 1e3), 0])
+    assert table[:, 2].max() > 0.1
 
 
 TOML = """
