@@ -53,6 +53,7 @@ import numpy as np
 
 from rehabgp._validation import as_array, check_choice, check_real, describe
 from rehabgp.dynamics.patient_kernels import reflex_torque, table_value
+from rehabgp.robot.kernels import mass_times
 from rehabgp.robot.mjcf import import_mujoco
 from rehabgp.robot.params import RobotParams
 from rehabgp.sim.plants import Plant
@@ -515,6 +516,7 @@ class MyoLegPlant(Plant):
             [r.gain, r.threshold, r.stretch_gain, r.stretch_ref])
         self._start = self._end = None
         self._buffer: list = []
+        self._packed = self.params.packed()
 
     def __repr__(self) -> str:
         opts = ", ".join(f"{k}={v!r}" for k, v in self.options.items())
@@ -587,14 +589,18 @@ class MyoLegPlant(Plant):
         scenario's torques are applied as they are), evaluated once per call at its start.
         ``method`` is ignored (the plant's own :attr:`integrator` steps it).
         """
-        from rehabgp.robot import kernels as K
-
-        t = check_real("t", t)
-        x = as_array("x", x, shape=(4,))
-        tau = as_array("tau", tau, shape=(2,))
+        t, dt = float(t), float(dt)
+        x, tau = np.asarray(x, dtype=float), np.asarray(tau, dtype=float)
+        # the checks of the boundary, cheaply first: this runs once per control tick
+        if x.shape != (4,) or tau.shape != (2,) or not (
+                math.isfinite(t) and dt > 0 and math.isfinite(dt)
+                and np.isfinite(x).all() and np.isfinite(tau).all()):
+            check_real("t", t)
+            check_real("dt", dt, low=0.0, low_inclusive=False)
+            as_array("x", x, shape=(4,))
+            as_array("tau", tau, shape=(2,))
         if not isinstance(n_steps, int | np.integer) or n_steps < 1:
             raise ValueError(f"n_steps must be an integer >= 1, got {n_steps!r}")
-        dt = check_real("dt", dt, low=0.0, low_inclusive=False)
         mj, m, d, lay = self._mujoco, self.model, self.data, self.layout
         m.opt.timestep = dt
         if not self._continues(self._end, t, x):
@@ -610,7 +616,7 @@ class MyoLegPlant(Plant):
         d.ctrl[motors[0]], d.ctrl[motors[1]] = tau
         if h is not None:
             hh = np.asarray(h(t, x[:2], x[2:]), float)
-            extra = K.mass_times(self.params.packed(), x[1], hh[0], hh[1])
+            extra = mass_times(self._packed, x[1], hh[0], hh[1])
             d.qfrc_applied[lay["hip_dof"]], d.qfrc_applied[lay["knee_dof"]] = extra[0], -extra[1]
         if self.integrator == "rk4":
             mj.mj_forward(m, d)
