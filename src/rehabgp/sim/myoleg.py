@@ -47,6 +47,7 @@ MuJoCo and myo-sim are optional (the ``myoleg`` extra); they are imported only w
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Mapping
 
 import numpy as np
@@ -81,6 +82,11 @@ _MISSING = ("the MyoLeg plant needs the myo-sim package (MyoSuite's models); ins
             "'myoleg' extra: pip install 'rehabgp[myoleg]'")
 #: a muscle whose moment arm is below this on every kept degree of freedom spans none (m)
 _ZERO_ARM = 1e-9
+#: the model's upright pelvis (OpenSim axes: x forward, y up, z right) in the world: its
+#: Euler angles rotate it 90 deg about x then 90 deg about z (up to 0.05 deg): pelvis
+#: x -> world -y, y -> world z, z -> world -x (columns); the posture pitches it about its z,
+#: and SPEC's plane is this frame's x-y plane
+_UPRIGHT = np.array([[0.0, 0.0, -1.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
 
 
 def _import_myo_sim():
@@ -247,19 +253,14 @@ def build_myoleg_model(params: RobotParams | None = None, *, posture: str = "sea
         angles[key] = check_real(f"held.{key}", value)
     angles_r = {f"{k}_r": v for k, v in angles.items()}
 
-    import warnings
     with warnings.catch_warnings():  # myo-sim's own notice about attaching with no prefix
         warnings.simplefilter("ignore", UserWarning)
         spec = myo_sim.FRAGMENT_SPEC_BUILDERS["myolegs"]()
     for sensor in list(spec.sensors):
         spec.delete(sensor)
     pelvis = spec.body("pelvis")
-    # the model's upright pelvis (OpenSim axes: x forward, y up, z right) is its world frame
-    # rotated by 90 deg about x then 90 deg about z (its Euler angles, up to 0.05 deg):
-    # pelvis x -> world -y, y -> world z, z -> world -x; the posture pitches it about its z
-    upright = np.array([[0.0, 0.0, -1.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
     q_up = np.zeros(4)
-    mj.mju_mat2Quat(q_up, upright.ravel())
+    mj.mju_mat2Quat(q_up, _UPRIGHT.ravel())
     pelvis.alt.type = mj.mjtOrientation.mjORIENTATION_QUAT
     pelvis.quat = _qmul(mj, q_up, _quat(mj, (0, 0, 1), POSTURES[posture]))
 
@@ -397,10 +398,8 @@ def _layout(mj, model) -> dict:
             data.qpos[model.jnt_qposadr[model.eq_obj1id[e]]] = model.eq_data[e][0]
     mj.mj_kinematics(model, data)
     # the sagittal plane: the pelvis's upright frame (before the posture's pitch)
-    upright = np.array([[0.0, 0.0, -1.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
-
     def planar(body):
-        p = upright.T @ data.xpos[model.body(body).id]
+        p = _UPRIGHT.T @ data.xpos[model.body(body).id]
         return p[:2]
 
     h, k, a = planar("femur_r"), planar("tibia_r"), planar("talus_r")
