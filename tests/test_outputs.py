@@ -186,6 +186,7 @@ def test_leftovers_of_a_killed_run_are_removed_by_the_next(tmp_path):
     stale = tmp_path / ".run.tmp-abcd1234"
     stale.mkdir()
     (stale / "result.npz").write_bytes(b"partial")
+    (stale / ".rehabgp-staging").write_text("rehabgp")  # the mark of rehabgp's own
     other = tmp_path / ".run.tmp-notmine"
     other.mkdir()  # not rehabgp's pattern (7 characters): kept
     assert main(["simulate", *FAST, "--out", str(out)]) == 0

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-__all__ = ["OutputError", "UserCodeError"]
+__all__ = ["Interrupted", "OutputError", "UserCodeError"]
 
 
 class UserCodeError(ValueError):
@@ -27,3 +27,10 @@ class OutputError(ValueError):
     """An output folder cannot be used: not a folder, not writable, already holding a run
     (without ``force``), holding a file rehabgp did not write where an output goes, or locked
     by another run."""
+
+
+class Interrupted(KeyboardInterrupt):
+    """Ctrl-C or SIGTERM, with what it left in ``--out`` (the message; exit code 130).
+
+    A plain ``KeyboardInterrupt`` means that ``--out`` was not changed.
+    """

@@ -208,12 +208,19 @@ def check_npz_members(path: str | Path, max_bytes: int = MAX_LOAD_BYTES) -> dict
 
     Returns ``{member: (shape, dtype)}``. Raises :class:`FormatError` naming the file and the
     member if a header is malformed, declares an object array, declares more data than the
-    member holds, or if the declared arrays together exceed ``max_bytes``.
+    member holds, or if the members (any name) together inflate to more than ``max_bytes``.
     """
     path = Path(path)
     found, total = {}, 0
     with zipfile.ZipFile(path) as zf:
         for info in zf.infolist():
+            # every member counts by its declared uncompressed size, whatever its name: np.load
+            # inflates a member not named .npy whole when it is read
+            total += info.file_size
+            if total > max_bytes:
+                raise FormatError(
+                    f"{path}: member {info.filename!r} inflates to {_size(info.file_size)}; "
+                    f"the members of this file exceed the limit of {_size(max_bytes)}")
             if not info.filename.endswith(".npy"):
                 continue
             with zf.open(info) as fh:
@@ -235,12 +242,6 @@ def check_npz_members(path: str | Path, max_bytes: int = MAX_LOAD_BYTES) -> dict
                     f"{path}: member {info.filename!r} declares shape {shape} of {dtype} "
                     f"({_size(nbytes)}) but holds only {_size(info.file_size)}: truncated or "
                     f"forged")
-            total += nbytes
-            if total > max_bytes:
-                raise FormatError(
-                    f"{path}: member {info.filename!r} declares shape {shape} of {dtype} "
-                    f"({_size(nbytes)}); the arrays of this file exceed the limit of "
-                    f"{_size(max_bytes)}")
             found[info.filename[:-4]] = (shape, dtype)
     return found
 

@@ -1,11 +1,19 @@
 """Output folders that never lose a run and never delete what rehabgp did not write.
 
-A command writes its outputs into a temporary sibling ``.OUT.tmp-XXXXXXXX`` and moves them into
-``OUT`` only when everything has been written; a failure or Ctrl-C removes the temporary folder
-and leaves ``OUT`` as it was. ``OUT/.rehabgp-manifest.json`` lists every file (and folder)
-rehabgp wrote there: replacing an earlier run (``force``) removes only those, and refuses to
-overwrite any other file. An advisory lock (``flock`` on ``.OUT.lock`` next to ``OUT``) makes a
-second run on the same folder fail at once instead of interleaving with the first.
+A command writes its outputs into a temporary sibling ``.OUT.tmp-XXXXXXXX`` (marked as
+rehabgp's by a ``.rehabgp-staging`` file inside) and moves them into ``OUT`` only when
+everything has been written; a failure or Ctrl-C removes the temporary folder and leaves ``OUT``
+as it was. ``OUT/.rehabgp-manifest.json`` lists every file (and folder) rehabgp wrote there:
+replacing an earlier run (``force``) removes only those, refuses to overwrite any other file,
+and ignores an entry that would lead out of ``OUT`` (a damaged or hostile manifest). An
+advisory lock (``flock`` on ``.OUT.lock`` next to ``OUT``) makes a second run on the same folder
+fail at once instead of interleaving with the first.
+
+Replacing an earlier run moves several files; that swap is made atomic as a whole by a journal:
+the list of moves is written into the temporary folder before the first one, Ctrl-C and SIGTERM
+are held back until the last, and a run killed in between (``kill -9``, a power cut) is
+completed by the next command that takes the lock on ``OUT``. ``OUT`` therefore holds either
+the earlier run or the new one, never a mix.
 """
 
 from __future__ import annotations
@@ -16,37 +24,80 @@ import json
 import os
 import re
 import shutil
+import signal
 import tempfile
+import threading
 from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
 from rehabgp import __version__
-from rehabgp._errors import OutputError
-from rehabgp._io import atomic_write, current_umask
+from rehabgp._errors import Interrupted, OutputError
+from rehabgp._io import FormatError, atomic_write, container_format, current_umask
 
-__all__ = ["MANIFEST", "check_output", "output_transaction", "read_manifest"]
+__all__ = ["MANIFEST", "check_output", "output_transaction", "read_manifest", "sibling_path"]
 
 MANIFEST = ".rehabgp-manifest.json"
+#: marks a temporary folder as rehabgp's (a user's folder of the same name is never removed)
+STAGING_MARK = ".rehabgp-staging"
+#: the moves of a commit into an existing ``OUT``, written before the first (see the module)
+JOURNAL = ".rehabgp-commit.json"
+#: first line of a lock file rehabgp wrote (a user's file of the same name is not taken)
+_LOCK_TAG = b"rehabgp lock\n"
+_OWN = {MANIFEST, STAGING_MARK, JOURNAL}
 
 
 def _staging_pattern(name: str) -> re.Pattern:
     return re.compile(r"^\." + re.escape(name) + r"\.tmp-[A-Za-z0-9_]{8}$")
 
 
+def _inside(out: Path, rel) -> bool:
+    """Whether ``rel`` names a place strictly inside ``out``: relative, without ``..``, and
+    without a symlink on the way (a manifest entry ``"link/x"`` must not reach through
+    ``out/link`` to somewhere else)."""
+    if not isinstance(rel, str) or not rel or "\0" in rel or rel.startswith(("/", "\\")):
+        return False
+    parts = Path(rel).parts
+    if Path(rel).is_absolute() or any(p in ("..", ".", "") for p in parts) \
+            or rel != str(Path(rel)) or parts[0] in _OWN:
+        return False
+    return not any(os.path.islink(out.joinpath(*parts[:k])) for k in range(1, len(parts)))
+
+
 def read_manifest(out: str | Path) -> dict:
     """``{"files": [...], "dirs": [...]}`` that rehabgp wrote into ``out`` (empty if none).
 
-    An unreadable manifest counts as none: nothing is then treated as rehabgp's.
+    An unreadable manifest counts as none: nothing is then treated as rehabgp's. An entry
+    that is not a plain path inside ``out`` (absolute, with ``..``, through a symlink) is
+    dropped, so that nothing outside ``out`` is ever treated as an output to replace.
     """
-    path = Path(out) / MANIFEST
+    out = Path(out)
     try:
-        data = json.loads(path.read_text())
-        files = [str(f) for f in data["files"]]
-        dirs = [str(d) for d in data.get("dirs", [])]
-    except (OSError, ValueError, KeyError, TypeError):
+        data = json.loads((out / MANIFEST).read_text())
+        files = [f for f in data["files"] if _inside(out, f)]
+        dirs = [d for d in data.get("dirs", []) if _inside(out, d)]
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
         return {"files": [], "dirs": []}
     return {"files": files, "dirs": dirs}
+
+
+def sibling_path(out: str | Path, suffix: str, kind: str) -> Path:
+    """Where to put a file next to ``out`` (``OUT`` + ``suffix``) without replacing a user's.
+
+    ``OUT<suffix>`` if it is free or holds a rehabgp container of format ``kind`` (an earlier
+    run's), else the first free ``OUT-2<suffix>``, ``OUT-3<suffix>``, ...
+    """
+    out = Path(out)
+    for k in range(1, 10_000):
+        path = out.with_name(out.name + (f"-{k}" if k > 1 else "") + suffix)
+        if not os.path.lexists(path):
+            return path
+        try:
+            if path.is_file() and not path.is_symlink() and container_format(path) == kind:
+                return path
+        except FormatError:
+            pass
+    raise OutputError(f"--out {out}: no free name for {out.name}{suffix} next to it")
 
 
 def _nearest_existing(path: Path) -> Path:
@@ -135,6 +186,13 @@ class _Lock:
             except FileNotFoundError:
                 same = False
             if same:
+                head = os.pread(fd, len(_LOCK_TAG), 0)
+                if head and head != _LOCK_TAG:
+                    os.close(fd)
+                    raise OutputError(
+                        f"--out {self.out}: {self.path} exists and was not written by rehabgp "
+                        f"(it is the name of rehabgp's lock file); move it away")
+                os.pwrite(fd, _LOCK_TAG, 0)
                 self.fd = fd
                 return
             os.close(fd)
@@ -154,7 +212,7 @@ def _tree(folder: Path) -> tuple[list[str], list[str]]:
     for dirpath, dirnames, filenames in os.walk(folder):
         rel = Path(dirpath).relative_to(folder)
         dirs += [str(rel / d) for d in dirnames]
-        files += [str(rel / f) for f in filenames if str(rel / f) != MANIFEST]
+        files += [str(rel / f) for f in filenames if str(rel / f) not in _OWN]
     return sorted(files), sorted(dirs)
 
 
@@ -164,11 +222,56 @@ def _write_manifest(folder: Path, files: list[str], dirs: list[str]) -> None:
     atomic_write(folder / MANIFEST, lambda tmp: tmp.write_text(text + "\n"))
 
 
+@contextmanager
+def _signals_held():
+    """Hold Ctrl-C and SIGTERM back until the block has finished (in the main thread; other
+    threads do not receive signals). One that arrived is raised afterwards as
+    :class:`Interrupted`: the block finished, so ``out`` holds the new run."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    caught = []
+    previous = {s: signal.signal(s, lambda signum, frame: caught.append(signum))
+                for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    if caught:
+        raise Interrupted("the run had already finished: --out holds its outputs")
+
+
+def _replay(staging: Path, out: Path) -> None:
+    """Carry out the journal of ``staging`` into ``out``; every step may run again (a killed
+    commit is completed by replaying it from the start)."""
+    plan = json.loads((staging / JOURNAL).read_text())
+    for rel in plan["mkdirs"]:
+        (out / rel).mkdir(exist_ok=True)
+    for rel in plan["remove"]:
+        if _inside(out, rel):
+            (out / rel).unlink(missing_ok=True)
+    for rel in plan["files"]:
+        if os.path.lexists(staging / rel):
+            os.replace(staging / rel, out / rel)
+    keep_dirs = list(plan["keep_dirs"])
+    for rel in plan["rmdirs"]:
+        try:
+            (out / rel).rmdir()  # only when empty: a user's files inside stay
+        except FileNotFoundError:
+            pass
+        except OSError:
+            keep_dirs.append(rel)
+    _write_manifest(out, plan["keep_files"] + plan["files"], keep_dirs + plan["new_dirs"])
+    os.unlink(staging / JOURNAL)
+
+
 def _commit(staging: Path, out: Path, scope: set[str] | None) -> None:
     """Move the finished outputs from ``staging`` into ``out``."""
     files, dirs = _tree(staging)
     if not os.path.lexists(out):
         _write_manifest(staging, files, dirs)
+        os.unlink(staging / STAGING_MARK)
         os.rename(staging, out)  # atomic: the folder appears complete or not at all
         return
     old = read_manifest(out)
@@ -180,26 +283,35 @@ def _commit(staging: Path, out: Path, scope: set[str] | None) -> None:
     def in_scope(rel: str) -> bool:
         return scope is None or Path(rel).parts[0] in scope
 
-    keep_files = [f for f in old["files"] if not in_scope(f)]
-    keep_dirs = [d for d in old["dirs"] if not in_scope(d)]
-    for rel in old["files"]:
-        if in_scope(rel) and rel not in files:
-            (out / rel).unlink(missing_ok=True)
-    ours = set(old["dirs"])
-    for rel in dirs:
-        target = out / rel
-        if not target.is_dir():
-            target.mkdir()
-            ours.add(rel)
-    for rel in files:
-        os.replace(staging / rel, out / rel)
-    for rel in sorted(old["dirs"], key=lambda d: -len(Path(d).parts)):
-        if in_scope(rel) and rel not in dirs:
-            try:
-                (out / rel).rmdir()  # only when empty: a user's files inside stay
-            except OSError:
-                keep_dirs.append(rel)
-    _write_manifest(out, keep_files + files, keep_dirs + [d for d in dirs if d in ours])
+    mkdirs = [rel for rel in dirs if not (out / rel).is_dir()]
+    ours = set(old["dirs"]) | set(mkdirs)
+    plan = {"keep_files": [f for f in old["files"] if not in_scope(f)],
+            "keep_dirs": [d for d in old["dirs"] if not in_scope(d)],
+            "remove": [f for f in old["files"] if in_scope(f) and f not in files],
+            "mkdirs": mkdirs, "files": files,
+            "rmdirs": sorted((d for d in old["dirs"] if in_scope(d) and d not in dirs),
+                             key=lambda d: -len(Path(d).parts)),
+            "new_dirs": [d for d in dirs if d in ours]}
+    text = json.dumps(plan)
+    with _signals_held():
+        atomic_write(staging / JOURNAL, lambda tmp: tmp.write_text(text))
+        _replay(staging, out)
+
+
+def _clean_staging(parent: Path, out: Path) -> None:
+    """Complete the commit of a killed run (a temporary folder holding a journal), then
+    remove the temporary folders of killed runs on ``out`` (only those rehabgp marked)."""
+    pattern = _staging_pattern(out.name)
+    for entry in os.scandir(parent):
+        if not (pattern.match(entry.name) and entry.is_dir(follow_symlinks=False)):
+            continue
+        folder = Path(entry.path)
+        if not (folder / STAGING_MARK).is_file():
+            continue  # not rehabgp's
+        if (folder / JOURNAL).is_file() and out.is_dir():
+            with _signals_held():
+                _replay(folder, out)
+        shutil.rmtree(folder, ignore_errors=True)
 
 
 @contextmanager
@@ -221,7 +333,8 @@ def output_transaction(out: str | Path, force: bool, planned: Iterable[str] = ()
         ``example1/``); everything when omitted.
 
     On an exception (Ctrl-C included) the temporary folder is removed and ``out`` is untouched.
-    Temporary folders of killed runs on the same ``out`` are removed when the lock is taken.
+    When the lock is taken, the commit of a run killed while moving its outputs in is
+    completed, and the temporary folders of killed runs on the same ``out`` are removed.
     """
     out = Path(os.path.abspath(out))  # "--out ." has a name, and a parent to stage in
     planned = list(planned)
@@ -230,14 +343,12 @@ def output_transaction(out: str | Path, force: bool, planned: Iterable[str] = ()
     lock = _Lock(parent / f".{out.name}.lock", out)
     lock.acquire()
     try:
+        _clean_staging(parent, out)
         check_output(out, force, planned)  # again: another run may have finished meanwhile
-        pattern = _staging_pattern(out.name)
-        for entry in os.scandir(parent):
-            if pattern.match(entry.name) and entry.is_dir(follow_symlinks=False):
-                shutil.rmtree(entry.path, ignore_errors=True)  # left by a killed run
         staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=parent))
         try:
             os.chmod(staging, 0o777 & ~current_umask())  # mkdtemp gives 0700
+            (staging / STAGING_MARK).write_text(f"rehabgp {__version__}\n")
             yield staging
             _commit(staging, out, None if scope is None else set(scope))
         finally:

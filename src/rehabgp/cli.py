@@ -67,7 +67,7 @@ def _plan_simulate(args: argparse.Namespace):
     import numpy as np
 
     import rehabgp as rg
-    from rehabgp._outputs import check_output, output_transaction
+    from rehabgp._outputs import check_output, output_transaction, sibling_path
     from rehabgp._preflight import (
         MAX_LOG_BYTES,
         MAX_STEPS,
@@ -112,7 +112,10 @@ def _plan_simulate(args: argparse.Namespace):
                     method=args.method, progress=not args.quiet)
             except (rg.SimulationDiverged, rg.SimulationInterrupted) as exc:
                 # the output folder keeps the earlier run; what was simulated goes beside it
-                partial = exc.result.save(out.with_name(out.name + ".partial.npz"),
+                # (never over a user's file of that name)
+                from rehabgp.sim.result import FORMAT
+
+                partial = exc.result.save(sibling_path(out, ".partial.npz", FORMAT),
                                           compress=False)
                 exc.args = (f"{exc.args[0]}; the partial result is in {partial}",)
                 raise
@@ -371,14 +374,16 @@ def build_parser() -> argparse.ArgumentParser:
 def _report(exc: BaseException, debug: bool, validating: bool) -> int:
     """Print one line for ``exc`` (and its traceback if ``debug``); return the exit code."""
     from rehabgp import SimulationDiverged
-    from rehabgp._errors import OutputError, UserCodeError
+    from rehabgp._errors import Interrupted, OutputError, UserCodeError
     from rehabgp.experiments.config import ConfigError
     from rehabgp.recordings import RecordingError
 
     if debug and not isinstance(exc, KeyboardInterrupt):
         traceback.print_exception(exc, file=sys.stderr)
     hint = "rerun with --debug for the traceback"
-    if isinstance(exc, KeyboardInterrupt):
+    if isinstance(exc, Interrupted):
+        line, code = f"interrupted: {exc}", EXIT_INTERRUPTED
+    elif isinstance(exc, KeyboardInterrupt):
         done = f"{exc}; " if str(exc) else ""
         line, code = (f"interrupted: {done}--out was not changed (an earlier run in it is "
                       f"intact)", EXIT_INTERRUPTED)

@@ -1,0 +1,172 @@
+"""The second reliability battery (issue 24), kept as tests: each bad outcome it found is
+reproduced here first, then shown impossible. Fast cases only (tiny runs); the CLI's error
+taxonomy is walked by ``test_cli_errors.py``."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from rehabgp._io import FormatError, check_npz_members
+from rehabgp._outputs import MANIFEST, output_transaction, read_manifest
+from rehabgp.cli import main
+
+FAST = ["--T", "0.5", "--dt", "1e-3", "--control-dt", "1e-3", "--quiet"]
+SRC = str(Path(__file__).parents[1] / "src")
+NAMES = ["config.json", "data.npz", "metrics.json", "sub/gp.npz"]
+
+
+def _write(folder: Path, names, text: str) -> None:
+    for name in names:
+        (folder / name).parent.mkdir(parents=True, exist_ok=True)
+        (folder / name).write_text(text)
+
+
+# --- 1. a manifest entry never leaves --out ---------------------------------------------------
+
+def test_force_never_deletes_files_a_manifest_names_outside_out(tmp_path):
+    out = tmp_path / "o"
+    with output_transaction(out, False, NAMES) as staging:  # what every command runs through
+        _write(staging, NAMES, "old")
+    victim, absolute = tmp_path / "victim.txt", tmp_path / "abs" / "victim2.txt"
+    victim.write_text("mine")
+    absolute.parent.mkdir()
+    absolute.write_text("mine too")
+    (tmp_path / "elsewhere").mkdir()
+    (tmp_path / "elsewhere" / "x").write_text("through a link")
+    (out / "link").symlink_to(tmp_path / "elsewhere")
+    manifest = json.loads((out / MANIFEST).read_text())
+    manifest["files"] += ["../victim.txt", str(absolute), "link/x", "a/../../victim.txt"]
+    manifest["dirs"] += ["..", "link"]
+    (out / MANIFEST).write_text(json.dumps(manifest))
+    with output_transaction(out, True, ["result.npz"]) as staging:
+        _write(staging, ["result.npz"], "new")
+    assert victim.read_text() == "mine" and absolute.read_text() == "mine too"
+    assert (tmp_path / "elsewhere" / "x").read_text() == "through a link"
+    assert read_manifest(out)["files"] == ["result.npz"]
+
+
+# --- 2. a user's file next to --out is never overwritten ------------------------------------
+
+DIVERGE = ["simulate", "--T", "20", "--dt", "0.01", "--control-dt", "0.3", "--quiet",
+           "--no-estimator"]
+
+
+def test_divergence_does_not_overwrite_a_users_file_next_to_out(tmp_path, capsys):
+    out = tmp_path / "o"
+    mine = tmp_path / "o.partial.npz"
+    mine.write_text("mine\n")
+    assert main([*DIVERGE, "--out", str(out)]) == 1
+    err = capsys.readouterr().err
+    assert mine.read_text() == "mine\n"
+    assert "o-2.partial.npz" in err and (tmp_path / "o-2.partial.npz").is_file()
+    # rehabgp's own partial result of an earlier run is replaced, not piled up
+    assert main([*DIVERGE, "--out", str(out)]) == 1
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["o-2.partial.npz", "o.partial.npz"]
+
+
+# --- 8. an interrupted --force never leaves a mix of two runs -------------------------------
+
+def test_ctrl_c_during_the_final_moves_leaves_the_whole_new_run(tmp_path, monkeypatch):
+    out = tmp_path / "o"
+    with output_transaction(out, False, NAMES) as staging:
+        _write(staging, NAMES, "old")
+    real, calls = os.replace, []
+
+    def slow_replace(src, dst):  # a slow file system, and Ctrl-C after the second move
+        calls.append(dst)
+        if len(calls) == 2:
+            os.kill(os.getpid(), signal.SIGINT)
+        real(src, dst)
+
+    monkeypatch.setattr(os, "replace", slow_replace)
+    with pytest.raises(KeyboardInterrupt, match="already finished"):
+        with output_transaction(out, True, NAMES) as staging:
+            _write(staging, NAMES, "new")
+    monkeypatch.undo()
+    assert len(calls) >= len(NAMES)
+    assert {n: (out / n).read_text() for n in NAMES} == dict.fromkeys(NAMES, "new")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["o"]
+
+
+def test_a_commit_killed_midway_is_completed_by_the_next_command(tmp_path):
+    out = tmp_path / "o"
+    with output_transaction(out, False, NAMES) as staging:
+        _write(staging, NAMES, "old")
+    (out / "user.txt").write_text("mine")
+    script = textwrap.dedent(f"""
+        import os, sys, time
+        sys.path.insert(0, {SRC!r})
+        from pathlib import Path
+        from rehabgp._outputs import output_transaction
+        real, n = os.replace, [0]
+        def slow(src, dst):
+            n[0] += 1
+            if n[0] == 3:
+                print("moving", flush=True)
+                time.sleep(60)
+            real(src, dst)
+        with output_transaction({str(out)!r}, True, {NAMES!r}) as staging:
+            for name in {NAMES!r}:
+                (staging / name).parent.mkdir(parents=True, exist_ok=True)
+                (staging / name).write_text("new")
+            os.replace = slow
+    """)
+    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "moving"
+    finally:
+        proc.kill()  # kill -9 in the middle of the moves
+        proc.wait()
+    texts = {n: (out / n).read_text() for n in NAMES}
+    assert set(texts.values()) == {"old", "new"}  # the mix the journal must repair
+    with output_transaction(out, True, ["other.txt"], scope=["other.txt"]) as staging:
+        (staging / "other.txt").write_text("x")
+    assert {n: (out / n).read_text() for n in NAMES} == dict.fromkeys(NAMES, "new")
+    assert (out / "user.txt").read_text() == "mine"
+    assert set(read_manifest(out)["files"]) == {*NAMES, "other.txt"}
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["o"]
+
+
+# --- siblings of --out that only look like rehabgp's -----------------------------------------
+
+def test_a_users_siblings_named_like_rehabgps_are_kept(tmp_path, capsys):
+    out = tmp_path / "o"
+    folder = tmp_path / ".o.tmp-abcd1234"  # rehabgp's pattern, but no mark inside
+    folder.mkdir()
+    (folder / "notes.txt").write_text("mine")
+    assert main(["simulate", *FAST, "--out", str(out)]) == 0
+    assert (folder / "notes.txt").read_text() == "mine"
+    lock = tmp_path / ".p.lock"
+    lock.write_text("my lock file\n")
+    assert main(["simulate", *FAST, "--out", str(tmp_path / "p")]) == 2
+    assert "was not written by rehabgp" in capsys.readouterr().err
+    assert lock.read_text() == "my lock file\n"
+
+
+# --- 7. npz members are checked by their uncompressed size whatever their name ----------------
+
+@pytest.mark.parametrize("name", ["payload", "payload.npy", "payload.txt"])
+def test_npz_members_are_bounded_whatever_their_name(tmp_path, name):
+    path = tmp_path / "bomb.npz"
+    with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as zf:
+        with zf.open("header.npy", "w") as fh:
+            np.lib.format.write_array(fh, np.array("{}"))
+        with zf.open(name, "w", force_zip64=True) as fh:
+            chunk = bytes(1 << 20)
+            for _ in range(64):  # 64 MiB of zeros, about 64 kB compressed
+                fh.write(chunk)
+    started = time.perf_counter()
+    with pytest.raises(FormatError, match=name.replace(".", r"\.")):
+        check_npz_members(path, max_bytes=2**20)
+    assert time.perf_counter() - started < 1.0  # refused from the headers, nothing inflated
