@@ -170,3 +170,110 @@ def test_npz_members_are_bounded_whatever_their_name(tmp_path, name):
     with pytest.raises(FormatError, match=name.replace(".", r"\.")):
         check_npz_members(path, max_bytes=2**20)
     assert time.perf_counter() - started < 1.0  # refused from the headers, nothing inflated
+
+
+# --- 3. a finished sweep's table is replaced only with --force ---------------------------------
+
+SWEEP = """
+[sweep]
+name = "{name}"
+[grid]
+noise_qd = [0.0]
+[base.experiment]
+tasks = ["identification"]
+[base.simulation]
+dt = 0.001
+[base.identification]
+T = 1.5
+[base.gp]
+n_restarts = 0
+"""
+
+
+@pytest.mark.slow
+def test_another_sweep_does_not_replace_a_finished_sweeps_table(tmp_path, capsys):
+    first, other = tmp_path / "a.toml", tmp_path / "b.toml"
+    first.write_text(SWEEP.format(name="first"))
+    other.write_text(SWEEP.format(name="other"))
+    out = tmp_path / "o"
+    assert main(["sweep", str(first), "--out", str(out), "--quiet"]) == 0
+    before = {n: (out / n).read_bytes() for n in ("results.csv", "sweep.json")}
+    assert main(["sweep", str(other), "--out", str(out), "--quiet"]) == 2
+    assert "holds the results of another sweep" in capsys.readouterr().err
+    assert {n: (out / n).read_bytes() for n in before} == before
+    # the same sweep again resumes (nothing to run), and --force replaces the table
+    assert main(["sweep", str(first), "--out", str(out), "--quiet"]) == 0
+    assert main(["sweep", str(other), "--out", str(out), "--quiet", "--force"]) == 0
+    assert json.loads((out / "sweep.json").read_text())["spec"]["sweep"]["name"] == "other"
+
+
+# --- 4. huge designs are refused before they are built ----------------------------------------
+
+@pytest.mark.parametrize("design", [
+    "[sweep]\n[grid]\n" + "".join(f'"sensor.x{i}" = [{", ".join("0.0" for _ in range(10))}]\n'
+                                 for i in range(9)),  # 10^9 runs
+    '[sweep]\ndesign = "random"\nn_runs = 1000000000000\n[grid]\nnoise_qd = [0.0, 0.1]\n',
+])
+def test_a_huge_design_is_refused_at_once_even_with_yes(tmp_path, capsys, design):
+    path = tmp_path / "huge.toml"
+    path.write_text(design)
+    started = time.perf_counter()
+    assert main(["sweep", str(path), "--out", str(tmp_path / "o"), "--quiet", "--yes"]) == 2
+    assert time.perf_counter() - started < 2.0  # counted, not built (it used to take minutes)
+    assert "split it into several sweeps" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
+
+
+# --- 5. user code that exits is an error in the user's function, not a success --------------
+
+RUN = """
+[experiment]
+name = "tiny"
+tasks = ["identification"]
+[dynamics]
+name = "dyn.py:h"
+[simulation]
+dt = 1e-3
+[identification]
+T = 1.5
+[gp]
+n_restarts = 0
+"""
+EXITS = {
+    "sys.exit": ("import sys\n", "sys.exit(0)", "called sys.exit(0)"),
+    "os._exit": ("import os\n", "os._exit(0)", "called os._exit(0)"),
+    "nan": ("", "return [float('nan'), 0.0]", "returned non-finite values [nan, 0.0]"),
+}
+
+
+@pytest.mark.parametrize("kind", sorted(EXITS))
+def test_user_code_that_exits_or_returns_nan_mid_run_is_exit_3(tmp_path, capsys, kind):
+    head, action, said = EXITS[kind]
+    (tmp_path / "dyn.py").write_text(f"{head}def h(t, q, qd):\n    if t > 0.2:\n"
+                                     f"        {action}\n    return [0.0, 0.0]\n")
+    (tmp_path / "c.toml").write_text(RUN)
+    code = main(["run", str(tmp_path / "c.toml"), "--out", str(tmp_path / "o"), "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 3, err
+    assert "error in your function dyn.py:h at t = 0.2" in err and said in err, err
+    assert not (tmp_path / "o").exists()
+
+
+def test_user_code_exiting_at_import_is_exit_3(tmp_path, capsys):
+    (tmp_path / "dyn.py").write_text("import sys\nsys.exit(0)\n")
+    (tmp_path / "c.toml").write_text(RUN)
+    assert main(["run", str(tmp_path / "c.toml"), "--out", str(tmp_path / "o"), "--quiet"]) == 3
+    assert "while importing" in capsys.readouterr().err
+
+
+def test_a_sweep_run_whose_code_exits_is_recorded_failed_and_the_table_written(tmp_path):
+    (tmp_path / "dyn.py").write_text(
+        "import os\ndef h(t, q, qd):\n    if t > 0.2 and q[0] > -10:\n        os._exit(0)\n"
+        "    return [0.0, 0.0]\n")
+    sweep = SWEEP.format(name="exits") + '[base.dynamics]\nname = "dyn.py:h"\n'
+    sweep = sweep.replace("noise_qd = [0.0]", "noise_qd = [0.0, 0.01]")
+    (tmp_path / "s.toml").write_text(sweep)
+    assert main(["sweep", str(tmp_path / "s.toml"), "--out", str(tmp_path / "o"),
+                 "--quiet"]) == 0
+    rows = (tmp_path / "o" / "results.csv").read_text().splitlines()
+    assert len(rows) == 3 and all("called os._exit(0)" in r for r in rows[1:])

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
-__all__ = ["Interrupted", "OutputError", "UserCodeError"]
+import os
+from contextlib import contextmanager
+
+__all__ = ["Interrupted", "OutputError", "UserCodeError", "exit_description", "exits_raise"]
 
 
 class UserCodeError(ValueError):
@@ -34,3 +37,31 @@ class Interrupted(KeyboardInterrupt):
 
     A plain ``KeyboardInterrupt`` means that ``--out`` was not changed.
     """
+
+
+class _UserExit(SystemExit):
+    """``os._exit(status)`` called by user code while :func:`exits_raise` is active."""
+
+
+def _raising_exit(status=0):
+    raise _UserExit(status)
+
+
+@contextmanager
+def exits_raise():
+    """Within the block (user code running), ``os._exit`` raises ``SystemExit`` instead of
+    ending the process on the spot, so that user code cannot end a run silently with exit
+    code 0 and nothing written; ``sys.exit`` raises ``SystemExit`` anyway. The caller turns
+    either into a :class:`UserCodeError`."""
+    saved = os._exit
+    os._exit = _raising_exit
+    try:
+        yield
+    finally:
+        os._exit = saved
+
+
+def exit_description(exc: SystemExit) -> str:
+    """``"called sys.exit(0)"`` or ``"called os._exit(1)"``: how user code tried to exit."""
+    how = "os._exit" if isinstance(exc, _UserExit) else "sys.exit"
+    return f"called {how}({exc.code!r})"

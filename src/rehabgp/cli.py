@@ -390,7 +390,8 @@ def _report(exc: BaseException, debug: bool, validating: bool) -> int:
     elif isinstance(exc, SimulationDiverged):
         line, code = f"run failed: {exc}", EXIT_FAILED
     elif isinstance(exc, UserCodeError):
-        line, code = f"error in user code: {exc} ({hint})", EXIT_INTERNAL
+        # the message starts "error in your function F ..."
+        line, code = f"{exc} ({hint})", EXIT_INTERNAL
     elif isinstance(exc, ConfigError | OutputError | CliError | RecordingError) or (
             validating and isinstance(exc, ValueError | TypeError)):
         line, code = f"error: {exc}", EXIT_INPUT

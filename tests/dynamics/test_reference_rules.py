@@ -69,7 +69,7 @@ def test_rehabgp_modules_are_always_allowed(tree):
 
 def test_user_code_raising_at_import_is_a_user_code_error(tree):
     (tree / "bad.py").write_text("raise KeyError('nope')\n")
-    with pytest.raises(UserCodeError, match=r"could not import .*bad.py.*KeyError") as info:
+    with pytest.raises(UserCodeError, match=r"while importing .*bad.py: raised KeyError") as info:
         resolve_reference("bad.py:h", tree)
     assert info.value.function == "bad.py:h"
     assert isinstance(info.value, ValueError)  # compatible with earlier callers

@@ -141,11 +141,11 @@ def test_code_outside_and_import_need_their_flags(tmp_path, capsys):
 def test_user_function_failing_at_first_call_is_exit_3(tmp_path, capsys):
     (tmp_path / "dyn.py").write_text("def h(t, q, qd):\n    return {}['missing']\n")
     path = _config(tmp_path, FAST + "[dynamics]\nname = 'dyn.py:h'\n")
-    with pytest.raises(UserCodeError, match=r"dyn.py:h raised KeyError.*at t = 0 s"):
+    with pytest.raises(UserCodeError, match=r"dyn.py:h at t = 0 s: raised KeyError"):
         check_experiment(load_config(path))
     assert main(["run", str(path), "--out", str(tmp_path / "out"), "--quiet"]) == 3
     err = capsys.readouterr().err.splitlines()
-    assert len(err) == 1 and err[0].startswith("rehabgp: error in user code: ")
+    assert len(err) == 1 and err[0].startswith("rehabgp: error in your function dyn.py:h ")
     assert "dyn.py:h" in err[0] and "--debug" in err[0]
     assert not (tmp_path / "out").exists()
 
@@ -153,7 +153,7 @@ def test_user_function_failing_at_first_call_is_exit_3(tmp_path, capsys):
 def test_user_function_with_a_wrong_shape_is_named(tmp_path):
     (tmp_path / "dyn.py").write_text("def h(t, q, qd):\n    return [1.0, 2.0, 3.0]\n")
     path = _config(tmp_path, FAST + "[dynamics]\nname = 'dyn.py:h'\n")
-    with pytest.raises(UserCodeError, match=r"dyn.py:h returned shape \(3,\)"):
+    with pytest.raises(UserCodeError, match=r"dyn.py:h at t = 0 s: returned shape \(3,\)"):
         check_experiment(load_config(path))
 
 
@@ -167,6 +167,7 @@ def test_user_function_failing_mid_run_names_it_and_the_time(tmp_path, capsys):
     assert main(["run", str(path), "--out", str(tmp_path / "out"), "--quiet"]) == 3
     err = capsys.readouterr().err.splitlines()
     assert len(err) == 1, err
-    assert "dyn.py:h raised ZeroDivisionError: late (at t = 1.50" in err[0]
+    assert "error in your function dyn.py:h at t = 1.50" in err[0]
+    assert "raised ZeroDivisionError: late" in err[0]
     assert not (tmp_path / "out").exists()
     assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 from numba import njit
 
-from rehabgp._errors import UserCodeError
+from rehabgp._errors import UserCodeError, exit_description, exits_raise
 from rehabgp._validation import as_array, check_real, describe
 from rehabgp.dynamics import kernels as HK
 from rehabgp.dynamics.patient import patient
@@ -287,10 +287,14 @@ def _exec_file(path: Path, ref: str):
     spec = importlib.util.spec_from_file_location(f"_rehabgp_user_{path.stem}", path)
     module = importlib.util.module_from_spec(spec)
     try:
-        spec.loader.exec_module(module)
+        with exits_raise():
+            spec.loader.exec_module(module)
+    except SystemExit as exc:
+        raise UserCodeError(f"error in your function {ref} while importing {path}: "
+                            f"{exit_description(exc)}", function=ref) from exc
     except Exception as exc:
-        raise UserCodeError(f"could not import {path}: {exc} ({type(exc).__name__} raised "
-                            f"by user code)", function=ref) from exc
+        raise UserCodeError(f"error in your function {ref} while importing {path}: raised "
+                            f"{type(exc).__name__}: {exc}", function=ref) from exc
     return module
 
 
@@ -299,12 +303,17 @@ def _import_module(mod_name: str, ref: str, base_dir):
     if added:
         sys.path.insert(0, str(base_dir))
     try:
-        return importlib.import_module(mod_name)
+        with exits_raise():
+            return importlib.import_module(mod_name)
     except ImportError as exc:
         raise ValueError(f"could not import module {mod_name!r} of {ref!r}: {exc}") from exc
+    except SystemExit as exc:
+        raise UserCodeError(f"error in your function {ref} while importing module "
+                            f"{mod_name!r}: {exit_description(exc)}", function=ref) from exc
     except Exception as exc:
-        raise UserCodeError(f"could not import module {mod_name!r} of {ref!r}: {exc} "
-                            f"({type(exc).__name__} raised by user code)", function=ref) from exc
+        raise UserCodeError(f"error in your function {ref} while importing module "
+                            f"{mod_name!r}: raised {type(exc).__name__}: {exc}",
+                            function=ref) from exc
     finally:
         if added:
             sys.path.remove(str(base_dir))

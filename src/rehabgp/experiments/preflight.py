@@ -17,7 +17,7 @@ import math
 import numpy as np
 
 from rehabgp._defaults import argument_default
-from rehabgp._errors import UserCodeError
+from rehabgp._errors import UserCodeError, exit_description, exits_raise
 from rehabgp._preflight import check_budget, check_estimator_step, ticks
 from rehabgp._validation import as_array, check_int, keyed_message
 from rehabgp.control import ConfidentGPCompensation, FeedbackLinearization, OnlineGPCompensation
@@ -47,22 +47,33 @@ def _build(where: str, section: str, factory, args: dict[str, str] | None = None
 def guard_user_function(fn, ref: str):
     """Wrap a user's ``h(t, q, qd)`` so that its failures name it and the simulated time.
 
-    An exception raised by ``fn`` or a result that is not two numbers becomes a
-    :class:`UserCodeError` (the CLI's exit code 3).
+    An exception raised by ``fn``, an attempt to exit (``sys.exit``, ``os._exit``), or a
+    result that is not two finite numbers becomes a :class:`UserCodeError` (the CLI's exit
+    code 3): "error in your function F at t = ... s: raised / called sys.exit / returned
+    non-finite / returned shape".
     """
+
+    def fail(t, what: str, cause=None):
+        t = float(t)
+        raise UserCodeError(f"error in your function {ref} at t = {t:.6g} s: {what}",
+                            function=ref, time=t) from cause
 
     @functools.wraps(fn)
     def h(t, q, qd):
         try:
-            out = np.asarray(fn(t, q, qd), dtype=np.float64)
+            with exits_raise():
+                value = fn(t, q, qd)
+            out = np.asarray(value, dtype=np.float64)
+        except SystemExit as exc:
+            fail(t, f"{exit_description(exc)}; return the two numbers of h instead", exc)
         except Exception as exc:
-            raise UserCodeError(f"the dynamics function {ref} raised {type(exc).__name__}: "
-                                f"{exc} (at t = {float(t):.6g} s)", function=ref,
-                                time=float(t)) from exc
+            fail(t, f"raised {type(exc).__name__}: {exc}", exc)
         if out.shape != (2,):
-            raise UserCodeError(f"the dynamics function {ref} returned shape {out.shape} at "
-                                f"t = {float(t):.6g} s; it must return 2 numbers (rad/s^2)",
-                                function=ref, time=float(t))
+            fail(t, f"returned shape {out.shape}; it must return 2 numbers (rad/s^2)")
+        if not np.all(np.isfinite(out)):
+            fail(t, f"returned non-finite values {out.tolist()} (q = {np.asarray(q).tolist()}, "
+                    f"qd = {np.asarray(qd).tolist()}); it must return 2 finite numbers "
+                    f"(rad/s^2)")
         return out
 
     return h
@@ -156,12 +167,15 @@ def _dynamics(where: str, cfg: dict, true_params: RobotParams, allow_outside: bo
     # failures name it and the simulated time
     h = make_scenario(fn, true_params) if is_kernel(fn) else guard_user_function(fn, name)
     try:
-        h(0.0, q0, qd0)  # fails now, naming the function, rather than after a long run
+        with exits_raise():
+            h(0.0, q0, qd0)  # fails now, naming the function, rather than after a long run
     except UserCodeError:
         raise
-    except Exception as exc:
-        raise UserCodeError(f"the dynamics function {name} raised {type(exc).__name__}: {exc} "
-                            f"(at t = 0 s)", function=name, time=0.0) from exc
+    except (Exception, SystemExit) as exc:
+        what = (exit_description(exc) if isinstance(exc, SystemExit)
+                else f"raised {type(exc).__name__}: {exc}")
+        raise UserCodeError(f"error in your function {name} at t = 0 s: {what}",
+                            function=name, time=0.0) from exc
     return h
 
 

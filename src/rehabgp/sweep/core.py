@@ -32,6 +32,10 @@ __all__ = ["BACKENDS", "MAX_RUNS", "SweepError", "SweepPlan", "execute_run", "lo
 
 #: a sweep of more runs than this needs ``--yes`` (``confirm=True``)
 MAX_RUNS = 500
+#: no sweep has more runs than this, even with ``--yes``: every run is built and checked (a
+#: configuration of some kB and milliseconds each) before the first one starts, so 10^5 runs
+#: already take minutes and hundreds of MB before any work; split a larger design
+MAX_RUNS_HARD = 100_000
 
 BACKENDS = ("serial", "processes", "dask")
 DESIGNS = ("grid", "random")
@@ -174,6 +178,13 @@ def _axes(spec: SweepSpec) -> dict[str, list]:
         axes["patient"] = list(range(spec.patients["count"]))
     axes["replicate"] = list(range(spec.sweep["replicates"]))
     return axes
+
+
+def _n_runs(spec: SweepSpec) -> int:
+    """How many runs :func:`_designs` makes, counted without making them."""
+    if spec.sweep["design"] == "random":
+        return spec.sweep["n_runs"]
+    return math.prod(len(v) for v in _axes(spec).values())
 
 
 def _designs(spec: SweepSpec) -> list[dict]:
@@ -443,6 +454,15 @@ class SweepPlan:
         _write_manifest(self.out, sorted(written), [RUNS_DIR, "figures"])
 
 
+def _same_sweep(out: Path, spec: SweepSpec) -> bool:
+    """Whether ``out/sweep.json`` was written for the sweep ``spec``."""
+    try:
+        stored = json.loads((out / "sweep.json").read_text())["spec"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return False
+    return stored == json.loads(json.dumps(spec.to_dict(), default=str))
+
+
 def _load_done(out: Path, runs: list) -> dict:
     done = {}
     for r in runs:
@@ -469,17 +489,25 @@ def plan_sweep(spec: SweepSpec, out: str | Path, *, force: bool = False, confirm
     """
     out = Path(os.path.abspath(out))
     limits = {"max_steps": max_steps, "max_log_bytes": max_log_bytes}
-    n = len(_designs(spec))
+    n = _n_runs(spec)  # counted before anything is built
     if n == 0:
         _fail(spec.where, "the design has no runs")
+    if n > MAX_RUNS_HARD:
+        _fail(spec.where, f"the design has {n:.4g} runs, more than rehabgp runs in one sweep "
+                          f"({MAX_RUNS_HARD}); split it into several sweeps")
     if n > MAX_RUNS and not confirm:
         _fail(spec.where, f"the design has {n} runs, more than {MAX_RUNS}; pass --yes to run "
                           f"them all")
     runs = _build_runs(spec, limits)
     manifest = read_manifest(out) if out.is_dir() else {"files": []}
-    resuming = "sweep.json" in manifest["files"]
+    # only the same sweep resumes: another one's table needs --force to be replaced
+    resuming = "sweep.json" in manifest["files"] and _same_sweep(out, spec)
     planned = ["sweep.json", "results.csv", *(f"{RUNS_DIR}/{r.hash}.json" for r in runs)]
     if not resuming:
+        if "sweep.json" in manifest["files"] and not force:
+            raise SweepError(f"--out {out} holds the results of another sweep (its sweep.json "
+                             f"differs from {spec.where}); pass --force to replace its table, "
+                             f"or choose another --out")
         check_output(out, force, planned)
     elif not (out / RUNS_DIR).is_dir() and os.path.lexists(out / RUNS_DIR):
         raise SweepError(f"--out {out}: {out / RUNS_DIR} is not a folder")
@@ -500,7 +528,8 @@ def plan_sweep(spec: SweepSpec, out: str | Path, *, force: bool = False, confirm
         if importlib.util.find_spec("distributed") is None:
             raise SweepError("the dask backend needs dask.distributed "
                              "(pip install 'rehabgp[dask]')")
-    done = _load_done(out, runs) if resuming else {}
+    # a run's record is reused whichever sweep wrote it: its name is its configuration's hash
+    done = _load_done(out, runs) if "sweep.json" in manifest["files"] else {}
     return SweepPlan(spec, out, runs, done, backend, workers, scheduler)
 
 
