@@ -277,3 +277,68 @@ def test_a_sweep_run_whose_code_exits_is_recorded_failed_and_the_table_written(t
                  "--quiet"]) == 0
     rows = (tmp_path / "o" / "results.csv").read_text().splitlines()
     assert len(rows) == 3 and all("called os._exit(0)" in r for r in rows[1:])
+
+
+# --- 9. wrong units in a recording are refused, not identified silently ---------------------
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory):
+    """A robot's log of 4 s at 1 kHz on a reference of 0.05 rad: 2.9 degrees, so that angles
+    logged in degrees stay inside the 2 pi check of the joint limits."""
+    import rehabgp as rg
+
+    res = rg.simulate(4.0, 1e-3, dynamics="eq35", estimator=rg.FiniteTimeEstimator(),
+                      controller=rg.FeedbackLinearization(
+                          reference=rg.MultiSine(amplitude=[0.05, 0.05], omega=2.0)))
+    path = tmp_path_factory.mktemp("rec") / "rad.csv"
+    res.to_csv(path, columns=("t", "y_q1", "y_q2", "tau1", "tau2"))
+    return path
+
+
+IDENTIFY = """
+[experiment]
+name = "units"
+[identification]
+T = 4.0
+[gp]
+n_restarts = 0
+[recording]
+q1 = "y_q1"
+q2 = "y_q2"
+"""
+
+
+def _scaled(src: Path, dst: Path, columns: tuple, factor: float) -> Path:
+    lines = src.read_text().splitlines()
+    head = lines[0].split(",")
+    idx = [head.index(c) for c in columns]
+    rows = [lines[0]]
+    for line in lines[1:]:
+        cells = line.split(",")
+        for i in idx:
+            cells[i] = repr(float(cells[i]) * factor)
+        rows.append(",".join(cells))
+    dst.write_text("\n".join(rows) + "\n")
+    return dst
+
+
+@pytest.mark.parametrize("columns, factor, said", [
+    (("y_q1", "y_q2"), 180 / np.pi, "angles in degrees"),
+    (("tau1", "tau2"), 1000.0, "is it in N mm?"),
+])
+def test_identify_refuses_a_recording_in_wrong_units(recording, tmp_path, capsys, columns,
+                                                     factor, said):
+    (tmp_path / "c.toml").write_text(IDENTIFY)
+    bad = _scaled(recording, tmp_path / "bad.csv", columns, factor)
+    code = main(["identify", str(bad), "--config", str(tmp_path / "c.toml"), "--out",
+                 str(tmp_path / "o"), "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 2, err
+    assert said in err
+    assert not (tmp_path / "o").exists()
+
+
+def test_identify_accepts_the_same_recording_in_the_right_units(recording, tmp_path):
+    (tmp_path / "c.toml").write_text(IDENTIFY)
+    assert main(["identify", str(recording), "--config", str(tmp_path / "c.toml"), "--out",
+                 str(tmp_path / "o"), "--quiet"]) == 0

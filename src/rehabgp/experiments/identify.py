@@ -16,6 +16,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from rehabgp import __version__
 from rehabgp._io import save_container
 from rehabgp._outputs import check_output, output_transaction
@@ -48,6 +50,17 @@ from rehabgp.recordings import (
 
 __all__ = ["IDENTIFY_OUTPUTS", "IdentifyPlan", "load_identify_config", "plan_identify",
            "run_identify"]
+
+#: a recorded torque above this many times the largest torque gravity exerts on the joint in
+#: the nominal model is refused. A rehabilitation robot's torque is of the order of what holds
+#: the leg against gravity plus the inertial torque of slow exercises: 50 times the default
+#: model's knee gravity torque (11.7 N m) is 585 N m, above the strongest knee extensions
+#: (about 300 N m), while a torque logged in N mm is 1000 times its value in N m
+TORQUE_PLAUSIBLE = 50.0
+#: the samples are refused when the unknown dynamics the estimator saw exceed its ``nu`` this
+#: many times: ``run`` warns from 1 (the finite-time guarantee is void), but 10 times is what
+#: wrong units give (angles in degrees scale h by 57, torques in N mm by about 1000)
+SLIDING_IMPLAUSIBLE = 10.0
 
 #: the files ``rehabgp identify`` writes
 IDENTIFY_OUTPUTS = ("metrics.json", "timing.json", "data.npz", "gp.npz", "config.json",
@@ -124,6 +137,7 @@ def plan_identify(recording, cfg: dict, spec: RecordingSpec, out, *, force: bool
         raise ConfigError(f"{where}: [identification] sample_rate: {exc} (the estimator "
                           f"period is the recording's, {period:.4g} s; set [recording] "
                           f"period)") from None
+    check_plausible_torque(prepared, setup.params)
     n_ticks = [s.t.size for s in prepared.segments]
     try:
         check_budget([(f"segment {i} of the recording", n, n, ident["log_every"])
@@ -143,6 +157,47 @@ def plan_identify(recording, cfg: dict, spec: RecordingSpec, out, *, force: bool
     return IdentifyPlan(cfg, setup, prepared, sampler, Path(out), force)
 
 
+def gravity_torque_max(params) -> np.ndarray:
+    """The largest torque gravity exerts on each joint of the nominal model, N m (over a
+    grid of poses: joint 1 carries both links, joint 2 the leg)."""
+    from rehabgp.robot.model import KneeRobot
+
+    robot = KneeRobot(params)
+    grid = np.linspace(-np.pi, np.pi, 73)
+    return np.max([np.abs(robot.gravity([a, b])) for a in grid for b in grid], axis=0)
+
+
+def check_plausible_torque(prepared: PreparedRecording, params) -> None:
+    """Refuse torques far beyond what the nominal robot model makes plausible
+    (:data:`TORQUE_PLAUSIBLE` times its gravity torque): N mm for N m, a corrupt cell."""
+    limit = TORQUE_PLAUSIBLE * gravity_torque_max(params)
+    for i, seg in enumerate(prepared.segments):
+        peak = np.max(np.abs(seg.tau), axis=0)
+        for j in range(2):
+            if peak[j] > limit[j]:
+                raise RecordingError(
+                    f"{prepared.source}: torque of joint {j + 1} reaches {peak[j]:.4g} N m "
+                    f"(segment {i}, rows {seg.rows[0]}..{seg.rows[1]}), more than "
+                    f"{TORQUE_PLAUSIBLE:g} times the largest gravity torque of the nominal "
+                    f"model ({limit[j] / TORQUE_PLAUSIBLE:.3g} N m): is it in N mm? torques "
+                    f"must be in N m (scale the column, or check [robot] params)")
+
+
+def _check_sliding(res, estimator, source: str, i: int) -> None:
+    """The sliding-condition check ``run`` performs (a warning), and a refusal when the
+    unknown dynamics exceed the estimator's ``nu`` by :data:`SLIDING_IMPLAUSIBLE`: units."""
+    diag = estimator.diagnose(res, warn=False)
+    h_l1, nu = diag.get("h_l1_max", np.nan), diag.get("nu", np.nan)
+    if diag.get("checked") and h_l1 > SLIDING_IMPLAUSIBLE * nu:
+        raise RecordingError(
+            f"{source}: in segment {i} the estimator sees unknown dynamics of "
+            f"||h||_1 = {h_l1:.3g} rad/s^2, {h_l1 / nu:.3g} times its nu = {nu:g}: the samples "
+            f"would be meaningless. Are the angles in degrees (set [recording] angle_unit = "
+            f"'deg') or the torques in N mm (they must be in N m)? If the units are right, "
+            f"raise [estimator] nu above {h_l1:.3g}")
+    estimator.diagnose(res, stacklevel=4)  # warns as in ``run`` when the condition fails
+
+
 def run_identify(prepared: PreparedRecording, cfg: dict, setup: Setup,
                  sampler: IntegrateAndDump | None = None) -> IdentificationOutcome:
     """Identify from a prepared recording: the estimator on each segment, the samples after
@@ -159,6 +214,7 @@ def run_identify(prepared: PreparedRecording, cfg: dict, setup: Setup,
     for seg in prepared.segments:
         res = segment_result(seg, setup.estimator, setup.params, sampler, prepared.period,
                              ident["log_every"], {"recording": prepared.source})
+        _check_sliding(res, setup.estimator, prepared.source, len(results))
         bounds.append(setup.estimator.convergence_bound(res))
         results.append(res)
         parts.append(sampler.samples(res, discard_before="bound", features=features))
