@@ -342,3 +342,46 @@ def test_identify_accepts_the_same_recording_in_the_right_units(recording, tmp_p
     (tmp_path / "c.toml").write_text(IDENTIFY)
     assert main(["identify", str(recording), "--config", str(tmp_path / "c.toml"), "--out",
                  str(tmp_path / "o"), "--quiet"]) == 0
+
+
+# --- the compensator's boundary: finite inputs, and no compilation inside the control loop ----
+
+@pytest.fixture(scope="module")
+def compensator():
+    import rehabgp as rg
+    from rehabgp.gp import SparseUniversalKriging
+
+    rng = np.random.default_rng(0)
+    X = rng.uniform(-1, 1, (60, 3))
+    Y = np.column_stack([np.sin(X[:, 0]), X[:, 1] * X[:, 2]])
+    gp = SparseUniversalKriging(trend="linear", n_inducing=10, n_restarts=0,
+                                random_state=0).fit(X, Y)
+    return rg.Compensator(gp, ("t", "q1", "q2"), rg.RobotParams.default())
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_compensator_step_refuses_non_finite_inputs(compensator, bad):
+    for t, q, qd in ((bad, [0.1, 0.2], [0.0, 0.0]), (0.5, [bad, 0.2], [0.0, 0.0]),
+                     (0.5, [0.1, 0.2], [0.0, bad])):
+        with pytest.raises(ValueError, match="must be finite"):
+            compensator.step(t, np.array(q), np.array(qd))
+
+
+def test_compensator_step_converts_ints_and_lists_without_compiling(compensator):
+    from rehabgp.control.compensator import _packed_step
+
+    tau, _ = compensator.step(1.0, np.array([0.25, -0.5]), np.array([1.0, 2.0]))
+    want = tau.copy()
+    compiled = len(_packed_step.signatures)
+    started = time.perf_counter()
+    for q, qd in (([0.25, -0.5], [1, 2]), (np.array([0.25, -0.5]), np.array([1, 2])),
+                  ((0.25, -0.5), (1, 2)), (np.array([0.25, -0.5])[::1], np.arange(1, 3)),
+                  (np.asfortranarray([[0.25, -0.5]])[0], np.array([1.0, 2.0], np.float32))):
+        tau, _ = compensator.step(1, q, qd)
+        np.testing.assert_array_equal(tau, want)  # the same float64 computation
+    assert len(_packed_step.signatures) == compiled
+    assert time.perf_counter() - started < 0.5  # compiling one would take seconds
+    with pytest.raises(TypeError, match="q must be 2 numbers"):
+        compensator.step(0.0, ["a", "b"], [0.0, 0.0])
+    with pytest.raises(ValueError, match=r"shape \(2,\)"):
+        compensator.step(0.0, [[0.1, 0.2]], [0.0, 0.0])

@@ -5,7 +5,8 @@ from __future__ import annotations
 import os
 from contextlib import contextmanager
 
-__all__ = ["Interrupted", "OutputError", "UserCodeError", "exit_description", "exits_raise"]
+__all__ = ["EnvironmentFailure", "Interrupted", "OutputError", "UserCodeError", "exit_description",
+           "exits_raise"]
 
 
 class UserCodeError(ValueError):
@@ -30,6 +31,11 @@ class OutputError(ValueError):
     """An output folder cannot be used: not a folder, not writable, already holding a run
     (without ``force``), holding a file rehabgp did not write where an output goes, or locked
     by another run."""
+
+
+class EnvironmentFailure(RuntimeError):
+    """What the run depends on failed, not the input nor rehabgp: a worker process died
+    (killed, out of memory), a Dask scheduler cannot be reached (exit code 3, named)."""
 
 
 class Interrupted(KeyboardInterrupt):

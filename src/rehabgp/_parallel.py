@@ -7,6 +7,9 @@ import multiprocessing
 import os
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
+
+from rehabgp._errors import EnvironmentFailure
 
 __all__ = ["available_cores", "process_map"]
 
@@ -37,7 +40,13 @@ def process_map(func: Callable, items: Iterable, workers: int) -> Iterator[tuple
             # a timed wait, so that Ctrl-C / SIGTERM reach the main thread promptly
             finished, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
             for fut in finished:
-                yield futures[fut], fut.result()
+                try:
+                    result = fut.result()
+                except BrokenProcessPool as exc:
+                    raise EnvironmentFailure(
+                        f"a worker process died while running item {futures[fut]} (killed by "
+                        f"a signal, or by the system when out of memory): {exc}") from None
+                yield futures[fut], result
     except BaseException:
         for proc in list((getattr(pool, "_processes", None) or {}).values()):
             proc.terminate()

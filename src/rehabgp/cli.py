@@ -10,15 +10,18 @@ configuration, the objects built from it, the output folder) and writes nothing;
 writes into a temporary folder that replaces the outputs only when it has finished.
 
 Exit codes (the error contract): 0 success; 1 a run that failed for a physical reason (the
-simulation diverged); 2 invalid input or configuration, or an output folder that cannot be
-used; 3 an internal or environment error (out of memory, a system error, an exception raised in
-user code, anything unexpected); 130 interrupted (Ctrl-C or SIGTERM). Errors are one line on
+simulation diverged); 2 invalid input or configuration (naming the file, table, key, row or
+option), or an output folder that cannot be used; 3 an error in the user's code ("error in your
+function F at t = ..."), of the environment (out of memory, a full disk, a killed worker, an
+unreachable scheduler, each named) or, reported as "internal error", a defect of rehabgp;
+130 interrupted (Ctrl-C or SIGTERM). Errors are one line on
 stderr; the traceback is printed too with ``--debug`` or ``REHABGP_DEBUG=1``.
 """
 
 from __future__ import annotations
 
 import argparse
+import errno
 import os
 import signal
 import sys
@@ -374,7 +377,7 @@ def build_parser() -> argparse.ArgumentParser:
 def _report(exc: BaseException, debug: bool, validating: bool) -> int:
     """Print one line for ``exc`` (and its traceback if ``debug``); return the exit code."""
     from rehabgp import SimulationDiverged
-    from rehabgp._errors import Interrupted, OutputError, UserCodeError
+    from rehabgp._errors import EnvironmentFailure, Interrupted, OutputError, UserCodeError
     from rehabgp.experiments.config import ConfigError
     from rehabgp.recordings import RecordingError
 
@@ -395,6 +398,11 @@ def _report(exc: BaseException, debug: bool, validating: bool) -> int:
     elif isinstance(exc, ConfigError | OutputError | CliError | RecordingError) or (
             validating and isinstance(exc, ValueError | TypeError)):
         line, code = f"error: {exc}", EXIT_INPUT
+    elif isinstance(exc, EnvironmentFailure):
+        line, code = f"environment error: {exc}", EXIT_INTERNAL
+    elif isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT):
+        line, code = (f"disk full: {exc} (free some space, or choose an --out on another "
+                      f"disk); --out was not changed", EXIT_INTERNAL)
     elif isinstance(exc, MemoryError):
         line, code = (f"out of memory{': ' + str(exc) if str(exc) else ''} (shorten T, raise "
                       f"log_every or lower --max-log-bytes)", EXIT_INTERNAL)

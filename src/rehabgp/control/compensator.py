@@ -182,13 +182,44 @@ def _packed_step(mb, sb, t, q, qd):  # pragma: no cover - compiled
     """:func:`compensator_step` on the packed model ``mb`` and state ``sb = [out, work]``.
 
     The model's views are made without reference counting (``mb`` outlives the call):
-    about 0.7 us less per call than :func:`_unpack`'s.
+    about 0.7 us less per call than :func:`_unpack`'s. Returns 0, or 1 when q or qd does not
+    have 2 entries, 2 when an input is not finite (nothing is computed then).
     """
     if len(q) != 2 or len(qd) != 2:
-        return False
+        return 1
+    if not (math.isfinite(t) and math.isfinite(q[0]) and math.isfinite(q[1])
+            and math.isfinite(qd[0]) and math.isfinite(qd[1])):
+        return 2
     compensator_step(_layout(mb, _raw_view), sb[_OUT:], t, q[0], q[1], qd[0], qd[1],
                      sb[:_OUT])
-    return True
+    return 0
+
+
+def _ready_step(mb, sb) -> None:
+    """Compile (or load from the cache) :func:`_packed_step` for float64 arrays, then forbid
+    any further compilation: a call with other types (int arrays, lists, tuples) raises
+    TypeError at once, which :meth:`Compensator.step` answers by converting, instead of
+    compiling a new specialisation for seconds inside the user's control loop."""
+    if not _STEP_READY:
+        _packed_step(mb, sb, 0.0, np.zeros(2), np.zeros(2))
+        _packed_step(mb, sb, 0.0, (0.0, 0.0), (0.0, 0.0))  # tuples of floats, documented
+        _packed_step.disable_compile()
+        _STEP_READY.append(True)
+
+
+_STEP_READY: list = []
+
+
+def _as_state(name: str, value) -> np.ndarray:
+    """``value`` as the float64 array (2,) :func:`_packed_step` is compiled for."""
+    try:
+        arr = np.array(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise TypeError(f"{name} must be 2 numbers (a float64 array of shape (2,)), got "
+                        f"{describe(value)}") from None
+    if arr.shape != (2,):
+        raise ValueError(f"{name} must have shape (2,), got shape {arr.shape}")
+    return arr
 
 
 def compensator_info(features, params: RobotParams, confidence=_DEFAULT_CONFIDENCE) -> dict:
@@ -269,6 +300,8 @@ class Compensator:
             if not np.array_equal(want, got) or np.shape(want) != np.shape(got):
                 raise AssertionError(f"packing of PointModel.{name} is inconsistent")
         self._new_buffers()
+        _ready_step(self._mb, self._sb)  # no compilation later, on the real-time path
+        self._sb.fill(0.0)
 
     def _pack(self, pm: PointModel) -> np.ndarray:
         m, d = pm.centers.shape
@@ -345,13 +378,33 @@ class Compensator:
     def step(self, t, q, qd):
         """``(tau_comp, std)`` at time ``t`` (s) and measured ``q`` (rad), ``qd`` (rad/s).
 
-        ``q`` and ``qd``: float64 arrays of shape (2,) or tuples of two floats. Returns two
-        views (2,) of this instance's buffer, overwritten by the next call: the torque to add
-        (N m) and the latent std of h (rad/s^2; NaN without ``with_std``). The full result of
-        the call is :attr:`out`.
+        ``q`` and ``qd``: float64 arrays of shape (2,) (the fastest), or anything numpy converts
+        to two floats (int arrays, lists, tuples: converted here, about 1 us more; nothing is
+        ever compiled during a call). Returns two views (2,) of this instance's buffer,
+        overwritten by the next call: the torque to add (N m) and the latent std of h
+        (rad/s^2; NaN without ``with_std``). The full result of the call is :attr:`out`.
+
+        Raises
+        ------
+        ValueError
+            If an input is not finite (NaN or inf: a sensor fault must not become a torque) or
+            ``q``, ``qd`` do not have 2 entries.
+        TypeError
+            If ``q`` or ``qd`` is not numeric.
         """
-        if not _packed_step(self._mb, self._sb, t, q, qd):
+        try:
+            code = _packed_step(self._mb, self._sb, t, q, qd)
+        except TypeError:  # not float64 arrays: convert at the boundary
+            try:
+                t = float(t)
+            except (TypeError, ValueError):
+                raise TypeError(f"t must be a number, got {describe(t)}") from None
+            code = _packed_step(self._mb, self._sb, t, _as_state("q", q), _as_state("qd", qd))
+        if code == 1:
             raise ValueError(f"q and qd must have 2 entries, got {len(q)} and {len(qd)}")
+        if code == 2:
+            raise ValueError(f"t, q and qd must be finite, got t = {t!r}, q = {list(q)}, "
+                             f"qd = {list(qd)}")
         return self._result
 
     @property

@@ -10,6 +10,7 @@ from __future__ import annotations
 import copy
 import inspect
 import math
+import os
 import tomllib
 from pathlib import Path
 
@@ -422,12 +423,32 @@ def load_config(path: str | Path) -> dict:
     return validate_config(read_toml(path), where=str(path), base_dir=path.resolve().parent)
 
 
+#: a configuration file larger than this is refused before it is read (16 MiB: the shipped
+#: ones are a few kB; a larger one is a wrong file, not a configuration)
+MAX_CONFIG_BYTES = 16 * 2**20
+
+
 def read_toml(path: Path) -> dict:
     """The tables of the TOML file ``path``; :class:`ConfigError` naming the file if it is
-    missing or not valid TOML."""
-    if not path.is_file():
+    missing, not a regular file (a folder, a device, a FIFO), larger than
+    :data:`MAX_CONFIG_BYTES` or not valid TOML. A UTF-8 byte-order mark (some Windows
+    editors write one) is accepted."""
+    path = Path(path)
+    if not os.path.lexists(path):
         raise ConfigError(f"{path}: no such configuration file")
+    if path.is_dir():
+        raise ConfigError(f"{path} is a folder, not a configuration file (give the path of "
+                          f"a .toml file)")
+    if not path.is_file():
+        raise ConfigError(f"{path} is not a regular file (a device, a FIFO or a broken "
+                          f"link?); give the path of a .toml file")
+    size = path.stat().st_size
+    if size > MAX_CONFIG_BYTES:
+        raise ConfigError(f"{path}: {size} bytes, larger than a configuration can be "
+                          f"({MAX_CONFIG_BYTES} bytes); is it the right file?")
     try:
-        return tomllib.loads(path.read_text())
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        return tomllib.loads(path.read_bytes().decode("utf-8-sig"))
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not UTF-8 text ({exc}); save it as UTF-8") from None
+    except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML ({exc})") from None

@@ -172,12 +172,13 @@ def check_plausible_torque(prepared: PreparedRecording, params) -> None:
     (:data:`TORQUE_PLAUSIBLE` times its gravity torque): N mm for N m, a corrupt cell."""
     limit = TORQUE_PLAUSIBLE * gravity_torque_max(params)
     for i, seg in enumerate(prepared.segments):
-        peak = np.max(np.abs(seg.tau), axis=0)
+        at = np.argmax(np.abs(seg.tau), axis=0)
         for j in range(2):
-            if peak[j] > limit[j]:
+            peak = abs(seg.tau[at[j], j])
+            if peak > limit[j]:
                 raise RecordingError(
-                    f"{prepared.source}: torque of joint {j + 1} reaches {peak[j]:.4g} N m "
-                    f"(segment {i}, rows {seg.rows[0]}..{seg.rows[1]}), more than "
+                    f"{prepared.source}: torque of joint {j + 1} reaches {peak:.4g} N m at "
+                    f"t = {seg.t[at[j]]:.6g} s (segment {i}), more than "
                     f"{TORQUE_PLAUSIBLE:g} times the largest gravity torque of the nominal "
                     f"model ({limit[j] / TORQUE_PLAUSIBLE:.3g} N m): is it in N mm? torques "
                     f"must be in N m (scale the column, or check [robot] params)")

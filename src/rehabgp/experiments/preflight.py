@@ -270,6 +270,8 @@ def check_experiment(cfg: dict, *, allow_outside: bool = False, allow_import: bo
         _build(where, "gp", check_hyper, {k: k for k in g})
 
     # discretisation and size of each run
+    _build(where, "identification", check_int, {"log_every": "log_every"}, name="log_every",
+           value=ident["log_every"], low=1)
     tasks = cfg["experiment"]["tasks"]
     runs, control_dt = [], sim["control_dt"]
     step_names = {"max_steps": "[limits] max_steps or --max-steps",

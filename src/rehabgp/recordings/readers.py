@@ -47,6 +47,11 @@ class Table:
         return self.rows.shape[0]
 
 
+#: a recording file larger than this is refused before it is read (parsing a CSV takes several
+#: times its size in memory)
+MAX_RECORDING_BYTES = 2 * 2**30
+
+
 def resolve_format(path: Path, fmt: str) -> str:
     """The format of ``path``: ``fmt`` itself, or for ``"auto"`` the one its name implies."""
     if fmt != "auto":
@@ -72,6 +77,24 @@ def read_table(path, spec: RecordingSpec) -> Table:
     if not path.exists():
         raise RecordingError(f"{path}: no such recording")
     fmt = resolve_format(path, spec.format)
+    if fmt != "ros2" or not path.is_dir():
+        if path.is_dir():
+            raise RecordingError(f"{path} is a folder, not a {fmt} file (a folder is read as "
+                                 f"a ROS 2 bag only with [recording] format = 'ros2' or 'auto')")
+        if not path.is_file():
+            raise RecordingError(f"{path} is not a regular file (a device or a FIFO?); give "
+                                 f"the path of the recording's file")
+        size = path.stat().st_size
+        if size > MAX_RECORDING_BYTES:
+            raise RecordingError(
+                f"{path}: {size / 2**30:.3g} GiB, more than rehabgp reads at once "
+                f"({MAX_RECORDING_BYTES / 2**30:g} GiB: about 10^7 rows, hours at 1 kHz); "
+                f"split the recording")
+    elif not ((path / "metadata.yaml").is_file() or any(path.glob("*.mcap"))
+              or any(path.glob("*.db3"))):
+        raise RecordingError(f"{path} is a folder but not a ROS 2 bag (no metadata.yaml, "
+                             f".mcap or .db3 file in it); give the path of a .csv, .parquet, "
+                             f".mcap or .db3 file, or of a bag's folder")
     reader = {"csv": _read_csv, "parquet": _read_parquet, "ros2": _read_ros2}[fmt]
     columns, rows = reader(path, spec.columns())
     return Table(columns, rows, str(path), fmt)
@@ -86,8 +109,14 @@ def _missing(path: Path, wanted: dict, available) -> None:
 
 
 def _read_csv(path: Path, wanted: dict) -> tuple[dict, np.ndarray]:
-    with open(path, newline="") as fh:
-        header = next(csv.reader(fh), None)
+    # utf-8-sig: a byte-order mark (written by spreadsheet programs) is not part of the first
+    # column's name
+    try:
+        with open(path, newline="", encoding="utf-8-sig") as fh:
+            header = next(csv.reader(fh), None)
+    except (csv.Error, UnicodeDecodeError) as exc:
+        raise RecordingError(f"{path}: row 0 (the header) is not a CSV row of column names "
+                             f"({exc})") from None
     if not header:
         raise RecordingError(f"{path}: empty file, expected a header row of column names")
     header = [h.strip() for h in header]
@@ -113,11 +142,15 @@ def _number(cell: str) -> float:
 
 def _read_csv_lenient(path: Path, usecols: list[int]) -> np.ndarray:
     out = []
-    with open(path, newline="") as fh:
+    with open(path, newline="", encoding="utf-8-sig", errors="replace") as fh:
         reader = csv.reader(fh)
-        next(reader)
-        for line in reader:
-            out.append([_number(line[c]) if c < len(line) else np.nan for c in usecols])
+        try:
+            next(reader)
+            for line in reader:
+                out.append([_number(line[c]) if c < len(line) else np.nan for c in usecols])
+        except csv.Error as exc:  # a cell over the csv module's limit (128 kB), a stray NUL
+            raise RecordingError(f"{path}: data row {len(out)} (line {reader.line_num}) is "
+                                 f"not a CSV row of numbers ({exc})") from None
     return np.array(out, dtype=np.float64).reshape(-1, len(usecols))
 
 

@@ -21,6 +21,12 @@ _WINTER_LEG_AND_FOOT = (0.061, 0.606, 0.416)
 # Indices into the packed model vector used by the compiled kernels (see ``packed``).
 PACKED_SIZE = 8
 
+#: plausibility bounds of a knee robot with a leg attached, by the parameter's first letter:
+#: masses up to 1000 kg (a leg is about 10 kg), lengths up to 10 m (about 0.4 m), inertias up
+#: to 10^4 kg m^2 (about 0.1) and g up to 100 m/s^2. They catch wrong units (g for kg, mm for
+#: m) and corrupt values (1e300), which would otherwise give torques of 1e299 N m.
+PLAUSIBLE = {"m": 1e3, "l": 10.0, "I": 1e4, "g": 100.0}
+
 
 @dataclass(frozen=True)
 class RobotParams:
@@ -38,6 +44,9 @@ class RobotParams:
         Moment of inertia of each link about its centre of mass, out of the plane, in kg m^2 (> 0).
     g : float, default 9.81
         Gravitational acceleration in m/s^2 (>= 0), acting along -y.
+
+    Every value must also be plausible in SI units (:data:`PLAUSIBLE`: masses up to 1000 kg,
+    lengths up to 10 m, inertias up to 10^4 kg m^2, g up to 100 m/s^2).
 
     Notes
     -----
@@ -60,6 +69,10 @@ class RobotParams:
             value = getattr(self, f.name)
             low_inclusive = f.name in ("lc1", "lc2", "g")
             x = check_real(f.name, value, low=0.0, low_inclusive=low_inclusive)
+            high = PLAUSIBLE[f.name[0]]
+            if x > high:
+                raise ValueError(f"{f.name} must be at most {high:g} (a plausible value for a "
+                                 f"knee robot in SI units: kg, m, kg m^2, m/s^2), got {x!r}")
             object.__setattr__(self, f.name, x)
         for i in (1, 2):
             lc, l_ = getattr(self, f"lc{i}"), getattr(self, f"l{i}")

@@ -11,7 +11,6 @@ import math
 import os
 import sys
 import time
-import tomllib
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -19,12 +18,13 @@ from pathlib import Path
 import numpy as np
 
 from rehabgp import __version__
+from rehabgp._errors import EnvironmentFailure, Interrupted
 from rehabgp._io import atomic_write
 from rehabgp._outputs import _Lock, _write_manifest, check_output, read_manifest
 from rehabgp._parallel import process_map
 from rehabgp.estimators import ESTIMATOR_TYPES
 from rehabgp.estimators._common import observed_convergence_time
-from rehabgp.experiments.config import ConfigError, load_config, validate_config
+from rehabgp.experiments.config import ConfigError, load_config, read_toml, validate_config
 from rehabgp.robot import RobotParams
 
 __all__ = ["BACKENDS", "MAX_RUNS", "SweepError", "SweepPlan", "execute_run", "load_sweep",
@@ -91,14 +91,11 @@ class SweepSpec:
 def load_sweep(path: str | Path) -> SweepSpec:
     """Read and validate a sweep file; raises :class:`SweepError` naming the key."""
     path = Path(path)
-    where = str(path)
-    if not path.is_file():
-        _fail(where, "no such sweep file")
     try:
-        data = tomllib.loads(path.read_text())
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        _fail(where, f"not valid TOML ({exc})")
-    return validate_sweep(data, where, path.resolve().parent)
+        data = read_toml(path)
+    except ConfigError as exc:
+        raise SweepError(str(exc).replace("configuration file", "sweep file")) from None
+    return validate_sweep(data, str(path), path.resolve().parent)
 
 
 def validate_sweep(data: dict, where: str = "<sweep>", base_dir: str | Path = ".") -> SweepSpec:
@@ -218,6 +215,16 @@ def _config_hash(cfg: dict) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:20]
 
 
+def _sweep_hint(message: str) -> str:
+    """A configuration's message with the fix a sweep offers (it has no code options)."""
+    for option in ("--allow-code-outside-config (allow_outside=True)",
+                   "--allow-import (allow_import=True)"):
+        message = message.replace(
+            f"running it needs {option}",
+            "a sweep runs only code in its own folder tree: move the file there")
+    return message
+
+
 @dataclass
 class Run:
     index: int
@@ -231,8 +238,10 @@ def _build_runs(spec: SweepSpec, limits: dict) -> list[Run]:
 
     base: dict = {}
     if spec.sweep["base"]:
-        base_cfg = load_config(spec.base_dir / spec.sweep["base"])
-        base = {k: v for k, v in base_cfg.items() if not k.startswith("_")}
+        path = spec.base_dir / spec.sweep["base"]
+        load_config(path)  # checked on its own, its errors naming it
+        # its tables as written: the validated form holds defaults (None) that are not values
+        base = read_toml(path)
     for section, values in spec.base.items():
         if not isinstance(values, dict):
             _fail(spec.where, f"[base.{section}] must be a table")
@@ -256,9 +265,9 @@ def _build_runs(spec: SweepSpec, limits: dict) -> list[Run]:
         where = f"{spec.where} run {index} ({', '.join(f'{k}={v}' for k, v in values.items())})"
         try:
             cfg = validate_config(data, where=where, base_dir=spec.base_dir)
+            check_experiment(cfg, **limits)
         except ConfigError as exc:
-            raise SweepError(str(exc)) from None
-        check_experiment(cfg, **limits)
+            raise SweepError(_sweep_hint(str(exc))) from None
         runs.append(Run(index, shown, cfg, _config_hash(cfg)))
     return runs
 
@@ -382,6 +391,37 @@ def _dask(tasks, workers, scheduler):
             client.close()
 
 
+#: how long :func:`plan_sweep` waits for a Dask scheduler to answer, s
+CONNECT_TIMEOUT = 10.0
+
+
+def _connect(scheduler):
+    """A ``distributed.Client`` of ``scheduler`` (an address, or a Client kept as it is).
+
+    Raises :class:`SweepError` for a malformed address and
+    :class:`~rehabgp._errors.EnvironmentFailure` for a scheduler that does not answer.
+    """
+    from distributed import Client
+    from distributed.comm import parse_address
+
+    if isinstance(scheduler, Client):
+        return scheduler
+    try:
+        parse_address(str(scheduler))
+        _, rest = str(scheduler).split("://", 1) if "://" in str(scheduler) else ("", scheduler)
+        if ":" not in rest:
+            raise ValueError("missing port number")
+    except ValueError as exc:
+        raise SweepError(f"--scheduler / [sweep] scheduler {scheduler!r} is not a scheduler "
+                         f"address ({exc}); expected tcp://HOST:PORT") from None
+    try:
+        return Client(scheduler, timeout=CONNECT_TIMEOUT)
+    except (OSError, TimeoutError) as exc:
+        raise EnvironmentFailure(f"the Dask scheduler at {scheduler} does not answer within "
+                                 f"{CONNECT_TIMEOUT:g} s ({exc}); is it running and "
+                                 f"reachable?") from None
+
+
 _BACKEND_FUNCS = {"serial": _serial, "processes": _processes, "dask": _dask}
 
 
@@ -401,6 +441,8 @@ class SweepPlan:
     backend: str = "serial"
     workers: int = 1
     scheduler: object = None
+    #: whether :attr:`scheduler` is a client :func:`plan_sweep` opened (closed after the run)
+    owns_client: bool = False
 
     @property
     def pending(self) -> list:
@@ -427,14 +469,23 @@ class SweepPlan:
                       f"{len(self.runs) - len(tasks)} already done, {len(tasks)} to run on "
                       f"{self.backend}", file=sys.stderr, flush=True)
             func = _BACKEND_FUNCS[self.backend]
-            for k, record in enumerate(func(tasks, self.workers, self.scheduler)):
-                self.done[record["hash"]] = record
-                self._write(out / RUNS_DIR / f"{record['hash']}.json",
-                            json.dumps(record, default=str), written)
-                if not quiet:
-                    print(f"  [{k + 1}/{len(tasks)}] run {record['index']} "
-                          f"{record['status']} ({record['wall_seconds']:.1f} s)",
-                          file=sys.stderr, flush=True)
+            finished = 0
+            try:
+                for finished, record in enumerate(func(tasks, self.workers, self.scheduler),
+                                                  1):
+                    self.done[record["hash"]] = record
+                    self._write(out / RUNS_DIR / f"{record['hash']}.json",
+                                json.dumps(record, default=str), written)
+                    if not quiet:
+                        print(f"  [{finished}/{len(tasks)}] run {record['index']} "
+                              f"{record['status']} ({record['wall_seconds']:.1f} s)",
+                              file=sys.stderr, flush=True)
+            except KeyboardInterrupt:
+                # unlike a run's, a sweep's folder is written as it goes: say what it holds
+                raise Interrupted(
+                    f"{len(self.runs) - len(tasks) + finished} of {len(self.runs)} runs are "
+                    f"done and kept in {out / RUNS_DIR}; the table was not written; rerun the "
+                    f"same command to resume") from None
             records = [self.done[r.hash] for r in self.runs]
             rows = table_rows(records)
             self._write(out / "results.csv", _csv_text(rows), written)
@@ -446,6 +497,8 @@ class SweepPlan:
             _write_manifest(out, sorted(written), [RUNS_DIR, "figures"])
         finally:
             lock.release()
+            if self.owns_client:
+                self.scheduler.close()
         return records
 
     def _write(self, path: Path, text: str, written: set) -> None:
@@ -528,9 +581,13 @@ def plan_sweep(spec: SweepSpec, out: str | Path, *, force: bool = False, confirm
         if importlib.util.find_spec("distributed") is None:
             raise SweepError("the dask backend needs dask.distributed "
                              "(pip install 'rehabgp[dask]')")
+        given = scheduler
+        scheduler = _connect(scheduler)  # before anything is written
+        owns_client = scheduler is not given
     # a run's record is reused whichever sweep wrote it: its name is its configuration's hash
     done = _load_done(out, runs) if "sweep.json" in manifest["files"] else {}
-    return SweepPlan(spec, out, runs, done, backend, workers, scheduler)
+    return SweepPlan(spec, out, runs, done, backend, workers, scheduler,
+                     backend == "dask" and owns_client)
 
 
 # --- table and figures ---------------------------------------------------------------------
@@ -573,7 +630,11 @@ def _write_parquet(rows: list[dict], path: Path) -> bool:
     except ImportError:
         return False
     cols = _columns(rows)
-    table = pa.table({c: [r.get(c) for r in rows] for c in cols})
+
+    def cell(v):  # a list or table (a swept value such as q0) as its JSON text
+        return json.dumps(v, default=str) if isinstance(v, list | tuple | dict) else v
+
+    table = pa.table({c: [cell(r.get(c)) for r in rows] for c in cols})
     atomic_write(path, lambda tmp: pq.write_table(table, tmp))
     return True
 
