@@ -385,3 +385,42 @@ def test_compensator_step_converts_ints_and_lists_without_compiling(compensator)
         compensator.step(0.0, ["a", "b"], [0.0, 0.0])
     with pytest.raises(ValueError, match=r"shape \(2,\)"):
         compensator.step(0.0, [[0.1, 0.2]], [0.0, 0.0])
+
+
+# --- checks before work: a GP file that declares a huge model is refused before it is built ---
+
+def test_gp_load_refuses_a_huge_model_before_building_it(tmp_path):
+    from rehabgp._io import save_container
+    from rehabgp.gp import UniversalKriging
+
+    rng = np.random.default_rng(0)
+    X = rng.uniform(-1, 1, (30, 2))
+    gp = UniversalKriging(trend="linear", n_restarts=0, random_state=0).fit(
+        X, np.column_stack([np.sin(X[:, 0]), X[:, 1]]))
+    path = gp.save(tmp_path / "gp.npz")
+    meta, arrays = UniversalKriging._read(path)
+    n = 20_000  # 2 x 20000^2 x 8 B = 6 GiB of factorisation, from a file of about 100 kB
+    arrays.update(X=np.zeros((n, 2)), Y=np.zeros((n, 2)))
+    save_container(path, UniversalKriging._FORMAT, UniversalKriging._FORMAT_VERSION, meta,
+                   arrays)
+    assert path.stat().st_size < 2**20
+    started = time.perf_counter()
+    with pytest.raises(FormatError, match=r"needs 5.96 GiB .*shape \(20000, 2\)"):
+        UniversalKriging.load(path)
+    assert time.perf_counter() - started < 1.0
+
+
+# --- byte-order marks ---------------------------------------------------------------------------
+
+def test_a_byte_order_mark_is_accepted_in_toml_and_csv(tmp_path, recording):
+    from rehabgp.experiments.config import read_toml
+    from rehabgp.recordings import RecordingSpec, read_table
+
+    path = tmp_path / "c.toml"
+    path.write_bytes(b"\xef\xbb\xbf" + IDENTIFY.encode())
+    assert read_toml(path)["experiment"]["name"] == "units"
+    bom = tmp_path / "bom.csv"
+    bom.write_bytes(b"\xef\xbb\xbf" + recording.read_bytes())
+    spec = RecordingSpec(q1="y_q1", q2="y_q2")
+    np.testing.assert_array_equal(read_table(bom, spec).columns["t"],
+                                  read_table(recording, spec).columns["t"])

@@ -613,6 +613,13 @@ class KrigingBase:
             format version, or internally inconsistent.
         """
         meta, arrays = cls._read(path)
+        need = cls._factor_bytes(arrays)
+        if need > MAX_LOAD_FACTOR_BYTES:
+            raise FormatError(
+                f"{path}: rebuilding this model's factorisation needs {need / 2**30:.3g} GiB "
+                f"(X of shape {np.shape(arrays.get('X'))}), more than load() allocates "
+                f"({MAX_LOAD_FACTOR_BYTES / 2**30:g} GiB); a model this large is a forged "
+                f"file or needs the sparse GP")
         try:
             params = {k: (tuple(v) if isinstance(v, list) and k.endswith("bounds") else v)
                       for k, v in meta["params"].items()}
@@ -626,6 +633,13 @@ class KrigingBase:
     @classmethod
     def _read(cls, path):
         return load_container(path, cls._FORMAT, cls._FORMAT_VERSION)
+
+    @classmethod
+    def _factor_bytes(cls, arrays: dict) -> int:
+        """Bytes of the matrices :meth:`load` rebuilds from ``arrays``, known before it builds
+        them: n x n per output for the exact model."""
+        n, outputs = _rows(arrays, "X"), _cols(arrays, "Y")
+        return 8 * outputs * n * n
 
     def _restore(self, data: dict, y1d: bool) -> None:
         X = as_array("X", data["X"], ndim=2)
@@ -654,6 +668,21 @@ class KrigingBase:
 
     def _restore_extra(self, data: dict) -> None:
         pass
+
+
+#: the largest factorisation :meth:`KrigingBase.load` rebuilds, in bytes (1 GiB: an exact model of
+#: 8192 training points with two outputs); checked from the arrays' shapes before any is built
+MAX_LOAD_FACTOR_BYTES = 2**30
+
+
+def _rows(arrays: dict, key: str) -> int:
+    shape = np.shape(arrays.get(key, ()))
+    return int(shape[0]) if len(shape) >= 1 else 0
+
+
+def _cols(arrays: dict, key: str) -> int:
+    shape = np.shape(arrays.get(key, ()))
+    return int(shape[1]) if len(shape) >= 2 else 1
 
 
 class FastPredictor:

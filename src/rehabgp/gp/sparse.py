@@ -29,7 +29,7 @@ from scipy.linalg import lapack
 
 from .._io import FormatError, container_format
 from .._validation import as_array, check_choice, check_int
-from .base import DEFAULT_NUGGET_BOUNDS, KrigingBase
+from .base import DEFAULT_NUGGET_BOUNDS, KrigingBase, _cols, _rows
 from .factor import cholesky_corr, concentrated, loglik
 from .kernels import corr_cross, grad_cross, wsqdist
 from .kriging import UniversalKriging
@@ -261,6 +261,12 @@ class SparseUniversalKriging(KrigingBase):
 
     def _extra_arrays(self) -> dict:
         return {"inducing_s": self._Z}
+
+    @classmethod
+    def _factor_bytes(cls, arrays: dict) -> int:
+        """n x m and m x m per output (m inducing points), not n x n."""
+        n, m, outputs = _rows(arrays, "X"), _rows(arrays, "inducing_s"), _cols(arrays, "Y")
+        return 8 * outputs * (n * m + m * m)
 
     def _restore_extra(self, data: dict) -> None:
         self._Z = np.ascontiguousarray(as_array("inducing_s", data["inducing_s"], ndim=2))
