@@ -424,3 +424,53 @@ def test_a_byte_order_mark_is_accepted_in_toml_and_csv(tmp_path, recording):
     spec = RecordingSpec(q1="y_q1", q2="y_q2")
     np.testing.assert_array_equal(read_table(bom, spec).columns["t"],
                                   read_table(recording, spec).columns["t"])
+
+
+# --- sweep semantics --------------------------------------------------------------------------
+
+def test_a_symlinked_out_shares_the_lock_of_its_folder(tmp_path):
+    from rehabgp._errors import OutputError
+
+    real = tmp_path / "real"
+    (tmp_path / "link").symlink_to(real, target_is_directory=True)
+    real.mkdir()
+    with output_transaction(real, True, ["a"]) as staging:
+        (staging / "a").write_text("1")
+        with pytest.raises(OutputError, match="in use by another rehabgp run"):
+            with output_transaction(tmp_path / "link", True, ["a"]):
+                pass
+    assert (real / "a").read_text() == "1" and (tmp_path / "link").is_symlink()
+
+
+def test_editing_the_users_code_changes_the_run_hash(tmp_path):
+    from rehabgp.sweep import load_sweep, plan_sweep
+
+    (tmp_path / "dyn.py").write_text("def h(t, q, qd):\n    return [0.0, 0.0]\n")
+    path = tmp_path / "s.toml"
+    path.write_text(SWEEP.format(name="code") + '[base.dynamics]\nname = "dyn.py:h"\n')
+    before = plan_sweep(load_sweep(path), tmp_path / "o").runs[0].hash
+    (tmp_path / "dyn.py").write_text("def h(t, q, qd):\n    return [0.1, 0.0]\n")
+    assert plan_sweep(load_sweep(path), tmp_path / "o").runs[0].hash != before
+
+
+@pytest.mark.parametrize("text", ["[]", '{"hash": "%s", "record_version": 1}', "{not json"])
+def test_a_damaged_run_record_is_run_again_not_an_internal_error(tmp_path, text):
+    from rehabgp.sweep import load_sweep, plan_sweep
+    from rehabgp.sweep.core import _load_done
+
+    path = tmp_path / "s.toml"
+    path.write_text(SWEEP.format(name="damaged"))
+    run = plan_sweep(load_sweep(path), tmp_path / "o").runs[0]
+    (tmp_path / "o" / "runs").mkdir(parents=True)
+    (tmp_path / "o" / "runs" / f"{run.hash}.json").write_text(text.replace("%s", run.hash))
+    assert _load_done(tmp_path / "o", [run]) == {}
+
+
+def test_missing_npz_members_are_named(tmp_path):
+    from rehabgp._io import load_container, write_npz
+
+    path = tmp_path / "x.npz"
+    with open(path, "wb") as fh:
+        write_npz(fh, {"header": np.array('{"format": "k", "format_version": 1}')})
+    with pytest.raises(FormatError, match=r"member metadata\.npy is missing"):
+        load_container(path, "k", 1)

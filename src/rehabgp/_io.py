@@ -272,7 +272,10 @@ def load_container(path: str | Path, kind: str, max_version: int,
         check_npz_members(path, max_bytes)
         with np.load(path, allow_pickle=False) as data:
             if "header" not in data.files:
-                raise FormatError(f"{path}: not a rehabgp file (no header)")
+                raise FormatError(f"{path}: not a rehabgp file (no member header.npy)")
+            if "metadata" not in data.files:
+                raise FormatError(f"{path}: damaged rehabgp file: its member metadata.npy is "
+                                  f"missing")
             header = json.loads(str(data["header"]))
             if not isinstance(header, dict):
                 raise FormatError(f"{path}: not a rehabgp file (header is not a table)")

@@ -336,7 +336,9 @@ def output_transaction(out: str | Path, force: bool, planned: Iterable[str] = ()
     When the lock is taken, the commit of a run killed while moving its outputs in is
     completed, and the temporary folders of killed runs on the same ``out`` are removed.
     """
-    out = Path(os.path.abspath(out))  # "--out ." has a name, and a parent to stage in
+    # "--out ." has a name, and a parent to stage in; a symlinked --out is the folder it leads
+    # to (one lock per folder, not per path)
+    out = Path(os.path.realpath(out))
     planned = list(planned)
     parent = out.parent
     parent.mkdir(parents=True, exist_ok=True)

@@ -364,6 +364,17 @@ class Compensator:
                 raise FormatError(f"{path}: stored robot_params are invalid: {exc}") from None
         if confidence is None:
             confidence = stored.get("confidence", _DEFAULT_CONFIDENCE)
+            try:  # a bad stored value is the file's fault: name the file and its table
+                ConfidentGPCompensation.check_confidence(confidence)
+            except (TypeError, ValueError) as exc:
+                raise FormatError(f"{path}: the stored {INFO_KEY!r} table has an invalid "
+                                  f"confidence: {exc}") from None
+        if "features" in stored:
+            try:
+                check_features(stored["features"], "features")
+            except (TypeError, ValueError) as exc:
+                raise FormatError(f"{path}: the stored {INFO_KEY!r} table has invalid "
+                                  f"features: {exc}") from None
         return cls(gp, features, params, mode, confidence, with_std)
 
     def copy(self) -> Compensator:

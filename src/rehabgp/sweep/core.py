@@ -209,9 +209,23 @@ def _set(data: dict, dotted: str, value) -> None:
     node[key] = value
 
 
+def _code_digest(cfg: dict) -> str | None:
+    """SHA-256 of the file of ``[dynamics] name = "file.py:function"`` (None for a named
+    scenario or a module): an edited function must not reuse the results of the old one."""
+    name = cfg["dynamics"]["name"]
+    if ":" not in name or not name.split(":")[0].endswith(".py"):
+        return None
+    path = Path(cfg.get("_base_dir", ".")) / name.split(":")[0]
+    try:
+        return hashlib.sha256(path.read_bytes()).hexdigest()
+    except OSError:
+        return None
+
+
 def _config_hash(cfg: dict) -> str:
     clean = {k: v for k, v in cfg.items() if not k.startswith("_")}
-    text = json.dumps({"record": RECORD_VERSION, "config": clean}, sort_keys=True, default=str)
+    text = json.dumps({"record": RECORD_VERSION, "config": clean, "code": _code_digest(cfg)},
+                      sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()[:20]
 
 
@@ -372,7 +386,7 @@ def _processes(tasks, workers, scheduler):
 
 def _dask(tasks, workers, scheduler):
     try:
-        from distributed import Client
+        from distributed import Client, KilledWorker
         from distributed import as_completed as dask_completed
     except ImportError:
         raise SweepError("the dask backend needs dask.distributed "
@@ -382,7 +396,12 @@ def _dask(tasks, workers, scheduler):
         futures = client.map(execute_runs, _groups(tasks), pure=False)
         try:
             for fut in dask_completed(futures):
-                yield from fut.result()
+                try:
+                    records = fut.result()
+                except KilledWorker as exc:
+                    raise EnvironmentFailure(f"a Dask worker died while running a group of "
+                                             f"runs (killed, or out of memory): {exc}") from None
+                yield from records
         except BaseException:
             client.cancel(futures)
             raise
@@ -516,6 +535,10 @@ def _same_sweep(out: Path, spec: SweepSpec) -> bool:
     return stored == json.loads(json.dumps(spec.to_dict(), default=str))
 
 
+#: the fields of a run's record that the table reads
+_RECORD_FIELDS = {"status", "seed", "metrics", "warnings", "wall_seconds", "wall_per_sim_second"}
+
+
 def _load_done(out: Path, runs: list) -> dict:
     done = {}
     for r in runs:
@@ -524,7 +547,10 @@ def _load_done(out: Path, runs: list) -> dict:
             record = json.loads(path.read_text())
         except (OSError, ValueError):
             continue
-        if record.get("hash") == r.hash and record.get("record_version") == RECORD_VERSION:
+        # a damaged record (another JSON value, missing fields) is run again
+        if isinstance(record, dict) and record.get("hash") == r.hash \
+                and record.get("record_version") == RECORD_VERSION \
+                and _RECORD_FIELDS <= set(record) and isinstance(record["metrics"], dict):
             record["index"], record["values"] = r.index, r.values
             done[r.hash] = record
     return done
@@ -540,7 +566,8 @@ def plan_sweep(spec: SweepSpec, out: str | Path, *, force: bool = False, confirm
     A folder holding an earlier run of a sweep is resumed: runs whose result file (named by
     the run's configuration hash) is there are not run again.
     """
-    out = Path(os.path.abspath(out))
+    # the real path: the lock of a symlinked --out is the lock of the folder it leads to
+    out = Path(os.path.realpath(out))
     limits = {"max_steps": max_steps, "max_log_bytes": max_log_bytes}
     n = _n_runs(spec)  # counted before anything is built
     if n == 0:
