@@ -474,3 +474,25 @@ def test_missing_npz_members_are_named(tmp_path):
         write_npz(fh, {"header": np.array('{"format": "k", "format_version": 1}')})
     with pytest.raises(FormatError, match=r"member metadata\.npy is missing"):
         load_container(path, "k", 1)
+
+
+def test_max_steps_reaches_simulate(tmp_path, monkeypatch):
+    import rehabgp as rg
+
+    seen = {}
+
+    def fake(*args, **kwargs):
+        seen.update(kwargs)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(rg, "simulate", fake)
+    assert main(["simulate", *FAST, "--max-steps", "3e9", "--max-log-bytes", "1e6", "--out",
+                 str(tmp_path / "o")]) == 130
+    assert seen["max_steps"] == 3e9 and seen["max_log_bytes"] == 1e6
+
+
+def test_identify_does_not_run_the_dynamics_code(recording, tmp_path):
+    (tmp_path / "d.py").write_text("raise SystemExit('this code must not run')\n")
+    (tmp_path / "c.toml").write_text(IDENTIFY + '[dynamics]\nname = "d.py:h"\n')
+    assert main(["identify", str(recording), "--config", str(tmp_path / "c.toml"), "--out",
+                 str(tmp_path / "o"), "--quiet"]) == 0

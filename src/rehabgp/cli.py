@@ -112,7 +112,9 @@ def _plan_simulate(args: argparse.Namespace):
                     args.T, args.dt, dynamics=args.dynamics, controller=controller,
                     estimator=estimator, sensor=sensor, control_dt=args.control_dt,
                     torque_limit=args.torque_limit, log_every=args.log_every, seed=args.seed,
-                    method=args.method, progress=not args.quiet)
+                    method=args.method, progress=not args.quiet,
+                    max_steps=args.max_steps or MAX_STEPS,
+                    max_log_bytes=args.max_log_bytes or MAX_LOG_BYTES)
             except (rg.SimulationDiverged, rg.SimulationInterrupted) as exc:
                 # the output folder keeps the earlier run; what was simulated goes beside it
                 # (never over a user's file of that name)

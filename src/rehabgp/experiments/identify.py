@@ -121,7 +121,8 @@ def plan_identify(recording, cfg: dict, spec: RecordingSpec, out, *, force: bool
     line naming the rows) or :class:`rehabgp._errors.OutputError`.
     """
     where = cfg.get("_source", "<config>")
-    setup = check_experiment(cfg)
+    # a recording has its own dynamics: [dynamics] (possibly code) is neither loaded nor run
+    setup = check_experiment({**cfg, "dynamics": {"name": "zero", "options": {}}})
     prepared = prepare(read_table(recording, spec), spec)
     ident = cfg["identification"]
     period = prepared.period
