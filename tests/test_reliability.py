@@ -496,3 +496,25 @@ def test_identify_does_not_run_the_dynamics_code(recording, tmp_path):
     (tmp_path / "c.toml").write_text(IDENTIFY + '[dynamics]\nname = "d.py:h"\n')
     assert main(["identify", str(recording), "--config", str(tmp_path / "c.toml"), "--out",
                  str(tmp_path / "o"), "--quiet"]) == 0
+
+
+def test_ctrl_c_in_a_sweep_says_what_out_holds(tmp_path, monkeypatch, capsys):
+    import rehabgp.sweep.core as core
+
+    calls = []
+
+    def fake(task):
+        calls.append(task["index"])
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return {"index": task["index"], "hash": task["hash"], "values": task["values"],
+                "seed": 0, "status": "ok", "metrics": {}, "warnings": [], "wall_seconds": 0.0,
+                "wall_per_sim_second": 0.0, "record_version": core.RECORD_VERSION}
+
+    monkeypatch.setattr(core, "execute_run", fake)
+    path = tmp_path / "s.toml"
+    path.write_text(SWEEP.format(name="stop").replace("[0.0]", "[0.0, 0.01]"))
+    assert main(["sweep", str(path), "--out", str(tmp_path / "o"), "--quiet"]) == 130
+    err = capsys.readouterr().err
+    assert "1 of 2 runs are done and kept" in err and "not changed" not in err
+    assert len(list((tmp_path / "o" / "runs").iterdir())) == 1
