@@ -518,3 +518,14 @@ def test_ctrl_c_in_a_sweep_says_what_out_holds(tmp_path, monkeypatch, capsys):
     err = capsys.readouterr().err
     assert "1 of 2 runs are done and kept" in err and "not changed" not in err
     assert len(list((tmp_path / "o" / "runs").iterdir())) == 1
+
+
+def test_a_folder_or_fifo_is_named_for_what_it_is(tmp_path):
+    from rehabgp._io import load_container
+
+    os.mkfifo(tmp_path / "fifo.npz")
+    (tmp_path / "dir.npz").mkdir()
+    for name, said in (("fifo.npz", "not a regular file"), ("dir.npz", "is a folder"),
+                       ("none.npz", "no such file")):
+        with pytest.raises(FormatError, match=said):
+            load_container(tmp_path / name, "k", 1)

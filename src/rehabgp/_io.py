@@ -253,6 +253,17 @@ def _size(n: int) -> str:
     return f"{n} B"
 
 
+def _require_file(path: Path) -> None:
+    """A :class:`FormatError` naming what ``path`` is when it is not a regular file."""
+    if path.is_file():
+        return
+    if path.is_dir():
+        raise FormatError(f"{path} is a folder, not a file")
+    if os.path.lexists(path):
+        raise FormatError(f"{path} is not a regular file (a device, a FIFO or a broken link)")
+    raise FormatError(f"{path}: no such file")
+
+
 def load_container(path: str | Path, kind: str, max_version: int,
                    max_bytes: int = MAX_LOAD_BYTES) -> tuple[dict, dict]:
     """Load a container written by :func:`save_container`; returns ``(metadata, arrays)``.
@@ -266,8 +277,7 @@ def load_container(path: str | Path, kind: str, max_version: int,
         version, or declares more data than ``max_bytes``.
     """
     path = Path(path)
-    if not path.is_file():
-        raise FormatError(f"{path}: no such file")
+    _require_file(path)
     try:
         check_npz_members(path, max_bytes)
         with np.load(path, allow_pickle=False) as data:
@@ -311,8 +321,7 @@ def container_format(path: str | Path) -> str | None:
         If the file is missing, not an npz, or its header is not a table.
     """
     path = Path(path)
-    if not path.is_file():
-        raise FormatError(f"{path}: no such file")
+    _require_file(path)
     try:
         check_npz_members(path)
         with np.load(path, allow_pickle=False) as data:
