@@ -529,3 +529,20 @@ def test_a_folder_or_fifo_is_named_for_what_it_is(tmp_path):
                        ("none.npz", "no such file")):
         with pytest.raises(FormatError, match=said):
             load_container(tmp_path / name, "k", 1)
+
+
+def test_a_worker_writes_each_record_as_it_finishes(tmp_path, monkeypatch):
+    import rehabgp.sweep.core as core
+
+    def fake(task):
+        if task["index"] == 1:
+            raise KeyboardInterrupt  # Ctrl-C while the group's second run is in progress
+        return {"index": task["index"], "hash": task["hash"]}
+
+    monkeypatch.setattr(core, "execute_run", fake)
+    tasks = [{"index": i, "hash": f"h{i}", "record_path": str(tmp_path / f"h{i}.json")}
+             for i in range(2)]
+    with pytest.raises(KeyboardInterrupt):
+        core.execute_runs(tasks)
+    assert json.loads((tmp_path / "h0.json").read_text()) == {"index": 0, "hash": "h0"}
+    assert not (tmp_path / "h1.json").exists()

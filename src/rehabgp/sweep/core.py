@@ -370,8 +370,20 @@ def _groups(tasks: list[dict]) -> list[list[dict]]:
 
 
 def execute_runs(tasks: list[dict]) -> list[dict]:
-    """:func:`execute_run` on each task of a group, in one worker."""
-    return [execute_run(t) for t in tasks]
+    """:func:`execute_run` on each task of a group, in one worker.
+
+    A task with a ``record_path`` has its record written there as soon as it finishes (the
+    group returns only when all have), so that Ctrl-C or a killed worker loses only the runs
+    in progress; the sweep adopts such records when it resumes.
+    """
+    records = []
+    for task in tasks:
+        record = execute_run(task)
+        if task.get("record_path"):
+            text = json.dumps(record, default=str)
+            atomic_write(task["record_path"], lambda tmp, text=text: tmp.write_text(text + "\n"))
+        records.append(record)
+    return records
 
 
 def _serial(tasks, workers, scheduler):
@@ -481,7 +493,13 @@ class SweepPlan:
                  "runs": [{"index": r.index, "hash": r.hash, "values": r.values}
                           for r in self.runs]}, indent=1, default=str), written)
             (out / RUNS_DIR).mkdir(exist_ok=True)
-            tasks = [{"index": r.index, "hash": r.hash, "values": r.values, "cfg": r.cfg}
+            # records found in runs/ (some written by a worker of an interrupted sweep) are ours
+            written |= {f"{RUNS_DIR}/{h}.json" for h in self.done}
+            # a local worker writes its records itself (its group returns only when all are
+            # done); a Dask worker may be on another machine, whose disk is not ours
+            path = out / RUNS_DIR if self.backend == "processes" else None
+            tasks = [{"index": r.index, "hash": r.hash, "values": r.values, "cfg": r.cfg,
+                      "record_path": None if path is None else str(path / f"{r.hash}.json")}
                      for r in self.pending]
             if not quiet:
                 print(f"sweep {self.spec.sweep['name']}: {len(self.runs)} runs, "
