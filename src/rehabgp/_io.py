@@ -283,9 +283,6 @@ def load_container(path: str | Path, kind: str, max_version: int,
         with np.load(path, allow_pickle=False) as data:
             if "header" not in data.files:
                 raise FormatError(f"{path}: not a rehabgp file (no member header.npy)")
-            if "metadata" not in data.files:
-                raise FormatError(f"{path}: damaged rehabgp file: its member metadata.npy is "
-                                  f"missing")
             header = json.loads(str(data["header"]))
             if not isinstance(header, dict):
                 raise FormatError(f"{path}: not a rehabgp file (header is not a table)")
@@ -300,6 +297,9 @@ def load_container(path: str | Path, kind: str, max_version: int,
                     f"{path}: unsupported {kind} format version {version!r} "
                     f"(this rehabgp reads 1..{max_version})"
                 )
+            if "metadata" not in data.files:
+                raise FormatError(f"{path}: damaged rehabgp file: its member metadata.npy is "
+                                  f"missing")
             metadata = json.loads(str(data["metadata"]))
             arrays = {k[2:]: data[k] for k in data.files if k.startswith("a_")}
     except FormatError:

@@ -300,7 +300,7 @@ def test_reference_runs_in_simulate(user_dir):
     ("no_such_module_xyz:h", "imports the Python module 'no_such_module_xyz' by name"),
     ("user_h.py:nope", "has no callable named 'nope'"),
     ("user_h.py:CONSTANT", "has no callable named 'CONSTANT'"),
-    ("broken.py:h", "could not import .*broken.py: boom at import"),
+    ("broken.py:h", "while importing .*broken.py: raised RuntimeError: boom at import"),
     ("a:b:c", "must look like 'module:function'"),
 ])
 def test_reference_errors(user_dir, ref, match):
