@@ -208,12 +208,19 @@ def check_npz_members(path: str | Path, max_bytes: int = MAX_LOAD_BYTES) -> dict
 
     Returns ``{member: (shape, dtype)}``. Raises :class:`FormatError` naming the file and the
     member if a header is malformed, declares an object array, declares more data than the
-    member holds, or if the declared arrays together exceed ``max_bytes``.
+    member holds, or if the members (any name) together inflate to more than ``max_bytes``.
     """
     path = Path(path)
     found, total = {}, 0
     with zipfile.ZipFile(path) as zf:
         for info in zf.infolist():
+            # every member counts by its declared uncompressed size, whatever its name: np.load
+            # inflates a member not named .npy whole when it is read
+            total += info.file_size
+            if total > max_bytes:
+                raise FormatError(
+                    f"{path}: member {info.filename!r} inflates to {_size(info.file_size)}; "
+                    f"the members of this file exceed the limit of {_size(max_bytes)}")
             if not info.filename.endswith(".npy"):
                 continue
             with zf.open(info) as fh:
@@ -235,12 +242,6 @@ def check_npz_members(path: str | Path, max_bytes: int = MAX_LOAD_BYTES) -> dict
                     f"{path}: member {info.filename!r} declares shape {shape} of {dtype} "
                     f"({_size(nbytes)}) but holds only {_size(info.file_size)}: truncated or "
                     f"forged")
-            total += nbytes
-            if total > max_bytes:
-                raise FormatError(
-                    f"{path}: member {info.filename!r} declares shape {shape} of {dtype} "
-                    f"({_size(nbytes)}); the arrays of this file exceed the limit of "
-                    f"{_size(max_bytes)}")
             found[info.filename[:-4]] = (shape, dtype)
     return found
 
@@ -250,6 +251,17 @@ def _size(n: int) -> str:
         if n >= scale:
             return f"{n / scale:.3g} {unit}"
     return f"{n} B"
+
+
+def _require_file(path: Path) -> None:
+    """A :class:`FormatError` naming what ``path`` is when it is not a regular file."""
+    if path.is_file():
+        return
+    if path.is_dir():
+        raise FormatError(f"{path} is a folder, not a file")
+    if os.path.lexists(path):
+        raise FormatError(f"{path} is not a regular file (a device, a FIFO or a broken link)")
+    raise FormatError(f"{path}: no such file")
 
 
 def load_container(path: str | Path, kind: str, max_version: int,
@@ -266,13 +278,12 @@ def load_container(path: str | Path, kind: str, max_version: int,
         version, or declares more data than ``max_bytes``.
     """
     path = Path(path)
-    if not path.is_file():
-        raise FormatError(f"{path}: no such file")
+    _require_file(path)
     try:
         check_npz_members(path, max_bytes)
         with np.load(path, allow_pickle=False) as data:
             if "header" not in data.files:
-                raise FormatError(f"{path}: not a rehabgp file (no header)")
+                raise FormatError(f"{path}: not a rehabgp file (no member header.npy)")
             header = json.loads(str(data["header"]))
             if not isinstance(header, dict):
                 raise FormatError(f"{path}: not a rehabgp file (header is not a table)")
@@ -287,6 +298,9 @@ def load_container(path: str | Path, kind: str, max_version: int,
                     f"{path}: unsupported {kind} format version {version!r} "
                     f"(this rehabgp reads 1..{max_version})"
                 )
+            if "metadata" not in data.files:
+                raise FormatError(f"{path}: damaged rehabgp file: its member metadata.npy is "
+                                  f"missing")
             metadata = json.loads(str(data["metadata"]))
             arrays = {k[2:]: data[k] for k in data.files if k.startswith("a_")}
     except FormatError:
@@ -308,8 +322,7 @@ def container_format(path: str | Path) -> str | None:
         If the file is missing, not an npz, or its header is not a table.
     """
     path = Path(path)
-    if not path.is_file():
-        raise FormatError(f"{path}: no such file")
+    _require_file(path)
     try:
         check_npz_members(path)
         with np.load(path, allow_pickle=False) as data:

@@ -10,15 +10,18 @@ configuration, the objects built from it, the output folder) and writes nothing;
 writes into a temporary folder that replaces the outputs only when it has finished.
 
 Exit codes (the error contract): 0 success; 1 a run that failed for a physical reason (the
-simulation diverged); 2 invalid input or configuration, or an output folder that cannot be
-used; 3 an internal or environment error (out of memory, a system error, an exception raised in
-user code, anything unexpected); 130 interrupted (Ctrl-C or SIGTERM). Errors are one line on
+simulation diverged); 2 invalid input or configuration (naming the file, table, key, row or
+option), or an output folder that cannot be used; 3 an error in the user's code ("error in your
+function F at t = ..."), of the environment (out of memory, a full disk, a killed worker, an
+unreachable scheduler, each named) or, reported as "internal error", a defect of rehabgp;
+130 interrupted (Ctrl-C or SIGTERM). Errors are one line on
 stderr; the traceback is printed too with ``--debug`` or ``REHABGP_DEBUG=1``.
 """
 
 from __future__ import annotations
 
 import argparse
+import errno
 import os
 import signal
 import sys
@@ -67,7 +70,7 @@ def _plan_simulate(args: argparse.Namespace):
     import numpy as np
 
     import rehabgp as rg
-    from rehabgp._outputs import check_output, output_transaction
+    from rehabgp._outputs import check_output, output_transaction, sibling_path
     from rehabgp._preflight import (
         MAX_LOG_BYTES,
         MAX_STEPS,
@@ -109,10 +112,15 @@ def _plan_simulate(args: argparse.Namespace):
                     args.T, args.dt, dynamics=args.dynamics, controller=controller,
                     estimator=estimator, sensor=sensor, control_dt=args.control_dt,
                     torque_limit=args.torque_limit, log_every=args.log_every, seed=args.seed,
-                    method=args.method, progress=not args.quiet)
+                    method=args.method, progress=not args.quiet,
+                    max_steps=args.max_steps or MAX_STEPS,
+                    max_log_bytes=args.max_log_bytes or MAX_LOG_BYTES)
             except (rg.SimulationDiverged, rg.SimulationInterrupted) as exc:
                 # the output folder keeps the earlier run; what was simulated goes beside it
-                partial = exc.result.save(out.with_name(out.name + ".partial.npz"),
+                # (never over a user's file of that name)
+                from rehabgp.sim.result import FORMAT
+
+                partial = exc.result.save(sibling_path(out, ".partial.npz", FORMAT),
                                           compress=False)
                 exc.args = (f"{exc.args[0]}; the partial result is in {partial}",)
                 raise
@@ -372,24 +380,32 @@ def build_parser() -> argparse.ArgumentParser:
 def _report(exc: BaseException, debug: bool, validating: bool) -> int:
     """Print one line for ``exc`` (and its traceback if ``debug``); return the exit code."""
     from rehabgp import SimulationDiverged
-    from rehabgp._errors import OutputError, UserCodeError
+    from rehabgp._errors import EnvironmentFailure, Interrupted, OutputError, UserCodeError
     from rehabgp.experiments.config import ConfigError
     from rehabgp.recordings import RecordingError
 
     if debug and not isinstance(exc, KeyboardInterrupt):
         traceback.print_exception(exc, file=sys.stderr)
     hint = "rerun with --debug for the traceback"
-    if isinstance(exc, KeyboardInterrupt):
+    if isinstance(exc, Interrupted):
+        line, code = f"interrupted: {exc}", EXIT_INTERRUPTED
+    elif isinstance(exc, KeyboardInterrupt):
         done = f"{exc}; " if str(exc) else ""
         line, code = (f"interrupted: {done}--out was not changed (an earlier run in it is "
                       f"intact)", EXIT_INTERRUPTED)
     elif isinstance(exc, SimulationDiverged):
         line, code = f"run failed: {exc}", EXIT_FAILED
     elif isinstance(exc, UserCodeError):
-        line, code = f"error in user code: {exc} ({hint})", EXIT_INTERNAL
+        # the message starts "error in your function F ..."
+        line, code = f"{exc} ({hint})", EXIT_INTERNAL
     elif isinstance(exc, ConfigError | OutputError | CliError | RecordingError) or (
             validating and isinstance(exc, ValueError | TypeError)):
         line, code = f"error: {exc}", EXIT_INPUT
+    elif isinstance(exc, EnvironmentFailure):
+        line, code = f"environment error: {exc}", EXIT_INTERNAL
+    elif isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT):
+        line, code = (f"disk full: {exc} (free some space, or choose an --out on another "
+                      f"disk); --out was not changed", EXIT_INTERNAL)
     elif isinstance(exc, MemoryError):
         line, code = (f"out of memory{': ' + str(exc) if str(exc) else ''} (shorten T, raise "
                       f"log_every or lower --max-log-bytes)", EXIT_INTERNAL)

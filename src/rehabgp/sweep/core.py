@@ -11,7 +11,6 @@ import math
 import os
 import sys
 import time
-import tomllib
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -19,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from rehabgp import __version__
+from rehabgp._errors import EnvironmentFailure, Interrupted
 from rehabgp._io import atomic_write
 from rehabgp._outputs import _Lock, _write_manifest, check_output, read_manifest
 from rehabgp._parallel import process_map
@@ -32,6 +32,10 @@ __all__ = ["BACKENDS", "MAX_RUNS", "SweepError", "SweepPlan", "execute_run", "lo
 
 #: a sweep of more runs than this needs ``--yes`` (``confirm=True``)
 MAX_RUNS = 500
+#: no sweep has more runs than this, even with ``--yes``: every run is built and checked (a
+#: configuration of some kB and milliseconds each) before the first one starts, so 10^5 runs
+#: already take minutes and hundreds of MB before any work; split a larger design
+MAX_RUNS_HARD = 100_000
 
 BACKENDS = ("serial", "processes", "dask")
 DESIGNS = ("grid", "random")
@@ -87,14 +91,11 @@ class SweepSpec:
 def load_sweep(path: str | Path) -> SweepSpec:
     """Read and validate a sweep file; raises :class:`SweepError` naming the key."""
     path = Path(path)
-    where = str(path)
-    if not path.is_file():
-        _fail(where, "no such sweep file")
     try:
-        data = tomllib.loads(path.read_text())
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        _fail(where, f"not valid TOML ({exc})")
-    return validate_sweep(data, where, path.resolve().parent)
+        data = read_toml(path)
+    except ConfigError as exc:
+        raise SweepError(str(exc).replace("configuration file", "sweep file")) from None
+    return validate_sweep(data, str(path), path.resolve().parent)
 
 
 def validate_sweep(data: dict, where: str = "<sweep>", base_dir: str | Path = ".") -> SweepSpec:
@@ -176,6 +177,13 @@ def _axes(spec: SweepSpec) -> dict[str, list]:
     return axes
 
 
+def _n_runs(spec: SweepSpec) -> int:
+    """How many runs :func:`_designs` makes, counted without making them."""
+    if spec.sweep["design"] == "random":
+        return spec.sweep["n_runs"]
+    return math.prod(len(v) for v in _axes(spec).values())
+
+
 def _designs(spec: SweepSpec) -> list[dict]:
     axes = _axes(spec)
     names = list(axes)
@@ -201,10 +209,34 @@ def _set(data: dict, dotted: str, value) -> None:
     node[key] = value
 
 
+def _code_digest(cfg: dict) -> str | None:
+    """SHA-256 of the file of ``[dynamics] name = "file.py:function"`` (None for a named
+    scenario or a module): an edited function must not reuse the results of the old one."""
+    name = cfg["dynamics"]["name"]
+    if ":" not in name or not name.split(":")[0].endswith(".py"):
+        return None
+    path = Path(cfg.get("_base_dir", ".")) / name.split(":")[0]
+    try:
+        return hashlib.sha256(path.read_bytes()).hexdigest()
+    except OSError:
+        return None
+
+
 def _config_hash(cfg: dict) -> str:
     clean = {k: v for k, v in cfg.items() if not k.startswith("_")}
-    text = json.dumps({"record": RECORD_VERSION, "config": clean}, sort_keys=True, default=str)
+    text = json.dumps({"record": RECORD_VERSION, "config": clean, "code": _code_digest(cfg)},
+                      sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()[:20]
+
+
+def _sweep_hint(message: str) -> str:
+    """A configuration's message with the fix a sweep offers (it has no code options)."""
+    for option in ("--allow-code-outside-config (allow_outside=True)",
+                   "--allow-import (allow_import=True)"):
+        message = message.replace(
+            f"running it needs {option}",
+            "a sweep runs only code in its own folder tree: move the file there")
+    return message
 
 
 @dataclass
@@ -221,9 +253,8 @@ def _build_runs(spec: SweepSpec, limits: dict) -> list[Run]:
     base: dict = {}
     if spec.sweep["base"]:
         path = spec.base_dir / spec.sweep["base"]
-        load_config(path)  # an invalid base file fails here, naming itself
-        # its tables as written: the validated form holds None for the optional keys, which a
-        # second validation refuses
+        load_config(path)  # checked on its own, its errors naming it
+        # its tables as written: the validated form holds defaults (None) that are not values
         base = read_toml(path)
     for section, values in spec.base.items():
         if not isinstance(values, dict):
@@ -248,9 +279,9 @@ def _build_runs(spec: SweepSpec, limits: dict) -> list[Run]:
         where = f"{spec.where} run {index} ({', '.join(f'{k}={v}' for k, v in values.items())})"
         try:
             cfg = validate_config(data, where=where, base_dir=spec.base_dir)
+            check_experiment(cfg, **limits)
         except ConfigError as exc:
-            raise SweepError(str(exc)) from None
-        check_experiment(cfg, **limits)
+            raise SweepError(_sweep_hint(str(exc))) from None
         runs.append(Run(index, shown, cfg, _config_hash(cfg)))
     return runs
 
@@ -339,8 +370,20 @@ def _groups(tasks: list[dict]) -> list[list[dict]]:
 
 
 def execute_runs(tasks: list[dict]) -> list[dict]:
-    """:func:`execute_run` on each task of a group, in one worker."""
-    return [execute_run(t) for t in tasks]
+    """:func:`execute_run` on each task of a group, in one worker.
+
+    A task with a ``record_path`` has its record written there as soon as it finishes (the
+    group returns only when all have), so that Ctrl-C or a killed worker loses only the runs
+    in progress; the sweep adopts such records when it resumes.
+    """
+    records = []
+    for task in tasks:
+        record = execute_run(task)
+        if task.get("record_path"):
+            text = json.dumps(record, default=str)
+            atomic_write(task["record_path"], lambda tmp, text=text: tmp.write_text(text + "\n"))
+        records.append(record)
+    return records
 
 
 def _serial(tasks, workers, scheduler):
@@ -355,7 +398,7 @@ def _processes(tasks, workers, scheduler):
 
 def _dask(tasks, workers, scheduler):
     try:
-        from distributed import Client
+        from distributed import Client, KilledWorker
         from distributed import as_completed as dask_completed
     except ImportError:
         raise SweepError("the dask backend needs dask.distributed "
@@ -365,13 +408,49 @@ def _dask(tasks, workers, scheduler):
         futures = client.map(execute_runs, _groups(tasks), pure=False)
         try:
             for fut in dask_completed(futures):
-                yield from fut.result()
+                try:
+                    records = fut.result()
+                except KilledWorker as exc:
+                    raise EnvironmentFailure(f"a Dask worker died while running a group of "
+                                             f"runs (killed, or out of memory): {exc}") from None
+                yield from records
         except BaseException:
             client.cancel(futures)
             raise
     finally:
         if client is not scheduler:
             client.close()
+
+
+#: how long :func:`plan_sweep` waits for a Dask scheduler to answer, s
+CONNECT_TIMEOUT = 10.0
+
+
+def _connect(scheduler):
+    """A ``distributed.Client`` of ``scheduler`` (an address, or a Client kept as it is).
+
+    Raises :class:`SweepError` for a malformed address and
+    :class:`~rehabgp._errors.EnvironmentFailure` for a scheduler that does not answer.
+    """
+    from distributed import Client
+    from distributed.comm import parse_address
+
+    if isinstance(scheduler, Client):
+        return scheduler
+    try:
+        parse_address(str(scheduler))
+        _, rest = str(scheduler).split("://", 1) if "://" in str(scheduler) else ("", scheduler)
+        if ":" not in rest:
+            raise ValueError("missing port number")
+    except ValueError as exc:
+        raise SweepError(f"--scheduler / [sweep] scheduler {scheduler!r} is not a scheduler "
+                         f"address ({exc}); expected tcp://HOST:PORT") from None
+    try:
+        return Client(scheduler, timeout=CONNECT_TIMEOUT)
+    except (OSError, TimeoutError) as exc:
+        raise EnvironmentFailure(f"the Dask scheduler at {scheduler} does not answer within "
+                                 f"{CONNECT_TIMEOUT:g} s ({exc}); is it running and "
+                                 f"reachable?") from None
 
 
 _BACKEND_FUNCS = {"serial": _serial, "processes": _processes, "dask": _dask}
@@ -393,6 +472,8 @@ class SweepPlan:
     backend: str = "serial"
     workers: int = 1
     scheduler: object = None
+    #: whether :attr:`scheduler` is a client :func:`plan_sweep` opened (closed after the run)
+    owns_client: bool = False
 
     @property
     def pending(self) -> list:
@@ -412,21 +493,36 @@ class SweepPlan:
                  "runs": [{"index": r.index, "hash": r.hash, "values": r.values}
                           for r in self.runs]}, indent=1, default=str), written)
             (out / RUNS_DIR).mkdir(exist_ok=True)
-            tasks = [{"index": r.index, "hash": r.hash, "values": r.values, "cfg": r.cfg}
+            # records found in runs/ (some written by a worker of an interrupted sweep) are ours
+            written |= {f"{RUNS_DIR}/{h}.json" for h in self.done}
+            # a local worker writes its records itself (its group returns only when all are
+            # done); a Dask worker may be on another machine, whose disk is not ours
+            path = out / RUNS_DIR if self.backend == "processes" else None
+            tasks = [{"index": r.index, "hash": r.hash, "values": r.values, "cfg": r.cfg,
+                      "record_path": None if path is None else str(path / f"{r.hash}.json")}
                      for r in self.pending]
             if not quiet:
                 print(f"sweep {self.spec.sweep['name']}: {len(self.runs)} runs, "
                       f"{len(self.runs) - len(tasks)} already done, {len(tasks)} to run on "
                       f"{self.backend}", file=sys.stderr, flush=True)
             func = _BACKEND_FUNCS[self.backend]
-            for k, record in enumerate(func(tasks, self.workers, self.scheduler)):
-                self.done[record["hash"]] = record
-                self._write(out / RUNS_DIR / f"{record['hash']}.json",
-                            json.dumps(record, default=str), written)
-                if not quiet:
-                    print(f"  [{k + 1}/{len(tasks)}] run {record['index']} "
-                          f"{record['status']} ({record['wall_seconds']:.1f} s)",
-                          file=sys.stderr, flush=True)
+            finished = 0
+            try:
+                for finished, record in enumerate(func(tasks, self.workers, self.scheduler),
+                                                  1):
+                    self.done[record["hash"]] = record
+                    self._write(out / RUNS_DIR / f"{record['hash']}.json",
+                                json.dumps(record, default=str), written)
+                    if not quiet:
+                        print(f"  [{finished}/{len(tasks)}] run {record['index']} "
+                              f"{record['status']} ({record['wall_seconds']:.1f} s)",
+                              file=sys.stderr, flush=True)
+            except KeyboardInterrupt:
+                # unlike a run's, a sweep's folder is written as it goes: say what it holds
+                raise Interrupted(
+                    f"{len(self.runs) - len(tasks) + finished} of {len(self.runs)} runs are "
+                    f"done and kept in {out / RUNS_DIR}; the table was not written; rerun the "
+                    f"same command to resume") from None
             records = [self.done[r.hash] for r in self.runs]
             rows = table_rows(records)
             self._write(out / "results.csv", _csv_text(rows), written)
@@ -438,12 +534,27 @@ class SweepPlan:
             _write_manifest(out, sorted(written), [RUNS_DIR, "figures"])
         finally:
             lock.release()
+            if self.owns_client:
+                self.scheduler.close()
         return records
 
     def _write(self, path: Path, text: str, written: set) -> None:
         atomic_write(path, lambda tmp: tmp.write_text(text + "\n"))
         written.add(str(path.relative_to(self.out)))
         _write_manifest(self.out, sorted(written), [RUNS_DIR, "figures"])
+
+
+def _same_sweep(out: Path, spec: SweepSpec) -> bool:
+    """Whether ``out/sweep.json`` was written for the sweep ``spec``."""
+    try:
+        stored = json.loads((out / "sweep.json").read_text())["spec"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return False
+    return stored == json.loads(json.dumps(spec.to_dict(), default=str))
+
+
+#: the fields of a run's record that the table reads
+_RECORD_FIELDS = {"status", "seed", "metrics", "warnings", "wall_seconds", "wall_per_sim_second"}
 
 
 def _load_done(out: Path, runs: list) -> dict:
@@ -454,7 +565,10 @@ def _load_done(out: Path, runs: list) -> dict:
             record = json.loads(path.read_text())
         except (OSError, ValueError):
             continue
-        if record.get("hash") == r.hash and record.get("record_version") == RECORD_VERSION:
+        # a damaged record (another JSON value, missing fields) is run again
+        if isinstance(record, dict) and record.get("hash") == r.hash \
+                and record.get("record_version") == RECORD_VERSION \
+                and _RECORD_FIELDS <= set(record) and isinstance(record["metrics"], dict):
             record["index"], record["values"] = r.index, r.values
             done[r.hash] = record
     return done
@@ -470,19 +584,28 @@ def plan_sweep(spec: SweepSpec, out: str | Path, *, force: bool = False, confirm
     A folder holding an earlier run of a sweep is resumed: runs whose result file (named by
     the run's configuration hash) is there are not run again.
     """
-    out = Path(os.path.abspath(out))
+    # the real path: the lock of a symlinked --out is the lock of the folder it leads to
+    out = Path(os.path.realpath(out))
     limits = {"max_steps": max_steps, "max_log_bytes": max_log_bytes}
-    n = len(_designs(spec))
+    n = _n_runs(spec)  # counted before anything is built
     if n == 0:
         _fail(spec.where, "the design has no runs")
+    if n > MAX_RUNS_HARD:
+        _fail(spec.where, f"the design has {n:.4g} runs, more than rehabgp runs in one sweep "
+                          f"({MAX_RUNS_HARD}); split it into several sweeps")
     if n > MAX_RUNS and not confirm:
         _fail(spec.where, f"the design has {n} runs, more than {MAX_RUNS}; pass --yes to run "
                           f"them all")
     runs = _build_runs(spec, limits)
     manifest = read_manifest(out) if out.is_dir() else {"files": []}
-    resuming = "sweep.json" in manifest["files"]
+    # only the same sweep resumes: another one's table needs --force to be replaced
+    resuming = "sweep.json" in manifest["files"] and _same_sweep(out, spec)
     planned = ["sweep.json", "results.csv", *(f"{RUNS_DIR}/{r.hash}.json" for r in runs)]
     if not resuming:
+        if "sweep.json" in manifest["files"] and not force:
+            raise SweepError(f"--out {out} holds the results of another sweep (its sweep.json "
+                             f"differs from {spec.where}); pass --force to replace its table, "
+                             f"or choose another --out")
         check_output(out, force, planned)
     elif not (out / RUNS_DIR).is_dir() and os.path.lexists(out / RUNS_DIR):
         raise SweepError(f"--out {out}: {out / RUNS_DIR} is not a folder")
@@ -503,8 +626,13 @@ def plan_sweep(spec: SweepSpec, out: str | Path, *, force: bool = False, confirm
         if importlib.util.find_spec("distributed") is None:
             raise SweepError("the dask backend needs dask.distributed "
                              "(pip install 'rehabgp[dask]')")
-    done = _load_done(out, runs) if resuming else {}
-    return SweepPlan(spec, out, runs, done, backend, workers, scheduler)
+        given = scheduler
+        scheduler = _connect(scheduler)  # before anything is written
+        owns_client = scheduler is not given
+    # a run's record is reused whichever sweep wrote it: its name is its configuration's hash
+    done = _load_done(out, runs) if "sweep.json" in manifest["files"] else {}
+    return SweepPlan(spec, out, runs, done, backend, workers, scheduler,
+                     backend == "dask" and owns_client)
 
 
 # --- table and figures ---------------------------------------------------------------------
@@ -547,7 +675,11 @@ def _write_parquet(rows: list[dict], path: Path) -> bool:
     except ImportError:
         return False
     cols = _columns(rows)
-    table = pa.table({c: [r.get(c) for r in rows] for c in cols})
+
+    def cell(v):  # a list or table (a swept value such as q0) as its JSON text
+        return json.dumps(v, default=str) if isinstance(v, list | tuple | dict) else v
+
+    table = pa.table({c: [cell(r.get(c)) for r in rows] for c in cols})
     atomic_write(path, lambda tmp: pq.write_table(table, tmp))
     return True
 
