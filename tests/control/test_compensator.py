@@ -87,19 +87,23 @@ def test_tuples_and_without_std(gp):
 
 
 def test_confident_mode_is_the_gp_confident_law(gp):
-    comp = rg.Compensator(gp, FEATURES, PARAMS, mode="confident", confidence=(0.5, 1.5))
-    ref = ConfidentGPCompensation(gp, FEATURES, confidence=(0.5, 1.5))
+    guard = {"beta": 1.5, "slope_margin": 0.5, "gains": [30.0, 10.0]}
+    comp = rg.Compensator(gp, FEATURES, PARAMS, mode="confident", guard=guard)
+    ref = ConfidentGPCompensation(gp, FEATURES, beta=1.5, slope_margin=0.5, gains=(30, 10))
     t, q, qd, X = _points(40)
-    t[:5] += 30.0  # far outside the data in t: the std is large, nothing is applied
+    t[:5] += 30.0  # far outside the data in t: held to the box, still compensated
     X[:5, 0] += 30.0
-    w, std = ref.weights(X)
-    assert np.any(w == 0) and np.any(w == 1) and np.any((w > 0) & (w < 1))
+    q[5:10] *= 30.0  # far outside in q and qd: faded to nothing
+    qd[5:10] *= 30.0
+    X = np.column_stack([t, q[:, 0], qd[:, 1]])
+    ev = ref.evaluate(X)
+    w, std = ev["weight"], ev["std"]
+    assert np.any(w == 0) and np.any(w > 0.9) and np.any((w > 0) & (w < 0.9))
     for i in range(t.size):
         tau, s = comp.step(t[i], q[i], qd[i])
         np.testing.assert_allclose(s, std[i], rtol=1e-7, atol=1e-12)
         np.testing.assert_allclose(comp.out[6:8], w[i], rtol=1e-7, atol=1e-9)
-        np.testing.assert_allclose(tau, -_mass(q[i, 1]) @ (w[i] * comp.out[4:6]),
-                                   rtol=1e-7, atol=1e-9)
+        np.testing.assert_allclose(tau, -_mass(q[i, 1]) @ ev["c"][i], rtol=1e-7, atol=1e-9)
         if np.all(w[i] == 0):
             assert np.all(tau == 0)
 
@@ -121,7 +125,9 @@ def test_compiled_user_loop_equals_python_step(gp):
     for i in range(t.size):
         comp.step(t[i], q[i], qd[i])
         np.testing.assert_array_equal(result[i], comp.out)
-    mean, std = gp.predict(X, return_std=True)
+    # the confident mode predicts at the input held to the training box
+    mean, std = gp.predict(np.clip(X, gp.X_train_.min(axis=0), gp.X_train_.max(axis=0)),
+                           return_std=True)
     np.testing.assert_allclose(result[:, 4:6], mean, rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(result[:, 2:4], std, rtol=1e-7, atol=1e-12)
 
@@ -211,16 +217,19 @@ def test_copies_in_threads_give_the_serial_results(gp):
 
 def test_load_uses_the_stored_info(gp, tmp_path):
     path = tmp_path / "gp.npz"
-    gp.save(path, info={INFO_KEY: compensator_info(FEATURES, PARAMS.scaled(1.1), (0.5, 3.0))})
+    guard = {"beta": 3.0, "slope_margin": 0.25, "gains": [40.0, 12.0]}
+    gp.save(path, info={INFO_KEY: compensator_info(FEATURES, PARAMS.scaled(1.1), guard)})
     comp = rg.Compensator.load(path, mode="confident")
-    assert comp.features == FEATURES and comp.confidence == (0.5, 3.0)
+    assert comp.features == FEATURES and comp.guard == guard
     assert comp.params == PARAMS.scaled(1.1)
-    direct = rg.Compensator(gp, FEATURES, PARAMS.scaled(1.1), "confident", (0.5, 3.0))
+    direct = rg.Compensator(gp, FEATURES, PARAMS.scaled(1.1), "confident", guard=guard)
     t, q, qd, _ = _points(10)
     for i in range(t.size):
         comp.step(t[i], q[i], qd[i])
         direct.step(t[i], q[i], qd[i])
-        np.testing.assert_allclose(comp.out, direct.out, rtol=1e-9, atol=1e-12)
+        # the reloaded model's round-off differs; the guard's first-order extension outside
+        # the box takes a finite-difference slope over 1e-3 of the box, which amplifies it
+        np.testing.assert_allclose(comp.out, direct.out, rtol=1e-7, atol=1e-10)
     # explicit params replace the stored ones; explicit features must agree
     assert rg.Compensator.load(path, params=PARAMS).params == PARAMS
     with pytest.raises(ValueError, match="differ from those the GP"):
@@ -263,8 +272,12 @@ def test_constructor_validation(gp):
         rg.Compensator(gp, ("t", "q1"), PARAMS)
     with pytest.raises(ValueError, match="features entry"):
         rg.Compensator(gp, ("t", "q1", "x"), PARAMS)
-    with pytest.raises(ValueError, match="confidence"):
-        rg.Compensator(gp, FEATURES, PARAMS, confidence=(2.0, 1.0))
+    with pytest.raises(ValueError, match="slope_margin"):
+        rg.Compensator(gp, FEATURES, PARAMS, guard={"slope_margin": 2.0})
+    with pytest.raises(ValueError, match="guard must be a table"):
+        rg.Compensator(gp, FEATURES, PARAMS, guard={"k_min": 0.5})
+    with pytest.warns(DeprecationWarning, match="confidence"):
+        rg.Compensator(gp, FEATURES, PARAMS, confidence=(0.5, 1.0))
     with pytest.raises(TypeError, match="gp must be a fitted"):
         rg.Compensator(None, FEATURES, PARAMS)
     X, Y = _data(40)
@@ -300,6 +313,24 @@ def _fsub(L, b):
 
 def _evaluate(doc, z, q2):
     """docs/compensator.md, section Formula, in NumPy: (mean, std, w, tau)."""
+    confident = doc["mode"] == "confident"
+    if confident:
+        zc = np.clip(z, doc["guard_lo"], doc["guard_hi"])
+        dist = doc["guard_slope"] @ np.abs(z - zc)
+        mean, std, _, _ = _evaluate({**doc, "mode": "mean"}, zc, q2)
+        inc = np.zeros(2)
+        for k in np.flatnonzero(z != zc):
+            h = 1e-3 * (doc["guard_hi"][k] - doc["guard_lo"][k]) * np.sign(z[k] - zc[k])
+            if h == 0:
+                continue
+            m2, *_ = _evaluate({**doc, "mode": "mean"}, zc - h * np.eye(z.size)[k], q2)
+            inc += np.clip((mean - m2) / h, -doc["guard_ext"][:, k],
+                           doc["guard_ext"][:, k]) * (z[k] - zc[k])
+        mean = mean + inc
+        r = np.minimum(np.abs(mean) - doc["guard_beta"][0] * std - dist, doc["guard_c_max"])
+        c = np.where(r > 0, np.sign(mean) * r, 0.0)
+        wt = np.where(mean != 0, c / np.where(mean != 0, mean, 1.0), 0.0)
+        return mean, std, wt, -_doc_mass(doc, q2) @ c
     zs = (z - doc["x_shift"]) / doc["x_scale"]
     d = zs.size
     b = [1.0]
@@ -319,31 +350,32 @@ def _evaluate(doc, z, q2):
         g = _fsub(doc["G"][j], doc["Ft"][j].T @ w - b)
         var = 1 + doc["noise"][j] - v @ v + g @ g + (doc["c2"][j] * (w @ w) if sparse else 0)
         std[j] = doc["y_scale"][j] * np.sqrt(max(var, 0.0) * doc["sigma2"][j])
-    wt = np.ones(2)
-    if doc["mode"] == "confident":
-        a = np.abs(mean)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            wt = np.where(a > 0, np.clip((doc["k_max"] * a - std)
-                                         / ((doc["k_max"] - doc["k_min"]) * a), 0, 1), 0.0)
+    return mean, std, np.ones(2), -_doc_mass(doc, q2) @ mean
+
+
+def _doc_mass(doc, q2):
     th1, th2, th3 = doc["mass_theta"]
     c2 = np.cos(q2)
-    M = np.array([[th1 + th2 + 2 * th3 * c2, th2 + th3 * c2], [th2 + th3 * c2, th2]])
-    return mean, std, wt, -M @ (wt * mean)
+    return np.array([[th1 + th2 + 2 * th3 * c2, th2 + th3 * c2], [th2 + th3 * c2, th2]])
 
 
 @pytest.mark.parametrize("suffix", [".json", ".npz"])
 def test_export_evaluated_independently(gp, tmp_path, suffix):
-    comp = rg.Compensator(gp, FEATURES, PARAMS, mode="confident", confidence=(0.5, 1.5))
+    comp = rg.Compensator(gp, FEATURES, PARAMS, mode="confident", guard={"beta": 1.5})
     path = comp.export(tmp_path / f"comp{suffix}")
     assert sorted(os.listdir(tmp_path)) == [path.name]  # atomic: no temporary left
     doc = _read_export(path)
-    assert doc["format"] == "rehabgp.compensator" and doc["format_version"] == 1
+    assert doc["format"] == "rehabgp.compensator" and doc["format_version"] == 2
     assert doc["features"] == list(FEATURES) and doc["n_centers"] == doc["centers"].shape[0]
     assert doc["units"]["inputs"] == ["s", "rad", "rad/s"]
     t, q, qd, X = _points(30)
     X[:4, 0] += 30.0
     t[:4] += 30.0
-    mean_p, std_p = gp.predict(X, return_std=True)
+    q[4:8] *= 5.0  # outside the box in q and qd: clamped and faded
+    qd[4:8] *= 5.0
+    X = np.column_stack([t, q[:, 0], qd[:, 1]])
+    mean_p, std_p = gp.predict(np.clip(X, gp.X_train_.min(axis=0), gp.X_train_.max(axis=0)),
+                               return_std=True)  # the confident mode's clamped input
     for i in range(t.size):
         tau, std = comp.step(t[i], q[i], qd[i])
         mean, s, w, tau_ref = _evaluate(doc, X[i], q[i, 1])

@@ -139,7 +139,9 @@ def test_gp_npz_loads_as_a_compensator(own_run):
     comp = rg.Compensator.load(out / "gp.npz")
     assert list(comp.features) == config["identification"]["features"]
     assert comp.params == rg.RobotParams.default()  # the nominal model: [robot] preset
-    assert list(comp.confidence) == config["control"]["confidence"]
+    assert comp.guard == {"beta": config["control"]["guard_beta"],
+                          "slope_margin": config["control"]["guard_slope_margin"],
+                          "gains": [config["controller"]["k1"], config["controller"]["k2"]]}
     gp, _ = load_gp(out / "gp.npz")
     comp.step(1.0, (0.05, -0.02), (0.1, 0.0))
     values = dict(zip(("t", "q1", "q2", "qd1", "qd2"), (1.0, 0.05, -0.02, 0.1, 0.0)))

@@ -168,16 +168,19 @@ def held_out(request, tmp_path_factory):
 
 @pytest.mark.slow
 def test_tracking_targets_on_held_out_dynamics(held_out):
-    """Issue 9's tracking targets: inside the envelope gp and gp_confident at most 0.15 of
-    none; outside it gp_confident never above none and gp_online at most 0.3 of none over the
-    last half of the exercise."""
+    """Issues 9 and 20's tracking targets: the guarded compensations (gp_confident,
+    gp_online) never above none on any exercise and joint; inside the envelope gp and
+    gp_confident at most 0.15 of none; outside it gp_online at most 0.3 of none over the last
+    half of the exercise."""
     _, per = held_out
     inside = per["inside"]
     for comp in ("gp", "gp_confident"):
         assert np.all(_ratios(inside, "rms_error", comp) <= 0.15), (comp, inside["rms_error"])
+    for name, ex in per.items():
+        for comp in ("gp_confident", "gp_online"):
+            assert np.all(_ratios(ex, "rms_error", comp) <= 1.0), (name, comp, ex)
     for name in ("larger", "faster"):
         ex = per[name]
-        assert np.all(_ratios(ex, "rms_error", "gp_confident") <= 1.0), (name, ex)
         assert np.all(_ratios(ex, "rms_error_last_half", "gp_online") <= 0.3), (name, ex)
 
 
@@ -241,7 +244,10 @@ def test_std_scale_multiplies_the_std_in_weights_and_in_the_compiled_kernel(smal
     huge = ConfidentGPCompensation(small_gp, features, std_every=1, std_scale=[1e9, 1e9])
     tiny = ConfidentGPCompensation(small_gp, features, std_every=1, std_scale=[1e-9, 1e-9])
     np.testing.assert_array_equal(tau(huge), tau("none"))
-    np.testing.assert_array_equal(tau(tiny), tau(rg.control.GPCompensation(small_gp, features)))
+    # a tiny std: the guard's bound vanishes, what is left is its envelope part (beta = 0)
+    np.testing.assert_allclose(tau(tiny), tau(ConfidentGPCompensation(small_gp, features,
+                                                                      beta=0.0, std_every=1)),
+                               rtol=1e-6, atol=1e-9)
     assert not np.array_equal(tau(plain), tau("none"))
     assert scaled.to_dict()["std_scale"] == [3.0, 0.5]
     with pytest.raises(ValueError, match="std_scale must be > 0"):
@@ -249,10 +255,10 @@ def test_std_scale_multiplies_the_std_in_weights_and_in_the_compiled_kernel(smal
 
 
 def test_confident_reduces_exactly_to_none_when_unsure(small_gp):
-    """With every std above s_max the weight is 0 and the loop is the uncompensated one,
-    bit for bit."""
+    """With a confidence bound wider than every mean the guard applies nothing and the loop
+    is the uncompensated one, bit for bit."""
     ref = rg.MultiSine([0.2, 0.2], [2.0, 2.0])
-    far = ConfidentGPCompensation(small_gp, STATE, confidence=(1e-9, 2e-9))
+    far = ConfidentGPCompensation(small_gp, STATE, beta=1e9)
     runs = {}
     for name, comp in (("none", "none"), ("confident", far)):
         runs[name] = rg.simulate(1.0, dt=1e-4, control_dt=1e-3, dynamics=knee_resistance,
@@ -263,18 +269,35 @@ def test_confident_reduces_exactly_to_none_when_unsure(small_gp):
     np.testing.assert_array_equal(w, 0.0)
 
 
-def test_confident_weights_follow_the_std(small_gp):
-    """w = 1 where the mean is at least 2 stds from zero, 0 where zero is within 1 std, linear
-    in std / |mean| in between: checked against the GP's own predictions."""
-    comp = ConfidentGPCompensation(small_gp, STATE, confidence=(0.5, 1.0))
-    X = np.array([[0.25, 0.0, 0.25, 0.0], [3.0, 3.0, 3.0, 3.0], [0.0, 0.1, 0.0, 0.1]])
-    w, sd = comp.weights(X)
-    mean, sd_ref = small_gp.predict(X, return_std=True)
-    np.testing.assert_array_equal(sd, sd_ref)
-    ratio = sd / np.abs(mean)
-    np.testing.assert_allclose(w, np.clip((1.0 - ratio) / 0.5, 0.0, 1.0))
-    assert np.all(w[0] == 1.0) and np.all(ratio[0] < 0.5)  # inside the data, clear of zero
-    assert np.all(w[1] < 1.0) and np.all(sd[1] > 10 * sd[0])  # far: unsure
+def test_confident_law_against_the_gp_predictions(small_gp):
+    """The guarded law recomputed from the GP's own predictions at the clamped input: the mean
+    soft-thresholded by beta std and the envelope distance, capped by the largest target."""
+    comp = ConfidentGPCompensation(small_gp, STATE, beta=2.0, slope_margin=0.5, std_every=1)
+    X = np.array([[0.25, 0.0, 0.25, 0.0], [3.0, 3.0, 3.0, 3.0], [0.0, 0.1, 0.0, 0.1],
+                  [0.35, -0.1, 0.5, 0.0]])
+    ev = comp.evaluate(X)
+    lo, hi = small_gp.X_train_.min(axis=0), small_gp.X_train_.max(axis=0)
+    Xc = np.clip(X, lo, hi)
+    mean, sd = small_gp.predict(Xc, return_std=True)
+    np.testing.assert_allclose(ev["std"], sd, rtol=1e-7, atol=1e-12)
+    # outside the box: the mean at the face extended with its inward slope, capped at half
+    # the margin of the gains
+    cap = 0.5 * np.array([30.0, 30.0, 10.0, 10.0]) / 2
+    for k in range(4):
+        h = 1e-3 * (hi[k] - lo[k]) * np.sign(X[:, k] - Xc[:, k])
+        m2 = small_gp.predict(Xc - h[:, None] * np.eye(4)[k])
+        slope = np.where(h[:, None] != 0, (small_gp.predict(Xc) - m2) / np.where(
+            h[:, None] != 0, h[:, None], 1.0), 0.0)
+        mean = mean + np.clip(slope, -cap[k], cap[k]) * (X[:, k] - Xc[:, k])[:, None]
+    np.testing.assert_allclose(ev["mean"], mean, rtol=1e-7, atol=1e-9)
+    np.testing.assert_allclose(ev["dist"], (np.abs(X - Xc)[:, None, :] * comp.slope).sum(-1),
+                               rtol=1e-12)
+    dist = ev["dist"]
+    assert np.all(comp.slope <= cap) and np.all(comp.slope >= 0.1 * cap)
+    r = np.minimum(np.abs(mean) - 2.0 * sd - dist, np.abs(small_gp.y_train_).max(0))
+    np.testing.assert_allclose(ev["c"], np.where(r > 0, np.sign(mean) * r, 0.0), rtol=1e-7,
+                               atol=1e-12)
+    assert ev["weight"][0, 0] > 0.9 and np.all(ev["c"][1] == 0.0)  # inside; far outside
 
 
 def test_online_admission_and_budget(small_gp):
@@ -289,8 +312,8 @@ def test_online_admission_and_budget(small_gp):
 
 
 @pytest.mark.parametrize("kwargs, match", [
-    ({"confidence": (2.0, 1.0)}, "confidence"),
-    ({"confidence": (-0.5, 1.0)}, "confidence"),
+    ({"beta": -1.0}, "beta"),
+    ({"slope_margin": 1.5}, "slope_margin"),
     ({"segment": 0.0}, "segment"),
     ({"max_samples": 1}, "max_samples"),
     ({"admit_error": -1.0}, "admit_error"),

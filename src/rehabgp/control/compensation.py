@@ -3,7 +3,9 @@
 Each is a :class:`~rehabgp.sim.components.Compensation` component whose ``value`` kernel fills
 ``out = [c1, c2, std1, std2]`` at every control tick: nothing, the estimator's raw output, the
 learned GP's mean at the measured state (through its allocation-free compiled predictor), the
-GP's mean weighted by its confidence (``gp_confident``; ``gp_online`` is the same law on a model
+GP's mean guarded by its confidence and the identified envelope (``gp_confident``, which
+cannot make the tracking worse than no compensation under stated assumptions; ``gp_online`` is
+the same law on a model
 that keeps learning between segments of the run, see
 :func:`rehabgp.experiments.pipeline.run_online`), or the true h (an oracle, for reference only).
 """
@@ -11,6 +13,7 @@ that keeps learning between segments of the run, see
 from __future__ import annotations
 
 import math
+import warnings
 from typing import NamedTuple
 
 import numpy as np
@@ -21,6 +24,7 @@ from rehabgp.gp.point import PointModel, point_mean, point_mean_std, point_works
 from rehabgp.sim.components import Compensation
 
 __all__ = [
+    "BACKOFF_LEVEL",
     "COMPENSATIONS",
     "GP_COMPENSATIONS",
     "GP_FEATURES",
@@ -31,8 +35,11 @@ __all__ = [
     "OnlineGPCompensation",
     "OracleCompensation",
     "check_features",
-    "confidence_weight",
+    "edge_extension",
+    "envelope_distance",
     "feature_value",
+    "guard_batch",
+    "guarded_value",
     "make_compensation",
     "noise_std",
 ]
@@ -102,9 +109,8 @@ def _gp_value(t, y, est, h, p, s, out):  # pragma: no cover - compiled
 
 
 @njit(cache=True, error_model="numpy")
-def confidence_weight(mean, std, k_min, k_max):  # pragma: no cover - compiled
-    """``clip((k_max |m| - std) / ((k_max - k_min) |m|), 0, 1)``: 1 where the std is at most
-    ``k_min |m|``, 0 where it is at least ``k_max |m|`` (and at ``m = 0``)."""
+def _legacy_confidence_weight(mean, std, k_min, k_max):  # pragma: no cover - compiled
+    # the law before issue 20, relative to |mean| (see the module's __getattr__)
     a = abs(mean)
     if not a > 0.0:
         return 0.0
@@ -113,23 +119,100 @@ def confidence_weight(mean, std, k_min, k_max):  # pragma: no cover - compiled
 
 
 @njit(cache=True, error_model="numpy")
-def _confident_value(t, y, est, h, p, s, out):  # pragma: no cover - compiled
-    # the mean at every tick; the std (O(n^2)) every p.std_every ticks, held in between in
-    # the last 5 floats of s: [ticks until the next std, w1, w2, std1, std2]
-    z, work, mean, std = _gp_input(t, y, p.gp, s)
-    held = s[s.shape[0] - 5:]
-    if held[0] <= 0.0:
-        point_mean_std(p.gp.model, z, work, mean, std)
+def envelope_distance(z, lo, hi, slope, zc, dist):  # pragma: no cover - compiled
+    """``zc <- clip(z, lo, hi)`` (the input held to the identified box) and, per output ``j``,
+    ``dist[j] = sum_k slope[j, k] |z_k - zc_k|``: how far outside the box ``z`` is, weighted by
+    the fade slopes (0 inside the box)."""
+    d = z.shape[0]
+    for k in range(d):
+        zc[k] = min(max(z[k], lo[k]), hi[k])
+    for j in range(dist.shape[0]):
+        acc = 0.0
+        for k in range(d):
+            acc += slope[j, k] * abs(z[k] - zc[k])
+        dist[j] = acc
+
+
+@njit(cache=True, error_model="numpy")
+def edge_extension(model, z, zc, lo, hi, ext, work, mean, tz, tm, acc):  # pragma: no cover
+    """``mean`` (the GP mean at the clamped input ``zc``) extended to ``z`` to first order:
+    ``+= sum_k clip(g_jk, -ext_jk, ext_jk) (z_k - zc_k)`` over the inputs where ``z`` is
+    outside the box, ``g_jk`` the mean's one-sided slope inward from the box's face (a step of
+    1e-3 of the box's width). ``tz`` (d,), ``tm`` and ``acc`` (2,) are scratch."""
+    d = z.shape[0]
+    acc[0], acc[1] = 0.0, 0.0
+    for k in range(d):
+        dz = z[k] - zc[k]
+        step = 1e-3 * (hi[k] - lo[k])
+        if dz == 0.0 or not step > 0.0:
+            continue
+        if dz < 0.0:
+            step = -step
+        for i in range(d):
+            tz[i] = zc[i]
+        tz[k] -= step
+        point_mean(model, tz, work, tm)
         for j in range(2):
-            held[1 + j] = confidence_weight(mean[j], std[j], p.k_min, p.k_max)
-            held[3 + j] = std[j]
+            g = (mean[j] - tm[j]) / step
+            acc[j] += min(max(g, -ext[j, k]), ext[j, k]) * dz
+    mean[0] += acc[0]
+    mean[1] += acc[1]
+
+
+@njit(cache=True, error_model="numpy")
+def guarded_value(mean, std, dist, beta, c_max):  # pragma: no cover - compiled
+    """The guarded compensation of one output: ``sign(m) min(max(|m| - beta std - dist, 0),
+    c_max)``, the mean soft-thresholded toward zero by its confidence bound ``beta std``
+    plus the envelope distance ``dist``, and capped at ``c_max``. 0 when anything is NaN."""
+    r = abs(mean) - beta * std - dist
+    if not r > 0.0:
+        return 0.0
+    r = min(r, c_max)
+    return r if mean > 0.0 else -r
+
+
+@njit(cache=True, error_model="numpy")
+def _guarded_value(t, y, est, h, p, s, out):  # pragma: no cover - compiled
+    # the mean at every tick at the input clamped to the box, extended to first order; the
+    # std (O(n^2)) every p.std_every ticks, held in between: scratch after the GP's is
+    # [clamped input (d), dist (2), ticks until the next std, std1, std2, extension's (d + 4)]
+    g = p.gp
+    z, work, mean, std = _gp_input(t, y, g, s)
+    d = z.shape[0]
+    o = d + g.n_work + 4
+    zc, dist, held = s[o:o + d], s[o + d:o + d + 2], s[o + d + 2:o + d + 5]
+    o += d + 5
+    envelope_distance(z, p.lo, p.hi, p.slope, zc, dist)
+    if held[0] <= 0.0:
+        point_mean_std(g.model, zc, work, mean, std)
+        held[1], held[2] = std[0], std[1]
         held[0] = p.std_every
     else:
-        point_mean(p.gp.model, z, work, mean)
+        point_mean(g.model, zc, work, mean)
     held[0] -= 1.0
+    edge_extension(g.model, z, zc, p.lo, p.hi, p.ext, work, mean, s[o:o + d],
+                   s[o + d:o + d + 2], s[o + d + 2:o + d + 4])
     for j in range(2):
-        out[j] = held[1 + j] * mean[j]
-        out[2 + j] = held[3 + j]
+        out[j] = guarded_value(mean[j], held[1 + j], dist[j], p.beta, p.c_max[j])
+        out[2 + j] = held[1 + j]
+
+
+@njit(cache=True, error_model="numpy")
+def guard_batch(model, lo, hi, slope, ext, beta, c_max, X, work, out):  # pragma: no cover
+    """The guarded law at every row of ``X`` (n, d), the std at every point: fills ``out``
+    (n, 4, 2) with per output the compensation, the extended mean, the latent std at the
+    clamped input, and the envelope distance (the kernel's law, for a run's trace and the
+    tests); ``work`` is :func:`~rehabgp.gp.point.point_workspace`'s buffer."""
+    n, d = X.shape
+    zc, dist, tz = np.empty(d), np.empty(2), np.empty(d)
+    mean, std, tm, acc = np.empty(2), np.empty(2), np.empty(2), np.empty(2)
+    for i in range(n):
+        envelope_distance(X[i], lo, hi, slope, zc, dist)
+        point_mean_std(model, zc, work, mean, std)
+        edge_extension(model, X[i], zc, lo, hi, ext, work, mean, tz, tm, acc)
+        for j in range(2):
+            out[i, 0, j] = guarded_value(mean[j], std[j], dist[j], beta, c_max[j])
+            out[i, 1, j], out[i, 2, j], out[i, 3, j] = mean[j], std[j], dist[j]
 
 
 def check_features(features, name: str = "gp_features") -> tuple[str, ...]:
@@ -236,67 +319,124 @@ class GPCompensation(Compensation):
 
 def noise_std(gp) -> np.ndarray:
     """Per-output std of the training targets' noise of a fitted GP, ``sqrt(sigma2 nugget)``,
-    in the outputs' units (the scale of :class:`ConfidentGPCompensation`'s thresholds)."""
+    in the outputs' units (the scale of :class:`OnlineGPCompensation`'s admission threshold)."""
     if getattr(gp, "nugget_", None) is None:
         raise ValueError("gp must be fitted")
     return np.sqrt(np.asarray(gp.sigma2_, float) * np.asarray(gp.nugget_, float)).reshape(-1)
 
 
 class ConfidentParams(NamedTuple):
-    """Parameters of the confidence-weighted GP compensation kernel."""
+    """Parameters of the guarded GP compensation kernel."""
 
     gp: GPParams
-    k_min: float  #: std / |mean| at and below which the mean is applied in full
-    k_max: float  #: std / |mean| at and above which nothing is applied
+    lo: np.ndarray  #: (d,) lower corner of the identified box of the GP inputs
+    hi: np.ndarray  #: (d,) upper corner
+    slope: np.ndarray  #: (2, d) fade slope per output and input outside the box
+    ext: np.ndarray  #: (2, d) cap on the first-order extension's slope outside the box
+    beta: float  #: width of the confidence bound in latent stds
+    c_max: np.ndarray  #: (2,) magnitude cap per output
     std_every: float  #: control ticks between evaluations of the std (held in between)
 
 
+#: a weight ``|c| / |m|`` below this counts as the guard having backed off (metrics, figures)
+BACKOFF_LEVEL = 0.9
+#: the fade slopes are at least this share of their cap ``slope_margin`` times the gain, so
+#: that the compensation reaches zero at a finite distance from the data
+SLOPE_FLOOR = 0.1
+
+
 class ConfidentGPCompensation(GPCompensation):
-    """The GP mean weighted by the GP's confidence in it at the current state, per joint.
+    """The GP mean, guarded so that it cannot make the tracking worse than no compensation.
 
-    ``c_j = w_j m_j`` with ``w_j = clip((k_max |m_j| - std_j) / ((k_max - k_min) |m_j|), 0, 1)``
-    (0 at ``m_j = 0``), where ``m`` and ``std`` are the predictive mean and latent std at the
-    tick's input and ``(k_min, k_max) = confidence``. ``out[2:4]`` is the std, so the weight can
-    be recomputed from a run (:meth:`weights`). The mean is evaluated at every tick (O(n d));
-    the std, which costs O(n^2) for the exact model and changes on the scale of the length
-    scales, every ``std_every`` ticks, the weight held in between.
+    Per joint ``j``, at the tick's GP input ``z`` (time and measured state):
 
-    Why this law. The GP's posterior says h is ``m +- std``; the compensation is worth
-    applying where that interval is clear of zero, i.e. where the model is sure that there is
-    something to cancel and of its sign. With the default ``(0.5, 1.0)`` the mean is applied in
-    full while it is at least two stds from zero (its 95 % interval, 1.96 std, excludes "no
-    compensation") and not at all once zero is within one std; in between the blend is
-    continuous in the state (also through ``m = 0``, where ``c = w m`` is 0 either way), so the
-    torque has no jumps. With ``w = 0`` the law is *exactly* the uncompensated feedback
-    linearisation of the nominal model, whose closed loop ``e'' + k2 e' + k1 e = h`` is the
-    baseline being compared against. Far from the data the std rises to the prior std (plus
-    the trend's uncertainty) and the term is removed unless the mean stands out of it; where
-    ``w < 1`` near a zero of h the term given up is at most ``k_max std``, the model's own
-    error scale. The thresholds are relative to the mean, not to the targets' noise: with
-    accurate targets (``IntegrateAndDump(target="corrected")``) the noise std is tiny and a
-    noise-relative threshold would back off everywhere but on the training points. The law is
-    only as good as the std's calibration (checked by the coverage95 of unseen exercises).
+    ``c_j = sign(m_j) min(max(|m_j| - beta s_j - sum_k L_jk |z_k - zc_k|, 0), c_max_j)``
+
+    where ``zc = clip(z, lo, hi)`` is the input held to the identified box (the training
+    inputs' bounding box, or ``envelope``), ``s`` the GP's *latent* std at ``zc`` (times
+    ``std_scale``) and ``m`` its mean at ``zc`` extended to ``z`` to first order with slopes
+    capped: ``m_j = m_j(zc) + sum_k clip(g_jk, -E_k, E_k) (z_k - zc_k)``, ``g_jk`` the mean's
+    slope at the box's face (:func:`edge_extension`). With ``cap_k = slope_margin gain_k``,
+    ``gain_k = k1`` for a position input, ``k2`` for a rate input and 0 for ``t``
+    (``(k1, k2) = gains``, the loop's): ``E_k = cap_k / 2`` and the fade slopes ``L_jk`` are
+    the largest slope of ``m_j`` along input ``k`` over the training inputs (the rate at which
+    the data say h changes) clipped to ``[SLOPE_FLOOR, 1] cap_k``, halved. ``c_max_j`` is the
+    largest ``|y|`` of the training targets. The mean is shrunk toward zero by its confidence
+    bound (a soft threshold), by the distance outside the box, and capped: ``c`` always lies
+    between 0 and ``m``.
+
+    Property (issue 20; docs/generalization.md). With feedback linearisation on the plant's
+    own inertia the tracking error obeys ``e'' + k2 e' + k1 e = h(x) - c(x)``. Assume
+
+    - (A1) calibration: ``|h_j(y) - m_j(y)| <= beta s_j(y)`` at the points ``y`` of the box
+      (the GP's uniform error bound, Srinivas et al. 2012, Lederer et al. 2019, which holds
+      with probability ``1 - delta`` for a ``beta`` growing like ``sqrt(log(1 / delta))``;
+      ``beta = 2`` is the 95 % interval of a calibrated std), and
+    - (A2) outside the box h departs from the extension of its value at the box's edge by at
+      most the fade slopes: ``|h_j(z) - h_j(zc) - (m_j(z) - m_j(zc))| <= sum_k L_jk |z_k -
+      zc_k|``.
+
+    Then ``|h_j - c_j| <= |h_j|`` at every state, and ``<= 2 beta s_j`` inside the box: the
+    disturbance the loop sees is never larger than without compensation. For
+    ``V = e^T P e`` (``A^T P + P A = -I`` of the error system ``(e, e')``),
+    ``V' <= -|z|^2 + 2 |z| |P B| |h - c|``, so V decreases outside the ball of radius
+    ``2 |P B| |h|``, the uncompensated loop's: the compensated ultimate bound is at most the
+    uncompensated one's. Without (A1)-(A2), ``|c_j| <= min(|m_j|, c_max_j)``, ``c = 0`` exactly
+    (the uncompensated law, bit for bit) once ``sum_k L_jk |z_k - zc_k| >= |m_j|``, and
+    moving outward from the box along any input the slope of c is at most ``slope_margin``
+    times the loop's gain of that input (the clamped mean is constant there; the extension
+    and the fade move c by at most half of it each): the guard cannot take more than that
+    share of the loop's stiffness k1 or damping k2 outside the data. Inside the box the slope is the
+    GP's; (A1) is what protects the loop there. With a nominal inertia ``M0`` different from
+    the plant's ``M`` the error equation has ``M^-1 M0 c``: the property holds while
+    ``M^-1 M0`` shrinks c (``M >= M0``, a heavier plant), otherwise ``beta`` must absorb the
+    overshoot. The std is evaluated every ``std_every`` ticks (O(n^2) exact, O(m^2) sparse)
+    and held in between (10 ms by default: the state moves a small part of a length scale).
+
+    Design (docs/generalization.md): the confidence enters as a bound subtracted from the
+    mean, as in the robustifying terms sized by the GP variance (Beckers, Kulic and Hirche,
+    Automatica 2019; Umlauft and Hirche, IEEE TAC 2020; Giacomuzzo et al. 2025), not as a
+    ratio to ``|m|``, which is near 1 wherever h has a large offset.
 
     Parameters
     ----------
     gp, features
         As :class:`GPCompensation`.
-    confidence : (float, float)
-        ``(k_min, k_max)`` with ``0 <= k_min < k_max``: the thresholds on ``std / |mean|``.
+    beta : float
+        Width of the confidence bound in latent stds (>= 0).
+    slope_margin : float
+        Fade slopes outside the box as a share of the loop's gains, ``0 < slope_margin < 1``.
+    gains : (float, float)
+        The loop's ``(k1, k2)`` (> 0); :class:`FeedbackLinearization` checks they are its own.
+    envelope : (array-like, array-like), optional
+        ``(lo, hi)`` of the box over ``features``; the training inputs' bounding box by
+        default.
     std_every : int
         Control ticks between evaluations of the std (>= 1).
     std_scale : array-like of shape (2,), optional
         Factors (> 0) on the GP's std per output, a calibration of it (for example
         :attr:`rehabgp.gp.ConformalScale.scale_`); applied in the compiled model and in
-        :meth:`weights`. Default 1.
+        :meth:`evaluate`. Default 1.
+    confidence : optional
+        Deprecated (the thresholds on ``std / |mean|`` of the law before issue 20): ignored
+        with a DeprecationWarning.
     """
 
     name = "gp_confident"
 
-    def __init__(self, gp, features=("t", "q1", "q2"), confidence=(0.5, 1.0),
-                 std_every: int = 10, std_scale=None) -> None:
+    def __init__(self, gp, features=("t", "q1", "q2"), beta: float = 0.5,
+                 slope_margin: float = 0.5, gains=(30.0, 10.0), envelope=None,
+                 std_every: int = 10, std_scale=None, confidence=None) -> None:
         super().__init__(gp, features, with_std=True)
-        self.confidence = self.check_confidence(confidence)
+        if confidence is not None:
+            warnings.warn("confidence (the std / |mean| thresholds) is deprecated and ignored: "
+                          "the guarded law uses beta and slope_margin", DeprecationWarning,
+                          stacklevel=2)
+        self.beta, self.slope_margin = self.check_guard(beta, slope_margin)
+        k = as_array("gains", gains, shape=(2,))
+        if not np.all(k > 0):
+            raise ValueError(f"gains must be (k1, k2) > 0, got {k.tolist()}")
+        self.gains = (float(k[0]), float(k[1]))
         self.std_every = check_int("std_every", std_every, low=1)
         scale = np.ones(2) if std_scale is None else as_array("std_scale", std_scale,
                                                                  shape=(2,))
@@ -305,51 +445,100 @@ class ConfidentGPCompensation(GPCompensation):
         self.std_scale = scale
         if np.any(scale != 1.0):  # the std is y_scale sqrt(sigma2 (...)): only it changes
             self._model = self._model._replace(sigma2=self._model.sigma2 * scale**2)
+        d = len(self.features)
+        if envelope is None:
+            X = np.asarray(gp.X_train_, float)
+            lo, hi = X.min(axis=0), X.max(axis=0)
+        else:
+            if not isinstance(envelope, tuple | list) or len(envelope) != 2:
+                raise TypeError(f"envelope must be (lo, hi), got {describe(envelope)}")
+            lo, hi = (as_array(f"envelope[{i}]", e, shape=(d,)) for i, e in enumerate(envelope))
+            if not np.all(lo <= hi):
+                raise ValueError(f"envelope must have lo <= hi, got {lo.tolist()}, "
+                                 f"{hi.tolist()}")
+        self.lo, self.hi = np.array(lo, float), np.array(hi, float)
+        gain = np.array([0.0 if f == "t" else self.gains[1] if f.startswith("qd")
+                         else self.gains[0] for f in self.features])
+        cap = self.slope_margin * gain  # outside the box: half to the extension, half to fade
+        self.ext = np.tile(cap / 2, (2, 1))
+        self.slope = np.clip(self._data_slopes(gp, self.lo, self.hi), SLOPE_FLOOR * cap,
+                             cap) / 2
+        self.c_max = np.abs(np.asarray(gp.y_train_, float).reshape(-1, 2)).max(axis=0)
 
     @staticmethod
-    def check_confidence(confidence) -> tuple[float, float]:
-        """``confidence`` checked: ``(k_min, k_max)`` with ``0 <= k_min < k_max``."""
-        k = as_array("confidence", confidence, shape=(2,))
-        if not 0 <= k[0] < k[1]:
-            raise ValueError(f"confidence must be (k_min, k_max) with 0 <= k_min < k_max, "
-                             f"got {k.tolist()}")
-        return float(k[0]), float(k[1])
+    def _data_slopes(gp, lo, hi) -> np.ndarray:
+        """(2, d) the largest slope of the GP mean along each input over its training inputs
+        (central differences): the rate at which the data say h changes."""
+        X = np.asarray(gp.X_train_, float)
+        n, d = X.shape
+        step = 1e-2 * np.maximum(hi - lo, 1e-6)  # the rate over 1 % of the box
+        pts = np.repeat(X[None], 2 * d, axis=0)
+        for k in range(d):
+            pts[2 * k, :, k] += step[k]
+            pts[2 * k + 1, :, k] -= step[k]
+        m = np.asarray(gp.predict(pts.reshape(-1, d))).reshape(2 * d, n, 2)
+        return np.stack([np.abs(m[2 * k] - m[2 * k + 1]).max(axis=0) / (2 * step[k])
+                         for k in range(d)], axis=1)
+
+    @staticmethod
+    def check_guard(beta, slope_margin) -> tuple[float, float]:
+        """``(beta, slope_margin)`` checked: ``beta >= 0``, ``0 < slope_margin < 1``."""
+        beta = check_real("beta", beta, low=0.0)
+        slope_margin = check_real("slope_margin", slope_margin, low=0.0, low_inclusive=False)
+        if not slope_margin < 1.0:
+            raise ValueError(f"slope_margin must be < 1 (a share of the loop's gains), got "
+                             f"{slope_margin}")
+        return beta, slope_margin
 
     def kernels(self):
-        return {"value": _confident_value}
+        return {"value": _guarded_value}
 
     def params(self, ctx=None) -> ConfidentParams:
-        return ConfidentParams(super().params(ctx), *self.confidence, float(self.std_every))
+        return ConfidentParams(super().params(ctx), self.lo, self.hi, self.slope, self.ext,
+                               self.beta, self.c_max, float(self.std_every))
 
     def state_size(self) -> int:
-        # the GP scratch, then the held [countdown, w1, w2, std1, std2]
-        return super().state_size() + 5
+        # the GP scratch, then [clamped input (d), dist (2), countdown, std1, std2] and the
+        # edge extension's scratch (d + 4)
+        return super().state_size() + 2 * len(self.features) + 9
+
+    def evaluate(self, X) -> dict:
+        """The law at inputs ``X`` (n, d) (columns :attr:`features`; for a run: its logged
+        time and measured state), the std at every point, by the compiled kernel's functions.
+
+        Returns a dict of (n, 2) arrays: ``c`` the compensation, ``mean`` and ``std`` the GP's
+        at the clamped input, ``dist`` the weighted distance outside the box and ``weight``
+        ``c / mean`` (0 where the mean is 0).
+        """
+        X = np.ascontiguousarray(as_array("X", X, shape=(None, len(self.features))))
+        out = np.empty((X.shape[0], 4, 2))
+        guard_batch(self._model, self.lo, self.hi, self.slope, self.ext, self.beta,
+                    self.c_max, X, point_workspace(self._model), out)
+        c, mean = out[:, 0], out[:, 1]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            weight = np.where(mean != 0.0, c / mean, 0.0)
+        return {"c": c, "mean": mean, "std": out[:, 2], "dist": out[:, 3], "weight": weight}
 
     def weights(self, X) -> tuple[np.ndarray, np.ndarray]:
-        """The weights ``w`` (n, 2) and latent std (n, 2) the kernel applies at inputs ``X``.
-
-        ``X`` has one row per point and the columns :attr:`features` (for a run: the measured
-        state and time of its logged ticks).
-        """
-        X = as_array("X", X, shape=(None, len(self.features)))
-        mean, std = self.gp.predict(X, return_std=True)
-        mean, std = (np.asarray(a).reshape(X.shape[0], 2) for a in (mean, std))
-        std = std * self.std_scale
-        k_min, k_max = self.confidence
-        a = np.abs(mean)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            w = np.where(a > 0, np.clip((k_max * a - std) / ((k_max - k_min) * a), 0, 1), 0.0)
-        return w, std
+        """``(weight, std)`` (n, 2) at inputs ``X``: the share ``c / mean`` of the mean the
+        guard applies and the latent std (:meth:`evaluate`)."""
+        ev = self.evaluate(X)
+        return ev["weight"], ev["std"]
 
     def to_dict(self) -> dict:
-        return {**super().to_dict(), "confidence": list(self.confidence),
-                "std_every": self.std_every, "std_scale": self.std_scale.tolist()}
+        return {**super().to_dict(), "beta": self.beta, "slope_margin": self.slope_margin,
+                "gains": list(self.gains), "envelope": [self.lo.tolist(), self.hi.tolist()],
+                "c_max": self.c_max.tolist(), "std_every": self.std_every,
+                "std_scale": self.std_scale.tolist()}
 
 
 class OnlineGPCompensation(ConfidentGPCompensation):
     """:class:`ConfidentGPCompensation` on a GP that keeps learning during the exercise.
 
-    The kernel is the confident one; the learning happens between segments of the run
+    The kernel and its guard are the confident one's, on the current model: the identified
+    box is that of the model's training inputs, so it grows with the samples the exercise
+    adds (the guard compensates only where the data are). The learning happens between
+    segments of the run
     (:func:`rehabgp.experiments.pipeline.run_online`): the estimator and the sampler keep running,
     and after each segment of ``segment`` s its integrate-and-dump samples are *admitted* where
     the GP is unsure or wrong, ``|y - mean| > admit_error * sigma_pred`` (``sigma_pred`` the
@@ -365,7 +554,7 @@ class OnlineGPCompensation(ConfidentGPCompensation):
     gp : UniversalKriging
         The fitted exact GP (``update`` needs it); it is copied, the caller's model is not
         changed.
-    features, confidence
+    features, beta, slope_margin, gains, confidence
         As :class:`ConfidentGPCompensation`.
     segment : float
         Length of a learning segment in s (> 0).
@@ -381,13 +570,14 @@ class OnlineGPCompensation(ConfidentGPCompensation):
     #: the online-learning settings (``[control] online_<name>`` in a configuration)
     OPTIONS = ("segment", "max_samples", "admit_error", "admit_std", "refit_every")
 
-    def __init__(self, gp, features=("t", "q1", "q2"), confidence=(0.5, 1.0),
-                 segment: float = 0.5, max_samples: int = 600, admit_error: float = 2.0,
-                 admit_std: float = 1.0, refit_every: int = 0) -> None:
+    def __init__(self, gp, features=("t", "q1", "q2"), beta: float = 0.5,
+                 slope_margin: float = 0.5, gains=(30.0, 10.0), segment: float = 0.5,
+                 max_samples: int = 600, admit_error: float = 2.0, admit_std: float = 1.0,
+                 refit_every: int = 0, confidence=None) -> None:
         if gp is not None and not hasattr(gp, "update"):
             raise TypeError(f"compensation 'gp_online' needs a GP with update() "
                             f"(UniversalKriging, [gp] method = 'exact'), got {describe(gp)}")
-        super().__init__(gp, features, confidence)
+        super().__init__(gp, features, beta, slope_margin, gains, confidence=confidence)
         opts = self.check_options(segment, max_samples, admit_error, admit_std, refit_every)
         self.segment, self.max_samples, self.admit_error, self.admit_std, \
             self.refit_every = opts
@@ -403,9 +593,9 @@ class OnlineGPCompensation(ConfidentGPCompensation):
 
     def with_gp(self, gp) -> OnlineGPCompensation:
         """The same settings on another fitted model (the next segment's)."""
-        return OnlineGPCompensation(gp, self.features, self.confidence, self.segment,
-                                    self.max_samples, self.admit_error, self.admit_std,
-                                    self.refit_every)
+        return OnlineGPCompensation(gp, self.features, self.beta, self.slope_margin,
+                                    self.gains, self.segment, self.max_samples,
+                                    self.admit_error, self.admit_std, self.refit_every)
 
     def admit(self, X, Y) -> np.ndarray:
         """Boolean mask (n,) of the samples ``(X, Y)`` worth adding: unsure or wrong there."""
@@ -434,9 +624,9 @@ GP_COMPENSATIONS = tuple(n for n, c in COMPENSATIONS.items() if issubclass(c, GP
 def make_compensation(spec, gp=None, features=("t", "q1", "q2"), **options) -> Compensation:
     """A :class:`Compensation` from a component or a name of :data:`COMPENSATIONS`.
 
-    ``options`` go to the constructor of a GP compensation (``confidence`` of "gp_confident";
-    also ``segment``, ``max_samples``, ``admit_error``, ``admit_std``, ``refit_every`` of
-    "gp_online").
+    ``options`` go to the constructor of a GP compensation (``beta``, ``slope_margin`` and
+    ``gains`` of "gp_confident"; also ``segment``, ``max_samples``, ``admit_error``,
+    ``admit_std``, ``refit_every`` of "gp_online").
     """
     if isinstance(spec, Compensation):
         return spec
@@ -446,3 +636,11 @@ def make_compensation(spec, gp=None, features=("t", "q1", "q2"), **options) -> C
     if options:
         raise TypeError(f"compensation {name!r} takes no options, got {sorted(options)}")
     return COMPENSATIONS[name]()
+
+
+def __getattr__(name):
+    if name == "confidence_weight":  # the law before issue 20, kept for old code
+        warnings.warn("confidence_weight (relative to |mean|) is deprecated: the guarded law "
+                      "is guarded_value", DeprecationWarning, stacklevel=2)
+        return _legacy_confidence_weight
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -1,9 +1,9 @@
 """A deployable GP compensator for a user's own controller (issue 14, points 4-5).
 
 ``Compensator.load("gp.npz").step(t, q, qd)`` returns the torque to *add* to the user's
-torque, ``tau_comp = -M(q) c`` with ``c = w * mean`` the learned unknown dynamics h at
-(t, q, qd) (rad/s^2, ``w = 1`` in the "mean" mode, the confidence weight of
-:func:`~rehabgp.control.compensation.confidence_weight` in the "confident" mode) and ``M`` the
+torque, ``tau_comp = -M(q) c`` with ``c`` the learned unknown dynamics h at (t, q, qd)
+(rad/s^2: the GP mean in the "mean" mode, the guarded law of
+:func:`~rehabgp.control.compensation.guarded_value` in the "confident" mode) and ``M`` the
 nominal inertia matrix. It is the compensation term of the feedback linearisation
 ``tau = M (u - p - c)`` (SPEC section 6): with the plant ``qdd = p + M^-1 tau + h``, adding
 ``-M c`` cancels ``h`` where ``c = h``.
@@ -23,6 +23,7 @@ from __future__ import annotations
 import inspect
 import json
 import math
+import warnings
 from pathlib import Path
 from typing import NamedTuple
 
@@ -36,8 +37,10 @@ from rehabgp.control.compensation import (
     GP_FEATURES,
     ConfidentGPCompensation,
     check_features,
-    confidence_weight,
+    edge_extension,
+    envelope_distance,
     feature_value,
+    guarded_value,
 )
 from rehabgp.gp.point import PointModel, point_mean, point_mean_std, point_workspace
 from rehabgp.gp.sparse import load_gp
@@ -48,17 +51,18 @@ from rehabgp.robot import kernels as K
 __all__ = ["EXPORT_FORMAT", "INFO_KEY", "MODES", "OUT_FIELDS", "Compensator",
            "CompensatorModel", "compensator_info", "compensator_step"]
 
-#: the compensation laws: the GP mean, or the mean weighted by the GP's confidence
+#: the compensation laws: the GP mean, or the mean guarded by the GP's confidence and envelope
 MODES = ("mean", "confident")
 #: the entries of the ``out`` buffer of :func:`compensator_step`, in order
 OUT_FIELDS = ("tau1", "tau2", "std1", "std2", "mean1", "mean2", "w1", "w2")
 #: key of the compensator's table in the ``info`` of a saved GP (``gp.save(path, info=...)``)
 INFO_KEY = "compensator"
 #: name and version of :meth:`Compensator.export` files
-EXPORT_FORMAT, EXPORT_VERSION = "rehabgp.compensator", 1
-_INFO_FIELDS = ("features", "robot_params", "confidence")
-_DEFAULT_CONFIDENCE = (inspect.signature(ConfidentGPCompensation.__init__)
-                       .parameters["confidence"].default)
+EXPORT_FORMAT, EXPORT_VERSION = "rehabgp.compensator", 2
+_INFO_FIELDS = ("features", "robot_params", "confidence", "guard")
+_GUARD_KEYS = ("beta", "slope_margin", "gains")
+_DEFAULT_GUARD = {k: inspect.signature(ConfidentGPCompensation.__init__).parameters[k].default
+                  for k in _GUARD_KEYS}
 _OUT = len(OUT_FIELDS)
 _HEADER = 8  # [1 (tag), m, d, p, m2, trend_code, confident, with_std]
 _TREND_NAMES = {v: k for k, v in TREND_CODES.items()}
@@ -71,8 +75,12 @@ class CompensatorModel(NamedTuple):
     gp: PointModel  #: the GP's compiled point model (latent std)
     features: np.ndarray  #: (d,) GP input codes: index in GP_FEATURES (as floats)
     mv: np.ndarray  #: (8,) nominal robot model vector (RobotParams.packed)
-    k_min: np.ndarray  #: (2,) std / |mean| at and below which the mean is applied in full
-    k_max: np.ndarray  #: (2,) std / |mean| at and above which nothing is applied (confident)
+    lo: np.ndarray  #: (d,) lower corner of the identified box (confident mode)
+    hi: np.ndarray  #: (d,) upper corner
+    slope: np.ndarray  #: (2, d) fade slopes outside the box
+    ext: np.ndarray  #: (2, d) caps on the first-order extension's slopes outside the box
+    c_max: np.ndarray  #: (2,) magnitude cap
+    beta: np.ndarray  #: (1,) width of the confidence bound in latent stds
     flags: np.ndarray  #: (2,) [confident mode, with std] as 0.0 / 1.0
 
 
@@ -80,27 +88,40 @@ class CompensatorModel(NamedTuple):
 def compensator_step(model, work, t, q1, q2, qd1, qd2, out):  # pragma: no cover - compiled
     """The compensation torque at (t, q, qd), allocation-free; fills ``out`` (8,).
 
-    ``out = [tau1, tau2, std1, std2, mean1, mean2, w1, w2]``: ``tau = -M(q) (w * mean)`` in
-    N m is what to add to the controller's torque; ``mean`` and ``std`` (latent) are the GP's
-    prediction of h in rad/s^2 (std NaN without ``with_std``); ``w`` the weights (1 in the
-    "mean" mode). ``work`` is the buffer of :meth:`Compensator.workspace` (overwritten).
+    ``out = [tau1, tau2, std1, std2, mean1, mean2, w1, w2]``: ``tau = -M(q) c`` in N m is
+    what to add to the controller's torque, ``c = w * mean``; ``mean`` and ``std`` (latent)
+    are the GP's prediction of h in rad/s^2 (std NaN without ``with_std``), in the "confident"
+    mode at the input clamped to the identified box; ``w`` is 1 in the "mean" mode and
+    ``c / mean`` of the guarded law (0 where the mean is 0) in the "confident" one. ``work``
+    is the buffer of :meth:`Compensator.workspace` (overwritten).
     """
     gp = model.gp
     feat = model.features
     d = feat.shape[0]
-    z, w = work[:d], work[d:]
+    z, zc, dist = work[:d], work[d:2 * d], work[2 * d:2 * d + 2]
+    tz, tm, acc = work[2 * d + 2:3 * d + 2], work[3 * d + 2:3 * d + 4], work[3 * d + 4:3 * d + 6]
+    w = work[3 * d + 6:]
     for j in range(d):
         z[j] = feature_value(feat[j], t, q1, q2, qd1, qd2)
+    confident = model.flags[0] != 0.0
+    if confident:
+        envelope_distance(z, model.lo, model.hi, model.slope, zc, dist)
+    else:
+        zc[:] = z
     std, mean = out[2:4], out[4:6]
     if model.flags[1] != 0.0:
-        point_mean_std(gp, z, w, mean, std)
+        point_mean_std(gp, zc, w, mean, std)
     else:
-        point_mean(gp, z, w, mean)
+        point_mean(gp, zc, w, mean)
         std[0], std[1] = math.nan, math.nan
-    for j in range(2):
-        out[6 + j] = (confidence_weight(mean[j], std[j], model.k_min[j], model.k_max[j])
-                      if model.flags[0] != 0.0 else 1.0)
-    m1, m2 = K.mass_times(model.mv, q2, out[6] * mean[0], out[7] * mean[1])
+    c1, c2, out[6], out[7] = mean[0], mean[1], 1.0, 1.0
+    if confident:
+        edge_extension(gp, z, zc, model.lo, model.hi, model.ext, w, mean, tz, tm, acc)
+        c1 = guarded_value(mean[0], std[0], dist[0], model.beta[0], model.c_max[0])
+        c2 = guarded_value(mean[1], std[1], dist[1], model.beta[0], model.c_max[1])
+        out[6] = c1 / mean[0] if mean[0] != 0.0 else 0.0
+        out[7] = c2 / mean[1] if mean[1] != 0.0 else 0.0
+    m1, m2 = K.mass_times(model.mv, q2, c1, c2)
     out[0], out[1] = -m1, -m2
 
 
@@ -166,9 +187,13 @@ def _layout(mb, view):  # pragma: no cover - compiled
     o += d * m
     gp = PointModel(centers, x_shift, x_scale, omega, alpha, beta, int(mb[5]), y_shift,
                     y_scale, L1, L2, c2, Ft, G, sigma2, noise, centers_t)
-    return CompensatorModel(gp, view(mb, o, (d,)), view(mb, o + d, (8,)),
-                            view(mb, o + d + 8, (2,)), view(mb, o + d + 10, (2,)),
-                            view(mb, 6, (2,)))
+    features, mv = view(mb, o, (d,)), view(mb, o + d, (8,))
+    o += d + 8
+    lo, hi, slope = view(mb, o, (d,)), view(mb, o + d, (d,)), view(mb, o + 2 * d, (2, d))
+    ext = view(mb, o + 4 * d, (2, d))
+    o += 6 * d
+    return CompensatorModel(gp, features, mv, lo, hi, slope, ext, view(mb, o, (2,)),
+                            view(mb, o + 2, (1,)), view(mb, 6, (2,)))
 
 
 @njit(cache=True)
@@ -191,17 +216,37 @@ def _packed_step(mb, sb, t, q, qd):  # pragma: no cover - compiled
     return True
 
 
-def compensator_info(features, params: RobotParams, confidence=_DEFAULT_CONFIDENCE) -> dict:
+def compensator_info(features, params: RobotParams, guard=None, confidence=None) -> dict:
     """The table a saved GP carries for :meth:`Compensator.load` (``info={INFO_KEY: ...}``).
 
     ``features``: the GP's inputs in training order; ``params``: the nominal robot model the
-    torque is computed with; ``confidence``: ``(k_min, k_max)`` of the "confident" mode.
+    torque is computed with; ``guard``: ``{"beta", "slope_margin", "gains"}`` of the
+    "confident" mode (the guarded law, defaults of
+    :class:`~rehabgp.control.compensation.ConfidentGPCompensation` for missing keys);
+    ``confidence`` is deprecated and ignored.
     """
     if not isinstance(params, RobotParams):
         raise TypeError(f"params must be a RobotParams, got {describe(params)}")
+    if confidence is not None:
+        warnings.warn("compensator_info(confidence=...) is deprecated and ignored: pass "
+                      "guard={'beta': ..., 'slope_margin': ..., 'gains': ...}",
+                      DeprecationWarning, stacklevel=2)
+    guard = _check_guard_table({} if guard is None else guard)
     return {"features": list(check_features(features, "features")),
-            "robot_params": params.to_dict(),
-            "confidence": list(ConfidentGPCompensation.check_confidence(confidence))}
+            "robot_params": params.to_dict(), "guard": guard}
+
+
+def _check_guard_table(guard) -> dict:
+    """The guard table with defaults filled in, checked as ConfidentGPCompensation checks."""
+    if not isinstance(guard, dict) or set(guard) - set(_GUARD_KEYS):
+        raise ValueError(f"guard must be a table with keys from {_GUARD_KEYS}, got "
+                         f"{describe(guard)}")
+    g = {**_DEFAULT_GUARD, **guard}
+    beta, margin = ConfidentGPCompensation.check_guard(g["beta"], g["slope_margin"])
+    gains = np.asarray(g["gains"], float).reshape(-1)
+    if gains.shape != (2,) or not np.all(gains > 0):
+        raise ValueError(f"guard gains must be (k1, k2) > 0, got {g['gains']!r}")
+    return {"beta": beta, "slope_margin": margin, "gains": gains.tolist()}
 
 
 class Compensator:
@@ -210,11 +255,12 @@ class Compensator:
     ``step(t, q, qd)`` returns ``(tau_comp, std)``: ``tau_comp`` (2,) in N m, to be *added*
     to the controller's torque, is ``-M(q) (w * mean)`` with ``mean`` the GP's prediction of
     the unknown dynamics h (rad/s^2) at the GP inputs ``features`` of (t, q, qd), ``M`` the
-    nominal inertia matrix of ``params`` and ``w`` 1 ("mean" mode) or the per-joint confidence
-    weight ``clip((k_max |mean| - std) / ((k_max - k_min) |mean|), 0, 1)`` ("confident"
-    mode, the law of :class:`~rehabgp.control.compensation.ConfidentGPCompensation`, here
-    with the std of every
-    call); ``std`` (2,) is the GP's latent predictive std of h in rad/s^2. Everything is
+    nominal inertia matrix of ``params`` and ``w`` 1 ("mean" mode) or, in the "confident"
+    mode, ``w * mean = c`` the guarded law of
+    :class:`~rehabgp.control.compensation.ConfidentGPCompensation` (the mean and std at the
+    input clamped to the GP's training box, soft-thresholded by ``beta std`` and the
+    distance outside the box, capped; here with the std of every call); ``std`` (2,) is the
+    GP's latent predictive std of h in rad/s^2. Everything is
     checked here, once; ``step`` only checks that q and qd have two entries.
 
     Not thread-safe per instance: ``step`` writes the instance's buffers, and the two arrays
@@ -231,21 +277,27 @@ class Compensator:
     params : RobotParams
         Nominal robot model for ``M(q)``.
     mode : {"mean", "confident"}
-    confidence : (float, float)
-        ``(k_min, k_max)``, ``0 <= k_min < k_max``: the thresholds on ``std / |mean|``, as
-        in ``gp_confident``.
+    confidence : optional
+        Deprecated and ignored (the thresholds of the law before issue 20).
     with_std : bool
         Evaluate the std (O(m^2) sparse, O(n^2) exact); without it ``std`` is NaN, which the
         "confident" mode does not allow.
+    guard : dict, optional
+        ``{"beta", "slope_margin", "gains"}`` of the "confident" mode, as in ``gp_confident``
+        (its defaults for missing keys; ``gains`` the controller's ``(k1, k2)``).
     """
 
     def __init__(self, gp, features=("t", "q1", "q2"), params: RobotParams | None = None,
-                 mode: str = "mean", confidence=_DEFAULT_CONFIDENCE,
-                 with_std: bool = True) -> None:
+                 mode: str = "mean", confidence=None, with_std: bool = True,
+                 guard=None) -> None:
         if not hasattr(gp, "point_model"):
             raise TypeError(f"gp must be a fitted UniversalKriging or SparseUniversalKriging, "
                             f"got {describe(gp)}")
-        info = compensator_info(features, params, confidence)
+        if confidence is not None:
+            warnings.warn("Compensator(confidence=...) is deprecated and ignored: the "
+                          "confident mode takes guard={'beta', 'slope_margin', 'gains'}",
+                          DeprecationWarning, stacklevel=2)
+        info = compensator_info(features, params, guard)
         self.mode = check_choice("mode", mode, MODES)
         if not isinstance(with_std, bool | np.bool_):
             raise TypeError(f"with_std must be a bool, got {describe(with_std)}")
@@ -261,8 +313,10 @@ class Compensator:
                              f"{len(info['features'])}: {tuple(info['features'])}")
         self.gp, self.params, self.with_std = gp, params, bool(with_std)
         self.features = tuple(info["features"])
-        self.confidence = tuple(info["confidence"])
-        self.k_min_, self.k_max_ = np.full(2, self.confidence[0]), np.full(2, self.confidence[1])
+        self.guard = info["guard"]
+        law = ConfidentGPCompensation(gp, self.features, self.guard["beta"],
+                                      self.guard["slope_margin"], self.guard["gains"])
+        self._guard = (law.lo, law.hi, law.slope, law.ext, law.c_max, np.array([law.beta]))
         self._mb = self._pack(pm)
         self._model = _unpack(self._mb)
         for name, want, got in zip(PointModel._fields, pm, self._model.gp):
@@ -277,7 +331,8 @@ class Compensator:
         codes = [float(GP_FEATURES.index(f)) for f in self.features]
         parts = [np.asarray(head, float)]
         parts += [np.ravel(a) for name, a in zip(PointModel._fields, pm) if name != "trend_code"]
-        parts += [np.asarray(codes), self.params.packed(), self.k_min_, self.k_max_]
+        parts += [np.asarray(codes), self.params.packed()]
+        parts += [np.ravel(a) for a in self._guard]
         mb = np.ascontiguousarray(np.concatenate(parts))
         if not np.all(np.isfinite(mb)):
             raise ValueError("the GP's arrays are not finite")
@@ -286,16 +341,19 @@ class Compensator:
 
     def _new_buffers(self) -> None:
         d = len(self.features)
-        self._sb = np.zeros(_OUT + d + point_workspace(self._model.gp).shape[0])
+        # work: the input, the clamped input, the envelope distances, the edge extension's
+        # scratch (d + 4), the predictor's
+        self._sb = np.zeros(_OUT + 3 * d + 6 + point_workspace(self._model.gp).shape[0])
         self._result = (self._sb[0:2], self._sb[2:4])
 
     # ------------------------------------------------------------------ construction
     @classmethod
     def load(cls, path, *, features=None, params: RobotParams | None = None,
-             mode: str = "mean", confidence=None, with_std: bool = True) -> Compensator:
+             mode: str = "mean", confidence=None, with_std: bool = True,
+             guard=None) -> Compensator:
         """A compensator from a saved GP (``gp.npz`` of the pipeline, or any ``gp.save``).
 
-        ``features``, ``params`` and ``confidence`` default to those stored in the file's
+        ``features``, ``params`` and ``guard`` default to those stored in the file's
         ``info`` (the pipeline stores them; see :func:`compensator_info`). Given ``features``
         must equal the stored ones; given ``params`` replace the stored nominal model (for
         example a calibrated one). A file without them (saved without ``info``) needs
@@ -329,9 +387,9 @@ class Compensator:
                 params = RobotParams.from_dict(stored["robot_params"])
             except (TypeError, ValueError) as exc:
                 raise FormatError(f"{path}: stored robot_params are invalid: {exc}") from None
-        if confidence is None:
-            confidence = stored.get("confidence", _DEFAULT_CONFIDENCE)
-        return cls(gp, features, params, mode, confidence, with_std)
+        if guard is None:  # a file of the law before issue 20 has "confidence" instead
+            guard = stored.get("guard")
+        return cls(gp, features, params, mode, confidence, with_std, guard)
 
     def copy(self) -> Compensator:
         """The same compensator with its own buffers (shares the read-only model): one per
@@ -398,7 +456,8 @@ class Compensator:
                                                      "alpha", "beta", "y_shift", "y_scale",
                                                      "sigma2", "noise", "c2", "L1", "L2", "Ft",
                                                      "G")},
-            "k_min": np.array(self.k_min_), "k_max": np.array(self.k_max_),
+            **{f"guard_{k}": np.array(v, float)
+               for k, v in zip(("lo", "hi", "slope", "ext", "c_max", "beta"), self._guard)},
         }
 
     def export(self, path) -> Path:

@@ -10,6 +10,7 @@ from numba import njit
 from rehabgp._validation import check_real, describe
 from rehabgp.control.compensation import (
     GP_FEATURES,
+    ConfidentGPCompensation,
     GPCompensation,
     NoCompensation,
     make_compensation,
@@ -125,7 +126,17 @@ class FeedbackLinearization(Controller):
             raise TypeError(f"reference must be a MultiSine or a SampledReference, got "
                             f"{describe(reference)}")
         self.reference = reference
-        self.compensation = make_compensation(compensation, gp, gp_features)
+        guarded = isinstance(compensation, str) and compensation in ("gp_confident",
+                                                                      "gp_online")
+        self.compensation = make_compensation(compensation, gp, gp_features,
+                                              **({"gains": (self.k1, self.k2)} if guarded
+                                                 else {}))
+        if isinstance(self.compensation, ConfidentGPCompensation) and \
+                self.compensation.gains != (self.k1, self.k2):
+            # the guard's slope margin is a share of the loop's own gains
+            raise ValueError(f"compensation {self.compensation.name!r} was built for gains "
+                             f"{self.compensation.gains}, the controller has "
+                             f"(k1, k2) = {(self.k1, self.k2)}")
         self.gp_features = (self.compensation.features
                             if isinstance(self.compensation, GPCompensation)
                             else tuple(gp_features))

@@ -68,6 +68,8 @@ CONSTRUCTOR_ARGS: dict[tuple[str, str], tuple] = {
     **{("safety", k): (SafetySupervisor, k)
        for k in inspect.signature(SafetySupervisor).parameters},
     ("control", "confidence"): (ConfidentGPCompensation, "confidence"),
+    ("control", "guard_beta"): (ConfidentGPCompensation, "beta"),
+    ("control", "guard_slope_margin"): (ConfidentGPCompensation, "slope_margin"),
     ("control", "calibration_rate"): (ConformalScale, "rate"),
     **{("control", f"online_{k}"): (OnlineGPCompensation, k)
        for k in OnlineGPCompensation.OPTIONS},
@@ -130,7 +132,8 @@ _SCHEMA: dict[str, dict] = {
                            "method", "n_inducing")},
     "controller": {"k1": _C, "k2": _C, "reference": _C},
     "control": {"T": 10.0, "compensations": list(COMPENSATIONS), "metric_start": 2.0,
-                "exercises": None, "confidence": _C, "calibration_rate": _C,
+                "exercises": None, "confidence": _C, "guard_beta": _C,
+                "guard_slope_margin": _C, "calibration_rate": _C,
                 **{f"online_{k}": _C for k in OnlineGPCompensation.OPTIONS}},
     "limits": {"max_steps": MAX_STEPS, "max_log_bytes": MAX_LOG_BYTES},
     # the controller's reference: [controller.reference] / eq. 37, or derived from EMG

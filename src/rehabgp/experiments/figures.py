@@ -8,8 +8,8 @@ import numpy as np
 
 from rehabgp.plotting import _pyplot, save_figure
 
-__all__ = ["control_figures", "emg_figure", "exercise_figures", "identification_figures",
-           "safety_figure"]
+__all__ = ["control_figures", "emg_figure", "exercise_figures", "guard_figure",
+           "identification_figures", "safety_figure"]
 
 #: most points of a time series drawn in the torque figure of an identification (a
 #: 10-minute recording logged at 1 kHz is decimated; a figure shows no more anyway)
@@ -192,7 +192,7 @@ def exercise_figures(outcome, out: Path, title: str) -> list[Path]:
     traces = outcome.traces.get(last, {})
     if traces:
         fig, axes = plt.subplots(2, 2, figsize=(11, 5.5), sharex=True)
-        for comp, (t, w, std) in traces.items():
+        for comp, (t, w, std, *_) in traces.items():
             for j in range(2):
                 axes[0, j].plot(t, std[:, j], lw=0.9, label=comp)
                 axes[1, j].plot(t, w[:, j], lw=0.9, label=comp)
@@ -208,7 +208,74 @@ def exercise_figures(outcome, out: Path, title: str) -> list[Path]:
         fig.suptitle(f"{title}: GP confidence along exercise {last!r}")
         fig.tight_layout()
         paths.append(save_figure(fig, out / "gp_std.png"))
+    guard = guard_figure(outcome, out, title)
+    if guard is not None:
+        paths.append(guard)
     return paths
+
+
+#: the compensations whose guard :func:`guard_figure` shows
+GUARDED = ("gp_confident", "gp_online")
+
+
+def guard_figure(outcome, out: Path, title: str) -> Path | None:
+    """``guard.png``: where and when the guard of ``gp_confident`` and ``gp_online`` backed
+    off. Top: the applied share ``c / mean`` per joint along every exercise (one line per
+    exercise and guarded compensation; time offset per exercise so they follow each other).
+    Bottom: the (q1, q2) states of each guarded compensation's runs coloured by the smaller of
+    the two joints' shares, over the identified box (the GP's training inputs, drawn where
+    q1 and q2 are GP inputs). None when no guarded compensation ran."""
+    runs = {(ex, comp): tr for ex, by in outcome.traces.items() for comp, tr in by.items()
+            if comp in GUARDED}
+    if not runs:
+        return None
+    plt = _pyplot()
+    comps = [c for c in GUARDED if any(k[1] == c for k in runs)]
+    fig = plt.figure(figsize=(11, 7.5))
+    grid = fig.add_gridspec(2, max(2, len(comps)))
+    top = [fig.add_subplot(grid[0, : grid.ncols // 2]),
+           fig.add_subplot(grid[0, grid.ncols // 2:])]
+    exercises = list(outcome.traces)
+    span = max(float(tr[0][-1] - tr[0][0]) for tr in runs.values()) if runs else 0.0
+    styles = {"gp_confident": "-", "gp_online": "--"}
+    for (ex, comp), (t, w, *_rest) in runs.items():
+        off = exercises.index(ex) * span
+        for j in range(2):
+            top[j].plot(t - t[0] + off, w[:, j], styles[comp], lw=0.8,
+                        color=f"C{exercises.index(ex)}", label=f"{ex} {comp}")
+    for j, ax in enumerate(top):
+        ax.axhline(0.9, color="k", lw=0.6, ls=":")
+        ax.set_ylim(-0.05, 1.05)
+        ax.set_title(f"joint {j + 1}: applied share c / mean (dotted: backed off below)",
+                     fontsize=9)
+        ax.set_xlabel("time, exercises one after the other [s]")
+        ax.grid(alpha=0.3)
+    top[0].set_ylabel("c / mean")
+    top[1].legend(fontsize=7, ncol=2)
+    box = None
+    if outcome.envelope is not None:
+        features, lo, hi = outcome.envelope
+        if "q1" in features and "q2" in features:
+            i1, i2 = features.index("q1"), features.index("q2")
+            box = (lo[i1], lo[i2], hi[i1] - lo[i1], hi[i2] - lo[i2])
+    for k, comp in enumerate(comps):
+        ax = fig.add_subplot(grid[1, k])
+        pts = [(tr[3], tr[1].min(axis=1)) for (ex, c), tr in runs.items() if c == comp]
+        q = np.concatenate([p[0] for p in pts])
+        w = np.concatenate([p[1] for p in pts])
+        sc = ax.scatter(q[:, 0], q[:, 1], c=w, s=3, vmin=0.0, vmax=1.0, cmap="viridis")
+        if box is not None:
+            ax.add_patch(plt.Rectangle(box[:2], box[2], box[3], fill=False, color="tab:red",
+                                       lw=1.2, label="identified box"))
+            ax.legend(fontsize=7, loc="upper right")
+        ax.set_xlabel("q1 [rad]")
+        ax.set_ylabel("q2 [rad]")
+        ax.set_title(f"{comp}: min over joints of c / mean", fontsize=9)
+        ax.grid(alpha=0.3)
+        fig.colorbar(sc, ax=ax)
+    fig.suptitle(f"{title}: where and when the guard backed off")
+    fig.tight_layout()
+    return save_figure(fig, out / "guard.png")
 
 
 def _coverage_figure(plt, per: dict, out: Path, title: str) -> Path:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import copy
 import time
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -19,11 +20,10 @@ from rehabgp.control import (
     GP_COMPENSATIONS,
     ConfidentGPCompensation,
     FeedbackLinearization,
-    GPCompensation,
     OnlineGPCompensation,
     make_compensation,
 )
-from rehabgp.control.compensation import noise_std
+from rehabgp.control.compensation import BACKOFF_LEVEL, noise_std
 from rehabgp.dynamics import PatientDynamics
 from rehabgp.emg import EMGReference
 from rehabgp.estimators import IdentificationSamples, IntegrateAndDump
@@ -32,7 +32,7 @@ from rehabgp.experiments.metrics import identification_metrics, tracking_metrics
 from rehabgp.gp import ConformalScale, UniversalKriging
 from rehabgp.robot import RobotParams
 from rehabgp.signals import MultiSine, SampledReference
-from rehabgp.sim import Sensor, SimulationResult, simulate
+from rehabgp.sim import Sensor, SimulationDiverged, SimulationResult, simulate
 from rehabgp.sim.components import Estimator
 
 __all__ = [
@@ -43,6 +43,8 @@ __all__ = [
     "confidence_trace",
     "fit_and_predict",
     "fit_summary",
+    "guard_options",
+    "in_phase",
     "join_results",
     "run_control",
     "run_identification",
@@ -118,27 +120,39 @@ def run_identification(cfg: dict, setup: Setup | None = None,
     """Run the identification algorithm of a configuration and evaluate it on the test set.
 
     With ``[identification] passes = N > 1`` the excitation is tracked N times: the first pass
-    without compensation, each later one compensated ("gp") by a GP fitted on all earlier
-    passes' samples, so that the later passes run on the excitation itself rather than offset
-    from it by the uncompensated tracking error; the final GP is fitted on every pass's samples.
+    without compensation, each later one compensated by a GP fitted on all earlier passes'
+    samples, so that the later passes run on the excitation itself rather than offset from it
+    by the uncompensated tracking error; the final GP is fitted on every pass's samples. The
+    compensated passes use the guarded law of ``gp_confident``
+    (:class:`ConfidentGPCompensation`): they compensate only inside the box of the earlier
+    passes' samples, so a pass cannot be destabilised by the earlier GP's extrapolation. Each
+    pass's tracking and the share of the designed envelope its states visited are in
+    ``metrics["identification"]["passes"]``; a pass whose visited box misses the envelope, or
+    that tracks the excitation with an RMS error above a tenth of the envelope, warns
+    (:data:`PASS_TRACKING_LIMIT`). A divergence names its pass
+    (:meth:`SimulationDiverged.in_phase`).
     """
     setup = build_setup(cfg) if setup is None else setup
     ident = cfg["identification"]
     features = ident["features"]
     sampler = sampler_from_config(cfg)
-    parts = []
-    for _ in range(ident["passes"]):
+    k1, k2 = cfg["controller"]["k1"], cfg["controller"]["k2"]
+    parts, pass_metrics = [], []
+    for k in range(ident["passes"]):
         comp = "none"
         if parts:
             gp_pass = copy.deepcopy(setup.gp).fit(*_stack(parts)[1:3])
-            comp = GPCompensation(gp_pass, features)
-        controller = FeedbackLinearization(cfg["controller"]["k1"], cfg["controller"]["k2"],
-                                           reference=setup.excitation, compensation=comp)
-        result = simulate(ident["T"], controller=controller, estimator=setup.estimator,
-                          sampler=sampler, log_every=ident["log_every"], progress=progress,
-                          **setup.sim_kwargs)
+            comp = ConfidentGPCompensation(gp_pass, features, **guard_options(cfg))
+        controller = FeedbackLinearization(k1, k2, reference=setup.excitation,
+                                           compensation=comp)
+        phase = {"phase": "identification", "pass": k + 1, "passes": ident["passes"],
+                 "compensation": controller.compensation.name}
+        result = in_phase(phase, simulate, ident["T"], controller=controller,
+                          estimator=setup.estimator, sampler=sampler,
+                          log_every=ident["log_every"], progress=progress, **setup.sim_kwargs)
         bound = setup.estimator.convergence_bound(result)
         parts.append(sampler.samples(result, discard_before="bound", features=features))
+        pass_metrics.append(_pass_metrics(k + 1, controller, result, parts[-1], cfg, setup))
     samples = stack_samples(parts, features)
     gp = setup.gp
     train, test, mean, std, fit_seconds = fit_and_predict(gp, samples, cfg)
@@ -151,6 +165,7 @@ def run_identification(cfg: dict, setup: Setup | None = None,
             **fit_summary(gp, train, test, cfg),
             "window_bias_rms": bias,
             "excitation": setup.excitation.to_dict(),
+            "passes": pass_metrics,
         },
         "estimator": {
             "convergence_time_bound": bound,
@@ -194,6 +209,83 @@ def fit_summary(gp, train: np.ndarray, test: np.ndarray, cfg: dict) -> dict:
             "noise_std": noise_std(gp).tolist()}
 
 
+#: a pass tracking its excitation with an RMS error above this share of the envelope's
+#: q_max (or above this many rad without an envelope) warns that it missed what it was asked
+PASS_TRACKING_LIMIT = 0.1
+
+
+def guard_options(cfg: dict) -> dict:
+    """The guard of ``gp_confident`` and ``gp_online`` from ``[control]`` and the loop's gains
+    ``[controller]``: the keyword arguments of :class:`ConfidentGPCompensation`."""
+    c = cfg["controller"]
+    return {"beta": cfg["control"]["guard_beta"],
+            "slope_margin": cfg["control"]["guard_slope_margin"], "gains": (c["k1"], c["k2"])}
+
+
+def in_phase(phase: dict, fn, *args, **kwargs):
+    """``fn(*args, **kwargs)``; a :class:`SimulationDiverged` it raises is re-raised named by
+    ``phase`` (:meth:`SimulationDiverged.in_phase`)."""
+    try:
+        return fn(*args, **kwargs)
+    except SimulationDiverged as exc:
+        raise exc.in_phase(phase) from None
+
+
+def _pass_metrics(number: int, controller, result: SimulationResult, samples, cfg: dict,
+                  setup) -> dict:
+    """One identification pass: its tracking of the excitation, the box its samples' inputs
+    span against the designed envelope, and (compensated passes) the guard's activity. Warns
+    when the pass tracked badly or its states missed part of the envelope."""
+    q_ref = setup.excitation(result.t)[0]
+    late = result.t >= cfg["control"]["metric_start"]
+    rms = np.sqrt(np.mean((result.q[late] - q_ref[late]) ** 2, axis=0))
+    env = cfg["identification"].get("envelope")
+    out = {"pass": number, "compensation": controller.compensation.name,
+           "rms_tracking_error": rms.tolist(),
+           "visited_q_min": result.q.min(axis=0).tolist(),
+           "visited_q_max": result.q.max(axis=0).tolist(),
+           "visited_qd_max": np.abs(result.qd).max(axis=0).tolist()}
+    problems = []
+    limit = np.full(2, PASS_TRACKING_LIMIT)
+    if env is not None:
+        centre = np.asarray(env.get("centre") or (0.0, 0.0), float)
+        q_max, qd_max = np.asarray(env["q_max"], float), np.asarray(env["qd_max"], float)
+        limit = PASS_TRACKING_LIMIT * q_max
+        # share of the envelope's box [centre - q_max, centre + q_max] x [-qd_max, qd_max]
+        # that the visited box covers, per joint
+        lo = np.maximum(result.q.min(axis=0), centre - q_max)
+        hi = np.minimum(result.q.max(axis=0), centre + q_max)
+        q_share = np.clip(hi - lo, 0.0, None) / (2 * q_max)
+        qd_share = np.minimum(out["visited_qd_max"], qd_max) / qd_max
+        out["envelope_share_q"], out["envelope_share_qd"] = q_share.tolist(), qd_share.tolist()
+        if np.any(q_share < 0.9) or np.any(qd_share < 0.9):
+            problems.append(f"its states spanned {np.round(q_share, 2).tolist()} of the "
+                            f"envelope's q range and {np.round(qd_share, 2).tolist()} of its "
+                            f"qd range")
+    if np.any(rms > limit):
+        problems.append(f"it tracked the excitation with RMS error {np.round(rms, 3).tolist()} "
+                        f"rad (limit {np.round(limit, 3).tolist()})")
+    out["tracked"] = not problems
+    if isinstance(controller.compensation, ConfidentGPCompensation):
+        ev = controller.compensation.evaluate(_inputs(result.t[::10], result.y[::10],
+                                                      controller.compensation.features))
+        out["guard"] = _guard_activity(ev)
+    if problems:
+        warnings.warn(f"identification pass {number}: {'; '.join(problems)}; the GP is only "
+                      f"trusted where the samples are (the guard compensates there only)",
+                      RuntimeWarning, stacklevel=3)
+    return out
+
+
+def _guard_activity(ev: dict) -> dict:
+    """The guard's activity along a run from :meth:`ConfidentGPCompensation.evaluate`: per
+    joint the share of ticks outside the identified box, the share backed off (weight below
+    :data:`BACKOFF_LEVEL`) and the mean weight."""
+    return {"outside_fraction": np.mean(ev["dist"] > 0.0, axis=0).tolist(),
+            "backoff_fraction": np.mean(ev["weight"] < BACKOFF_LEVEL, axis=0).tolist(),
+            "weight_mean": ev["weight"].mean(axis=0).tolist()}
+
+
 def stack_samples(parts: list, features) -> IdentificationSamples:
     """One :class:`IdentificationSamples` of several runs' (passes', segments') samples."""
     return IdentificationSamples(*_stack(parts), features=tuple(features))
@@ -232,8 +324,11 @@ class ControlOutcome:
     exercise_results: dict = field(default_factory=dict)
     #: exercise name -> reference
     exercises: dict = field(default_factory=dict)
-    #: exercise name -> compensation -> (t, weight (n, 2), std (n, 2)) along the GP runs
+    #: exercise name -> compensation -> (t, weight (n, 2), std (n, 2), q (n, 2), outside
+    #: (n, 2)) along the GP runs (:func:`confidence_trace`)
     traces: dict = field(default_factory=dict)
+    #: ``(features, lo, hi)``: the identified GP's training box (the guard's envelope)
+    envelope: tuple | None = None
 
 
 def _inputs(t, y, features) -> np.ndarray:
@@ -243,17 +338,20 @@ def _inputs(t, y, features) -> np.ndarray:
 
 
 def confidence_trace(comp, result: SimulationResult, every: int = 10):
-    """``(t, w, std)`` along a run: the weight a GP compensation applied and the GP's latent
-    std, recomputed at every ``every``-th logged tick from the measured state (``w = 1`` for
-    the plain "gp" compensation)."""
+    """``(t, w, std, q, outside)`` along a run: the weight a GP compensation applied (the
+    share ``c / mean`` of the guarded law; 1 for the plain "gp" compensation), the GP's latent
+    std, the measured q and whether the input was outside the guard's box (per joint: its
+    envelope distance > 0), recomputed at every ``every``-th logged tick from the measured
+    state."""
     t, y = result.t[::every], result.y[::every]
     X = _inputs(t, y, comp.features)
     if isinstance(comp, ConfidentGPCompensation):
-        w, std = comp.weights(X)
+        ev = comp.evaluate(X)
+        w, std, outside = ev["weight"], ev["std"], ev["dist"] > 0.0
     else:
         _, std = comp.gp.predict(X, return_std=True)
-        w = np.ones_like(std)
-    return t, w, std
+        w, outside = np.ones_like(std), np.zeros(std.shape, bool)
+    return t, w, std, y[:, :2], outside
 
 
 @dataclass
@@ -262,7 +360,7 @@ class OnlineRun:
 
     result: SimulationResult
     gp: UniversalKriging
-    trace: tuple  #: (t, w, std) as :func:`confidence_trace`, each segment with its model
+    trace: tuple  #: as :func:`confidence_trace`, each segment with its model
     n_admitted: int
     n_offered: int
     #: per output, share of the samples of windows starting after ``coverage_start`` inside the
@@ -322,7 +420,8 @@ def run_online(T: float, controller: FeedbackLinearization, estimator, sampler: 
         ctrl = FeedbackLinearization(controller.k1, controller.k2, controller.reference,
                                      compensation=seg_comp)
         est = type(estimator).from_dict(est_data)
-        res = simulate(comp.segment + dtc, controller=ctrl, estimator=est, sampler=sampler,
+        res = in_phase({"phase": "control", "compensation": comp.name}, simulate,
+                       comp.segment + dtc, controller=ctrl, estimator=est, sampler=sampler,
                        q0=q0, qd0=qd0, t0=t0 + i * comp.segment, seed=seed + i,
                        log_every=1, **kw)
         q0, qd0 = res.q[-1], res.qd[-1]
@@ -341,7 +440,7 @@ def run_online(T: float, controller: FeedbackLinearization, estimator, sampler: 
         if comp.refit_every and (i + 1) % comp.refit_every == 0 and i + 1 < n_seg:
             gp.refit()
     result = join_results(parts, T)
-    trace = tuple(np.concatenate([tr[k] for tr in traces]) for k in range(3))
+    trace = tuple(np.concatenate([tr[k] for tr in traces]) for k in range(len(traces[0])))
     hits = np.concatenate(covered)
     coverage = hits.mean(axis=0).tolist() if hits.size else [float("nan")] * 2
     return OnlineRun(result, gp, trace, n_admitted, n_offered, coverage, cal.coverage(),
@@ -372,8 +471,7 @@ def run_control(cfg: dict, gp: UniversalKriging | None, setup: Setup | None = No
     features = cfg["identification"]["features"]
     sampler = sampler_from_config(cfg) if gp is not None else None
     online = {k: ctl[f"online_{k}"] for k in OnlineGPCompensation.OPTIONS}
-    options = {"gp_confident": {"confidence": ctl["confidence"]},
-               "gp_online": {"confidence": ctl["confidence"], **online}}
+    options = {"gp_confident": guard_options(cfg), "gp_online": {**guard_options(cfg), **online}}
     supervisor = setup.sim_kwargs.get("supervisor")
     if getattr(supervisor, "std_max", None) is not None:
         # a supervisor that stops on an unsure GP needs the plain GP's std at every tick
@@ -389,11 +487,12 @@ def run_control(cfg: dict, gp: UniversalKriging | None, setup: Setup | None = No
                 **options.get(comp, {}))
             controller = FeedbackLinearization(c["k1"], c["k2"], reference=reference,
                                                compensation=compensation)
+            phase = {"phase": "control", "exercise": ex_name, "compensation": comp}
             if comp == "gp_online":
-                run = run_online(ctl["T"], controller, setup.estimator, sampler,
-                                 setup.sim_kwargs, features,
-                                 coverage_start=ctl["metric_start"],
-                                 calibration_rate=ctl["calibration_rate"])
+                run = in_phase(phase, run_online, ctl["T"], controller, setup.estimator,
+                               sampler, setup.sim_kwargs, features,
+                               coverage_start=ctl["metric_start"],
+                               calibration_rate=ctl["calibration_rate"])
                 res, traces[ex_name][comp] = run.result, run.trace
                 m_ex.setdefault("online", {})[comp] = {
                     "n_admitted": run.n_admitted, "n_offered": run.n_offered,
@@ -402,8 +501,9 @@ def run_control(cfg: dict, gp: UniversalKriging | None, setup: Setup | None = No
                     "coverage95_calibrated": run.coverage95_calibrated,
                     "std_scale": run.std_scale}
             else:
-                res = simulate(ctl["T"], controller=controller, estimator=setup.estimator,
-                               sampler=sampler, progress=progress, **setup.sim_kwargs)
+                res = in_phase(phase, simulate, ctl["T"], controller=controller,
+                               estimator=setup.estimator, sampler=sampler, progress=progress,
+                               **setup.sim_kwargs)
                 if comp in GP_COMPENSATIONS:
                     traces[ex_name][comp] = confidence_trace(compensation, res)
             runs[ex_name][comp] = res
@@ -426,8 +526,12 @@ def run_control(cfg: dict, gp: UniversalKriging | None, setup: Setup | None = No
                            "metric_start": ctl["metric_start"], "exercises": per_exercise}}
     if clinical:
         metrics["clinical"] = clinical
+    envelope = None
+    if gp is not None:
+        X = np.asarray(gp.X_train_, float)
+        envelope = (tuple(features), X.min(axis=0), X.max(axis=0))
     return ControlOutcome(runs[first], setup.exercises[first], metrics, runs,
-                          dict(setup.exercises), traces)
+                          dict(setup.exercises), traces, envelope)
 
 
 def _exercise_metrics(m_ex: dict, comp: str, res: SimulationResult, reference: MultiSine,
@@ -440,11 +544,12 @@ def _exercise_metrics(m_ex: dict, comp: str, res: SimulationResult, reference: M
     for key, value in (*m.items(), ("rms_error_last_half", late["rms_error"])):
         m_ex.setdefault(key, {})[comp] = value
     if trace is not None:
-        _, w, std = trace
+        _, w, std, _, outside = trace
         m_ex.setdefault("gp_std_mean", {})[comp] = std.mean(axis=0).tolist()
         if comp != "gp":  # the plain GP compensation never backs off
-            m_ex.setdefault("backoff_fraction", {})[comp] = np.mean(w < 1.0, axis=0).tolist()
-            m_ex.setdefault("weight_mean", {})[comp] = w.mean(axis=0).tolist()
+            act = _guard_activity({"weight": w, "dist": outside.astype(float)})
+            for key, value in act.items():
+                m_ex.setdefault(key, {})[comp] = value
 
 
 def _coverage(gp, sampler: IntegrateAndDump, res: SimulationResult, features, start: float,

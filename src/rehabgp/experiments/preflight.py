@@ -13,6 +13,7 @@ from __future__ import annotations
 import functools
 import importlib.util
 import math
+import warnings
 
 import numpy as np
 
@@ -240,8 +241,14 @@ def check_experiment(cfg: dict, *, allow_outside: bool = False, allow_import: bo
         ex["name"]: _build(where, f"control.exercises.{ex['name']}", MultiSine,
                            **{k: v for k, v in ex.items() if k != "name"})
         for ex in ctl["exercises"]}
-    _build(where, "control", ConfidentGPCompensation.check_confidence,
-           confidence=ctl["confidence"])
+    if ctl["confidence"] is not None:
+        warnings.warn(f"{where}: [control] confidence is deprecated and ignored: the guarded "
+                      f"law of gp_confident and gp_online takes guard_beta and "
+                      f"guard_slope_margin (docs/generalization.md)", DeprecationWarning,
+                      stacklevel=2)
+    _build(where, "control", ConfidentGPCompensation.check_guard,
+           {"guard_beta": "beta", "guard_slope_margin": "slope_margin"},
+           beta=ctl["guard_beta"], slope_margin=ctl["guard_slope_margin"])
     online = {k: ctl[f"online_{k}"] for k in OnlineGPCompensation.OPTIONS}
     _build(where, "control", OnlineGPCompensation.check_options,
            {k: f"online_{k}" for k in online}, **online)

@@ -21,6 +21,7 @@ from rehabgp.control import GP_COMPENSATIONS
 from rehabgp.control.compensator import INFO_KEY, compensator_info
 from rehabgp.experiments.config import load_config
 from rehabgp.experiments.figures import (
+    GUARDED,
     control_figures,
     emg_figure,
     exercise_figures,
@@ -29,6 +30,7 @@ from rehabgp.experiments.figures import (
 )
 from rehabgp.experiments.pipeline import run_control, run_identification
 from rehabgp.experiments.preflight import check_experiment
+from rehabgp.sim import SimulationDiverged
 
 __all__ = ["ALL", "EXAMPLES", "REPRODUCTIONS", "ExperimentPlan", "example_config_path",
            "plan_experiment", "plan_reproduce", "planned_outputs", "reproduce", "run_experiment",
@@ -67,6 +69,9 @@ def planned_outputs(cfg: dict) -> list[str]:
         if "identification" in tasks and any(
                 c in GP_COMPENSATIONS for c in cfg["control"]["compensations"]):
             files.append("gp_std.png")
+        if "identification" in tasks and any(
+                c in GUARDED for c in cfg["control"]["compensations"]):
+            files.append("guard.png")
         if "identification" in tasks:
             files += ["identification/identification.png", "identification/torques.png",
                       "coverage.png"]
@@ -103,7 +108,7 @@ def _decimate(res, every: int) -> dict:
 def write_identification(ident, out: Path, cfg: dict, params) -> dict:
     """Save an identification's GP as ``out/gp.npz`` (deterministic bytes, with what
     :meth:`rehabgp.Compensator.load` needs besides the model: features, the nominal robot
-    ``params`` and the confidence thresholds of ``cfg``); return its arrays for ``data.npz``:
+    ``params`` and the guard of ``cfg``); return its arrays for ``data.npz``:
     samples, split, test predictions and the run decimated by 10."""
     s = ident.samples
     arrays = {"samples_t": s.t, "samples_X": s.X, "samples_Y": s.Y, "samples_H": s.H,
@@ -111,7 +116,9 @@ def write_identification(ident, out: Path, cfg: dict, params) -> dict:
               "test_std": ident.std}
     arrays.update({f"ident_{k}": v for k, v in _decimate(ident.result, 10).items()})
     info = compensator_info(cfg["identification"]["features"], params,
-                            cfg["control"]["confidence"])
+                            {"beta": cfg["control"]["guard_beta"],
+                             "slope_margin": cfg["control"]["guard_slope_margin"],
+                             "gains": [cfg["controller"]["k1"], cfg["controller"]["k2"]]})
     ident.gp.save(out / "gp.npz", info={INFO_KEY: info})
     # UniversalKriging.save stamps the zip with the current time and mode 0600
     rewrite_npz_deterministic(out / "gp.npz")
@@ -148,7 +155,9 @@ class ExperimentPlan:
     def run(self, quiet: bool = False, print_summary: bool = True, workers: int = 1) -> dict:
         """Run every entry into a temporary folder and move the outputs into :attr:`out` when
         all have finished; returns the metrics by name. A failure leaves :attr:`out` as it
-        was.
+        was; a divergence (:class:`SimulationDiverged`, named by its phase: identification
+        pass k, exercise, compensation, time) writes the failing entry's metrics up to it,
+        with ``"failure"``, to ``<out>.partial-metrics.json`` beside :attr:`out`.
 
         ``workers`` > 1 runs the entries on that many spawned processes at once (at most one
         per entry); the outputs are the same bytes as a serial run's, only ``timing.json``
@@ -156,6 +165,18 @@ class ExperimentPlan:
         ``if __name__ == "__main__":`` guard (a spawned worker imports the calling script).
         """
         workers = min(check_int("workers", workers, low=1), len(self.entries))
+        try:
+            return self._run(quiet, print_summary, workers)
+        except SimulationDiverged as exc:
+            if exc.partial_metrics is None:
+                raise
+            # the output folder keeps the earlier run; the partial metrics go beside it
+            path = self.out.with_name(self.out.name + ".partial-metrics.json")
+            write_json(path, exc.partial_metrics)
+            raise type(exc)(f"{exc}; the metrics up to the failure are in {path}", exc.time,
+                            exc.state, exc.result, exc.phase, exc.partial_metrics) from None
+
+    def _run(self, quiet: bool, print_summary: bool, workers: int) -> dict:
         results, timing = {}, {}
         started = time.perf_counter()
         with output_transaction(self.out, self.force, self.planned(), self.scope) as staging:
@@ -260,14 +281,21 @@ def _write_experiment(cfg: dict, setup, out: Path, quiet: bool) -> tuple[dict, d
     timing: dict = {}
     arrays: dict = {}
     ident = None
-    if "identification" in tasks:
-        ident = run_identification(cfg, setup, progress=progress)
-        metrics.update(ident.metrics)
-        timing.update(ident.timing)
-        arrays.update(write_identification(ident, out, cfg, setup.params))
-    if "control" in tasks:
-        control = run_control(cfg, ident.gp if ident else None, setup, progress=progress)
-        metrics.update(control.metrics)
+    try:
+        if "identification" in tasks:
+            ident = run_identification(cfg, setup, progress=progress)
+            metrics.update(ident.metrics)
+            timing.update(ident.timing)
+            arrays.update(write_identification(ident, out, cfg, setup.params))
+        if "control" in tasks:
+            control = run_control(cfg, ident.gp if ident else None, setup, progress=progress)
+            metrics.update(control.metrics)
+    except SimulationDiverged as exc:
+        # what ran before the failure, and where it failed (ExperimentPlan.run writes it)
+        metrics["failure"] = {"message": str(exc), **(exc.phase or {"time": exc.time}),
+                              "state": np.asarray(exc.state).tolist()}
+        exc.partial_metrics = _json_safe(metrics)
+        raise
         every = max(1, round(1e-3 / setup.sim_kwargs["control_dt"]))
         for comp, res in control.results.items():
             arrays.update({f"control_{comp}_{k}": v for k, v in _decimate(res, every).items()})

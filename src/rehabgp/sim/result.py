@@ -309,14 +309,43 @@ class SimulationDiverged(RuntimeError):
         The offending state ``[q1, q2, qd1, qd2]``.
     result : SimulationResult
         Everything logged up to the failure.
+    phase : dict or None
+        Where in an experiment it happened (:meth:`in_phase`): for example
+        ``{"phase": "identification", "pass": 2, "passes": 2, "compensation": "gp_confident",
+        "time": 11.6}``; None for a bare :func:`rehabgp.simulate`.
+    partial_metrics : dict or None
+        The metrics of the experiment up to the failure (what its ``metrics.json`` would hold,
+        with the failure under ``"failure"``), when an experiment runner attached them.
     """
 
     def __init__(self, message: str, time: float, state: np.ndarray,
-                 result: SimulationResult) -> None:
+                 result: SimulationResult, phase: dict | None = None,
+                 partial_metrics: dict | None = None) -> None:
         super().__init__(message)
         self.time = time
         self.state = state
         self.result = result
+        self.phase = phase
+        self.partial_metrics = partial_metrics
+
+    def in_phase(self, phase: dict) -> SimulationDiverged:
+        """The same failure named by the experiment's ``phase`` (a dict: ``phase`` and, as they
+        apply, ``pass``, ``passes``, ``exercise``, ``compensation``): the message starts with
+        it and :attr:`phase` holds it with the time. An already named failure is returned
+        as it is (the innermost phase names it)."""
+        if self.phase is not None:
+            return self
+        where = [phase["phase"]]
+        if "pass" in phase:
+            where.append(f"pass {phase['pass']} of {phase['passes']}")
+        if "exercise" in phase:
+            where.append(f"exercise {phase['exercise']!r}")
+        if "compensation" in phase:
+            where.append(f"compensation {phase['compensation']!r}")
+        return type(self)(f"{' '.join(where[:2])}{', ' if len(where) > 2 else ''}"
+                          f"{', '.join(where[2:])}: {self}", self.time, self.state, self.result,
+                          {**phase, "time": float(self.time)}, self.partial_metrics)
 
     def __reduce__(self):  # picklable with its attributes (it crosses worker processes)
-        return type(self), (str(self), self.time, self.state, self.result)
+        return type(self), (str(self), self.time, self.state, self.result, self.phase,
+                            self.partial_metrics)
