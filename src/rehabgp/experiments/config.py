@@ -29,10 +29,12 @@ from rehabgp.estimators.sampling import FEATURES, TARGETS, IntegrateAndDump
 from rehabgp.gp import ConformalScale, UniversalKriging, make_gp
 from rehabgp.gp.sparse import GP_METHODS
 from rehabgp.gp.trend import TREND_CODES
+from rehabgp.recordings.motion import read_motion
 from rehabgp.robot import RobotParams
 from rehabgp.safety import STOP_MODES, SafetySupervisor
 from rehabgp.signals import MultiSine, design_excitation
 from rehabgp.sim import Sensor, simulate
+from rehabgp.sim.myoleg import MyoLegPlant
 from rehabgp.sim.plants import METHODS
 
 __all__ = ["CONSTRUCTOR_ARGS", "DEFAULTS", "ESTIMATOR_TABLES", "EXPERIMENT_OVERRIDES",
@@ -115,7 +117,7 @@ _SCHEMA: dict[str, dict] = {
     "experiment": {"name": "experiment", "description": "", "seed": _C,
                    "tasks": ["identification"]},
     "robot": {"preset": "default", "params": None},
-    "plant": {"type": "analytic", "mass_scale": 1.0, "params": None},
+    "plant": {"type": "analytic", "mass_scale": 1.0, "params": None, "myoleg": {}},
     "dynamics": {"name": _C, "options": {}},
     "simulation": {k: _C for k in ("dt", "control_dt", "method", "q0", "qd0", "torque_limit")},
     "sensor": {k: _C for k in ("noise_q", "noise_qd", "resolution_q", "resolution_qd")},
@@ -164,7 +166,7 @@ DEFAULTS: dict[str, dict] = _defaults()
 CHOICES = {
     ("experiment", "tasks"): ("identification", "control"),
     ("robot", "preset"): ("default",),
-    ("plant", "type"): ("analytic", "mujoco"),  # what simulate(plant=...) accepts by name
+    ("plant", "type"): ("analytic", "mujoco", "myoleg"),  # what simulate(plant=...) accepts
     ("simulation", "method"): METHODS,
     ("estimator", "type"): tuple(ESTIMATOR_TYPES),
     ("estimator", "variant"): VARIANTS,
@@ -195,6 +197,7 @@ KINDS = {
     ("limits", "max_log_bytes"): "positive",
     ("robot", "params"): "table",
     ("plant", "params"): "table",
+    ("plant", "myoleg"): "table",
     ("controller", "reference"): "table",
     ("reference", "emg"): "table",
     **{("safety", k): "number or pair"
@@ -209,9 +212,15 @@ KINDS = {
 }
 #: keys of [controller.reference] and of [robot.params] / [plant.params], from the classes
 _REFERENCE_KEYS = tuple(inspect.signature(MultiSine).parameters)
+#: keys of a recorded-motion exercise: read_motion's arguments (its duration is [control] T)
+_MOTION_KEYS = tuple(k for k in inspect.signature(read_motion).parameters if k != "duration")
 #: keys of [identification.envelope]: the designer's arguments
 _ENVELOPE_KEYS = tuple(inspect.signature(design_excitation).parameters)
 _PARAM_KEYS = tuple(RobotParams.default().to_dict())
+#: keys of [plant.myoleg]: the MyoLeg plant's options (its activations come from [reference]
+#: source = "emg"); the module imports neither MuJoCo nor myo-sim until a plant is built
+MYOLEG_KEYS = tuple(k for k in inspect.signature(MyoLegPlant).parameters
+                    if k not in ("params", "activations"))
 
 
 def _kind(value) -> str:
@@ -316,6 +325,10 @@ def _check_special(where: str, cfg: dict) -> None:
                           f"got {frac!r}")
     for section in ("robot", "plant"):
         _check_table(where, f"{section}.params", cfg[section]["params"], _PARAM_KEYS)
+    _check_table(where, "plant.myoleg", cfg["plant"]["myoleg"], MYOLEG_KEYS)
+    if cfg["plant"]["myoleg"] and cfg["plant"]["type"] != "myoleg":
+        raise ConfigError(f"{where}: [plant.myoleg] is for [plant] type = 'myoleg', got "
+                          f"{cfg['plant']['type']!r}")
     ident, ctl = cfg["identification"], cfg["control"]
     for name, ref in (("controller.reference", cfg["controller"]["reference"]),
                       ("identification.reference", ident["reference"])):
@@ -346,7 +359,13 @@ def _check_special(where: str, cfg: dict) -> None:
                               f"made of letters, digits and _, got {name!r}")
         names.append(name)
         label = f"control.exercises.{name}"
-        _check_reference(where, label, {k: v for k, v in ex.items() if k != "name"})
+        table = {k: v for k, v in ex.items() if k != "name"}
+        if "file" in table:  # a recorded motion
+            _check_table(where, label, table, _MOTION_KEYS)
+            if "columns" not in table:
+                raise ConfigError(f"{where}: [{label}] needs columns (the two angle columns)")
+        else:
+            _check_reference(where, label, table)
     if cfg["reference"]["source"] == "emg" and cfg["controller"]["reference"] is not None:
         raise ConfigError(f"{where}: [reference] source = 'emg' derives the reference from "
                           f"EMG; remove [controller.reference]")

@@ -14,6 +14,7 @@ import functools
 import importlib.util
 import math
 import warnings
+from pathlib import Path
 
 import numpy as np
 
@@ -26,6 +27,7 @@ from rehabgp.dynamics import make_scenario, resolve_reference
 from rehabgp.estimators import ESTIMATOR_TYPES, FiniteTimeEstimator, IntegrateAndDump, KalmanFilter
 from rehabgp.experiments.config import _PARAM_KEYS, ConfigError
 from rehabgp.gp import make_gp
+from rehabgp.recordings.motion import read_motion
 from rehabgp.robot import RobotParams
 from rehabgp.safety import SafetySupervisor
 from rehabgp.signals import MultiSine, design_excitation, paper_reference
@@ -84,8 +86,6 @@ def emg_setup(where: str, cfg: dict, seed: int):
     ``calibration_csv`` (relative to the configuration's folder), or a synthetic subject's
     trials (``T``, ``fs``, ``flexion``, ``period``, ``calibration_T``; seeded by the experiment
     seed), processed with the :class:`~rehabgp.emg.EMGPipeline` keys."""
-    from pathlib import Path
-
     from rehabgp.emg import EMGPipeline, emg_reference, read_emg_csv, synthetic_trials
     from rehabgp.emg.transformer import CSV_KEYS, SYNTHETIC_KEYS, pipeline_keys
 
@@ -166,6 +166,27 @@ def _dynamics(where: str, cfg: dict, true_params: RobotParams, allow_outside: bo
     return h
 
 
+def _plant(where: str, cfg: dict, true_params: RobotParams, emg):
+    """The plant of ``[plant] type``: its name, or the :class:`~rehabgp.sim.myoleg.MyoLegPlant`
+    built once from ``[plant.myoleg]`` (the robot's links are the true parameters) and shared
+    by the experiment's runs; ``muscles = "emg"`` takes the EMG front end's activations."""
+    kind = cfg["plant"]["type"]
+    if kind != "myoleg":
+        return kind
+    from rehabgp.sim.myoleg import MyoLegPlant
+
+    opts = dict(cfg["plant"]["myoleg"])
+    if opts.get("muscles") == "emg":
+        if emg is None:
+            raise ConfigError(f"{where}: [plant.myoleg] muscles = 'emg' needs [reference] "
+                              f"source = 'emg' (the EMG front end's activations)")
+        every = max(1, round(emg.fs / 1000.0))
+        opts["activations"] = (emg.t[::every], emg.activation[::every, 0],
+                               emg.activation[::every, 1])
+    return _build(where, "plant.myoleg", MyoLegPlant, {k: k for k in opts}, params=true_params,
+                  **opts)
+
+
 def _names(section_T: str) -> dict:
     return {"T": f"[{section_T}] T", "dt": "[simulation] dt",
             "control_dt": "[simulation] control_dt", "kd": "[estimator] kd",
@@ -211,6 +232,10 @@ def check_experiment(cfg: dict, *, allow_outside: bool = False, allow_import: bo
     if cfg["plant"]["type"] == "mujoco" and importlib.util.find_spec("mujoco") is None:
         raise ConfigError(f"{where}: [plant] type = 'mujoco' needs the mujoco package "
                           f"(pip install 'rehabgp[mujoco]')")
+    if cfg["plant"]["type"] == "myoleg" and any(
+            importlib.util.find_spec(m) is None for m in ("mujoco", "myo_sim")):
+        raise ConfigError(f"{where}: [plant] type = 'myoleg' needs the mujoco and myo-sim "
+                          f"packages (pip install 'rehabgp[myoleg]')")
 
     limits = JointLimits()
     for key in ("q0", "qd0"):
@@ -238,9 +263,7 @@ def check_experiment(cfg: dict, *, allow_outside: bool = False, allow_import: bo
            k2=c["k2"], reference=reference)
     excitation = _excitation(where, cfg, reference, seed)
     exercises = {"reference": reference} if ctl["exercises"] is None else {
-        ex["name"]: _build(where, f"control.exercises.{ex['name']}", MultiSine,
-                           **{k: v for k, v in ex.items() if k != "name"})
-        for ex in ctl["exercises"]}
+        ex["name"]: _exercise(where, cfg, ex) for ex in ctl["exercises"]}
     if ctl["confidence"] is not None:
         warnings.warn(f"{where}: [control] confidence is deprecated and ignored: the guarded "
                       f"law of gp_confident and gp_online takes guard_beta and "
@@ -313,6 +336,7 @@ def check_experiment(cfg: dict, *, allow_outside: bool = False, allow_import: bo
         _check_segments(where, ctl, ident["sample_rate"], control_dt)
 
     dynamics = _dynamics(where, cfg, true_params, allow_outside, allow_import, emg)
+    plant = _plant(where, cfg, true_params, emg)
     safety = cfg["safety"]
     supervisor = None
     if safety["enabled"]:
@@ -327,11 +351,22 @@ def check_experiment(cfg: dict, *, allow_outside: bool = False, allow_import: bo
     sim_kwargs = dict(dt=sim["dt"], control_dt=control_dt, method=sim["method"],
                       q0=sim["q0"], qd0=sim["qd0"], torque_limit=sim["torque_limit"],
                       supervisor=supervisor,
-                      params=params, true_params=true_params, plant=cfg["plant"]["type"],
+                      params=params, true_params=true_params, plant=plant,
                       dynamics=dynamics, sensor=sensor, seed=seed)
-    return Setup(params, true_params, cfg["plant"]["type"], dynamics, estimator, sensor,
+    return Setup(params, true_params, plant, dynamics, estimator, sensor,
                  reference, gp, sim_kwargs, excitation=excitation, exercises=exercises,
                  emg=emg)
+
+
+def _exercise(where: str, cfg: dict, ex: dict):
+    """One [[control.exercises]] entry: a multi-sine, or a recorded motion (``file``, relative
+    to the configuration's folder) covering [control] T."""
+    section = f"control.exercises.{ex['name']}"
+    table = {k: v for k, v in ex.items() if k != "name"}
+    if "file" not in table:
+        return _build(where, section, MultiSine, **table)
+    table["file"] = Path(cfg.get("_base_dir", ".")) / str(table["file"])
+    return _build(where, section, read_motion, duration=cfg["control"]["T"], **table)
 
 
 def _excitation(where: str, cfg: dict, reference: MultiSine, seed: int) -> MultiSine:

@@ -43,6 +43,8 @@ REPRODUCTIONS = {
     "generalization": ("generalization_friction", "generalization_human_force"),
     # a spastic knee following an EMG-derived reference, supervisor active (issue 12)
     "patient": ("patient",),
+    # MyoSuite's musculoskeletal leg as the patient (issue 19; the myoleg extra)
+    "myoleg": ("myoleg",),
 }
 #: every shipped configuration
 EXAMPLES = tuple(c for configs in REPRODUCTIONS.values() for c in configs)
@@ -102,7 +104,8 @@ def _json_safe(obj):
 
 def _decimate(res, every: int) -> dict:
     return {"t": res.t[::every], "q": res.q[::every], "qd": res.qd[::every],
-            "tau": res.tau[::every], "h": res.h[::every], "h_hat": res.h_hat[::every]}
+            "tau": res.tau[::every], "h": res.h[::every], "h_true": res.h_true[::every],
+            "h_hat": res.h_hat[::every]}
 
 
 def write_identification(ident, out: Path, cfg: dict, params) -> dict:

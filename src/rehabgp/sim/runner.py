@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 
 import numpy as np
 
@@ -44,9 +45,14 @@ def _resolve_plant(plant, true_params: RobotParams) -> Plant:
         from rehabgp.sim.mujoco_plant import MujocoPlant
 
         return MujocoPlant(true_params)
+    if plant == "myoleg":
+        from rehabgp.sim.myoleg import MyoLegPlant
+
+        return MyoLegPlant(true_params)
     if isinstance(plant, Plant):
         return plant
-    raise TypeError(f"plant must be 'analytic', 'mujoco' or a Plant, got {describe(plant)}")
+    raise TypeError(f"plant must be 'analytic', 'mujoco', 'myoleg' or a Plant, got "
+                    f"{describe(plant)}")
 
 
 def _checked_h(h):
@@ -131,8 +137,10 @@ def simulate(
         Nominal model known to the controller and estimator (default preset when omitted).
     true_params : RobotParams, optional
         Parameters of the true plant (model mismatch); ``params`` when omitted.
-    plant : {"analytic", "mujoco"} or Plant, optional
-        The plant that is integrated; the analytic plant by default.
+    plant : {"analytic", "mujoco", "myoleg"} or Plant, optional
+        The plant that is integrated; the analytic plant by default ("myoleg": a
+        :class:`~rehabgp.sim.myoleg.MyoLegPlant` with its defaults and ``true_params`` as the
+        robot's links).
     dynamics : str, Dynamics or callable
         Unknown dynamics h: a scenario name (``rehabgp.dynamics.SCENARIOS``), a
         ``"module:function"`` reference, a :class:`~rehabgp.sim.components.Dynamics`
@@ -399,7 +407,7 @@ class Simulation:
         self._joint_limits, self._integrator = joint_limits, integrator
         self.n_ticks, self.control_dt, self.compiled, self.metadata = (
             n_ticks, control_dt, compiled, metadata)
-        self._status, self._wall = L.STATUS_OK, 0.0
+        self._status, self._wall, self._qdd_warned = L.STATUS_OK, 0.0, False
 
     # --- progress ------------------------------------------------------------------------
     @property
@@ -501,6 +509,13 @@ class Simulation:
             mod.py_advance_dynamics(t, m, d, p["dynamics"])
             d.x[:] = self._plant.advance(t, x, np.array(tau), nsub, dt, self._integrator.name,
                                          h_fn)
+            qdd = self._plant.last_qdd
+            if not self._qdd_warned and not np.isfinite(qdd).all():
+                self._qdd_warned = True
+                warnings.warn(f"{type(self._plant).__name__} reports no acceleration "
+                              f"(last_qdd is NaN): h_true falls back to the scenario's h",
+                              stacklevel=4)
+            mod.py_finish_tick(m, d, float(qdd[0]), float(qdd[1]))
             self._status = mod.py_check_state(m, d)
             if self._status != L.STATUS_OK:
                 return
