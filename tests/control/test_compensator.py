@@ -125,9 +125,13 @@ def test_compiled_user_loop_equals_python_step(gp):
     for i in range(t.size):
         comp.step(t[i], q[i], qd[i])
         np.testing.assert_array_equal(result[i], comp.out)
-    # the confident mode predicts at the input held to the training box
-    mean, std = gp.predict(np.clip(X, gp.X_train_.min(axis=0), gp.X_train_.max(axis=0)),
-                           return_std=True)
+    # the confident mode: the gp_confident law (mean at the input held to the training box,
+    # extended to first order outside it; std at the held input)
+    ev = ConfidentGPCompensation(gp, FEATURES, std_every=1).evaluate(X)
+    mean, std = ev["mean"], ev["std"]
+    np.testing.assert_allclose(std, gp.predict(np.clip(X, gp.X_train_.min(axis=0),
+                                                       gp.X_train_.max(axis=0)),
+                                               return_std=True)[1], rtol=1e-7, atol=1e-12)
     np.testing.assert_allclose(result[:, 4:6], mean, rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(result[:, 2:4], std, rtol=1e-7, atol=1e-12)
 
@@ -374,14 +378,16 @@ def test_export_evaluated_independently(gp, tmp_path, suffix):
     q[4:8] *= 5.0  # outside the box in q and qd: clamped and faded
     qd[4:8] *= 5.0
     X = np.column_stack([t, q[:, 0], qd[:, 1]])
-    mean_p, std_p = gp.predict(np.clip(X, gp.X_train_.min(axis=0), gp.X_train_.max(axis=0)),
-                               return_std=True)  # the confident mode's clamped input
+    Xc = np.clip(X, gp.X_train_.min(axis=0), gp.X_train_.max(axis=0))
+    mean_p, std_p = gp.predict(Xc, return_std=True)  # the confident mode's clamped input
     for i in range(t.size):
         tau, std = comp.step(t[i], q[i], qd[i])
         mean, s, w, tau_ref = _evaluate(doc, X[i], q[i, 1])
-        np.testing.assert_allclose(mean, mean_p[i], rtol=1e-9, atol=1e-12)
+        mean_c, *_ = _evaluate({**doc, "mode": "mean"}, Xc[i], q[i, 1])
+        np.testing.assert_allclose(mean_c, mean_p[i], rtol=1e-9, atol=1e-12)
         np.testing.assert_allclose(s, std_p[i], rtol=1e-7, atol=1e-12)
-        np.testing.assert_allclose(mean, comp.out[4:6], rtol=1e-9, atol=1e-12)
+        # the extension's finite-difference slope amplifies round-off by 1e3
+        np.testing.assert_allclose(mean, comp.out[4:6], rtol=1e-7, atol=1e-9)
         np.testing.assert_allclose(s, std, rtol=1e-7, atol=1e-12)
         np.testing.assert_allclose(w, comp.out[6:8], rtol=1e-6, atol=1e-9)
         np.testing.assert_allclose(tau_ref, tau, rtol=1e-6, atol=1e-9)

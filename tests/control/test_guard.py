@@ -49,7 +49,8 @@ def _states(rng, centre, half, n=400, spread=4.0):
 @pytest.mark.parametrize("seed", range(6))
 def test_disturbance_never_larger_where_the_assumptions_hold(seed):
     """(A1) |h - m| <= beta s on the box and (A2) h moves outside the box by at most the fade
-    slopes: then |h - c| <= |h| at every state, and <= 2 (beta s + dist) (the guard's law on
+    slopes: then |h - c| <= |h| at every state, and <= 2 (beta s + dist) where the cap does
+    not bind (the guard's law on
     the compiled functions, adversarial h: every h the assumptions allow, drawn at random
     including the extremes of the interval)."""
     gp, centre, half, rng = _random_gp(seed)
@@ -63,7 +64,8 @@ def test_disturbance_never_larger_where_the_assumptions_hold(seed):
     # round-off of |m| - beta s - dist against h built from the same numbers: a few ulps
     tol = 1e-12 * (1.0 + np.abs(m) + comp.beta * s + dist)
     assert np.all(np.abs(h - c) <= np.abs(h) + tol)
-    assert np.all(np.abs(h - c) <= 2 * (comp.beta * s + dist) + tol)
+    free = np.abs(c) < comp.c_max  # where the magnitude cap does not bind
+    assert np.all((np.abs(h - c) <= 2 * (comp.beta * s + dist) + tol)[free])
     # c lies between 0 and m, within the cap; and the guard acts: some states compensated,
     # those far outside not at all
     assert np.all(c * m >= 0) and np.all(np.abs(c) <= np.abs(m)) and np.all(

@@ -418,7 +418,8 @@ class ConfidentGPCompensation(GPCompensation):
       most the fade slopes: ``|h_j(z) - h_j(zc) - (m_j(z) - m_j(zc))| <= sum_k L_jk |z_k -
       zc_k|``.
 
-    Then ``|h_j - c_j| <= |h_j|`` at every state, and ``<= 2 beta s_j`` inside the box: the
+    Then ``|h_j - c_j| <= |h_j|`` at every state, and ``<= 2 beta s_j`` inside the box where
+    the cap does not bind: the
     disturbance the loop sees is never larger than without compensation. For
     ``V = e^T P e`` (``A^T P + P A = -I`` of the error system ``(e, e')``),
     ``V' <= -|z|^2 + 2 |z| |P B| |h - c|``, so V decreases outside the ball of radius
