@@ -47,12 +47,14 @@ MuJoCo and myo-sim are optional (the ``myoleg`` extra); they are imported only w
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Mapping
 
 import numpy as np
 
 from rehabgp._validation import as_array, check_choice, check_real, describe
 from rehabgp.dynamics.patient_kernels import reflex_torque, table_value
+from rehabgp.robot.kernels import mass_times
 from rehabgp.robot.mjcf import import_mujoco
 from rehabgp.robot.params import RobotParams
 from rehabgp.sim.plants import Plant
@@ -80,6 +82,11 @@ _MISSING = ("the MyoLeg plant needs the myo-sim package (MyoSuite's models); ins
             "'myoleg' extra: pip install 'rehabgp[myoleg]'")
 #: a muscle whose moment arm is below this on every kept degree of freedom spans none (m)
 _ZERO_ARM = 1e-9
+#: the model's upright pelvis (OpenSim axes: x forward, y up, z right) in the world: its
+#: Euler angles rotate it 90 deg about x then 90 deg about z (up to 0.05 deg): pelvis
+#: x -> world -y, y -> world z, z -> world -x (columns); the posture pitches it about its z,
+#: and SPEC's plane is this frame's x-y plane
+_UPRIGHT = np.array([[0.0, 0.0, -1.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
 
 
 def _import_myo_sim():
@@ -246,19 +253,14 @@ def build_myoleg_model(params: RobotParams | None = None, *, posture: str = "sea
         angles[key] = check_real(f"held.{key}", value)
     angles_r = {f"{k}_r": v for k, v in angles.items()}
 
-    import warnings
     with warnings.catch_warnings():  # myo-sim's own notice about attaching with no prefix
         warnings.simplefilter("ignore", UserWarning)
         spec = myo_sim.FRAGMENT_SPEC_BUILDERS["myolegs"]()
     for sensor in list(spec.sensors):
         spec.delete(sensor)
     pelvis = spec.body("pelvis")
-    # the model's upright pelvis (OpenSim axes: x forward, y up, z right) is its world frame
-    # rotated by 90 deg about x then 90 deg about z (its Euler angles, up to 0.05 deg):
-    # pelvis x -> world -y, y -> world z, z -> world -x; the posture pitches it about its z
-    upright = np.array([[0.0, 0.0, -1.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
     q_up = np.zeros(4)
-    mj.mju_mat2Quat(q_up, upright.ravel())
+    mj.mju_mat2Quat(q_up, _UPRIGHT.ravel())
     pelvis.alt.type = mj.mjtOrientation.mjORIENTATION_QUAT
     pelvis.quat = _qmul(mj, q_up, _quat(mj, (0, 0, 1), POSTURES[posture]))
 
@@ -396,10 +398,8 @@ def _layout(mj, model) -> dict:
             data.qpos[model.jnt_qposadr[model.eq_obj1id[e]]] = model.eq_data[e][0]
     mj.mj_kinematics(model, data)
     # the sagittal plane: the pelvis's upright frame (before the posture's pitch)
-    upright = np.array([[0.0, 0.0, -1.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
-
     def planar(body):
-        p = upright.T @ data.xpos[model.body(body).id]
+        p = _UPRIGHT.T @ data.xpos[model.body(body).id]
         return p[:2]
 
     h, k, a = planar("femur_r"), planar("tibia_r"), planar("talus_r")
@@ -515,6 +515,7 @@ class MyoLegPlant(Plant):
             [r.gain, r.threshold, r.stretch_gain, r.stretch_ref])
         self._start = self._end = None
         self._buffer: list = []
+        self._packed = self.params.packed()
 
     def __repr__(self) -> str:
         opts = ", ".join(f"{k}={v!r}" for k, v in self.options.items())
@@ -587,14 +588,18 @@ class MyoLegPlant(Plant):
         scenario's torques are applied as they are), evaluated once per call at its start.
         ``method`` is ignored (the plant's own :attr:`integrator` steps it).
         """
-        from rehabgp.robot import kernels as K
-
-        t = check_real("t", t)
-        x = as_array("x", x, shape=(4,))
-        tau = as_array("tau", tau, shape=(2,))
+        t, dt = float(t), float(dt)
+        x, tau = np.asarray(x, dtype=float), np.asarray(tau, dtype=float)
+        # the checks of the boundary, cheaply first: this runs once per control tick
+        if x.shape != (4,) or tau.shape != (2,) or not (
+                math.isfinite(t) and dt > 0 and math.isfinite(dt)
+                and np.isfinite(x).all() and np.isfinite(tau).all()):
+            check_real("t", t)
+            check_real("dt", dt, low=0.0, low_inclusive=False)
+            as_array("x", x, shape=(4,))
+            as_array("tau", tau, shape=(2,))
         if not isinstance(n_steps, int | np.integer) or n_steps < 1:
             raise ValueError(f"n_steps must be an integer >= 1, got {n_steps!r}")
-        dt = check_real("dt", dt, low=0.0, low_inclusive=False)
         mj, m, d, lay = self._mujoco, self.model, self.data, self.layout
         m.opt.timestep = dt
         if not self._continues(self._end, t, x):
@@ -610,7 +615,7 @@ class MyoLegPlant(Plant):
         d.ctrl[motors[0]], d.ctrl[motors[1]] = tau
         if h is not None:
             hh = np.asarray(h(t, x[:2], x[2:]), float)
-            extra = K.mass_times(self.params.packed(), x[1], hh[0], hh[1])
+            extra = mass_times(self._packed, x[1], hh[0], hh[1])
             d.qfrc_applied[lay["hip_dof"]], d.qfrc_applied[lay["knee_dof"]] = extra[0], -extra[1]
         if self.integrator == "rk4":
             mj.mj_forward(m, d)
