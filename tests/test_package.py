@@ -140,3 +140,12 @@ def test_progress_defaults_to_stderr(monkeypatch):
     bar.update(1.0)
     bar.close()
     assert fake.getvalue() == "\re [" + "#" * 30 + "] 100.0%\n"
+
+
+def test_ci_runs_the_readme_test_command_verbatim():
+    """CI must check what a new user runs: `.ci/run` holds the Quickstart's test command (the
+    one installing the ``test`` extra) as one line, unchanged."""
+    quickstart = (ROOT / "README.md").read_text().split("## Quickstart", 1)[1].split("\n## ")[0]
+    commands = [line for line in quickstart.splitlines() if '.[test]"' in line]
+    assert len(commands) == 1, commands
+    assert commands[0] in (ROOT / ".ci" / "run").read_text().splitlines()
