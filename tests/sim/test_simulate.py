@@ -114,13 +114,15 @@ def test_log_decimation_keeps_every_nth_tick():
 
 
 @pytest.mark.slow
-def test_hour_long_run_at_10khz_fits_in_bounded_memory():
-    """One simulated hour at dt = 1e-4 (36 M steps): the log holds ticks / log_every rows."""
-    r = rg.simulate(3600.0, 1e-4, control_dt=1e-3, log_every=1000, dynamics="eq35",
+def test_long_run_at_10khz_fits_in_bounded_memory():
+    """Ten simulated minutes at dt = 1e-4 (6 M steps): the log holds ticks / log_every rows.
+    A log of all 600 k control ticks would take about 100 MB (22 columns of float64), so the
+    1 MB bound tells the two apart as an hour's run did, in a sixth of the time."""
+    r = rg.simulate(600.0, 1e-4, control_dt=1e-3, log_every=1000, dynamics="eq35",
                     controller=FL(), estimator=rg.FiniteTimeEstimator(),
                     sampler=rg.IntegrateAndDump(1.0))
-    assert len(r) == 3600 and r.log.nbytes < 1e6
-    assert r.samples.shape == (3600, L.SAMPLE_SIZE)
+    assert len(r) == 600 and r.log.nbytes < 1e6
+    assert r.samples.shape == (600, L.SAMPLE_SIZE)
     assert r.metadata["status"] == "ok"
 
 
