@@ -32,7 +32,7 @@ def _one_line(err: str) -> str:
                       "cap of 2e+09"]),
     (["--dt", "1e-320"], ["--dt must be a normal float", "1e-320"]),
     (["--T", "10", "--dt", "1e-4", "--log-every", "1", "--max-log-bytes", "1e6"],
-     ["0.0164 GiB", "cap of 0.000931 GiB", "--max-log-bytes"]),
+     ["0.0179 GiB", "cap of 0.000931 GiB", "--max-log-bytes"]),
     (["--dt", "1e-3", "--control-dt", "0.15"],
      ["the estimator's kd x --control-dt = 20.0 x 0.15 = 3", "< 1"]),
     (["--dt", "1e-4", "--control-dt", "1.5e-4"], ["--control-dt must be a whole multiple of "

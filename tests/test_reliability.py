@@ -398,7 +398,7 @@ def test_gp_load_refuses_a_huge_model_before_building_it(tmp_path):
     gp = UniversalKriging(trend="linear", n_restarts=0, random_state=0).fit(
         X, np.column_stack([np.sin(X[:, 0]), X[:, 1]]))
     path = gp.save(tmp_path / "gp.npz")
-    meta, arrays = UniversalKriging._read(path)
+    meta, arrays, _ = UniversalKriging._read(path)
     n = 20_000  # 2 x 20000^2 x 8 B = 6 GiB of factorisation, from a file of about 100 kB
     arrays.update(X=np.zeros((n, 2)), Y=np.zeros((n, 2)))
     save_container(path, UniversalKriging._FORMAT, UniversalKriging._FORMAT_VERSION, meta,

@@ -45,7 +45,7 @@ REFUSED = {
                               ["[identification] T = 40.0", "4e+05 integration steps",
                                "cap of 1e+03"]),
     "log_memory": ("[identification]\nlog_every = 1\n[limits]\nmax_log_bytes = 1e6\n",
-                   ["0.0656 GiB", "22 columns x 8 B", "cap of 0.000931 GiB",
+                   ["0.0715 GiB", "24 columns x 8 B", "cap of 0.000931 GiB",
                     "[limits] max_log_bytes"]),
     "too_few_samples": ("[simulation]\ndt = 1e-3\n[identification]\nT = 0.3\n",
                         ["[identification] T = 0.3", "too few to train on"]),

@@ -220,7 +220,7 @@ def test_jittered_exact_gp_loads_into_the_compensator(tmp_path):
     gp.save(tmp_path / "gp.npz", info={"compensator": info})
     comp = rg.Compensator.load(tmp_path / "gp.npz", mode="confident")
     direct = rg.Compensator(gp, ("t", "q1", "q2"), rg.RobotParams.default(), "confident",
-                            info["confidence"], True)
+                            with_std=True, guard=info["guard"])
     q, qd = np.array([0.1, -0.05]), np.zeros(2)
     comp.step(1.5, q, qd)
     direct.step(1.5, q, qd)
