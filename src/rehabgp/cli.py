@@ -3,7 +3,7 @@
 ``rehabgp simulate`` runs one closed loop; ``rehabgp reproduce`` the paper's examples;
 ``rehabgp run CONFIG.toml`` an experiment described in a file; ``rehabgp identify RECORDING``
 the identification from a robot's recording; ``rehabgp sweep SWEEP.toml`` a design of many
-experiments.
+experiments; ``rehabgp cache info|clear`` shows or clears the cache of compiled loops.
 
 Every command has two phases. The validation phase checks the whole call (options, the
 configuration, the objects built from it, the output folder) and writes nothing; the run phase
@@ -188,6 +188,19 @@ def _plan_sweep(args: argparse.Namespace):
     return run
 
 
+def _plan_cache(args: argparse.Namespace):
+    from rehabgp.sim import loop_cache
+
+    loop_cache.limits()  # a malformed bound is an input error, reported before anything runs
+    if args.action == "info":
+        return lambda: print(loop_cache.cache_info())
+
+    def clear() -> None:
+        n, size = loop_cache.clear_cache()
+        print(f"deleted {n} compiled loop(s), {size / 1e6:.1f} MB, from {loop_cache.cache_dir()}")
+    return clear
+
+
 def _positive_float(text: str) -> float:
     try:
         value = float(text)
@@ -365,6 +378,15 @@ def build_parser() -> argparse.ArgumentParser:
     swp.add_argument("--yes", action="store_true",
                      help="run a design of more than rehabgp.sweep.MAX_RUNS runs")
     swp.set_defaults(plan=_plan_sweep)
+
+    cch = sub.add_parser(
+        "cache", help="show or clear the cache of compiled loops",
+        description="info: where the compiled loops are cached, how many, their size and the "
+        "bounds the cache prunes itself to (REHABGP_CACHE_MAX_MB, REHABGP_CACHE_MAX_AGE_DAYS); "
+        "clear: delete them (only files rehabgp wrote; the next run compiles again).")
+    cch.add_argument("action", choices=("info", "clear"))
+    cch.add_argument("--debug", action="store_true", help="print the traceback of an error")
+    cch.set_defaults(plan=_plan_cache)
     return parser
 
 

@@ -328,12 +328,25 @@ def test_a_simulation_advanced_in_pieces_equals_one_run_bit_for_bit():
     assert sim.result().status == "ok" and sim.time == pytest.approx(3.0)
 
 
+@njit
+def _half_oracle_value(t, y, est, h, p, s, out):
+    out[0], out[1], out[2], out[3] = 0.5 * h[0], 0.5 * h[1], math.nan, math.nan
+
+
+class _HalfOracle(rg.control.compensation.Compensation):
+    def kernels(self):
+        return {"value": _half_oracle_value}
+
+
 def test_replacing_a_component_between_segments_reuses_the_loop():
     sim = rg.Simulation(1.0, 1e-4, dynamics="eq35", controller=FL(compensation="none"),
                         control_dt=1e-3)
     sim.advance(0.5)
+    # the built-in compensations share one kernel: switching between them reuses the loop
+    sim.replace("compensation", rg.control.OracleCompensation())
+    sim.replace("compensation", rg.control.NoCompensation())
     with pytest.raises(ValueError, match="same kernels"):
-        sim.replace("compensation", rg.control.OracleCompensation())
+        sim.replace("compensation", _HalfOracle())
     with pytest.raises(ValueError, match="kind must be one of"):
         sim.replace("integrator", rg.control.NoCompensation())
     # a controller with other gains has the same kernels: the loop is reused

@@ -6,12 +6,18 @@ learned GP's mean at the measured state (through its allocation-free compiled pr
 GP's mean weighted by its confidence (``gp_confident``; ``gp_online`` is the same law on a model
 that keeps learning between segments of the run, see
 :func:`rehabgp.experiments.pipeline.run_online`), or the true h (an oracle, for reference only).
+
+The built-ins share one kernel, :func:`builtin_value`, which picks the source from its
+parameters (:class:`BuiltinParams`) at run time: every built-in compensation then runs in the same
+compiled loop (one compile per dynamics and estimator instead of one per compensation too), and
+the branch, taken once per control tick and always the same way, costs nothing measurable
+(``benchmarks/bench_simulation.py``).
 """
 
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from typing import ClassVar, NamedTuple
 
 import numpy as np
 from numba import njit
@@ -24,12 +30,14 @@ __all__ = [
     "COMPENSATIONS",
     "GP_COMPENSATIONS",
     "GP_FEATURES",
+    "BuiltinParams",
     "ConfidentGPCompensation",
     "EstimatorCompensation",
     "GPCompensation",
     "NoCompensation",
     "OnlineGPCompensation",
     "OracleCompensation",
+    "builtin_value",
     "check_features",
     "confidence_weight",
     "feature_value",
@@ -132,6 +140,26 @@ def _confident_value(t, y, est, h, p, s, out):  # pragma: no cover - compiled
         out[2 + j] = held[3 + j]
 
 
+#: source codes of :func:`builtin_value` (``BuiltinParams.source``)
+SOURCE_NONE, SOURCE_ESTIMATOR, SOURCE_ORACLE, SOURCE_GP, SOURCE_CONFIDENT = range(5)
+
+
+@njit(cache=True, error_model="numpy")
+def builtin_value(t, y, est, h, p, s, out):  # pragma: no cover - compiled
+    """The ``value`` kernel of every built-in compensation: the source ``p.source`` picks."""
+    src = p.source
+    if src == SOURCE_CONFIDENT:
+        _confident_value(t, y, est, h, p, s, out)
+    elif src == SOURCE_GP:
+        _gp_value(t, y, est, h, p.gp, s, out)
+    elif src == SOURCE_ESTIMATOR:
+        _estimator_value(t, y, est, h, p, s, out)
+    elif src == SOURCE_ORACLE:
+        _oracle_value(t, y, est, h, p, s, out)
+    else:
+        _none_value(t, y, est, h, p, s, out)
+
+
 def check_features(features, name: str = "gp_features") -> tuple[str, ...]:
     """``features`` checked: distinct names of :data:`GP_FEATURES`, at least one."""
     if isinstance(features, str) or not hasattr(features, "__iter__"):
@@ -145,34 +173,6 @@ def check_features(features, name: str = "gp_features") -> tuple[str, ...]:
     return features
 
 
-class NoCompensation(Compensation):
-    """No compensation: ``c = 0``."""
-
-    name = "none"
-
-    def kernels(self):
-        return {"value": _none_value}
-
-
-class EstimatorCompensation(Compensation):
-    """The estimator's raw output ``h_hat`` (needs an estimator in the loop)."""
-
-    name = "fte"
-    needs_estimator = True
-
-    def kernels(self):
-        return {"value": _estimator_value}
-
-
-class OracleCompensation(Compensation):
-    """The true h at the tick (a reference that no real controller has)."""
-
-    name = "oracle"
-
-    def kernels(self):
-        return {"value": _oracle_value}
-
-
 class GPParams(NamedTuple):
     """Parameters of a GP compensation kernel."""
 
@@ -182,7 +182,59 @@ class GPParams(NamedTuple):
     with_std: bool  #: also evaluate the predictive std (O(n^2) exact, O(m^2) sparse)
 
 
-class GPCompensation(Compensation):
+class BuiltinParams(NamedTuple):
+    """Parameters of :func:`builtin_value`: one type for every source, so one compiled loop."""
+
+    source: int  #: SOURCE_NONE, SOURCE_ESTIMATOR, SOURCE_ORACLE, SOURCE_GP or SOURCE_CONFIDENT
+    gp: GPParams  #: the GP's (empty arrays for a source without one)
+    k_min: float  #: confident source: std / |mean| at and below which the mean is applied in full
+    k_max: float  #: confident source: std / |mean| at and above which nothing is applied
+    std_every: float  #: confident source: control ticks between evaluations of the std
+
+
+# the GP parameters of a source without a GP: empty arrays of the ranks of a fitted model's
+_NO_GP = GPParams(np.zeros(0, dtype=np.int64), PointModel(
+    centers=np.zeros((0, 0)), x_shift=np.zeros(0), x_scale=np.zeros(0), omega=np.zeros((0, 0)),
+    alpha=np.zeros((0, 0)), beta=np.zeros((0, 0)), trend_code=0, y_shift=np.zeros(0),
+    y_scale=np.zeros(0), L1=np.zeros((0, 0, 0)), L2=np.zeros((0, 0, 0)), c2=np.zeros(0),
+    Ft=np.zeros((0, 0, 0)), G=np.zeros((0, 0, 0)), sigma2=np.zeros(0), noise=np.zeros(0),
+    centers_t=np.zeros((0, 0))), 0, False)
+
+
+class _BuiltinCompensation(Compensation):
+    """A compensation computed by :func:`builtin_value` with the source :attr:`source`."""
+
+    source: ClassVar[int] = SOURCE_NONE
+
+    def kernels(self):
+        return {"value": builtin_value}
+
+    def params(self, ctx=None) -> BuiltinParams:
+        return BuiltinParams(self.source, _NO_GP, 0.0, 0.0, 0.0)
+
+
+class NoCompensation(_BuiltinCompensation):
+    """No compensation: ``c = 0``."""
+
+    name = "none"
+
+
+class EstimatorCompensation(_BuiltinCompensation):
+    """The estimator's raw output ``h_hat`` (needs an estimator in the loop)."""
+
+    name = "fte"
+    source = SOURCE_ESTIMATOR
+    needs_estimator = True
+
+
+class OracleCompensation(_BuiltinCompensation):
+    """The true h at the tick (a reference that no real controller has)."""
+
+    name = "oracle"
+    source = SOURCE_ORACLE
+
+
+class GPCompensation(_BuiltinCompensation):
     """The GP mean at the current time and measured state, through the compiled predictor.
 
     Parameters
@@ -198,6 +250,7 @@ class GPCompensation(Compensation):
     """
 
     name = "gp"
+    source = SOURCE_GP
 
     def __init__(self, gp, features=("t", "q1", "q2"), with_std: bool = False) -> None:
         features = check_features(features)
@@ -218,12 +271,13 @@ class GPCompensation(Compensation):
         self._model = model
         self._n_work = point_workspace(model).shape[0]
 
-    def kernels(self):
-        return {"value": _gp_value}
-
-    def params(self, ctx=None) -> GPParams:
+    def gp_params(self) -> GPParams:
+        """The GP's parameters of the kernel."""
         feat = np.array([GP_FEATURES.index(f) for f in self.features], dtype=np.int64)
         return GPParams(feat, self._model, self._n_work, self.with_std)
+
+    def params(self, ctx=None) -> BuiltinParams:
+        return BuiltinParams(self.source, self.gp_params(), 0.0, 0.0, 0.0)
 
     def state_size(self) -> int:
         # scratch: the input point, the predictor's workspace, two means, two stds
@@ -240,15 +294,6 @@ def noise_std(gp) -> np.ndarray:
     if getattr(gp, "nugget_", None) is None:
         raise ValueError("gp must be fitted")
     return np.sqrt(np.asarray(gp.sigma2_, float) * np.asarray(gp.nugget_, float)).reshape(-1)
-
-
-class ConfidentParams(NamedTuple):
-    """Parameters of the confidence-weighted GP compensation kernel."""
-
-    gp: GPParams
-    k_min: float  #: std / |mean| at and below which the mean is applied in full
-    k_max: float  #: std / |mean| at and above which nothing is applied
-    std_every: float  #: control ticks between evaluations of the std (held in between)
 
 
 class ConfidentGPCompensation(GPCompensation):
@@ -292,6 +337,7 @@ class ConfidentGPCompensation(GPCompensation):
     """
 
     name = "gp_confident"
+    source = SOURCE_CONFIDENT
 
     def __init__(self, gp, features=("t", "q1", "q2"), confidence=(0.5, 1.0),
                  std_every: int = 10, std_scale=None) -> None:
@@ -315,11 +361,9 @@ class ConfidentGPCompensation(GPCompensation):
                              f"got {k.tolist()}")
         return float(k[0]), float(k[1])
 
-    def kernels(self):
-        return {"value": _confident_value}
-
-    def params(self, ctx=None) -> ConfidentParams:
-        return ConfidentParams(super().params(ctx), *self.confidence, float(self.std_every))
+    def params(self, ctx=None) -> BuiltinParams:
+        return BuiltinParams(self.source, self.gp_params(), *self.confidence,
+                             float(self.std_every))
 
     def state_size(self) -> int:
         # the GP scratch, then the held [countdown, w1, w2, std1, std2]
