@@ -11,10 +11,12 @@ import time
 
 import numpy as np
 import pytest
+from numba import njit
 
 import rehabgp as rg
 from rehabgp.cli import main
 from rehabgp.sim import compose, loop_cache
+from rehabgp.sim.components import Compensation
 from rehabgp.sim.compose import _kernel_identity
 
 KEY = "0123456789abcdef0123"
@@ -218,16 +220,39 @@ def test_the_key_ignores_what_a_kernel_cannot_reach(tmp_path, monkeypatch):
     assert _kernel_identity(importlib.import_module("fr_kernel").h) == base
 
 
-def test_the_key_of_a_loop_is_the_same_for_every_builtin_compensation():
-    keys = set()
-    for comp in ("none", "fte", "oracle"):
-        r = rg.simulate(0.01, 1e-3, dynamics="eq35", estimator=rg.FiniteTimeEstimator(),
-                        controller=rg.FeedbackLinearization(compensation=comp))
-        keys.add(r.metadata["loop_key"])
-        np.testing.assert_equal(np.isfinite(r.tau).all(), True)
-    assert len(keys) == 1
-    mod = compose._MODULES[keys.pop()]
-    assert len(mod.run_chunk.signatures) == 1  # one compile serves them all
+@njit
+def _own_oracle_value(t, y, est, h, p, s, out):
+    out[0], out[1], out[2], out[3] = h[0], h[1], 0.0, 0.0
+
+
+class _OwnOracle(Compensation):
+    def kernels(self):
+        return {"value": _own_oracle_value}
+
+
+def test_one_compiled_loop_per_dynamics_serves_every_builtin_compensation():
+    rng = np.random.default_rng(0)
+    X = rng.uniform(-1, 1, (30, 3))
+    gp = rg.UniversalKriging(n_restarts=0, random_state=0).fit(
+        X, np.column_stack([np.sin(X[:, 0]), X[:, 1] * X[:, 2]]))
+    keys, runs = {}, {}
+    for dyn in ("eq35", "friction"):
+        for comp in ("none", "fte", "oracle", "gp", "gp_confident"):
+            r = rg.simulate(0.05, 1e-3, dynamics=dyn, estimator=rg.FiniteTimeEstimator(),
+                            controller=rg.FeedbackLinearization(compensation=comp, gp=gp))
+            keys.setdefault(dyn, set()).add(r.metadata["loop_key"])
+            runs[dyn, comp] = r
+    assert [len(k) for k in keys.values()] == [1, 1] and keys["eq35"] != keys["friction"]
+    for k in keys.values():  # one compile serves every compensation
+        assert len(compose._MODULES[next(iter(k))].run_chunk.signatures) == 1
+    # the run-time choice is the one asked for: the same as a kernel of its own in a loop of
+    # its own (the same operations on the same inputs in one process, no fast-math: exact)
+    own = rg.simulate(0.05, 1e-3, dynamics="friction", estimator=rg.FiniteTimeEstimator(),
+                      controller=rg.FeedbackLinearization(compensation=_OwnOracle()))
+    assert own.metadata["loop_key"] != runs["friction", "oracle"].metadata["loop_key"]
+    np.testing.assert_array_equal(own.log, runs["friction", "oracle"].log)
+    assert not np.array_equal(runs["eq35", "none"].tau, runs["eq35", "oracle"].tau)
+    assert not np.array_equal(runs["eq35", "gp"].tau, runs["eq35", "gp_confident"].tau)
 
 
 def test_the_key_is_the_same_in_every_process():

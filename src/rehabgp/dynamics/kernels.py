@@ -4,11 +4,6 @@ Each is a dynamics ``h`` kernel of :class:`rehabgp.sim.components.Dynamics`,
 ``h(t, x, p, s) -> (h1, h2)``, with ``p = [mv_true (MV_SIZE entries), coefficients...]``: the
 packed parameters of the *true* plant (:meth:`RobotParams.packed`) followed by the scenario's own
 coefficients, which start at :data:`MV_SIZE`.
-
-:func:`scenario_h` is the one kernel through which the loop calls every built-in scenario: the
-scenario's code (its index in :data:`SCENARIO_KERNELS`) is the last entry of its ``p``, so
-the built-in scenarios share one compiled loop; the branch, the same at every call, costs
-nothing measurable (``benchmarks/bench_simulation.py``).
 """
 
 from __future__ import annotations
@@ -20,8 +15,8 @@ from numba import njit
 from rehabgp.robot import kernels as K
 from rehabgp.robot.params import PACKED_SIZE as MV_SIZE
 
-__all__ = ["MV_SIZE", "SCENARIO_KERNELS", "eq35_h", "eq36_h", "friction_h", "friction_torque",
-           "human_force_h", "scenario_h", "zero_h"]
+__all__ = ["MV_SIZE", "eq35_h", "eq36_h", "friction_h", "friction_torque", "human_force_h",
+           "zero_h"]
 
 
 @njit(cache=True, error_model="numpy")
@@ -79,22 +74,3 @@ def friction_h(t, x, p, s):  # pragma: no cover - compiled
     """h = -M^-1 (b qd + fc s(qd)) with ``p[MV_SIZE:] = [b1, b2, fc1, fc2, smoothing]``."""
     f1, f2 = friction_torque(p, MV_SIZE, x[2], x[3])
     return K.solve_mass(p, x[1], f1, f2)
-
-
-#: the built-in scenarios' kernels; the index is the code :func:`scenario_h` reads
-SCENARIO_KERNELS = (zero_h, eq35_h, eq36_h, human_force_h, friction_h)
-
-
-@njit(cache=True, error_model="numpy")
-def scenario_h(t, x, p, s):  # pragma: no cover - compiled
-    """The built-in scenario whose code (:data:`SCENARIO_KERNELS`) is ``p[-1]``."""
-    code = p[p.shape[0] - 1]
-    if code == 1.0:
-        return eq35_h(t, x, p, s)
-    if code == 2.0:
-        return eq36_h(t, x, p, s)
-    if code == 3.0:
-        return human_force_h(t, x, p, s)
-    if code == 4.0:
-        return friction_h(t, x, p, s)
-    return zero_h(t, x, p, s)

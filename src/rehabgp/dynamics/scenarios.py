@@ -64,8 +64,7 @@ class Scenario(Dynamics):
         Registry name.
     kernel : numba function
         Its ``h(t, x, p, s) -> (h1, h2)`` kernel, with ``p = [params.packed(), *coeffs]``
-        (see :mod:`rehabgp.dynamics.kernels`); a built-in one (``SCENARIO_KERNELS``) runs in
-        the loop through ``scenario_h``, with its code appended to ``p``.
+        (see :mod:`rehabgp.dynamics.kernels`).
     coeffs : array_like
         Scenario coefficients in the kernel's layout.
     params : RobotParams
@@ -83,13 +82,10 @@ class Scenario(Dynamics):
         self.coeffs = np.ascontiguousarray(coeffs, dtype=np.float64).reshape(-1)
         self.plant_params = RobotParams.coerce(params)
         self.options = options
-        # a built-in kernel runs through the shared one, its code appended to the parameters
-        code = [i for i, k in enumerate(HK.SCENARIO_KERNELS) if k is kernel]
-        self._p = np.concatenate([self.plant_params.packed(), self.coeffs, code])
-        self._loop_kernel = HK.scenario_h if code else kernel
+        self._p = np.concatenate([self.plant_params.packed(), self.coeffs])
 
     def kernels(self):
-        return {"h": self._loop_kernel, "update": no_update_dynamics}
+        return {"h": self.kernel, "update": no_update_dynamics}
 
     def params(self, ctx=None) -> np.ndarray:
         return self._p.copy()

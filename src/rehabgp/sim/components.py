@@ -42,8 +42,9 @@ number of ticks by which the applied torque is late (0 when on time).
 The loop (:mod:`rehabgp.sim.loop`) is specialised for each combination of kernels and cached on
 disk (:mod:`rehabgp.sim.compose`), so a user's component runs exactly as fast as a built-in:
 write the kernels with ``@numba.njit``, subclass the kind and return them from
-:meth:`Component.kernels`. The kernel *identity* (module, name, source and closure values)
-is part of the cache key, so editing a kernel recompiles the loop.
+:meth:`Component.kernels`. The kernel *identity* (its code, closure values and everything it
+reaches, module attributes included) is part of the cache key, so editing a kernel or a helper
+it calls recompiles the loop.
 """
 
 from __future__ import annotations
