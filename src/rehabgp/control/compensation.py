@@ -9,13 +9,18 @@ the same law on a model
 that keeps learning between segments of the run, see
 :func:`rehabgp.experiments.pipeline.run_online`), or the true unknown dynamics of the previous
 tick (an oracle, for reference only).
+
+The built-ins share one kernel, :func:`builtin_value`, which picks the source from its
+parameters (:class:`BuiltinParams`) at run time: every built-in compensation then runs in the same
+compiled loop (one compile per dynamics and estimator instead of one per compensation too); the
+branch, taken once per control tick and always the same way, is inlined into the loop.
 """
 
 from __future__ import annotations
 
 import math
 import warnings
-from typing import NamedTuple
+from typing import ClassVar, NamedTuple
 
 import numpy as np
 from numba import njit
@@ -29,12 +34,14 @@ __all__ = [
     "COMPENSATIONS",
     "GP_COMPENSATIONS",
     "GP_FEATURES",
+    "BuiltinParams",
     "ConfidentGPCompensation",
     "EstimatorCompensation",
     "GPCompensation",
     "NoCompensation",
     "OnlineGPCompensation",
     "OracleCompensation",
+    "builtin_value",
     "check_features",
     "edge_extension",
     "envelope_distance",
@@ -62,7 +69,7 @@ def _estimator_value(t, y, est, h, p, s, out):  # pragma: no cover - compiled
 @njit(cache=True, error_model="numpy")
 def _oracle_value(t, y, est, h, p, s, out):  # pragma: no cover - compiled
     # h: h_true of the previous tick; s = [h_true two ticks back (2), ticks seen]
-    lead = p[0] if s[2] >= 2.0 else 0.0  # extrapolate once two known values exist
+    lead = p.lead if s[2] >= 2.0 else 0.0  # extrapolate once two known values exist
     for j in range(2):
         out[j] = h[j] + lead * (h[j] - s[j])
         out[2 + j] = 0.0
@@ -222,6 +229,29 @@ def guard_batch(model, lo, hi, slope, ext, beta, c_max, X, work, out):  # pragma
             out[i, 1, j], out[i, 2, j], out[i, 3, j] = mean[j], std[j], dist[j]
 
 
+#: source codes of :func:`builtin_value` (``BuiltinParams.source``)
+SOURCE_NONE, SOURCE_ESTIMATOR, SOURCE_ORACLE, SOURCE_GP, SOURCE_CONFIDENT = range(5)
+
+
+@njit(inline="always", error_model="numpy")
+def builtin_value(t, y, est, h, p, s, out):  # pragma: no cover - compiled
+    """The ``value`` kernel of every built-in compensation: the source ``p.source`` picks.
+
+    Inlined, so that the loop passes only the chosen source's parameters to a call (the whole
+    bundle, copied at every tick, cost 8 % of the steps per second)."""
+    src = p.source
+    if src == SOURCE_CONFIDENT:
+        _guarded_value(t, y, est, h, p, s, out)
+    elif src == SOURCE_GP:
+        _gp_value(t, y, est, h, p.gp, s, out)
+    elif src == SOURCE_ESTIMATOR:
+        _estimator_value(t, y, est, h, p, s, out)
+    elif src == SOURCE_ORACLE:
+        _oracle_value(t, y, est, h, p, s, out)
+    else:
+        _none_value(t, y, est, h, p, s, out)
+
+
 def check_features(features, name: str = "gp_features") -> tuple[str, ...]:
     """``features`` checked: distinct names of :data:`GP_FEATURES`, at least one."""
     if isinstance(features, str) or not hasattr(features, "__iter__"):
@@ -235,26 +265,75 @@ def check_features(features, name: str = "gp_features") -> tuple[str, ...]:
     return features
 
 
-class NoCompensation(Compensation):
+class GPParams(NamedTuple):
+    """Parameters of a GP compensation kernel."""
+
+    features: np.ndarray  #: (d,) int64: 0 for t, 1..4 for the measured q1, q2, qd1, qd2
+    model: PointModel
+    n_work: int  #: size of the predictor's workspace
+    with_std: bool  #: also evaluate the predictive std (O(n^2) exact, O(m^2) sparse)
+
+
+class BuiltinParams(NamedTuple):
+    """Parameters of :func:`builtin_value`: one type for every source, so one compiled loop
+    (a source leaves the fields it does not use empty)."""
+
+    source: int  #: SOURCE_NONE, SOURCE_ESTIMATOR, SOURCE_ORACLE, SOURCE_GP or SOURCE_CONFIDENT
+    gp: GPParams  #: the GP's (empty arrays for a source without one)
+    lo: np.ndarray  #: confident: (d,) lower corner of the identified box of the GP inputs
+    hi: np.ndarray  #: confident: (d,) upper corner
+    slope: np.ndarray  #: confident: (2, d) fade slope per output and input outside the box
+    ext: np.ndarray  #: confident: (2, d) cap on the first-order extension's slope outside
+    beta: float  #: confident: width of the confidence bound in latent stds
+    c_max: np.ndarray  #: confident: (2,) magnitude cap per output
+    std_every: float  #: confident: control ticks between evaluations of the std
+    lead: float  #: oracle: ticks of extrapolation past the last known h_true
+
+
+# the GP parameters of a source without a GP: empty arrays of the ranks of a fitted model's
+_NO_GP = GPParams(np.zeros(0, dtype=np.int64), PointModel(
+    centers=np.zeros((0, 0)), x_shift=np.zeros(0), x_scale=np.zeros(0), omega=np.zeros((0, 0)),
+    alpha=np.zeros((0, 0)), beta=np.zeros((0, 0)), trend_code=0, y_shift=np.zeros(0),
+    y_scale=np.zeros(0), L1=np.zeros((0, 0, 0)), L2=np.zeros((0, 0, 0)), c2=np.zeros(0),
+    Ft=np.zeros((0, 0, 0)), G=np.zeros((0, 0, 0)), sigma2=np.zeros(0), noise=np.zeros(0),
+    centers_t=np.zeros((0, 0))), 0, False)
+
+
+def _builtin_params(source: int, gp: GPParams = _NO_GP, **fields) -> BuiltinParams:
+    """:class:`BuiltinParams` of ``source``, the fields it does not use empty."""
+    empty = {"lo": np.zeros(0), "hi": np.zeros(0), "slope": np.zeros((0, 0)),
+             "ext": np.zeros((0, 0)), "beta": 0.0, "c_max": np.zeros(0), "std_every": 0.0,
+             "lead": 0.0}
+    return BuiltinParams(source, gp, **{**empty, **fields})
+
+
+class _BuiltinCompensation(Compensation):
+    """A compensation computed by :func:`builtin_value` with the source :attr:`source`."""
+
+    source: ClassVar[int] = SOURCE_NONE
+
+    def kernels(self):
+        return {"value": builtin_value}
+
+    def params(self, ctx=None) -> BuiltinParams:
+        return _builtin_params(self.source)
+
+
+class NoCompensation(_BuiltinCompensation):
     """No compensation: ``c = 0``."""
 
     name = "none"
 
-    def kernels(self):
-        return {"value": _none_value}
 
-
-class EstimatorCompensation(Compensation):
+class EstimatorCompensation(_BuiltinCompensation):
     """The estimator's raw output ``h_hat`` (needs an estimator in the loop)."""
 
     name = "fte"
+    source = SOURCE_ESTIMATOR
     needs_estimator = True
 
-    def kernels(self):
-        return {"value": _estimator_value}
 
-
-class OracleCompensation(Compensation):
+class OracleCompensation(_BuiltinCompensation):
     """The true unknown dynamics ``h_true``, known one control tick late and extrapolated
     (a reference that no real controller has).
 
@@ -281,15 +360,13 @@ class OracleCompensation(Compensation):
     """
 
     name = "oracle"
+    source = SOURCE_ORACLE
 
     def __init__(self, lead: float = 1.5) -> None:
         self.lead = check_real("lead", lead, low=0.0)
 
-    def kernels(self):
-        return {"value": _oracle_value}
-
-    def params(self, ctx=None) -> np.ndarray:
-        return np.array([self.lead])
+    def params(self, ctx=None) -> BuiltinParams:
+        return _builtin_params(self.source, lead=self.lead)
 
     def state_size(self) -> int:
         return 3
@@ -298,16 +375,7 @@ class OracleCompensation(Compensation):
         return {**super().to_dict(), "lead": self.lead}
 
 
-class GPParams(NamedTuple):
-    """Parameters of a GP compensation kernel."""
-
-    features: np.ndarray  #: (d,) int64: 0 for t, 1..4 for the measured q1, q2, qd1, qd2
-    model: PointModel
-    n_work: int  #: size of the predictor's workspace
-    with_std: bool  #: also evaluate the predictive std (O(n^2) exact, O(m^2) sparse)
-
-
-class GPCompensation(Compensation):
+class GPCompensation(_BuiltinCompensation):
     """The GP mean at the current time and measured state, through the compiled predictor.
 
     Parameters
@@ -323,6 +391,7 @@ class GPCompensation(Compensation):
     """
 
     name = "gp"
+    source = SOURCE_GP
 
     def __init__(self, gp, features=("t", "q1", "q2"), with_std: bool = False) -> None:
         features = check_features(features)
@@ -343,12 +412,13 @@ class GPCompensation(Compensation):
         self._model = model
         self._n_work = point_workspace(model).shape[0]
 
-    def kernels(self):
-        return {"value": _gp_value}
-
-    def params(self, ctx=None) -> GPParams:
+    def gp_params(self) -> GPParams:
+        """The GP's parameters of the kernel."""
         feat = np.array([GP_FEATURES.index(f) for f in self.features], dtype=np.int64)
         return GPParams(feat, self._model, self._n_work, self.with_std)
+
+    def params(self, ctx=None) -> BuiltinParams:
+        return _builtin_params(self.source, self.gp_params())
 
     def state_size(self) -> int:
         # scratch: the input point, the predictor's workspace, two means, two stds
@@ -365,19 +435,6 @@ def noise_std(gp) -> np.ndarray:
     if getattr(gp, "nugget_", None) is None:
         raise ValueError("gp must be fitted")
     return np.sqrt(np.asarray(gp.sigma2_, float) * np.asarray(gp.nugget_, float)).reshape(-1)
-
-
-class ConfidentParams(NamedTuple):
-    """Parameters of the guarded GP compensation kernel."""
-
-    gp: GPParams
-    lo: np.ndarray  #: (d,) lower corner of the identified box of the GP inputs
-    hi: np.ndarray  #: (d,) upper corner
-    slope: np.ndarray  #: (2, d) fade slope per output and input outside the box
-    ext: np.ndarray  #: (2, d) cap on the first-order extension's slope outside the box
-    beta: float  #: width of the confidence bound in latent stds
-    c_max: np.ndarray  #: (2,) magnitude cap per output
-    std_every: float  #: control ticks between evaluations of the std (held in between)
 
 
 #: a weight ``|c| / |m|`` below this counts as the guard having backed off (metrics, figures)
@@ -466,6 +523,7 @@ class ConfidentGPCompensation(GPCompensation):
     """
 
     name = "gp_confident"
+    source = SOURCE_CONFIDENT
 
     def __init__(self, gp, features=("t", "q1", "q2"), beta: float = 0.5,
                  slope_margin: float = 0.5, gains=(30.0, 10.0), envelope=None,
@@ -533,12 +591,10 @@ class ConfidentGPCompensation(GPCompensation):
                              f"{slope_margin}")
         return beta, slope_margin
 
-    def kernels(self):
-        return {"value": _guarded_value}
-
-    def params(self, ctx=None) -> ConfidentParams:
-        return ConfidentParams(super().params(ctx), self.lo, self.hi, self.slope, self.ext,
-                               self.beta, self.c_max, float(self.std_every))
+    def params(self, ctx=None) -> BuiltinParams:
+        return _builtin_params(self.source, self.gp_params(), lo=self.lo, hi=self.hi,
+                               slope=self.slope, ext=self.ext, beta=self.beta,
+                               c_max=self.c_max, std_every=float(self.std_every))
 
     def state_size(self) -> int:
         # the GP scratch, then [clamped input (d), dist (2), countdown, std1, std2] and the
