@@ -14,8 +14,8 @@ import pytest
 from numba import njit
 
 import rehabgp as rg
-from rehabgp.control.compensation import OracleCompensation
 from rehabgp.cli import main
+from rehabgp.control.compensation import OracleCompensation
 from rehabgp.sim import compose, loop_cache
 from rehabgp.sim.components import Compensation
 from rehabgp.sim.compose import _kernel_identity
