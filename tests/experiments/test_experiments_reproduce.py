@@ -149,12 +149,10 @@ def test_oracle_is_the_best_compensation_of_every_shipped_run(repro):
     assert checked == 7  # example3 and the two generalisation configurations' 3 exercises
 
 
-@pytest.mark.xfail(strict=True, reason="state features cannot represent the inertia error's "
-                   "(1 - s) qdd part of h_true: identification NRMSE against h_true 5.60 % / "
-                   "4.14 % (2.19 % / 3.84 % without that part); see docs/generalization.md")
 def test_generalization_friction_identifies_h_true(repro):
     """Issue 19's target: with the 10 % mass mismatch, identification NRMSE against h_true
-    (everything the nominal model lacks) at most 5 % on both outputs."""
+    (everything the nominal model lacks) at most 5 % on both outputs (measured 4.4 % / 3.5 %
+    with the guarded second pass; 5.6 % / 4.1 % before it)."""
     _, metrics = repro
     outputs = metrics["generalization_friction"]["identification"]["outputs"]
     assert all(o["nrmse"] <= 0.05 for o in outputs), [o["nrmse"] for o in outputs]

@@ -5,6 +5,7 @@ in a serial run, the output folder untouched by a failed run."""
 from __future__ import annotations
 
 import hashlib
+import json
 import tomllib
 
 import pytest
@@ -82,7 +83,16 @@ def test_a_failing_worker_is_reported_and_the_folder_keeps_the_earlier_run(tmp_p
         plan.run(quiet=True, print_summary=False, workers=2)
     assert info.value.time > 0 and info.value.state.shape == (4,)  # its attributes came along
     assert _digests(out) == before
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["out", "runaway.py"]  # no staging
+    # no staging folder left; beside out only the failing entry's metrics up to the failure
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "out", "out.partial-metrics.json", "runaway.py"]
+    partial = json.loads((tmp_path / "out.partial-metrics.json").read_text())
+    assert partial["experiment"] == "bad" and partial["failure"]["time"] == info.value.time
+    # a later failure never replaces a user's file of that name
+    (tmp_path / "out.partial-metrics.json").write_text("mine\n")
+    with pytest.raises(SimulationDiverged, match=r"out-2\.partial-metrics\.json"):
+        plan.run(quiet=True, print_summary=False)
+    assert (tmp_path / "out.partial-metrics.json").read_text() == "mine\n"
 
 
 @pytest.mark.parametrize("value", ["0", "-2"])

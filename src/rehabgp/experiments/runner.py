@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import sys
 import time
 from dataclasses import dataclass, field
@@ -13,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from rehabgp import __version__
+from rehabgp._errors import OutputError
 from rehabgp._io import atomic_write, save_container
 from rehabgp._outputs import check_output, output_transaction
 from rehabgp._parallel import process_map
@@ -171,8 +173,9 @@ class ExperimentPlan:
         except SimulationDiverged as exc:
             if exc.partial_metrics is None:
                 raise
-            # the output folder keeps the earlier run; the partial metrics go beside it
-            path = self.out.with_name(self.out.name + ".partial-metrics.json")
+            # the output folder keeps the earlier run; the partial metrics go beside it, never
+            # over a user's file of that name
+            path = _partial_metrics_path(self.out)
             write_json(path, exc.partial_metrics)
             raise type(exc)(f"{exc}; the metrics up to the failure are in {path}", exc.time,
                             exc.state, exc.result, exc.phase, exc.partial_metrics) from None
@@ -269,6 +272,23 @@ def run_experiment(cfg: dict, out: str | Path, quiet: bool = False,
     return plan.run(quiet=quiet, print_summary=print_summary)[cfg["experiment"]["name"]]
 
 
+def _partial_metrics_path(out: Path) -> Path:
+    """``OUT.partial-metrics.json`` if free or an earlier failure's (a JSON table with
+    ``"failure"``), else the first such ``OUT-k.partial-metrics.json``."""
+    for k in range(1, 10_000):
+        path = out.with_name(out.name + (f"-{k}" if k > 1 else "") + ".partial-metrics.json")
+        if not os.path.lexists(path):
+            return path
+        try:
+            if (path.is_file() and not path.is_symlink()
+                    and "failure" in json.loads(path.read_text(encoding="utf-8"))):
+                return path
+        except (OSError, ValueError, TypeError):
+            pass
+    raise OutputError(f"--out {out}: no free name for {out.name}.partial-metrics.json next "
+                      f"to it")
+
+
 def _write_experiment(cfg: dict, setup, out: Path, quiet: bool) -> tuple[dict, dict]:
     """Run one configuration and write its outputs into the (temporary) folder ``out``;
     returns ``(metrics, timing)``."""
@@ -297,6 +317,7 @@ def _write_experiment(cfg: dict, setup, out: Path, quiet: bool) -> tuple[dict, d
                               "state": np.asarray(exc.state).tolist()}
         exc.partial_metrics = _json_safe(metrics)
         raise
+    if "control" in tasks:
         every = max(1, round(1e-3 / setup.sim_kwargs["control_dt"]))
         for comp, res in control.results.items():
             arrays.update({f"control_{comp}_{k}": v for k, v in _decimate(res, every).items()})

@@ -13,6 +13,8 @@ that need it, so ``import rehabgp`` works without it.
 
 from __future__ import annotations
 
+import sys
+
 from rehabgp._validation import check_choice, check_real
 from rehabgp.robot.params import RobotParams
 
@@ -46,7 +48,10 @@ def import_mujoco():
 
 def _num(x: float) -> str:
     # repr of a float is the shortest string that round-trips, so MuJoCo parses the exact value.
-    return repr(float(x))
+    # MuJoCo's XML parser refuses subnormals ("number is too large"): they are written as 0,
+    # which changes no term by more than 1e-307 of its unit.
+    x = float(x)
+    return repr(0.0 if abs(x) < sys.float_info.min else x)
 
 
 def _vec(*xs: float) -> str:
