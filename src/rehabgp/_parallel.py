@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import pickle
+import warnings
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
@@ -22,6 +24,22 @@ def available_cores() -> int:
         return max(1, os.cpu_count() or 1)
 
 
+def _showwarning():
+    """This process's ``warnings.showwarning`` if a worker can receive it (a module-level
+    function, as the CLI's one-line format is), else None (the default display)."""
+    try:
+        pickle.dumps(warnings.showwarning)
+    except Exception:
+        return None
+    return warnings.showwarning
+
+
+def _show_warnings_with(showwarning) -> None:
+    # a worker shows its warnings as the calling process does (the CLI: one line each)
+    if showwarning is not None:
+        warnings.showwarning = showwarning
+
+
 def process_map(func: Callable, items: Iterable, workers: int) -> Iterator[tuple[int, object]]:
     """Yield ``(i, func(items[i]))`` in the order the calls finish, computed on ``workers``
     fresh ("spawn") processes.
@@ -29,10 +47,12 @@ def process_map(func: Callable, items: Iterable, workers: int) -> Iterator[tuple
     ``func`` must be importable by name and ``items`` and results picklable. Spawned, not
     forked: a worker starts from a clean interpreter (no copied locks or threads) on every
     platform, and loads the compiled code from numba's disk cache. An exception in a call is
-    re-raised here; on any exception (Ctrl-C, SIGTERM included) the workers are terminated at
-    once and the pending calls are cancelled.
+    re-raised here; a worker shows warnings with the caller's ``warnings.showwarning`` where
+    that can be sent to it. On any exception (Ctrl-C, SIGTERM included) the workers are
+    terminated at once and the pending calls are cancelled.
     """
-    pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+                               initializer=_show_warnings_with, initargs=(_showwarning(),))
     futures = {pool.submit(func, item): i for i, item in enumerate(items)}
     pending = set(futures)
     try:
