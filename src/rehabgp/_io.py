@@ -253,15 +253,23 @@ def _size(n: int) -> str:
     return f"{n} B"
 
 
-def _require_file(path: Path) -> None:
-    """A :class:`FormatError` naming what ``path`` is when it is not a regular file."""
-    if path.is_file():
-        return
+def require_file(path: Path, what: str = "file", error: type[Exception] = FormatError,
+                 hint: str = "", max_bytes: int | None = None) -> int:
+    """The size of ``path`` in bytes if it is a regular file of at most ``max_bytes``; else an
+    ``error`` naming what it is (missing, a folder, a device, a FIFO, a broken link, too large),
+    the expected ``what`` and the ``hint``. Checked before anything is read."""
     if path.is_dir():
-        raise FormatError(f"{path} is a folder, not a file")
-    if os.path.lexists(path):
-        raise FormatError(f"{path} is not a regular file (a device, a FIFO or a broken link)")
-    raise FormatError(f"{path}: no such file")
+        raise error(f"{path} is a folder, not a {what}{hint}")
+    if not path.is_file():
+        if os.path.lexists(path):
+            raise error(f"{path} is not a regular file (a device, a FIFO or a broken link?)"
+                        f"{hint}")
+        raise error(f"{path}: no such {what}")
+    size = path.stat().st_size
+    if max_bytes is not None and size > max_bytes:
+        raise error(f"{path}: {_size(size)}, more than rehabgp reads as a {what} "
+                    f"({_size(max_bytes)}){hint}")
+    return size
 
 
 def load_container(path: str | Path, kind: str, max_version: int,
@@ -278,7 +286,7 @@ def load_container(path: str | Path, kind: str, max_version: int,
         version, or declares more data than ``max_bytes``.
     """
     path = Path(path)
-    _require_file(path)
+    require_file(path)
     try:
         check_npz_members(path, max_bytes)
         with np.load(path, allow_pickle=False) as data:
@@ -322,7 +330,7 @@ def container_format(path: str | Path) -> str | None:
         If the file is missing, not an npz, or its header is not a table.
     """
     path = Path(path)
-    _require_file(path)
+    require_file(path)
     try:
         check_npz_members(path)
         with np.load(path, allow_pickle=False) as data:

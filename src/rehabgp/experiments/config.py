@@ -10,12 +10,12 @@ from __future__ import annotations
 import copy
 import inspect
 import math
-import os
 import tomllib
 from pathlib import Path
 
 from rehabgp._defaults import argument_default
 from rehabgp._deprecation import warn_deprecated
+from rehabgp._io import require_file
 from rehabgp._preflight import MAX_LOG_BYTES, MAX_STEPS
 from rehabgp.control import (
     COMPENSATIONS,
@@ -488,18 +488,8 @@ def read_toml(path: Path) -> dict:
     :data:`MAX_CONFIG_BYTES` or not valid TOML. A UTF-8 byte-order mark (some Windows
     editors write one) is accepted."""
     path = Path(path)
-    if not os.path.lexists(path):
-        raise ConfigError(f"{path}: no such configuration file")
-    if path.is_dir():
-        raise ConfigError(f"{path} is a folder, not a configuration file (give the path of "
-                          f"a .toml file)")
-    if not path.is_file():
-        raise ConfigError(f"{path} is not a regular file (a device, a FIFO or a broken "
-                          f"link?); give the path of a .toml file")
-    size = path.stat().st_size
-    if size > MAX_CONFIG_BYTES:
-        raise ConfigError(f"{path}: {size} bytes, larger than a configuration can be "
-                          f"({MAX_CONFIG_BYTES} bytes); is it the right file?")
+    require_file(path, "configuration file", ConfigError, "; give the path of a .toml file",
+                 MAX_CONFIG_BYTES)
     try:
         return tomllib.loads(path.read_bytes().decode("utf-8-sig"))
     except UnicodeDecodeError as exc:

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from rehabgp._io import require_file
 from rehabgp.recordings.spec import RecordingError, RecordingSpec
 
 __all__ = ["Table", "read_csv_columns", "read_table", "resolve_format"]
@@ -78,18 +79,11 @@ def read_table(path, spec: RecordingSpec) -> Table:
         raise RecordingError(f"{path}: no such recording")
     fmt = resolve_format(path, spec.format)
     if fmt != "ros2" or not path.is_dir():
-        if path.is_dir():
-            raise RecordingError(f"{path} is a folder, not a {fmt} file (a folder is read as "
-                                 f"a ROS 2 bag only with [recording] format = 'ros2' or 'auto')")
-        if not path.is_file():
-            raise RecordingError(f"{path} is not a regular file (a device or a FIFO?); give "
-                                 f"the path of the recording's file")
-        size = path.stat().st_size
-        if size > MAX_RECORDING_BYTES:
-            raise RecordingError(
-                f"{path}: {size / 2**30:.3g} GiB, more than rehabgp reads at once "
-                f"({MAX_RECORDING_BYTES / 2**30:g} GiB: about 10^7 rows, hours at 1 kHz); "
-                f"split the recording")
+        # a folder is read as a ROS 2 bag only with format 'ros2' or 'auto'; the size bound
+        # is about 10^7 rows, hours at 1 kHz
+        require_file(path, f"{fmt} file", RecordingError,
+                     "; give the path of the recording's file, or split a longer one",
+                     MAX_RECORDING_BYTES)
     elif not ((path / "metadata.yaml").is_file() or any(path.glob("*.mcap"))
               or any(path.glob("*.db3"))):
         raise RecordingError(f"{path} is a folder but not a ROS 2 bag (no metadata.yaml, "
