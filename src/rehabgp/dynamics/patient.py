@@ -291,7 +291,7 @@ class PatientDynamics(Dynamics):
     passive, spasticity, voluntary, fatigue, friction : term or None
         The terms to include (``None`` leaves one out). ``fatigue`` acts on the activations of a
         ``voluntary`` term built from activations.
-    params : RobotParams, optional
+    plant_params : RobotParams, optional
         Plant used when the model is evaluated from Python (:meth:`__call__`,
         :meth:`torque`); in a simulation the run's true plant is used.
     """

@@ -45,11 +45,11 @@ class RobotParams:
     g : float, default 9.81
         Gravitational acceleration in m/s^2 (>= 0), acting along -y.
 
+    Notes
+    -----
     Every value must also be plausible in SI units (:data:`PLAUSIBLE`: masses up to 1000 kg,
     lengths up to 10 m, inertias up to 10^4 kg m^2, g up to 100 m/s^2).
 
-    Notes
-    -----
     Instances are immutable; use :meth:`replace` to derive a perturbed copy (for example a true
     plant that differs from the controller's nominal model).
     """
