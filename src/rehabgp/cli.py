@@ -342,9 +342,10 @@ def build_parser() -> argparse.ArgumentParser:
     run = sub.add_parser(
         "run", parents=[common],
         help="run an identification and/or control experiment described in a TOML file",
-        description="Run the experiment of a TOML configuration (schema in the README) and "
-        "write the same outputs as 'reproduce'. A configuration may name Python code "
-        "([dynamics] name = \"file.py:function\"): running it runs that code.",
+        description="Run the experiment of a TOML configuration (schema: "
+        "docs/reference/configuration.md) and write the same outputs as 'reproduce'. A "
+        "configuration may name Python code ([dynamics] name = \"file.py:function\"): "
+        "running it runs that code.",
     )
     run.add_argument("config", help="path of the TOML configuration")
     run.add_argument("--allow-code-outside-config", action="store_true",
@@ -374,7 +375,7 @@ def build_parser() -> argparse.ArgumentParser:
     swp = sub.add_parser(
         "sweep", parents=[common],
         help="run a grid or random design of experiments and write one table of results",
-        description="Run every experiment of a sweep file (schema in the README, 'Sweeps'): "
+        description="Run every experiment of a sweep file (schema: docs/tutorials/sweep.md): "
         "writes DIR/runs/<hash>.json per run as it finishes (an interrupted sweep resumes "
         "where it stopped), then DIR/results.csv (and results.parquet with pyarrow) and "
         "summary figures in DIR/figures/.",

@@ -1,4 +1,5 @@
-"""One source of defaults: the README's complete configuration equals ``DEFAULTS``, every
+"""One source of defaults: the documented complete configuration (the site's configuration
+reference) equals ``DEFAULTS``, every
 default that maps to a constructor argument is that argument's default, the allowed values are
 the modules' constants, and the CLI takes its defaults from the same constructors."""
 
@@ -28,17 +29,17 @@ from rehabgp.gp.trend import TREND_CODES
 from rehabgp.sim import Sensor, simulate
 from rehabgp.sim.plants import METHODS
 
-README = Path(__file__).parents[2] / "README.md"
+CONFIG_PAGE = Path(__file__).parents[2] / "docs" / "reference" / "configuration.md"
 
 
-def _readme_config() -> str:
-    text = README.read_text()
-    section = text[text.index("## Configuration"):]
+def _documented_config() -> str:
+    text = CONFIG_PAGE.read_text()
+    section = text[text.index("## The complete configuration"):]
     return re.search(r"```toml\n(.*?)```", section, re.S).group(1)
 
 
 def test_readme_complete_example_equals_defaults():
-    block = _readme_config()
+    block = _documented_config()
     documented = tomllib.loads(block)
     expected = {s: {k: v for k, v in keys.items() if v is not None}
                 for s, keys in DEFAULTS.items()}

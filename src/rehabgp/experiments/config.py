@@ -2,7 +2,7 @@
 
 Every key has a type and a default; unknown sections or keys, wrong types and values outside
 the allowed set raise :class:`ConfigError` naming the file, the key, what is allowed and what
-was found. The schema is documented in the README ("Configuration").
+was found. The schema is documented in docs/reference/configuration.md.
 """
 
 from __future__ import annotations
@@ -103,7 +103,7 @@ ESTIMATOR_TABLES: dict[str, tuple[str, ...]] = {
     for kind, cls in ESTIMATOR_TYPES.items() if kind != "fte"}
 
 #: sub-table keys whose experiment default departs from the constructor's: the Kalman filter's
-#: measurement noise is the configured sensor's (see the README)
+#: measurement noise is the configured sensor's (docs/reference/configuration.md)
 TABLE_OVERRIDES: dict[tuple[str, str], object] = {("estimator.kalman", "sigma_qd"): "sensor"}
 
 

@@ -99,7 +99,7 @@ def load_sweep(path: str | Path) -> SweepSpec:
 
 
 def validate_sweep(data: dict, where: str = "<sweep>", base_dir: str | Path = ".") -> SweepSpec:
-    """Check a parsed sweep file (see the README, "Sweeps")."""
+    """Check a parsed sweep file (see docs/tutorials/sweep.md, "Sweeps")."""
     unknown = sorted(set(data) - set(_SECTIONS))
     if unknown:
         _fail(where, f"unknown section(s) {unknown}; allowed: {', '.join(_SECTIONS)}")
@@ -730,8 +730,8 @@ def summary_figures(rows: list[dict], folder: Path) -> list[str]:
 
 
 def markdown_table(rows: list[dict]) -> str:
-    """The README's comparison: sample RMSE (mean of the joints) and GP NRMSE per estimator,
-    scenario and noise level, averaged over replicates and patients."""
+    """The comparison of docs/tutorials/sweep.md: sample RMSE (mean of the joints) and GP
+    NRMSE per estimator, scenario and noise level, averaged over replicates and patients."""
     ok = [r for r in rows if r["status"] == "ok"]
     noise = sorted({r["noise_qd"] for r in ok})
     scen = sorted({r["scenario"] for r in ok})
