@@ -178,9 +178,7 @@ def _option_rows(parser: argparse.ArgumentParser) -> list[str]:
             if action.nargs != 0:
                 name += " " + formatter._metavar_formatter(action, action.dest.upper())(1)[0]
         else:
-            name = action.metavar or action.dest
-        if action.choices and not isinstance(action.choices, dict):
-            name += " {" + ",".join(map(str, action.choices)) + "}"
+            name = formatter._metavar_formatter(action, action.dest)(1)[0]
         default = action.default
         if action.required or default in (None, argparse.SUPPRESS) or action.nargs == 0:
             shown = "required" if action.required else ""
