@@ -2,8 +2,6 @@
 # tests/test_site.py runs); needs the docs extra: pip install -e ".[docs]"
 site_name: rehabgp
 site_description: Identification and control of rehabilitation robots with unknown dynamics
-repo_url: https://github.com/rehabgp/rehabgp
-edit_uri: ""
 docs_dir: docs
 theme:
   name: material

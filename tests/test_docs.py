@@ -97,9 +97,10 @@ def test_doc_examples_run(path, pages):
         assert made.is_file(), f"{_name(path)}: the code did not write {written}"
         if os.environ.get("REHABGP_UPDATE_DOC_FIGURES") == "1":
             shutil.copyfile(made, committed)  # regenerate; the diff shows in git
-        # The same code on the same inputs draws the same figure; another CPU's last bits
-        # move antialiased line pixels by a fraction of a pixel (an RMS of about 1e-3 over
-        # the image), while other data, labels or layout change far more pixels than 2 %
+        # The same code on the same inputs draws the same pixels (RMS 0 on the development
+        # host); 0.02 leaves room for another CPU's last bits moving antialiased lines by
+        # a fraction of a pixel, while other data is far above it (example 3's joint-2
+        # figure against its joint-1 figure, same layout: RMS 0.09)
         rms = _same_figure(made, committed)
         assert rms < 0.02, (f"{shown} is stale against what {_name(path)} writes "
                             f"(RMS {rms:.3g}); rerun with REHABGP_UPDATE_DOC_FIGURES=1")
