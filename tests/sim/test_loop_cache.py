@@ -282,3 +282,51 @@ def test_the_key_is_the_same_in_every_process():
                            check=True, env={**os.environ, "PYTHONHASHSEED": seed}).stdout
             for seed in ("1", "2")}
     assert len(keys) == 1 and len(keys.pop().strip()) == 20
+
+
+def test_compile_lock_excludes_other_processes_while_held(folder):
+    """Held, another process cannot take it; released, it can; and it adds no file."""
+    module = _entry(folder, KEY, 10, time.time())
+    before = sorted(os.listdir(folder))
+    probe = textwrap.dedent(f"""
+        import fcntl, os
+        fd = os.open({str(module)!r}, os.O_RDONLY)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            print("taken")
+        except BlockingIOError:
+            print("held")
+        """)
+
+    def other() -> str:
+        return subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
+                              check=True).stdout.strip()
+
+    pytest.importorskip("fcntl")
+    with loop_cache.compile_lock(module):
+        assert other() == "held"
+    assert other() == "taken"
+    assert sorted(os.listdir(folder)) == before
+
+
+def test_a_simulation_locks_its_loop_for_the_first_compiled_call_only():
+    """The first chunk of a process's first run of a loop compiles or loads it under the lock;
+    later chunks and runs call the compiled loop directly."""
+    code = textwrap.dedent("""
+        import rehabgp as rg
+        from rehabgp.sim import runner
+        taken = []
+        lock = runner.compile_lock
+        def counting(module):
+            taken.append(module)
+            return lock(module)
+        runner.compile_lock = counting
+        for _ in range(2):
+            sim = rg.Simulation(0.2, dynamics="eq35", controller=rg.FeedbackLinearization())
+            while sim.advance(0.05):
+                pass
+        print(len(taken), taken[0].endswith(f"loop_{sim._mod.key}.py"))
+        """)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout.split()
+    assert out == ["1", "True"]

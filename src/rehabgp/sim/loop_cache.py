@@ -13,10 +13,15 @@ time stays: numba's index is stamped with it). An entry used in the last
 :data:`GRACE_SECONDS` is never pruned, so another process that is loading it is not disturbed;
 should a file disappear under a process anyway, numba treats missing cache files as a cache miss
 and :func:`rehabgp.sim.compose.compose_loop` writes a missing module again.
+
+Processes sharing the cache (pytest-xdist's, ``reproduce``'s workers) compile an entry once:
+:func:`compile_lock` makes the second process that needs an entry wait for the first one's
+compile and then load its machine code, instead of compiling the same loop at the same time.
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 import tempfile
@@ -24,8 +29,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-__all__ = ["GRACE_SECONDS", "CacheInfo", "cache_dir", "cache_info", "clear_cache", "limits",
-           "prune", "touch"]
+__all__ = ["GRACE_SECONDS", "CacheInfo", "cache_dir", "cache_info", "clear_cache",
+           "compile_lock", "limits", "prune", "touch"]
 
 #: an entry used this recently (s) is never pruned: another process may be loading it
 GRACE_SECONDS = 600.0
@@ -144,6 +149,34 @@ def touch(module: Path) -> None:
         os.utime(module, ns=(time.time_ns(), st.st_mtime_ns))
     except OSError:  # pragma: no cover - a read-only cache still works
         pass
+
+
+@contextlib.contextmanager
+def compile_lock(module: str | Path):
+    """Hold an exclusive lock on the entry ``module`` (its ``loop_<key>.py``) across processes.
+
+    Around the first call of an entry's compiled function: a process that finds the lock held
+    waits until the holder has compiled and cached the machine code, then numba loads it from
+    the cache instead of compiling it a second time. The lock is the OS's advisory lock on the
+    module file itself (no extra file; released when the holder exits, even by a crash).
+    Without ``fcntl`` (Windows) or when the file cannot be opened this does nothing: two
+    processes may then compile the same entry, which is only slower.
+    """
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - Windows
+        yield
+        return
+    try:
+        fd = os.open(module, os.O_RDONLY)
+    except OSError:  # pruned meanwhile: compose_loop writes it again, unlocked this once
+        yield
+        return
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)  # releases the lock
 
 
 def _delete(e: _Entry) -> int:

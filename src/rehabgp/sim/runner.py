@@ -29,6 +29,7 @@ from rehabgp.sim.components import (
 from rehabgp.sim.compose import compose_loop
 from rehabgp.sim.faults import FaultMonitor, NoFaults
 from rehabgp.sim.integrators import make_integrator
+from rehabgp.sim.loop_cache import compile_lock
 from rehabgp.sim.plants import AnalyticPlant, Plant
 from rehabgp.sim.result import SimulationDiverged, SimulationResult
 from rehabgp.sim.sensor import JointLimits, Sensor
@@ -498,7 +499,11 @@ class Simulation:
         noisy = self._sensor.noisy
         noise = self._rng.standard_normal((n, 4)) if noisy else np.zeros((1, 4))
         if self.compiled:
-            self._status = mod.run_chunk(n, m, d, noise, p["dynamics"], *args)
+            if mod.run_chunk.signatures:
+                self._status = mod.run_chunk(n, m, d, noise, p["dynamics"], *args)
+            else:  # the first call compiles or loads the loop: once across processes
+                with compile_lock(mod.__file__):
+                    self._status = mod.run_chunk(n, m, d, noise, p["dynamics"], *args)
             return
         h_fn, nsub, dt = self._h_fn, m.nsub, m.dt
         for k in range(n):
