@@ -124,3 +124,39 @@ def test_cli_runs_a_reproduction_on_the_available_cores_by_default(tmp_path, mon
     monkeypatch.setattr(parallel, "available_cores", lambda: 2)
     assert main(["reproduce", "all", "--out", out, "--quiet"]) == 0
     assert seen == [(2, 2), (1, 1), (5, 1), (5, 2)]
+
+
+def test_workers_take_the_longest_entries_first_and_report_in_the_plans_order(tmp_path,
+                                                                           monkeypatch):
+    """The entries go to the processes longest first (simulated steps), so that a long one is
+    not started last; the results still come back by name in the plan's order."""
+    import rehabgp.experiments.runner as runner
+
+    texts = [(f"small{s}", SMALL.format(name=f"small{s}", seed=s).replace(
+        "T = 2.0", f"T = {T}")) for s, T in ((1, 1.5), (2, 3.0), (3, 2.0))]
+    submitted = []
+
+    def fake_map(func, jobs, workers):
+        submitted.extend(cfg["experiment"]["name"] for cfg, _, _ in jobs)
+        for k in reversed(range(len(jobs))):  # finishing in another order still
+            yield k, ({"experiment": jobs[k][0]["experiment"]["name"]}, {"wall_seconds": 0.0})
+
+    monkeypatch.setattr(runner, "process_map", fake_map)
+    monkeypatch.setattr(runner, "output_transaction", _no_transaction)
+    results = _plan(tmp_path / "o", texts).run(quiet=True, print_summary=False, workers=2)
+    assert submitted == ["small2", "small3", "small1"]
+    assert list(results) == ["small1", "small2", "small3"]
+    assert all(m["experiment"] == name for name, m in results.items())
+
+
+class _no_transaction:
+    """Stands for the output transaction: the fake workers above write nothing."""
+
+    def __init__(self, out, *args):
+        self.out = out
+
+    def __enter__(self):
+        return self.out
+
+    def __exit__(self, *exc):
+        return False

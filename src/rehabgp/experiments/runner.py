@@ -194,9 +194,16 @@ class ExperimentPlan:
                 if not quiet:
                     print(f"running {', '.join(e[0] for e in self.entries)} on {workers} "
                           f"processes ...", file=sys.stderr, flush=True)
-                jobs = [(cfg, staging / sub, self.checks) for _, cfg, _, sub in self.entries]
+                # longest first: the last entry to finish is then a short one started late,
+                # not a long one (reproduce all on 2 processes: 66 s of the serial entries'
+                # times instead of 81 s in the plan's order)
+                order = sorted(range(len(self.entries)),
+                               key=lambda i: -_simulated_steps(self.entries[i][1]))
+                jobs = [(self.entries[i][1], staging / self.entries[i][3], self.checks)
+                        for i in order]
                 done = {}
-                for i, (metrics, wall) in process_map(_run_entry, jobs, workers):
+                for k, (metrics, wall) in process_map(_run_entry, jobs, workers):
+                    i = order[k]
                     done[i] = metrics, wall
                     if not quiet:
                         print(f"  {self.entries[i][0]} done ({wall['wall_seconds']:.1f} s)",
@@ -208,6 +215,16 @@ class ExperimentPlan:
             if len(self.entries) > 1 or self.entries[0][3]:
                 print(f"total {time.perf_counter() - started:.1f} s; outputs in {self.out}")
         return results
+
+
+def _simulated_steps(cfg: dict) -> float:
+    """Integration steps an entry simulates (identification passes, control runs of every
+    compensation and exercise): what its run time, compile apart, grows with."""
+    tasks, ident, ctl = cfg["experiment"]["tasks"], cfg["identification"], cfg["control"]
+    seconds = ident["T"] * ident["passes"] if "identification" in tasks else 0.0
+    if "control" in tasks:
+        seconds += ctl["T"] * len(ctl["compensations"]) * max(1, len(ctl["exercises"] or ()))
+    return seconds / cfg["simulation"]["dt"]
 
 
 def _run_entry(job: tuple) -> tuple[dict, dict]:
