@@ -38,8 +38,8 @@ import numpy as np
 from numba import njit
 
 import rehabgp as rg
+from rehabgp.core.components import Controller
 from rehabgp.robot import kernels as K
-from rehabgp.sim.components import Controller
 
 DT = 1e-4
 L1, L2 = rg.RobotParams.default().l1, rg.RobotParams.default().l2

@@ -106,7 +106,7 @@ def test_describe_is_to_dict(make):
 
 
 def test_joint_limits_describe():
-    from rehabgp.sim.sensor import JointLimits
+    from rehabgp.core.sensor import JointLimits
 
     lim = JointLimits()
     with pytest.warns(DeprecationWarning, match=r"JointLimits.describe\(\) .*use to_dict\(\)"):

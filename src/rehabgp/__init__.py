@@ -4,13 +4,7 @@ Data flows one way: configuration -> :func:`simulate` (plant, estimator, control
 -> :class:`IntegrateAndDump` samples -> :class:`UniversalKriging` -> evaluation -> figures.
 """
 
-from importlib import metadata as _metadata
-
-try:  # the one place is pyproject.toml's [project] version, read from the installed metadata
-    __version__ = _metadata.version("rehabgp")
-except _metadata.PackageNotFoundError:  # pragma: no cover - a source tree that is not installed
-    __version__ = "0+unknown"
-
+from rehabgp._version import __version__
 from rehabgp.control import Compensator, FeedbackLinearization
 from rehabgp.dynamics import SCENARIOS, Scenario, make_scenario
 from rehabgp.estimators import FiniteTimeEstimator, IdentificationSamples, IntegrateAndDump

@@ -6,7 +6,8 @@ names the new spelling and the release that may remove the old one.
 
 - :func:`renamed_keywords` maps old keyword arguments of a function or constructor to new ones;
 - :func:`deprecated_alias` is a class attribute (property or method) under an old name;
-- :func:`moved_names` serves names that moved to another module (a module ``__getattr__``).
+- :func:`moved_names` serves names that moved to another module (a module ``__getattr__``);
+- :func:`moved_module` keeps a module path importable after the module itself moved.
 """
 
 from __future__ import annotations
@@ -14,9 +15,12 @@ from __future__ import annotations
 import functools
 import importlib
 import inspect
+import sys
+import types
 import warnings
 
-__all__ = ["deprecated_alias", "moved_names", "renamed_keywords", "warn_deprecated"]
+__all__ = ["deprecated_alias", "moved_module", "moved_names", "renamed_keywords",
+           "warn_deprecated"]
 
 #: the release that may remove what 0.5.0 deprecates (see the policy above)
 REMOVAL = "0.7.0"
@@ -114,3 +118,27 @@ def moved_names(module: str, since: str, **moves):
         raise AttributeError(f"module {module!r} has no attribute {attr!r}")
 
     return __getattr__
+
+
+def moved_module(old: str, since: str, *new: str) -> types.ModuleType:
+    """Keep the module path ``old`` importable after its contents moved to the modules ``new``.
+
+    Registers in :data:`sys.modules` a stand-in module without a file (so ``import old`` and
+    ``from old import X`` work, and the old path holds no copy that could drift): reading an
+    attribute ``X`` imports the ``new`` modules in turn and returns the first one's ``X``, with
+    a warning naming its new spelling. Nothing is imported until an attribute is read.
+    """
+    proxy = types.ModuleType(old, f"Deprecated since rehabgp {since}: moved to "
+                                  f"{', '.join(new)}.")
+
+    def __getattr__(attr):
+        if not attr.startswith("__"):
+            for target in new:
+                module = importlib.import_module(target)
+                if hasattr(module, attr):
+                    warn_deprecated(f"{old}.{attr}", f"{target}.{attr}", since)
+                    return getattr(module, attr)
+        raise AttributeError(f"module {old!r} has no attribute {attr!r}")
+
+    proxy.__getattr__ = __getattr__
+    return sys.modules.setdefault(old, proxy)

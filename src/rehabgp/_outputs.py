@@ -31,9 +31,9 @@ from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-from rehabgp import __version__
 from rehabgp._errors import Interrupted, OutputError
 from rehabgp._io import FormatError, atomic_write, container_format, current_umask
+from rehabgp._version import __version__
 
 __all__ = ["MANIFEST", "check_output", "output_transaction", "read_manifest", "sibling_path"]
 

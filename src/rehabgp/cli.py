@@ -71,14 +71,14 @@ def _plan_simulate(args: argparse.Namespace):
 
     import rehabgp as rg
     from rehabgp._outputs import check_output, output_transaction, sibling_path
-    from rehabgp._preflight import (
+    from rehabgp._validation import check_int, keyed_message
+    from rehabgp.core.preflight import (
         MAX_LOG_BYTES,
         MAX_STEPS,
         check_budget,
         check_estimator_step,
         ticks,
     )
-    from rehabgp._validation import check_int, keyed_message
 
     names = {"T": "--T", "dt": "--dt", "control_dt": "--control-dt", "kd": "the estimator's kd",
              "nu": "the estimator's nu"}
@@ -197,7 +197,7 @@ def _plan_sweep(args: argparse.Namespace):
 
 
 def _plan_cache(args: argparse.Namespace):
-    from rehabgp.sim import loop_cache
+    from rehabgp.core import loop_cache
 
     loop_cache.limits()  # a malformed bound is an input error, reported before anything runs
     if args.action == "info":
@@ -230,8 +230,8 @@ def _default(name: str):
     """Default of a ``simulate`` option: the constructor's (see SIMULATE_DEFAULTS)."""
     from rehabgp._defaults import argument_default
     from rehabgp.control.feedback_linearization import FeedbackLinearization
+    from rehabgp.core.sensor import Sensor
     from rehabgp.sim.runner import simulate
-    from rehabgp.sim.sensor import Sensor
 
     if name in CLI_OVERRIDES:
         return CLI_OVERRIDES[name]
@@ -244,8 +244,8 @@ def _default(name: str):
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of the ``rehabgp`` command."""
     from rehabgp import SCENARIOS, __version__
-    from rehabgp._preflight import LOG_COLUMNS, MAX_LOG_BYTES, MAX_STEPS
     from rehabgp.control import COMPENSATIONS
+    from rehabgp.core.preflight import LOG_COLUMNS, MAX_LOG_BYTES, MAX_STEPS
     from rehabgp.sim.plants import METHODS
 
     parser = _Parser(

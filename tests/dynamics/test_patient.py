@@ -117,8 +117,8 @@ def test_reflex_delay_shifts_the_response_by_the_delay():
     dyn_d = PatientDynamics(spasticity=StretchReflex(delay=delay), **base)
     # replay the same state history through the delayed kernel: its reflex at t equals the
     # undelayed reflex at t - delay (to one control tick)
+    from rehabgp.core.components import LoopContext
     from rehabgp.dynamics import patient_kernels as PK
-    from rehabgp.sim.components import LoopContext
 
     ctx = LoopContext(P, P, 1e-4, 1e-4, 0.0, np.concatenate([res0.q[0], res0.qd[0]]))
     p, s = dyn_d.params(ctx), dyn_d.initial_state(ctx)
@@ -176,8 +176,8 @@ def _fatigue_run(F, R, T, hold, dt=1e-3):
     target = np.where(t < hold, 0.6, 0.0)
     vol = VoluntaryEffort.from_activations(t, np.zeros_like(t), target, gains=(0.0, 40.0))
     dyn = PatientDynamics(voluntary=vol, fatigue=Fatigue(F=F, R=R))
+    from rehabgp.core.components import LoopContext
     from rehabgp.dynamics import patient_kernels as PK
-    from rehabgp.sim.components import LoopContext
 
     ctx = LoopContext(P, P, dt, dt, 0.0, np.zeros(4))
     p, s = dyn.params(ctx), dyn.initial_state(ctx)

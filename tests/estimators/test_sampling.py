@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 import rehabgp as rg
+from rehabgp.core import layout as L
 from rehabgp.estimators import integrate_and_dump, moving_average
 from rehabgp.estimators.diagnostics import nominal_drift
 from rehabgp.robot import kernels as K
-from rehabgp.sim import layout as L
 
 FL = rg.FeedbackLinearization
 

@@ -21,8 +21,8 @@ from hypothesis import strategies as st
 from numba import njit
 
 from rehabgp import KneeRobot, RobotParams
+from rehabgp.core.integrators import INTEGRATORS, make_integrator
 from rehabgp.robot import kernels as K
-from rehabgp.sim.integrators import INTEGRATORS, make_integrator
 
 EPS = np.finfo(float).eps
 

@@ -11,6 +11,7 @@ import pytest
 from numba import njit
 
 import rehabgp as rg
+from rehabgp.core.components import Compensation
 from rehabgp.dynamics import patient
 from rehabgp.safety import (
     FLAG_ROM,
@@ -21,7 +22,6 @@ from rehabgp.safety import (
     safety_events,
     safety_summary,
 )
-from rehabgp.sim.components import Compensation
 
 P = rg.RobotParams.default()
 #: leaves the range of motion of both joints, with an underdamped (overshooting) controller

@@ -18,10 +18,10 @@ import pytest
 from numba import njit
 
 import rehabgp as rg
+from rehabgp.core.components import Controller, Estimator
+from rehabgp.core.compose import _kernel_identity, compose_loop
 from rehabgp.dynamics import PythonDynamicsWarning, UserDynamics
 from rehabgp.robot import kernels as K
-from rehabgp.sim.components import Controller, Estimator
-from rehabgp.sim.compose import _kernel_identity, compose_loop
 
 P = rg.RobotParams.default()
 FL = rg.FeedbackLinearization
@@ -290,7 +290,7 @@ def test_a_toml_config_naming_an_njit_function_runs_compiled(tmp_path):
 def test_a_second_process_loads_the_composed_loop_from_the_disk_cache(tmp_path):
     code = textwrap.dedent("""
         import rehabgp as rg
-        from rehabgp.sim import compose
+        from rehabgp.core import compose
         r = rg.simulate(0.01, 1e-4, dynamics="friction",
                         controller=rg.FeedbackLinearization(k1=31.0),
                         estimator=rg.FiniteTimeEstimator(variant="compensated"),

@@ -14,7 +14,8 @@ import numpy as np
 import pytest
 
 import rehabgp as rg
-from rehabgp.sim.faults import ALARMS, FAULT_KINDS, Fault, FaultMonitor, Faults, NoFaults
+from rehabgp.core.monitor import ALARMS, FaultMonitor
+from rehabgp.faults import FAULT_KINDS, Fault, Faults, NoFaults
 
 DTC = 1e-3
 KW = dict(T=0.5, dt=DTC, control_dt=DTC, dynamics="eq35", q0=(0.05, -0.05))

@@ -16,9 +16,9 @@ from numba import njit
 import rehabgp as rg
 from rehabgp.cli import main
 from rehabgp.control.compensation import OracleCompensation
-from rehabgp.sim import compose, loop_cache
-from rehabgp.sim.components import Compensation
-from rehabgp.sim.compose import _kernel_identity
+from rehabgp.core import compose, loop_cache
+from rehabgp.core.components import Compensation
+from rehabgp.core.compose import _kernel_identity
 
 KEY = "0123456789abcdef0123"
 
@@ -265,11 +265,11 @@ def test_the_key_is_the_same_in_every_process():
     """No set order, address or other per-process detail may enter it (a new key recompiles)."""
     code = textwrap.dedent("""
         import rehabgp as rg
-        from rehabgp.sim import compose
-        from rehabgp.sim.loop import KERNEL_SLOTS
-        from rehabgp.sim.faults import NoFaults
-        from rehabgp.sim.integrators import make_integrator
-        from rehabgp.sim.supervisors import TorqueLimit
+        from rehabgp.core import compose
+        from rehabgp.core.loop import KERNEL_SLOTS
+        from rehabgp.faults import NoFaults
+        from rehabgp.core.integrators import make_integrator
+        from rehabgp.safety.limits import TorqueLimit
         p = rg.RobotParams.default()
         comps = {"dynamics": rg.dynamics.SCENARIOS["friction"](p),
                  "estimator": rg.FiniteTimeEstimator(),

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import rehabgp as rg
-from rehabgp.sim import layout as L
+from rehabgp.core import layout as L
 from rehabgp.sim.runner import CHUNK_MIN_TICKS
 
 FL = rg.FeedbackLinearization

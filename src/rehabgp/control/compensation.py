@@ -1,6 +1,6 @@
 """Compensation sources: where the controller's estimate of h comes from.
 
-Each is a :class:`~rehabgp.sim.components.Compensation` component whose ``value`` kernel fills
+Each is a :class:`~rehabgp.core.components.Compensation` component whose ``value`` kernel fills
 ``out = [c1, c2, std1, std2]`` at every control tick: nothing, the estimator's raw output, the
 learned GP's mean at the measured state (through its allocation-free compiled predictor), the
 GP's mean guarded by its confidence and the identified envelope (``gp_confident``, which
@@ -26,8 +26,8 @@ import numpy as np
 from numba import njit
 
 from rehabgp._validation import as_array, check_choice, check_int, check_real, describe
+from rehabgp.core.components import Compensation
 from rehabgp.gp.point import PointModel, point_mean, point_mean_std, point_workspace
-from rehabgp.sim.components import Compensation
 
 __all__ = [
     "BACKOFF_LEVEL",

@@ -16,9 +16,9 @@ from rehabgp.control.compensation import (
     NoCompensation,
     make_compensation,
 )
+from rehabgp.core.components import Controller
 from rehabgp.robot import kernels as K
 from rehabgp.signals import MultiSine, SampledReference, paper_reference
-from rehabgp.sim.components import Controller
 
 __all__ = ["GP_FEATURES", "FeedbackLinearization", "ZeroTorque"]
 

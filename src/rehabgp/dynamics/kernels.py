@@ -1,6 +1,6 @@
 """Compiled kernels of the built-in unknown-dynamics scenarios (SPEC section 2).
 
-Each is a dynamics ``h`` kernel of :class:`rehabgp.sim.components.Dynamics`,
+Each is a dynamics ``h`` kernel of :class:`rehabgp.core.components.Dynamics`,
 ``h(t, x, p, s) -> (h1, h2)``, with ``p = [mv_true (MV_SIZE entries), coefficients...]``: the
 packed parameters of the *true* plant (:meth:`RobotParams.packed`) followed by the scenario's own
 coefficients, which start at :data:`MV_SIZE`.

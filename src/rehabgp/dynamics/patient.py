@@ -35,10 +35,10 @@ from dataclasses import dataclass, field, fields
 import numpy as np
 
 from rehabgp._validation import as_array, check_real, describe
+from rehabgp.core.components import Dynamics, LoopContext
 from rehabgp.dynamics import patient_kernels as PK
 from rehabgp.robot.params import RobotParams
 from rehabgp.signals import MultiSine
-from rehabgp.sim.components import Dynamics, LoopContext
 
 __all__ = [
     "RIENER_HIP",

@@ -1,7 +1,7 @@
 """Named unknown-dynamics scenarios h(t, q, qd) (SPEC section 2) and user dynamics.
 
 A scenario is the acceleration-level term ``h`` in ``qdd = M^-1 (tau - C qd - Q) + h`` that the
-nominal model does not contain. Every compiled h is a :class:`~rehabgp.sim.components.Dynamics`
+nominal model does not contain. Every compiled h is a :class:`~rehabgp.core.components.Dynamics`
 component: the built-in scenarios are :class:`Scenario` objects bound to the *true* plant's
 parameters, and a user's ``numba.njit`` function ``h(t, q, qd) -> (2,)`` becomes a
 :class:`UserDynamics`; both run in the compiled loop. A plain Python callable works too, through
@@ -23,11 +23,11 @@ from numba import njit
 
 from rehabgp._errors import UserCodeError, exit_description, exits_raise
 from rehabgp._validation import as_array, check_real, describe
+from rehabgp.core.components import Dynamics, is_kernel, no_update_dynamics
 from rehabgp.dynamics import kernels as HK
 from rehabgp.dynamics.patient import patient
 from rehabgp.robot.params import RobotParams
 from rehabgp.signals import MultiSine
-from rehabgp.sim.components import Dynamics, is_kernel, no_update_dynamics
 
 __all__ = [
     "SCENARIOS",
@@ -387,7 +387,7 @@ def make_scenario(spec, params: RobotParams, base_dir=None, **options):
     spec : str, Dynamics or callable
         A registry name (see ``SCENARIOS``), a ``"module:function"`` reference, a
         :class:`Scenario` (rebound to ``params``), any other
-        :class:`~rehabgp.sim.components.Dynamics` component, or a callable
+        :class:`~rehabgp.core.components.Dynamics` component, or a callable
         ``h(t, q, qd) -> (2,)``: a ``numba.njit`` one becomes a :class:`UserDynamics` (compiled
         loop), a plain Python one is returned as it is (Python loop, with a one-time warning).
     params : RobotParams

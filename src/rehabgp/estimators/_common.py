@@ -25,9 +25,9 @@ import numpy as np
 from numba import njit
 
 from rehabgp._validation import check_real
+from rehabgp.core.components import Estimator
 from rehabgp.estimators.diagnostics import require_estimator
 from rehabgp.robot import kernels as K
-from rehabgp.sim.components import Estimator
 
 __all__ = [
     "SETTLE_TOL",

@@ -19,9 +19,9 @@ import numpy as np
 from numba import njit
 
 from rehabgp._validation import check_real
+from rehabgp.core.components import Estimator
 from rehabgp.estimators.sampling import moving_average
 from rehabgp.robot import kernels as K
-from rehabgp.sim.components import Estimator
 
 __all__ = [
     "LOCAL_MEAN_WINDOW",

@@ -1,6 +1,6 @@
 """Finite-time estimator of the unknown dynamics (paper eqs. 18-27, SPEC section 3).
 
-The estimator is a :class:`~rehabgp.sim.components.Estimator` component: its compiled kernels
+The estimator is a :class:`~rehabgp.core.components.Estimator` component: its compiled kernels
 run in the simulation loop; its theory (the Lyapunov constants, the Lemma-1 bound, the discrete
 chatter band) is here, and the checks of a run built on it are in
 :mod:`rehabgp.estimators.diagnostics`.
@@ -14,12 +14,12 @@ import numpy as np
 from numba import njit
 
 from rehabgp._deprecation import moved_names, renamed_keywords, warn_deprecated
-from rehabgp._preflight import check_estimator_step
 from rehabgp._validation import as_array, check_choice, check_int, check_real
+from rehabgp.core.components import Estimator
+from rehabgp.core.preflight import check_estimator_step
+from rehabgp.core.sensor import JointLimits
 from rehabgp.estimators import diagnostics as D
 from rehabgp.robot import kernels as K
-from rehabgp.sim.components import Estimator
-from rehabgp.sim.sensor import JointLimits
 
 __all__ = ["FiniteTimeEstimator"]
 
@@ -194,7 +194,7 @@ class FiniteTimeEstimator(Estimator):
         return np.array([xi[0], xi[1], 0.0, 0.0])
 
     def check_rate(self, control_dt: float) -> None:
-        """The explicit-Euler conditions of :func:`rehabgp._preflight.check_estimator_step`:
+        """The explicit-Euler conditions of :func:`rehabgp.core.preflight.check_estimator_step`:
         ``kd dt < 2`` (warned from 1) and a switching step ``nu dt`` below a tenth of the
         default joint-rate envelope."""
         check_estimator_step(self.kd, self.nu, control_dt,

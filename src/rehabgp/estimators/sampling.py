@@ -16,7 +16,7 @@ import numpy as np
 
 from rehabgp._deprecation import deprecated_alias
 from rehabgp._validation import as_array, check_choice, check_real
-from rehabgp.sim.layout import (
+from rehabgp.core.layout import (
     SAMPLE_COLUMNS,
     SAMPLE_H,
     SAMPLE_HHAT,

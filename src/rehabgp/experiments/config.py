@@ -16,7 +16,6 @@ from pathlib import Path
 from rehabgp._defaults import argument_default
 from rehabgp._deprecation import warn_deprecated
 from rehabgp._io import require_file
-from rehabgp._preflight import MAX_LOG_BYTES, MAX_STEPS
 from rehabgp.control import (
     COMPENSATIONS,
     GP_COMPENSATIONS,
@@ -24,6 +23,7 @@ from rehabgp.control import (
     FeedbackLinearization,
     OnlineGPCompensation,
 )
+from rehabgp.core.preflight import MAX_LOG_BYTES, MAX_STEPS
 from rehabgp.estimators import ESTIMATOR_TYPES
 from rehabgp.estimators.eso import MEASUREMENTS
 from rehabgp.estimators.fte import VARIANTS, FiniteTimeEstimator

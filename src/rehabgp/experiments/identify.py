@@ -18,10 +18,10 @@ from pathlib import Path
 
 import numpy as np
 
-from rehabgp import __version__
 from rehabgp._io import save_container
 from rehabgp._outputs import check_output, output_transaction
-from rehabgp._preflight import check_budget
+from rehabgp._version import __version__
+from rehabgp.core.preflight import check_budget
 from rehabgp.estimators import IntegrateAndDump
 from rehabgp.experiments.config import ConfigError, read_toml, validate_config
 from rehabgp.experiments.figures import identification_figures

@@ -24,6 +24,7 @@ from rehabgp.control import (
     make_compensation,
 )
 from rehabgp.control.compensation import BACKOFF_LEVEL, noise_std
+from rehabgp.core.components import Estimator
 from rehabgp.dynamics import PatientDynamics
 from rehabgp.emg import EMGReference
 from rehabgp.estimators import IdentificationSamples, IntegrateAndDump
@@ -33,7 +34,6 @@ from rehabgp.gp import ConformalScale, UniversalKriging
 from rehabgp.robot import RobotParams
 from rehabgp.signals import MultiSine, SampledReference
 from rehabgp.sim import Sensor, SimulationDiverged, SimulationResult, simulate
-from rehabgp.sim.components import Estimator
 
 __all__ = [
     "ControlOutcome",

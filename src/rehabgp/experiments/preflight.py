@@ -20,9 +20,10 @@ import numpy as np
 
 from rehabgp._defaults import argument_default
 from rehabgp._errors import UserCodeError, exit_description, exits_raise
-from rehabgp._preflight import check_budget, check_estimator_step, ticks
 from rehabgp._validation import as_array, check_int, keyed_message
 from rehabgp.control import ConfidentGPCompensation, FeedbackLinearization, OnlineGPCompensation
+from rehabgp.core.components import is_kernel
+from rehabgp.core.preflight import check_budget, check_estimator_step, ticks
 from rehabgp.dynamics import make_scenario, resolve_reference
 from rehabgp.estimators import ESTIMATOR_TYPES, FiniteTimeEstimator, IntegrateAndDump, KalmanFilter
 from rehabgp.experiments.config import _PARAM_KEYS, ConfigError
@@ -32,7 +33,6 @@ from rehabgp.robot import RobotParams
 from rehabgp.safety import SafetySupervisor
 from rehabgp.signals import MultiSine, design_excitation, paper_reference
 from rehabgp.sim import JointLimits, Sensor
-from rehabgp.sim.components import is_kernel
 
 __all__ = ["check_experiment", "guard_user_function"]
 

@@ -13,12 +13,12 @@ from pathlib import Path
 
 import numpy as np
 
-from rehabgp import __version__
 from rehabgp._errors import OutputError
 from rehabgp._io import atomic_write, save_container
 from rehabgp._outputs import check_output, output_transaction
 from rehabgp._parallel import process_map
 from rehabgp._validation import check_int
+from rehabgp._version import __version__
 from rehabgp.control import GP_COMPENSATIONS
 from rehabgp.control.compensator import INFO_KEY, compensator_info
 from rehabgp.experiments.config import load_config

@@ -35,10 +35,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from rehabgp.core.sensor import JointLimits
 from rehabgp.recordings.differentiate import SavitzkyGolay, angle_noise
 from rehabgp.recordings.readers import Table
 from rehabgp.recordings.spec import ANGLE_UNITS, TIME_UNITS, RecordingError, RecordingSpec
-from rehabgp.sim.sensor import JointLimits
 
 __all__ = ["GRID_TOLERANCE", "MAX_GAP_PERIODS", "Issue", "PreparedRecording", "Segment",
            "prepare"]

@@ -15,14 +15,14 @@ import time
 
 import numpy as np
 
-from rehabgp import __version__
+from rehabgp._version import __version__
+from rehabgp.core import layout as L
+from rehabgp.core.components import Estimator, LoopContext
+from rehabgp.core.compose import compose_loop
 from rehabgp.estimators.sampling import IntegrateAndDump, integrate_and_dump
 from rehabgp.recordings import replay_template
 from rehabgp.recordings.clean import Segment
 from rehabgp.robot.params import RobotParams
-from rehabgp.sim import layout as L
-from rehabgp.sim.components import Estimator, LoopContext
-from rehabgp.sim.compose import compose_loop
 from rehabgp.sim.result import SimulationResult
 
 __all__ = ["estimate", "segment_result"]

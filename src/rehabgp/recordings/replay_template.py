@@ -1,6 +1,6 @@
 """Template of the offline estimator driver: an estimator's own kernels on recorded data.
 
-Like :mod:`rehabgp.sim.loop`, this module is a template: :func:`rehabgp.sim.compose.compose_loop`
+Like :mod:`rehabgp.core.loop`, this module is a template: :func:`rehabgp.core.compose.compose_loop`
 (called with ``template=`` this module) copies its source into a generated module per
 estimator, binds the estimator's compiled ``output`` and ``update`` kernels to the names below,
 and numba compiles and caches it. So the equations run offline are the very kernels of the
@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-# --- component kernels: bound per estimator by rehabgp.sim.compose ------------------------
+# --- component kernels: bound per estimator by rehabgp.core.compose ------------------------
 est_output = None  # output(t, y, mv, p, s, out)
 est_update = None  # update(t, y, tau, mv, p, s, out, dtc)
 

@@ -5,7 +5,7 @@ These are the single implementation of the robot's equations: the numpy-facing
 them. They take the packed model vector ``mv = [theta_1..theta_5, g, l1, l2]`` of
 :meth:`RobotParams.packed` (or any longer array that starts with it) and scalar joint values, and
 return tuples of floats, which numba keeps in registers. The unknown-dynamics scenarios live in
-:mod:`rehabgp.dynamics.kernels` and the integrators in :mod:`rehabgp.sim.integrators`.
+:mod:`rehabgp.dynamics.kernels` and the integrators in :mod:`rehabgp.core.integrators`.
 
 Writing the equations in terms of the base parameters theta (eq. 2) makes the regressor identity
 ``M qdd + C qd + Q = G theta`` hold by construction of the same five numbers.

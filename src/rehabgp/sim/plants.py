@@ -10,9 +10,9 @@ import numpy as np
 
 from rehabgp._deprecation import deprecated_alias
 from rehabgp._validation import check_choice
+from rehabgp.core.integrators import INTEGRATORS
 from rehabgp.robot import kernels as K
 from rehabgp.robot.params import RobotParams
-from rehabgp.sim.integrators import INTEGRATORS
 
 __all__ = ["AnalyticPlant", "Plant"]
 

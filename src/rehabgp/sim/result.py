@@ -8,11 +8,15 @@ from typing import NamedTuple
 
 import numpy as np
 
+import rehabgp.estimators  # noqa: F401  (the built-in estimators register themselves)
 from rehabgp._io import atomic_write, load_container, save_container
-from rehabgp.sim import layout as L
-from rehabgp.sim.faults import ALARMS, CHANNELS, FAULT_KINDS
+from rehabgp._validation import describe
+from rehabgp.core import layout as L
+from rehabgp.core.components import Estimator
+from rehabgp.core.monitor import ALARMS, CHANNELS
+from rehabgp.faults import FAULT_KINDS
 
-__all__ = ["Event", "SimulationDiverged", "SimulationResult"]
+__all__ = ["Event", "SimulationDiverged", "SimulationResult", "estimator_from_dict"]
 
 FORMAT = "rehabgp.simulation"
 #: version 2 added the "fault" and "alarm" log columns (a version-1 log reads them as zero);
@@ -229,8 +233,6 @@ class SimulationResult:
         data = self.metadata.get("estimator")
         if not data:
             return None
-        from rehabgp.sim.components import estimator_from_dict
-
         return estimator_from_dict(data)
 
     @property
@@ -375,3 +377,19 @@ class SimulationDiverged(RuntimeError):
     def __reduce__(self):  # picklable with its attributes (it crosses worker processes)
         return type(self), (str(self), self.time, self.state, self.result, self.phase,
                             self.partial_metrics)
+
+
+def estimator_from_dict(data: dict) -> Estimator:
+    """Rebuild an estimator from its :meth:`~rehabgp.core.components.Component.to_dict` (result
+    metadata), looked up by class name in :attr:`Estimator.registry`.
+
+    Every subclass registers itself when its module is imported; this module imports
+    :mod:`rehabgp.estimators`, so the built-ins are always known.
+    """
+    if not isinstance(data, dict):
+        raise TypeError(f"estimator data must be a dict, got {describe(data)}")
+    name = data.get("type", "FiniteTimeEstimator")
+    cls = Estimator.registry.get(name)
+    if cls is None:
+        raise ValueError(f"unknown estimator type {name!r}; known: {sorted(Estimator.registry)}")
+    return cls.from_dict(data)

@@ -8,16 +8,12 @@ import warnings
 
 import numpy as np
 
-from rehabgp import __version__
-from rehabgp._preflight import MAX_LOG_BYTES, MAX_STEPS, check_budget, ticks
 from rehabgp._progress import Progress
 from rehabgp._validation import as_array, check_int, check_real, describe
+from rehabgp._version import __version__
 from rehabgp.control import ZeroTorque
-from rehabgp.dynamics.scenarios import make_scenario, zero
-from rehabgp.estimators.sampling import IntegrateAndDump
-from rehabgp.robot.params import RobotParams
-from rehabgp.sim import loop as L
-from rehabgp.sim.components import (
+from rehabgp.core import loop as L
+from rehabgp.core.components import (
     Controller,
     Dynamics,
     Estimator,
@@ -26,14 +22,19 @@ from rehabgp.sim.components import (
     NoEstimator,
     Supervisor,
 )
-from rehabgp.sim.compose import compose_loop
-from rehabgp.sim.faults import FaultMonitor, NoFaults
-from rehabgp.sim.integrators import make_integrator
+from rehabgp.core.compose import compose_loop
+from rehabgp.core.integrators import make_integrator
+from rehabgp.core.monitor import FaultMonitor
+from rehabgp.core.preflight import MAX_LOG_BYTES, MAX_STEPS, check_budget, ticks
+from rehabgp.core.sensor import JointLimits, Sensor
+from rehabgp.core.workspace import LoopModel, new_data
+from rehabgp.dynamics.scenarios import make_scenario, zero
+from rehabgp.estimators.sampling import IntegrateAndDump
+from rehabgp.faults import NoFaults
+from rehabgp.robot.params import RobotParams
+from rehabgp.safety.limits import TorqueLimit
 from rehabgp.sim.plants import AnalyticPlant, Plant
 from rehabgp.sim.result import SimulationDiverged, SimulationResult
-from rehabgp.sim.sensor import JointLimits, Sensor
-from rehabgp.sim.supervisors import TorqueLimit
-from rehabgp.sim.workspace import LoopModel, new_data
 
 __all__ = ["Simulation", "SimulationInterrupted", "simulate"]
 
@@ -120,7 +121,7 @@ def simulate(
 
     The controller and estimator run every ``control_dt`` on the measured state and hold their
     torque (zero-order hold) while the plant integrates ``control_dt / dt`` steps of ``dt``.
-    Every part of the loop is a component (:mod:`rehabgp.sim.components`) with compiled
+    Every part of the loop is a component (:mod:`rehabgp.core.components`) with compiled
     kernels; with the analytic plant and compiled dynamics (a built-in scenario, a
     :class:`~rehabgp.dynamics.UserDynamics` or any ``numba.njit`` ``h(t, q, qd)``) the whole loop
     runs compiled (``metadata["loop"] == "compiled"``); a plain Python ``h`` or a plant that
@@ -143,7 +144,7 @@ def simulate(
         robot's links).
     dynamics : str, Dynamics or callable
         Unknown dynamics h: a scenario name (``rehabgp.dynamics.SCENARIOS``), a
-        ``"module:function"`` reference, a :class:`~rehabgp.sim.components.Dynamics`
+        ``"module:function"`` reference, a :class:`~rehabgp.core.components.Dynamics`
         component, or a callable ``h(t, q, qd) -> (2,)`` in rad/s^2 (compiled when it is a
         ``numba.njit`` function, else through the Python loop with a one-time warning).
     dynamics_options : dict, optional
@@ -152,7 +153,7 @@ def simulate(
         Torque law (for example :class:`FeedbackLinearization`); zero torque when omitted.
     estimator : Estimator, optional
         Estimator of h run on the measured state (for example :class:`FiniteTimeEstimator`);
-        its :meth:`~rehabgp.sim.components.Estimator.diagnose` checks the run afterwards.
+        its :meth:`~rehabgp.core.components.Estimator.diagnose` checks the run afterwards.
     sensor : Sensor, optional
         Noise and quantisation of the measurement; perfect sensing when omitted.
     sampler : IntegrateAndDump, optional
@@ -163,17 +164,17 @@ def simulate(
         Symmetric actuator limit in N m (> 0); saturated ticks are logged. Shorthand for
         ``supervisor=TorqueLimit(torque_limit)``.
     supervisor : Supervisor, optional
-        Last stage before the actuator; :class:`~rehabgp.sim.supervisors.TorqueLimit` by
+        Last stage before the actuator; :class:`~rehabgp.safety.limits.TorqueLimit` by
         default.
     joint_limits : JointLimits, optional
         Safety envelope; the run stops with :class:`SimulationDiverged` outside it.
     faults : FaultInjector, optional
         Faults injected into the measurement, the estimator's and the compensation's outputs
-        and the applied torque (:class:`~rehabgp.sim.faults.Faults`); none by default. The
+        and the applied torque (:class:`~rehabgp.faults.Faults`); none by default. The
         specs are recorded in ``metadata["faults"]``, the injected and detected faults per tick
         in the ``fault`` and ``alarm`` log columns (see :meth:`SimulationResult.events`).
     monitor : FaultMonitor, optional
-        Thresholds of the loop's fault monitor (:class:`~rehabgp.sim.faults.FaultMonitor`,
+        Thresholds of the loop's fault monitor (:class:`~rehabgp.faults.FaultMonitor`,
         its defaults when omitted). Whatever the faults, the plant never receives a non-finite
         torque: the loop applies zero torque on that joint instead and raises an alarm.
     q0, qd0 : array_like, shape (2,)
@@ -181,7 +182,7 @@ def simulate(
     t0 : float
         Initial time in s.
     method : {"rk4", "euler"} or Integrator
-        Integration scheme of the analytic plant (:mod:`rehabgp.sim.integrators`).
+        Integration scheme of the analytic plant (:mod:`rehabgp.core.integrators`).
     log_every : int
         Record every ``log_every``-th control tick (>= 1) to bound memory on long runs.
     seed : int
@@ -190,7 +191,7 @@ def simulate(
         Show a progress bar on stderr when the run takes more than a second.
     max_steps, max_log_bytes : float
         Caps on the integration steps (``T / dt``) and on the memory of the log
-        (:data:`rehabgp._preflight.MAX_STEPS`, :data:`~rehabgp._preflight.MAX_LOG_BYTES`); a
+        (:data:`rehabgp.core.preflight.MAX_STEPS`, :data:`~rehabgp.core.preflight.MAX_LOG_BYTES`); a
         run above them is refused before anything is allocated.
 
     Returns
@@ -440,7 +441,7 @@ class Simulation:
 
         It must supply the same kernels as the one it replaces (so the compiled loop stays the
         same); its parameters may differ in values and array sizes. Its state is reset to its
-        :meth:`~rehabgp.sim.components.Component.initial_state` unless ``keep_state``.
+        :meth:`~rehabgp.core.components.Component.initial_state` unless ``keep_state``.
         """
         old = self._components.get(kind)
         if old is None or kind == "integrator":
@@ -552,7 +553,7 @@ class Simulation:
         """Advance to the end and return the result (what :func:`simulate` does).
 
         Raises :class:`SimulationDiverged` with the partial result if the state diverged; runs
-        the estimator's :meth:`~rehabgp.sim.components.Estimator.diagnose` on a finished run
+        the estimator's :meth:`~rehabgp.core.components.Estimator.diagnose` on a finished run
         into which no fault was injected (its theory's checks assume the fault-free loop).
         """
         bar = Progress(total=self.n_ticks * self.control_dt, enabled=progress, label="simulate")

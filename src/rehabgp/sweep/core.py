@@ -17,11 +17,11 @@ from pathlib import Path
 
 import numpy as np
 
-from rehabgp import __version__
 from rehabgp._errors import EnvironmentFailure, Interrupted
 from rehabgp._io import atomic_write
 from rehabgp._outputs import _Lock, _write_manifest, check_output, read_manifest
 from rehabgp._parallel import process_map
+from rehabgp._version import __version__
 from rehabgp.estimators import ESTIMATOR_TYPES
 from rehabgp.estimators._common import observed_convergence_time
 from rehabgp.experiments.config import ConfigError, load_config, read_toml, validate_config

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from numba import njit
 
-from rehabgp.sim.components import Integrator
+from rehabgp.core.components import Integrator
 
 __all__ = ["INTEGRATORS", "RK4", "Euler", "make_integrator"]
 

@@ -1,7 +1,7 @@
 """Safety supervisor for a patient on the robot: range of motion, speed, torque, soft stops.
 
 :class:`SafetySupervisor` is the loop's last stage (a
-:class:`~rehabgp.sim.components.Supervisor`); at each control tick, on the measured state:
+:class:`~rehabgp.core.components.Supervisor`); at each control tick, on the measured state:
 
 1. **Soft stop** (latched): triggered when the estimator's or the compensation's output or the
    command is non-finite, when the compensation's std (``c[2:4]``, where the source has one)
@@ -49,10 +49,10 @@ import numpy as np
 from numba import njit
 
 from rehabgp._validation import as_array, check_choice, check_real, describe
+from rehabgp.core.components import Supervisor
 from rehabgp.robot import kernels as K
 from rehabgp.robot.params import PACKED_SIZE
-from rehabgp.sim.components import Supervisor
-from rehabgp.sim.supervisors import FLAG_SATURATED
+from rehabgp.safety.limits import FLAG_SATURATED
 
 __all__ = [
     "FLAGS",

@@ -41,7 +41,7 @@ L_H = _at(LOG_COLUMNS, "h1")
 L_HHAT = _at(LOG_COLUMNS, "h_hat1")
 L_AUX = _at(LOG_COLUMNS, "psi1")
 L_FLAG = _at(LOG_COLUMNS, "flag")  # supervisor intervention code, 0 = none
-# bit masks (rehabgp.sim.faults) of the faults injected and the alarms raised, OR-ed over the
+# bit masks (rehabgp.faults) of the faults injected and the alarms raised, OR-ed over the
 # ticks since the previous logged row
 L_FAULT = _at(LOG_COLUMNS, "fault")
 L_ALARM = _at(LOG_COLUMNS, "alarm")

@@ -1,6 +1,6 @@
 """The on-disk cache of the composed loops: where it is, how big it may grow, what is in it.
 
-An *entry* is one generated loop module ``loop_<key>.py`` (:mod:`rehabgp.sim.compose`) with
+An *entry* is one generated loop module ``loop_<key>.py`` (:mod:`rehabgp.core.compose`) with
 the machine code numba cached for it (``loop_<key>.*.nbi`` / ``*.nbc``, in the folder's
 ``__pycache__`` or, when ``NUMBA_CACHE_DIR`` is set, in numba's folder for it). Only files of
 these names are ever deleted; anything else placed in the folder is left alone.
@@ -12,7 +12,7 @@ time, which :func:`touch` sets explicitly whenever a process loads the entry (th
 time stays: numba's index is stamped with it). An entry used in the last
 :data:`GRACE_SECONDS` is never pruned, so another process that is loading it is not disturbed;
 should a file disappear under a process anyway, numba treats missing cache files as a cache miss
-and :func:`rehabgp.sim.compose.compose_loop` writes a missing module again.
+and :func:`rehabgp.core.compose.compose_loop` writes a missing module again.
 """
 
 from __future__ import annotations

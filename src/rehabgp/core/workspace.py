@@ -13,7 +13,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from rehabgp.sim.layout import COUNTERS, LOG_SIZE, SAMPLE_SIZE
+from rehabgp.core.layout import COUNTERS, LOG_SIZE, SAMPLE_SIZE
 
 __all__ = ["LoopData", "LoopModel", "new_data"]
 

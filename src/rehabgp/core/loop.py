@@ -11,7 +11,7 @@ together with the analytic plant's integrator without returning to Python; the P
 thing.
 
 This module is a template. The names bound to ``None`` below are the component kernels
-(:mod:`rehabgp.sim.components`); :func:`rehabgp.sim.compose.compose_loop` copies this source
+(:mod:`rehabgp.core.components`); :func:`rehabgp.core.compose.compose_loop` copies this source
 into a generated module for each combination of kernels, binds them there, and numba compiles
 and caches that module on disk, so every combination (a user's included) is specialised and
 inlined like a built-in, and a second process loads it from the cache.
@@ -21,7 +21,7 @@ reads the workspace fields once instead of taking a reference count on every fie
 call, which more than doubles the throughput; the Python driver calls cached ``py_*`` entry
 points that inline the same functions.
 
-Faults (:mod:`rehabgp.sim.faults`) enter at four slots of the tick: the measurement after
+Faults (:mod:`rehabgp.faults`) enter at four slots of the tick: the measurement after
 the sensor model, the estimator's and the compensation's outputs, and the torque after the
 supervisor. Whatever they do, the guard (:func:`_guard`) never lets a non-finite torque reach
 the plant: it applies zero torque on that joint instead. Zero rather than the last finite
@@ -30,10 +30,10 @@ itself be stale or faulty, and it does not prolong a command whose inputs have f
 non-finite command typically persists as long as its cause (a dropped-out sensor, a NaN
 estimator), and holding a torque open-loop for that long is the more dangerous choice. The
 monitor (:func:`_monitor`) flags implausible signals; its thresholds are those of a
-:class:`~rehabgp.sim.faults.FaultMonitor` in the model.
+:class:`~rehabgp.faults.FaultMonitor` in the model.
 
-Data follows Pinocchio's split: ``m`` is the constant :class:`~rehabgp.sim.workspace.LoopModel`
-of the run and ``d`` the mutable :class:`~rehabgp.sim.workspace.LoopData` workspace.
+Data follows Pinocchio's split: ``m`` is the constant :class:`~rehabgp.core.workspace.LoopModel`
+of the run and ``d`` the mutable :class:`~rehabgp.core.workspace.LoopData` workspace.
 """
 
 from __future__ import annotations
@@ -43,21 +43,7 @@ import math
 import numpy as np
 from numba import njit
 
-from rehabgp.robot import kernels as K
-from rehabgp.sim.faults import (
-    A_COMP_HUGE,
-    A_COMP_NONFINITE,
-    A_EST_HUGE,
-    A_EST_NONFINITE,
-    A_TAU_LATE,
-    A_TAU_MISMATCH,
-    A_TAU_NONFINITE,
-    A_Y_FROZEN,
-    A_Y_JUMP,
-    A_Y_NONFINITE,
-    fault_bit,
-)
-from rehabgp.sim.layout import (
+from rehabgp.core.layout import (
     L_ALARM,
     L_AUX,
     L_FAULT,
@@ -74,8 +60,22 @@ from rehabgp.sim.layout import (
     SAMPLE_SIZE,
     SAMPLE_SOURCE,
 )
+from rehabgp.core.monitor import (
+    A_COMP_HUGE,
+    A_COMP_NONFINITE,
+    A_EST_HUGE,
+    A_EST_NONFINITE,
+    A_TAU_LATE,
+    A_TAU_MISMATCH,
+    A_TAU_NONFINITE,
+    A_Y_FROZEN,
+    A_Y_JUMP,
+    A_Y_NONFINITE,
+    fault_bit,
+)
+from rehabgp.robot import kernels as K
 
-# --- component kernels: bound per combination by rehabgp.sim.compose -----------------------
+# --- component kernels: bound per combination by rehabgp.core.compose -----------------------
 dyn_h = None  # h(t, x, p, s) -> (h1, h2)
 dyn_update = None  # update(t, x, p, s, dtc)
 est_output = None  # output(t, y, mv, p, s, out)

@@ -11,7 +11,7 @@ import math
 import warnings
 
 from rehabgp._validation import check_real
-from rehabgp.sim.layout import LOG_SIZE
+from rehabgp.core.layout import LOG_SIZE
 
 __all__ = ["MAX_LOG_BYTES", "MAX_STEPS", "check_budget", "check_estimator_step", "ticks"]
 

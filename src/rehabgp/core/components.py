@@ -37,11 +37,11 @@ An integrator's ``step`` advances the state by ``dt`` calling ``f(t, q1, q2, qd1
 tau2, a)`` (the state derivative, a 4-tuple) with the opaque argument ``a`` it was given.
 A fault injector's kernels get the tick index ``k`` (int) and change the signal they are given
 in place (``y``, ``est``, ``c``) or return the torque the plant receives; ``code`` is the int
-bit mask of the faults they injected (:func:`rehabgp.sim.faults.fault_bit`) and ``age`` the
+bit mask of the faults they injected (:func:`rehabgp.faults.fault_bit`) and ``age`` the
 number of ticks by which the applied torque is late (0 when on time).
 
-The loop (:mod:`rehabgp.sim.loop`) is specialised for each combination of kernels and cached on
-disk (:mod:`rehabgp.sim.compose`), so a user's component runs exactly as fast as a built-in:
+The loop (:mod:`rehabgp.core.loop`) is specialised for each combination of kernels and cached on
+disk (:mod:`rehabgp.core.compose`), so a user's component runs exactly as fast as a built-in:
 write the kernels with ``@numba.njit``, subclass the kind and return them from
 :meth:`Component.kernels`. The kernel *identity* (its code, closure values and everything it
 reaches, module attributes included) is part of the cache key, so editing a kernel or a helper
@@ -72,7 +72,6 @@ __all__ = [
     "LoopContext",
     "NoEstimator",
     "Supervisor",
-    "estimator_from_dict",
     "is_kernel",
 ]
 
@@ -278,25 +277,12 @@ class FaultInjector(Component):
     compensation's ``out`` (4) before the controller reads it; ``torque(t, k, tau1, tau2, p,
     s) -> (tau1, tau2, code, age)`` maps the supervisor's output to the torque the actuator
     applies, ``age`` being how many ticks late it is. The loop then never lets a non-finite
-    torque through (see :mod:`rehabgp.sim.loop`). :class:`rehabgp.sim.faults.NoFaults` (the
-    default) changes nothing; :class:`rehabgp.sim.faults.Faults` injects a list of specs.
+    torque through (see :mod:`rehabgp.core.loop`). :class:`rehabgp.faults.NoFaults` (the
+    default) changes nothing; :class:`rehabgp.faults.Faults` injects a list of specs.
     """
 
     kind = "faults"
     KERNELS = ("measure", "estimate", "compensation", "torque")
-
-
-def estimator_from_dict(data: dict) -> Estimator:
-    """Rebuild an estimator from its :meth:`~Component.to_dict` (result metadata)."""
-    if not isinstance(data, dict):
-        raise TypeError(f"estimator data must be a dict, got {describe(data)}")
-    name = data.get("type", "FiniteTimeEstimator")
-    if name not in Estimator.registry:
-        import rehabgp.estimators  # noqa: F401  (registers the built-ins)
-    cls = Estimator.registry.get(name)
-    if cls is None:
-        raise ValueError(f"unknown estimator type {name!r}; known: {sorted(Estimator.registry)}")
-    return cls.from_dict(data)
 
 
 # --- kernels shared by the built-ins ------------------------------------------------------

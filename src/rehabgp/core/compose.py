@@ -2,7 +2,7 @@
 
 numba caches a function by its source file and signature, not by the functions it calls, and a
 dispatcher passed as an argument is typed by its identity, which changes in every process. So
-for each combination the source of :mod:`rehabgp.sim.loop` is written once to a module file
+for each combination the source of :mod:`rehabgp.core.loop` is written once to a module file
 named by a hash of the kernels' identities, the kernels are bound there as globals, and numba
 compiles and caches that module like any other (``cache=True``): a second process with the same
 combination loads machine code instead of compiling.
@@ -16,8 +16,8 @@ module, a comment, a new release that left the kernels alone) does not. Library 
 standard library, numpy, numba) count by name; the versions of Python, numpy and numba are part
 of every key.
 
-The cache lives in :func:`rehabgp.sim.loop_cache.cache_dir` and prunes itself
-(:mod:`rehabgp.sim.loop_cache`).
+The cache lives in :func:`rehabgp.core.loop_cache.cache_dir` and prunes itself
+(:mod:`rehabgp.core.loop_cache`).
 """
 
 from __future__ import annotations
@@ -35,9 +35,9 @@ from types import CodeType, FunctionType, ModuleType
 import numba
 import numpy as np
 
-from rehabgp.sim import loop as loop_template
-from rehabgp.sim.components import Component, is_kernel
-from rehabgp.sim.loop_cache import cache_dir, prune, touch
+from rehabgp.core import loop as loop_template
+from rehabgp.core.components import Component, is_kernel
+from rehabgp.core.loop_cache import cache_dir, prune, touch
 
 __all__ = ["cache_dir", "compose_loop"]
 
@@ -180,7 +180,7 @@ def compose_loop(components: dict[str, Component],
 
     The module has ``run_chunk`` and the Python driver's entry points ``py_tick_time``,
     ``py_control_tick``, ``py_finish_tick``, ``py_advance_dynamics`` and ``py_check_state`` (see
-    :mod:`rehabgp.sim.loop`). Another ``template`` (a module whose ``KERNEL_SLOTS`` maps
+    :mod:`rehabgp.core.loop`). Another ``template`` (a module whose ``KERNEL_SLOTS`` maps
     ``(kind, kernel)`` to the module-level names it calls, such as the offline estimator
     driver :mod:`rehabgp.recordings.replay_template`) is specialised and cached the same way.
     """

@@ -6,7 +6,7 @@ import numpy as np
 from numba import njit
 
 from rehabgp._validation import as_array
-from rehabgp.sim.components import Supervisor
+from rehabgp.core.components import Supervisor
 
 __all__ = ["FLAG_SATURATED", "TorqueLimit"]
 
