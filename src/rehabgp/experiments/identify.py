@@ -28,7 +28,6 @@ from rehabgp.experiments.figures import identification_figures
 from rehabgp.experiments.metrics import sample_metrics
 from rehabgp.experiments.pipeline import (
     IdentificationOutcome,
-    Setup,
     fit_and_predict,
     fit_summary,
     join_results,
@@ -38,6 +37,7 @@ from rehabgp.experiments.pipeline import (
 )
 from rehabgp.experiments.preflight import check_experiment
 from rehabgp.experiments.runner import write_identification, write_json
+from rehabgp.experiments.setup import Setup
 from rehabgp.recordings import (
     PreparedRecording,
     RecordingError,

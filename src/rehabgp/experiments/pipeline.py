@@ -24,16 +24,15 @@ from rehabgp.control import (
     make_compensation,
 )
 from rehabgp.control.compensation import BACKOFF_LEVEL, noise_std
-from rehabgp.core.components import Estimator
 from rehabgp.dynamics import PatientDynamics
-from rehabgp.emg import EMGReference
 from rehabgp.estimators import IdentificationSamples, IntegrateAndDump
 from rehabgp.experiments.clinical import clinical_metrics
 from rehabgp.experiments.metrics import identification_metrics, tracking_metrics, window_bias
+from rehabgp.experiments.preflight import check_experiment
+from rehabgp.experiments.setup import Setup
 from rehabgp.gp import ConformalScale, UniversalKriging
-from rehabgp.robot import RobotParams
-from rehabgp.signals import MultiSine, SampledReference
-from rehabgp.sim import Sensor, SimulationDiverged, SimulationResult, simulate
+from rehabgp.signals import MultiSine
+from rehabgp.sim import SimulationDiverged, SimulationResult, simulate
 
 __all__ = [
     "ControlOutcome",
@@ -53,26 +52,6 @@ __all__ = [
     "stack_samples",
 ]
 
-@dataclass
-class Setup:
-    """Objects built from a configuration (what ``simulate`` needs besides T and the controller)."""
-
-    params: RobotParams
-    true_params: RobotParams
-    plant: object
-    dynamics: object
-    estimator: Estimator
-    sensor: Sensor
-    reference: MultiSine | SampledReference
-    gp: object  #: the unfitted GP of [gp] (exact or sparse)
-    sim_kwargs: dict = field(default_factory=dict)
-    excitation: MultiSine | None = None  #: the identification reference
-    #: the control exercises by name ([control] exercises; the controller's reference alone)
-    exercises: dict = field(default_factory=dict)
-    #: the EMG front end's output when [reference] source = "emg"
-    emg: EMGReference | None = None
-
-
 def build_setup(cfg: dict) -> Setup:
     """Build the robot, plant, dynamics, estimator and sensor of a validated configuration.
 
@@ -80,8 +59,6 @@ def build_setup(cfg: dict) -> Setup:
     schema but not the constructors or the checks across keys raises :class:`ConfigError`
     naming the file and the key.
     """
-    from rehabgp.experiments.preflight import check_experiment
-
     return check_experiment(cfg)
 
 

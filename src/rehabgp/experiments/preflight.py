@@ -27,6 +27,7 @@ from rehabgp.core.preflight import check_budget, check_estimator_step, ticks
 from rehabgp.dynamics import make_scenario, resolve_reference
 from rehabgp.estimators import ESTIMATOR_TYPES, FiniteTimeEstimator, IntegrateAndDump, KalmanFilter
 from rehabgp.experiments.config import _PARAM_KEYS, ConfigError
+from rehabgp.experiments.setup import Setup
 from rehabgp.gp import make_gp
 from rehabgp.recordings.motion import read_motion
 from rehabgp.robot import RobotParams
@@ -223,7 +224,7 @@ def check_experiment(cfg: dict, *, allow_outside: bool = False, allow_import: bo
     Returns
     -------
     Setup
-        The objects the pipeline needs (``rehabgp.experiments.pipeline.Setup``).
+        The objects the pipeline needs (:class:`rehabgp.experiments.setup.Setup`).
 
     Raises
     ------
@@ -232,8 +233,6 @@ def check_experiment(cfg: dict, *, allow_outside: bool = False, allow_import: bo
     UserCodeError
         If user code named by the configuration fails when loaded or first called.
     """
-    from rehabgp.experiments.pipeline import Setup
-
     where = cfg.get("_source", "<config>")
     sim, ident, ctl = cfg["simulation"], cfg["identification"], cfg["control"]
     seed = _build(where, "experiment", check_int, {"seed": "seed"}, name="seed",
