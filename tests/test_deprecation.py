@@ -127,6 +127,50 @@ def test_moved_names(old, name, new):
         importlib.import_module(old).not_a_name
 
 
+#: the 0.5 module paths of the loop core and the components that left rehabgp.sim in 0.6.0
+MOVED_MODULES = [
+    ("components", "Estimator", "rehabgp.core.components"),
+    ("components", "LoopContext", "rehabgp.core.components"),
+    ("components", "estimator_from_dict", "rehabgp.sim.result"),
+    ("compose", "compose_loop", "rehabgp.core.compose"),
+    ("faults", "Faults", "rehabgp.faults"),
+    ("faults", "FAULT_KINDS", "rehabgp.faults"),
+    ("faults", "FaultMonitor", "rehabgp.core.monitor"),
+    ("faults", "ALARMS", "rehabgp.core.monitor"),
+    ("integrators", "make_integrator", "rehabgp.core.integrators"),
+    ("layout", "LOG_SIZE", "rehabgp.core.layout"),
+    ("loop", "run_chunk", "rehabgp.core.loop"),
+    ("loop_cache", "cache_dir", "rehabgp.core.loop_cache"),
+    ("sensor", "JointLimits", "rehabgp.core.sensor"),
+    ("supervisors", "TorqueLimit", "rehabgp.safety.limits"),
+    ("workspace", "new_data", "rehabgp.core.workspace"),
+]
+
+
+@pytest.mark.parametrize(("old", "name", "new"), MOVED_MODULES)
+def test_moved_modules(old, name, new):
+    old = f"rehabgp.sim.{old}"
+    namespace: dict = {}
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        exec(compile(f"import {old} as M\nfrom {old} import {name}", __file__, "exec"), namespace)
+    assert [str(w.message) for w in caught] == [
+        f"{old}.{name} is deprecated since rehabgp 0.6.0 and will be removed in {REMOVAL}; "
+        f"use {new}.{name} instead"]
+    assert caught[0].filename == __file__  # the warning points at the importing line
+    assert namespace[name] is getattr(importlib.import_module(new), name)
+    assert namespace["M"] is importlib.import_module(old)
+    with pytest.raises(AttributeError, match=rf"module '{old}' has no attribute 'not_a_name'"):
+        namespace["M"].not_a_name
+
+
+def test_every_moved_module_is_covered():
+    from rehabgp.sim import _MOVED
+
+    assert {old for old, _, _ in MOVED_MODULES} == set(_MOVED)
+    assert all(importlib.import_module(t) for targets in _MOVED.values() for t in targets)
+
+
 def test_renamed_configuration_keys():
     new = validate_config({"estimator": {"power": [3, 7]}, "gp": {"omega_bounds": [1e-3, 10.0]}})
     with pytest.warns(DeprecationWarning) as record:
