@@ -1,4 +1,4 @@
-"""Fault injection and the codes of the loop's fault monitor.
+"""Fault injection: the injector components and their fault kinds.
 
 A :class:`~rehabgp.core.components.FaultInjector` component changes the loop's signals at four
 slots of every control tick: the measurement (after the sensor model, before the estimator and
@@ -9,9 +9,9 @@ faults computes exactly what it did before the slots existed; :class:`Faults` in
 
 Independently of any injector, the loop (:mod:`rehabgp.core.loop`) guards the actuator (a
 non-finite torque is replaced by zero) and monitors every tick with the thresholds of a
-:class:`FaultMonitor`. Both what was injected and what was detected are logged per tick as bit
-masks (the ``fault`` and ``alarm`` log columns, bit ``CHANNELS * code + channel`` with
-``code`` an index of :data:`FAULT_KINDS` or :data:`ALARMS`); :meth:`SimulationResult.events
+:class:`~rehabgp.core.monitor.FaultMonitor`. Both what was injected and what was detected are
+logged per tick as bit masks (the ``fault`` and ``alarm`` log columns, bit ``CHANNELS * code +
+channel`` with ``code`` an index of :data:`FAULT_KINDS` or :data:`rehabgp.core.monitor.ALARMS`); :meth:`SimulationResult.events
 <rehabgp.sim.result.SimulationResult.events>` turns them into a table of events.
 """
 

@@ -89,7 +89,7 @@ def segment_result(segment: Segment, estimator: Estimator, params: RobotParams,
     log[:, L.L_HTRUE:L.L_HTRUE + 2] = np.nan
     log[:, L.L_HHAT:L.L_HHAT + 4] = out[idx]
     every = sampler.window_ticks(period)
-    # the sample columns of the simulation loop (sim/layout.py): window means, except the
+    # the sample columns of the simulation loop (core/layout.py): window means, except the
     # estimator's auxiliary output (the FTE's psi) taken at each window's first tick
     ticks = np.column_stack([segment.t, segment.y, out[:, :2], np.full((n, 2), np.nan),
                              out[:, 2:], np.full((n, 2), np.nan)])
