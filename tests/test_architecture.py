@@ -48,15 +48,28 @@ def module_files(root: pathlib.Path = ROOT) -> dict[str, pathlib.Path]:
     return out
 
 
-def imports_of(path: pathlib.Path, module: str, known) -> list[tuple[str, int]]:
-    """``(imported module, line)`` for every import in the file, wherever it stands.
+def _import_time_nodes(tree: ast.AST):
+    """The nodes that run when the module is imported: everything outside function bodies."""
+    todo = [tree]
+    while todo:
+        node = todo.pop()
+        yield node
+        todo += [c for c in ast.iter_child_nodes(node)
+                 if not isinstance(c, ast.FunctionDef | ast.AsyncFunctionDef | ast.Lambda)]
+
+
+def imports_of(path: pathlib.Path, module: str, known,
+               import_time: bool = False) -> list[tuple[str, int]]:
+    """``(imported module, line)`` for every import in the file, wherever it stands (only those
+    made when the module is imported, outside functions, with ``import_time``).
 
     ``from a import b`` counts as an import of ``a.b`` when that is a module in ``known``,
     of ``a`` otherwise; relative imports are resolved against ``module``.
     """
     package = module if path.name == "__init__.py" else module.rpartition(".")[0]
+    tree = ast.parse(path.read_text(encoding="utf-8"), str(path))
     out = []
-    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"), str(path))):
+    for node in (_import_time_nodes(tree) if import_time else ast.walk(tree)):
         if isinstance(node, ast.Import):
             out += [(alias.name, node.lineno) for alias in node.names]
         elif isinstance(node, ast.ImportFrom):
@@ -82,12 +95,13 @@ def unit_of(module: str) -> str | None:
     return parts[1] if len(parts) > 1 else FACE
 
 
-def import_edges(root: pathlib.Path = ROOT) -> list[tuple[str, str, str, int]]:
+def import_edges(root: pathlib.Path = ROOT,
+                 import_time: bool = False) -> list[tuple[str, str, str, int]]:
     """``(module, imported module, file, line)`` of every import between rehabgp's modules."""
     files = module_files(root)
     return [(module, target, str(path.relative_to(root.parent)), line)
             for module, path in files.items()
-            for target, line in imports_of(path, module, files)
+            for target, line in imports_of(path, module, files, import_time)
             if unit_of(target) is not None]
 
 
@@ -107,11 +121,12 @@ def upward_imports(edges) -> list[str]:
     return bad
 
 
-def unit_cycles(edges) -> list[list[str]]:
-    """The import cycles between units (each a strongly connected set of more than one)."""
+def unit_cycles(edges, key=unit_of) -> list[list[str]]:
+    """The import cycles between units, or between the nodes ``key`` maps modules to (each
+    cycle a strongly connected set of more than one)."""
     graph: dict[str, set[str]] = {}
     for module, target, _, _ in edges:
-        src, dst = unit_of(module), unit_of(target)
+        src, dst = key(module), key(target)
         graph.setdefault(src, set())
         if src != dst:
             graph[src].add(dst)
@@ -178,6 +193,13 @@ def test_no_cycle_between_packages():
         _cycle_edges(EDGES, c)) for c in cycles)
 
 
+def test_no_cycle_between_modules_at_import_time():
+    # a function-level import may close a loop inside a package (estimators.sampling ->
+    # estimators.fte, to check a type); at import time no module waits on itself
+    cycles = unit_cycles(import_edges(import_time=True), key=lambda m: m)
+    assert not cycles, f"modules importing each other at import time: {cycles}"
+
+
 def test_an_upward_import_inside_a_function_fails(tmp_path):
     pkg = tmp_path / "rehabgp"
     (pkg / "core").mkdir(parents=True)
@@ -194,6 +216,9 @@ def test_an_upward_import_inside_a_function_fails(tmp_path):
     assert bad[0].startswith("rehabgp/core/loop.py:5: rehabgp.core.loop imports "
                              "rehabgp.sim.runner: floor 1 loop core (core")
     assert ("rehabgp.core.loop", "rehabgp.core.layout") in {e[:2] for e in edges}
+    at_import = {e[:2] for e in import_edges(pkg, import_time=True)}
+    assert ("rehabgp.core.loop", "rehabgp.sim.runner") not in at_import
+    assert ("rehabgp.core.loop", "rehabgp.core.layout") in at_import
 
 
 @pytest.mark.parametrize("src, dst, allowed", [
@@ -216,3 +241,5 @@ def test_a_cycle_between_packages_fails():
         "gp/a.py:3: rehabgp.gp.a imports rehabgp.control.b",
         "control/b.py:7: rehabgp.control.b imports rehabgp.gp.c"]
     assert unit_cycles(edges[:1] + edges[2:]) == []
+    assert unit_cycles(edges, key=lambda m: m) == [["rehabgp.control.b", "rehabgp.gp.a",
+                                                    "rehabgp.gp.c"]]
