@@ -32,10 +32,10 @@ from numba import njit
 import rehabgp as rg
 from rehabgp.control.compensator import MODES
 from rehabgp.control.feedback_linearization import fl_torque
+from rehabgp.core.integrators import rk4_step
 from rehabgp.dynamics.kernels import eq35_h
 from rehabgp.gp import SparseUniversalKriging
 from rehabgp.robot import kernels as K
-from rehabgp.core.integrators import rk4_step
 
 TORQUE = struct.Struct("<q2d")  # tick, tau1, tau2 (tick -1: stop)
 STATE = struct.Struct("<q5d")  # tick, t, q1, q2, qd1, qd2

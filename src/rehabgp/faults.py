@@ -11,8 +11,9 @@ Independently of any injector, the loop (:mod:`rehabgp.core.loop`) guards the ac
 non-finite torque is replaced by zero) and monitors every tick with the thresholds of a
 :class:`~rehabgp.core.monitor.FaultMonitor`. Both what was injected and what was detected are
 logged per tick as bit masks (the ``fault`` and ``alarm`` log columns, bit ``CHANNELS * code +
-channel`` with ``code`` an index of :data:`FAULT_KINDS` or :data:`rehabgp.core.monitor.ALARMS`); :meth:`SimulationResult.events
-<rehabgp.sim.result.SimulationResult.events>` turns them into a table of events.
+channel`` with ``code`` an index of :data:`FAULT_KINDS` or :data:`rehabgp.core.monitor.ALARMS`);
+:meth:`SimulationResult.events <rehabgp.sim.result.SimulationResult.events>` turns them into a
+table of events.
 """
 
 from __future__ import annotations
