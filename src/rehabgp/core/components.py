@@ -37,7 +37,7 @@ An integrator's ``step`` advances the state by ``dt`` calling ``f(t, q1, q2, qd1
 tau2, a)`` (the state derivative, a 4-tuple) with the opaque argument ``a`` it was given.
 A fault injector's kernels get the tick index ``k`` (int) and change the signal they are given
 in place (``y``, ``est``, ``c``) or return the torque the plant receives; ``code`` is the int
-bit mask of the faults they injected (:func:`rehabgp.faults.fault_bit`) and ``age`` the
+bit mask of the faults they injected (:func:`rehabgp.core.monitor.fault_bit`) and ``age`` the
 number of ticks by which the applied torque is late (0 when on time).
 
 The loop (:mod:`rehabgp.core.loop`) is specialised for each combination of kernels and cached on

@@ -30,7 +30,7 @@ itself be stale or faulty, and it does not prolong a command whose inputs have f
 non-finite command typically persists as long as its cause (a dropped-out sensor, a NaN
 estimator), and holding a torque open-loop for that long is the more dangerous choice. The
 monitor (:func:`_monitor`) flags implausible signals; its thresholds are those of a
-:class:`~rehabgp.faults.FaultMonitor` in the model.
+:class:`~rehabgp.core.monitor.FaultMonitor` in the model.
 
 Data follows Pinocchio's split: ``m`` is the constant :class:`~rehabgp.core.workspace.LoopModel`
 of the run and ``d`` the mutable :class:`~rehabgp.core.workspace.LoopData` workspace.

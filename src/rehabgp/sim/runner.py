@@ -174,7 +174,7 @@ def simulate(
         specs are recorded in ``metadata["faults"]``, the injected and detected faults per tick
         in the ``fault`` and ``alarm`` log columns (see :meth:`SimulationResult.events`).
     monitor : FaultMonitor, optional
-        Thresholds of the loop's fault monitor (:class:`~rehabgp.faults.FaultMonitor`,
+        Thresholds of the loop's fault monitor (:class:`~rehabgp.core.monitor.FaultMonitor`,
         its defaults when omitted). Whatever the faults, the plant never receives a non-finite
         torque: the loop applies zero torque on that joint instead and raises an alarm.
     q0, qd0 : array_like, shape (2,)
