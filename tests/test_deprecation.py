@@ -135,12 +135,39 @@ def test_renamed_configuration_keys():
     messages = " | ".join(str(w.message) for w in record)
     assert "[estimator] p0 is deprecated" in messages and "use power = ..." in messages
     assert "[gp] theta_bounds is deprecated" in messages and "use omega_bounds = ..." in messages
-    for cfg in (old, new):
-        cfg.pop("_source")
     assert old == new
     with pytest.raises(ConfigError, match=r"\[estimator\] gives both p0 \(deprecated\) and "
                                           r"power; keep only power"):
         validate_config({"estimator": {"p0": 3, "power": [3, 5]}})
+
+
+def test_configuration_keys_renamed_in_0_6():
+    """``method`` named both the plant's integration scheme and the GP's model: the old
+    spellings still read, with a warning naming the new key."""
+    control = {"compensations": ["none", "gp"]}  # gp_online needs the exact model
+    new = validate_config({"simulation": {"integrator": "euler"}, "gp": {"model": "sparse"},
+                           "control": control})
+    with pytest.warns(DeprecationWarning) as record:
+        old = validate_config({"simulation": {"method": "euler"}, "gp": {"method": "sparse"},
+                               "control": control})
+    messages = " | ".join(str(w.message) for w in record)
+    assert "[simulation] method is deprecated since rehabgp 0.6.0" in messages
+    assert "use integrator = ..." in messages and "use model = ..." in messages
+    assert old == new and old.simulation.integrator == "euler" and old.gp.model == "sparse"
+
+
+def test_a_configuration_as_a_dict_still_works():
+    """Before 0.6.0 the configuration was a dict of dicts: one passed to the experiment layer
+    is validated again (warned), and indexing a plan by table still reads (warned)."""
+    from rehabgp.experiments.config import as_config
+
+    cfg = validate_config({"gp": {"trend": "linear"}}, where="old.toml")
+    with pytest.warns(DeprecationWarning, match=r"cfg\['gp'\] is deprecated"):
+        table = cfg["gp"]
+    assert table["trend"] == "linear"
+    legacy = {**cfg.to_dict(), "_source": "old.toml", "_base_dir": "."}
+    with pytest.warns(DeprecationWarning, match="a configuration as a dict is deprecated"):
+        assert as_config(legacy) == cfg
 
 
 def test_the_command_line_shows_a_renamed_key_as_one_warning_line(tmp_path, capsys):

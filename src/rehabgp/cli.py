@@ -243,10 +243,7 @@ def _default(name: str):
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of the ``rehabgp`` command."""
-    from rehabgp import SCENARIOS, __version__
-    from rehabgp._preflight import LOG_COLUMNS, MAX_LOG_BYTES, MAX_STEPS
-    from rehabgp.control import COMPENSATIONS
-    from rehabgp.sim.plants import METHODS
+    from rehabgp import __version__
 
     parser = _Parser(
         prog="rehabgp",
@@ -257,6 +254,16 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"rehabgp {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    common = _common_options()
+    for add in (_add_simulate, _add_reproduce, _add_run, _add_identify, _add_sweep):
+        add(sub, common)
+    _add_cache(sub)
+    return parser
+
+
+def _common_options() -> argparse.ArgumentParser:
+    """The options every command that writes outputs shares (a parent parser)."""
+    from rehabgp._preflight import LOG_COLUMNS, MAX_LOG_BYTES, MAX_STEPS
 
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("--out", required=True, metavar="DIR",
@@ -276,6 +283,13 @@ def build_parser() -> argparse.ArgumentParser:
                         help=f"cap on the memory of the simulation logs, ticks / log_every x "
                         f"{LOG_COLUMNS} x 8 B (default {MAX_LOG_BYTES // 2**30} GiB, or [limits] "
                         f"max_log_bytes)")
+    return common
+
+
+def _add_simulate(sub, common) -> None:
+    from rehabgp import SCENARIOS
+    from rehabgp.control import COMPENSATIONS
+    from rehabgp.sim.plants import METHODS
 
     sim = sub.add_parser(
         "simulate", parents=[common],
@@ -315,6 +329,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help=f"seed of the sensor noise (default {_default('seed')})")
     sim.set_defaults(plan=_plan_simulate)
 
+
+def _add_reproduce(sub, common) -> None:
     rep = sub.add_parser(
         "reproduce", parents=[common],
         help="reproduce the paper's examples and the shipped experiments (figures, data and "
@@ -339,6 +355,8 @@ def build_parser() -> argparse.ArgumentParser:
                      "the other in this process; the outputs do not depend on it)")
     rep.set_defaults(plan=_plan_reproduce)
 
+
+def _add_run(sub, common) -> None:
     run = sub.add_parser(
         "run", parents=[common],
         help="run an identification and/or control experiment described in a TOML file",
@@ -354,6 +372,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="allow [dynamics] code imported by module name from the Python path")
     run.set_defaults(plan=_plan_run)
 
+
+def _add_identify(sub, common) -> None:
     idf = sub.add_parser(
         "identify", parents=[common],
         help="identify the unknown dynamics offline from a robot's recording (CSV, Parquet, "
@@ -371,6 +391,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="experiment configuration with a [recording] table")
     idf.set_defaults(plan=_plan_identify)
 
+
+def _add_sweep(sub, common) -> None:
     swp = sub.add_parser(
         "sweep", parents=[common],
         help="run a grid or random design of experiments and write one table of results",
@@ -388,6 +410,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="run a design of more than rehabgp.sweep.MAX_RUNS runs")
     swp.set_defaults(plan=_plan_sweep)
 
+
+def _add_cache(sub) -> None:
     cch = sub.add_parser(
         "cache", help="show or clear the cache of compiled loops",
         description="info: where the compiled loops are cached, how many, their size and the "
@@ -396,7 +420,6 @@ def build_parser() -> argparse.ArgumentParser:
     cch.add_argument("action", choices=("info", "clear"))
     cch.add_argument("--debug", action="store_true", help="print the traceback of an error")
     cch.set_defaults(plan=_plan_cache)
-    return parser
 
 
 def _report(exc: BaseException, debug: bool, validating: bool) -> int:

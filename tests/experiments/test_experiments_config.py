@@ -77,11 +77,11 @@ def test_config_error_is_a_value_error():
 def test_defaults_and_source_filled_in(tmp_path):
     path = _write(tmp_path, "[gp]\ntrend = 'linear'\n")
     cfg = load_config(path)
-    assert cfg["gp"]["trend"] == "linear"
-    assert cfg["gp"]["n_restarts"] == DEFAULTS["gp"]["n_restarts"]
-    assert cfg["identification"] == DEFAULTS["identification"]
-    assert Path(cfg["_base_dir"]) == tmp_path.resolve()
-    assert cfg["_source"] == str(path)
+    assert cfg.gp.trend == "linear"
+    assert cfg.gp.n_restarts == DEFAULTS["gp"]["n_restarts"]
+    assert cfg.identification.to_dict() == DEFAULTS["identification"]
+    assert Path(cfg.base_dir) == tmp_path.resolve()
+    assert cfg.source == str(path)
 
 
 def test_validate_config_uses_where():
@@ -92,7 +92,7 @@ def test_validate_config_uses_where():
 def test_control_only_without_gp_is_valid():
     cfg = validate_config({"experiment": {"tasks": ["control"]},
                            "control": {"compensations": ["none", "fte", "oracle"]}})
-    assert cfg["experiment"]["tasks"] == ["control"]
+    assert cfg.experiment.tasks == ("control",)
 
 
 @pytest.mark.parametrize("case", sorted(INVALID))

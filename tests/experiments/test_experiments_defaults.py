@@ -18,10 +18,10 @@ from rehabgp.estimators.fte import VARIANTS
 from rehabgp.estimators.sampling import FEATURES
 from rehabgp.experiments import load_config, validate_config
 from rehabgp.experiments.config import (
-    CHOICES,
     CONSTRUCTOR_ARGS,
     DEFAULTS,
     EXPERIMENT_OVERRIDES,
+    describe_plan,
 )
 from rehabgp.experiments.runner import EXAMPLES, example_config_path
 from rehabgp.gp.trend import TREND_CODES
@@ -65,12 +65,34 @@ def test_constructor_defaults_are_not_restated():
 
 
 def test_choices_are_the_modules_constants():
-    assert CHOICES["simulation", "method"] == METHODS
-    assert CHOICES["estimator", "variant"] == VARIANTS
-    assert CHOICES["control", "compensations"] == tuple(COMPENSATIONS)
-    assert set(CHOICES["gp", "trend"]) == set(TREND_CODES)
-    assert set(CHOICES["identification", "features"]) == set(FEATURES)
+    choices = {(k.table, k.key): k.choices for k in describe_plan()}
+    assert choices["simulation", "integrator"] == METHODS
+    assert choices["estimator", "variant"] == VARIANTS
+    assert choices["control", "compensations"] == tuple(COMPENSATIONS)
+    assert set(choices["gp", "trend"]) == set(TREND_CODES)
+    assert set(choices["identification", "features"]) == set(FEATURES)
     assert DEFAULTS["control"]["compensations"] == list(COMPENSATIONS)
+
+
+def test_describe_plan_enumerates_every_key_once():
+    """The configuration reference (describe_plan) lists exactly the keys of DEFAULTS, with
+    their defaults, and names the constructor argument of every derived default."""
+    listed = describe_plan()
+    assert len({(k.table, k.key) for k in listed}) == len(listed)
+    flat = {}
+    for table, keys in DEFAULTS.items():
+        for key, value in keys.items():
+            if isinstance(value, dict) and f"{table}.{key}" in {k.table for k in listed}:
+                flat.update({(f"{table}.{key}", k): v for k, v in value.items()})
+            else:
+                flat[table, key] = value
+    assert {(k.table, k.key): k.default for k in listed} == flat
+    for (table, key), (fn, arg) in CONSTRUCTOR_ARGS.items():
+        info = next(k for k in listed if (k.table, k.key) == (table, key))
+        assert info.source == f"{fn.__qualname__}({arg})"
+    assert all(k.meaning for k in listed if "." not in k.table), "a key without a meaning"
+    sweep = {(k.table, k.key) for k in describe_plan("sweep")}
+    assert ("sweep", "backend") in sweep and ("patients", "height") in sweep
 
 
 def _simulate_parser():
@@ -91,9 +113,12 @@ def test_cli_defaults_come_from_the_constructors():
                                                            if c != "gp")
     assert sorted(actions["dynamics"].choices) == sorted(SCENARIOS)
     # the config's [simulation] defaults and the CLI's agree where both exist
-    for key in ("dt", "control_dt", "method", "torque_limit", "seed"):
-        section = "experiment" if key == "seed" else "simulation"
-        assert actions[key].default == DEFAULTS[section][key], key
+    for key, (section, name) in {"dt": ("simulation", "dt"),
+                                 "control_dt": ("simulation", "control_dt"),
+                                 "method": ("simulation", "integrator"),
+                                 "torque_limit": ("simulation", "torque_limit"),
+                                 "seed": ("experiment", "seed")}.items():
+        assert actions[key].default == DEFAULTS[section][name], key
 
 
 @pytest.mark.parametrize("name", EXAMPLES)
@@ -106,9 +131,8 @@ def test_shipped_examples_do_not_lean_on_changed_defaults(name):
                 "trend", "nugget", "normalize", "k1", "k2"):
         assert re.search(rf"^{key} = ", text, re.M), (name, key)
     if name.startswith("example"):  # the paper's examples
-        assert cfg["gp"]["n_restarts"] == 2 and cfg["identification"]["sample_rate"] == 10.0
+        assert cfg.gp.n_restarts == 2 and cfg.identification.sample_rate == 10.0
 
 
 def test_empty_configuration_is_the_defaults():
-    cfg = validate_config({})
-    assert {k: v for k, v in cfg.items() if not k.startswith("_")} == DEFAULTS
+    assert validate_config({}).to_dict() == DEFAULTS

@@ -1,22 +1,36 @@
-"""Experiment configuration: a TOML file validated against one schema.
+"""Experiment configuration: a TOML file parsed once into a frozen, validated plan.
 
-Every key has a type and a default; unknown sections or keys, wrong types and values outside
-the allowed set raise :class:`ConfigError` naming the file, the key, what is allowed and what
-was found. The schema is documented in the README ("Configuration").
+:func:`load_config` reads a file and :func:`validate_config` a parsed table into an
+:class:`ExperimentConfig`: one frozen dataclass per TOML table (:class:`SimulationTable`,
+:class:`GPTable`, ...), each field declared once with :func:`key` -- its default (the
+constructor's, read from its signature, or a stated experiment override), the rule its value
+obeys and its meaning. Rules that tie several keys of one table together are that table's
+``check``; rules across tables are :meth:`ExperimentConfig.check`. Nothing else in rehabgp reads
+the file: the experiment layer, the sweep, ``identify`` and the CLI take the plan.
+
+Unknown tables or keys, wrong types and values outside the allowed set raise
+:class:`ConfigError` naming the file, the ``[table] key``, what is allowed and what was found.
+:func:`describe_plan` enumerates every table and key (type, default, meaning) for the
+documentation. The schema is documented in the README ("Configuration").
 """
 
 from __future__ import annotations
 
 import copy
+import dataclasses
 import inspect
 import math
 import tomllib
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field, fields
 from pathlib import Path
+from typing import ClassVar, NamedTuple
 
 from rehabgp._defaults import argument_default
 from rehabgp._deprecation import warn_deprecated
 from rehabgp._io import require_file
 from rehabgp._preflight import MAX_LOG_BYTES, MAX_STEPS
+from rehabgp._validation import check_int
 from rehabgp.control import (
     COMPENSATIONS,
     GP_COMPENSATIONS,
@@ -27,8 +41,10 @@ from rehabgp.control import (
 from rehabgp.estimators import ESTIMATOR_TYPES
 from rehabgp.estimators.eso import MEASUREMENTS
 from rehabgp.estimators.fte import VARIANTS, FiniteTimeEstimator
-from rehabgp.estimators.sampling import FEATURES, TARGETS, IntegrateAndDump
+from rehabgp.estimators.sampling import FEATURES, IntegrateAndDump
+from rehabgp.estimators.sampling import TARGETS as SAMPLE_TARGETS
 from rehabgp.gp import ConformalScale, UniversalKriging, make_gp
+from rehabgp.gp.base import check_pair
 from rehabgp.gp.sparse import GP_METHODS
 from rehabgp.gp.trend import TREND_CODES
 from rehabgp.recordings.motion import read_motion
@@ -37,64 +53,460 @@ from rehabgp.safety import STOP_MODES, SafetySupervisor
 from rehabgp.signals import MultiSine, design_excitation
 from rehabgp.sim import Sensor, simulate
 from rehabgp.sim.myoleg import MyoLegPlant
-from rehabgp.sim.plants import METHODS
+from rehabgp.sim.plants import METHODS as INTEGRATION_SCHEMES
 
 __all__ = ["CONSTRUCTOR_ARGS", "DEFAULTS", "ESTIMATOR_TABLES", "EXPERIMENT_OVERRIDES",
-           "ConfigError", "load_config", "read_toml", "validate_config"]
+           "SWEEP_TABLES", "TABLES", "ConfigError", "ExperimentConfig", "KeyInfo", "Rule",
+           "as_config", "describe_plan", "key", "load_config", "read_toml", "validate_config"]
 
 
 class ConfigError(ValueError):
     """An invalid experiment configuration."""
 
 
-#: marks a default that is the default of a constructor argument (see CONSTRUCTOR_ARGS)
-_FROM_CONSTRUCTOR = object()
+# --- rules: what a value must be ----------------------------------------------------------
 
-#: (section, key) -> (constructor, argument): the default is that argument's default, so that
-#: the configuration, the API and the CLI cannot disagree
-CONSTRUCTOR_ARGS: dict[tuple[str, str], tuple] = {
-    ("experiment", "seed"): (simulate, "seed"),
-    ("dynamics", "name"): (simulate, "dynamics"),
-    **{("simulation", k): (simulate, k)
-       for k in ("dt", "control_dt", "method", "q0", "qd0", "torque_limit")},
-    **{("sensor", k): (Sensor, k)
-       for k in ("noise_q", "noise_qd", "resolution_q", "resolution_qd")},
-    **{("estimator", k): (FiniteTimeEstimator, k)
-       for k in ("kd", "nu", "eps", "power", "variant", "boundary_layer", "xi0")},
-    ("identification", "sample_rate"): (IntegrateAndDump, "rate"),
-    ("identification", "target"): (IntegrateAndDump, "target"),
-    ("identification", "features"): (IntegrateAndDump.samples, "features"),
-    ("identification", "log_every"): (simulate, "log_every"),
-    **{("gp", k): (UniversalKriging, k)
-       for k in ("trend", "nugget", "n_restarts", "normalize", "omega_bounds")},
-    **{("gp", k): (make_gp, k) for k in ("method", "n_inducing")},
-    **{("controller", k): (FeedbackLinearization, k) for k in ("k1", "k2", "reference")},
-    **{("safety", k): (SafetySupervisor, k)
-       for k in inspect.signature(SafetySupervisor).parameters},
-    ("control", "confidence"): (ConfidentGPCompensation, "confidence"),
-    ("control", "guard_beta"): (ConfidentGPCompensation, "beta"),
-    ("control", "guard_slope_margin"): (ConfidentGPCompensation, "slope_margin"),
-    ("control", "calibration_rate"): (ConformalScale, "rate"),
-    **{("control", f"online_{k}"): (OnlineGPCompensation, k)
-       for k in OnlineGPCompensation.OPTIONS},
-}
+def _kind(value) -> str:
+    return type(value).__name__
 
-#: the one place where an experiment deliberately departs from a constructor default
-EXPERIMENT_OVERRIDES: dict[tuple[str, str], object] = {
+
+def _is_number(v) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool)
+
+
+def _finite(v) -> bool:
+    return _is_number(v) and math.isfinite(v)
+
+
+def _is_pair(v) -> bool:
+    return isinstance(v, list | tuple) and len(v) == 2 and all(_finite(x) for x in v)
+
+
+def _quoted(choices) -> str:
+    return ", ".join(repr(a) for a in choices)
+
+
+@dataclass(frozen=True, slots=True)
+class Rule:
+    """What one value must be: ``test(value)`` returns None if it is, else what is expected.
+
+    ``type`` is how the documentation names the accepted values; ``choices`` the allowed
+    strings, if any. :meth:`check` raises the :class:`ConfigError` of a wrong value.
+    """
+
+    type: str
+    test: Callable[[object], str | None]
+    choices: tuple | None = None
+
+    def check(self, where: str, table: str, name: str, value) -> None:
+        expected = self.test(value)
+        if expected is not None:
+            raise ConfigError(f"{where}: [{table}] {name} must be {expected}, got "
+                              f"{value!r} ({_kind(value)})")
+
+
+def _simple(type_: str, ok: Callable[[object], bool], expected: str | None = None) -> Rule:
+    return Rule(type_, lambda v: None if ok(v) else (expected or type_))
+
+
+BOOL = _simple("true or false", lambda v: isinstance(v, bool))
+POSITIVE = _simple("a finite number > 0", lambda v: _finite(v) and v > 0)
+PAIR = _simple("a list of 2 numbers", _is_pair)
+NUMBER_OR_PAIR = _simple("a number or a list of 2 numbers", lambda v: _finite(v) or _is_pair(v))
+TABLE = _simple("a table", lambda v: isinstance(v, dict))
+
+
+def _number_test(integer: bool):
+    def test(v):
+        if not _is_number(v):
+            return "a number"
+        if integer and not isinstance(v, int):
+            return "an integer"
+        return None if math.isfinite(v) else "a finite number"
+    return test
+
+
+NUMBER = Rule("a number", _number_test(False))
+INTEGER = Rule("an integer", _number_test(True))
+
+
+def choice(choices) -> Rule:
+    """A string from ``choices``."""
+    choices = tuple(choices)
+
+    def test(v):
+        if not isinstance(v, str):
+            return "a string"
+        return None if v in choices else "one of " + _quoted(choices)
+    return Rule("one of " + _quoted(choices), test, choices)
+
+
+def choices_list(choices) -> Rule:
+    """A non-empty list of strings from ``choices``."""
+    choices = tuple(choices)
+
+    def test(v):
+        if not isinstance(v, list | tuple) or not v or not all(isinstance(x, str) for x in v):
+            return "a non-empty list of strings from " + _quoted(choices)
+        bad = [x for x in v if x not in choices]
+        return f"a list of {_quoted(choices)} (unknown: {bad})" if bad else None
+    return Rule("a list of " + _quoted(choices), test, choices)
+
+
+def numbers(n: int) -> Rule:
+    """A list of ``n`` finite numbers."""
+    return _simple(f"a list of {n} numbers", lambda v: isinstance(v, list | tuple) and len(v) == n
+                   and all(_finite(x) for x in v))
+
+
+def either(word: str, rule: Rule) -> Rule:
+    """The string ``word`` or a value of ``rule``."""
+    type_ = f"{word!r} or {rule.type}"
+    return Rule(type_, lambda v: None if v == word or rule.test(v) is None else type_)
+
+
+@dataclass(frozen=True, slots=True)
+class SubTable(Rule):
+    """A table whose keys come from ``keys`` (None: any), some of them ``required``."""
+
+    keys: tuple | None = None
+    required: tuple = ()
+
+    def check(self, where: str, table: str, name: str, value) -> None:
+        Rule.check(self, where, table, name, value)
+        check_keys(where, f"{table}.{name}", value, self.keys, self.required)
+
+
+def sub_table(keys=None, required=()) -> SubTable:
+    """A :class:`SubTable` rule."""
+    return SubTable("a table", TABLE.test, None, None if keys is None else tuple(keys),
+                    tuple(required))
+
+
+def check_keys(where: str, name: str, table: dict, allowed, required=()) -> None:
+    """The keys of the sub-table ``[name]``: from ``allowed`` (None: any), ``required`` present."""
+    if allowed is not None:
+        unknown = sorted(set(table) - set(allowed))
+        if unknown:
+            raise ConfigError(f"{where}: [{name}] unknown key(s) {unknown}; "
+                              f"allowed: {', '.join(allowed)}")
+    if required and not set(required) <= set(table):
+        raise ConfigError(f"{where}: [{name}] needs {' and '.join(required)}")
+
+
+def inferred_rule(default, choices=None) -> Rule:
+    """The rule a key follows from the type of its default (numbers interchangeable)."""
+    if isinstance(default, bool):
+        return BOOL
+    if isinstance(default, int):
+        return INTEGER
+    if isinstance(default, float):
+        return NUMBER
+    if isinstance(default, str):
+        return choice(choices) if choices is not None else _simple(
+            "a string", lambda v: isinstance(v, str))
+    if isinstance(default, list | tuple):
+        return choices_list(choices) if choices is not None else numbers(len(default))
+    if isinstance(default, dict):
+        return TABLE
+    raise TypeError(f"no rule follows from the default {default!r}; give rule=")
+
+
+# --- keys and tables ----------------------------------------------------------------------
+
+_UNSET = object()
+
+
+def key(default=_UNSET, *, source: tuple | None = None, rule: Rule | None = None,
+        choices=None, doc: str = ""):
+    """Declare one key of a table: a dataclass field carrying its rule and meaning.
+
+    Parameters
+    ----------
+    default
+        The experiment's default; omitted with ``source``, the constructor argument's default
+        (so that the configuration, the API and the CLI cannot disagree); ``None``: optional,
+        no default. A default given together with ``source`` is a deliberate departure from
+        the constructor (:data:`EXPERIMENT_OVERRIDES`).
+    source : (callable, str), optional
+        The constructor (or function) and argument whose default this key takes.
+    rule : Rule, optional
+        What a value must be; by default inferred from the default's type and ``choices``.
+    choices : sequence of str, optional
+        The allowed strings (a module's own constant).
+    doc : str
+        The key's meaning, for the configuration reference.
+    """
+    override = default is not _UNSET and source is not None
+    if default is _UNSET:
+        default = None if source is None else argument_default(*source)
+    if rule is None:
+        rule = inferred_rule(default, choices)
+    meta = {"rule": rule, "doc": doc, "source": source, "override": override}
+    if isinstance(default, dict):
+        return field(default_factory=lambda: copy.deepcopy(default), metadata=meta)
+    return field(default=_frozen(default), metadata=meta)
+
+
+def _frozen(value):
+    """Lists as tuples (a plan is immutable), recursively; tables are copied."""
+    if isinstance(value, list | tuple):
+        return tuple(_frozen(v) for v in value)
+    if isinstance(value, dict):
+        return copy.deepcopy(value)
+    return value
+
+
+def _plain(value):
+    """The TOML form of a plan's value: tuples as lists, recursively."""
+    if isinstance(value, tuple):
+        return [_plain(v) for v in value]
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    return value
+
+
+class Table:
+    """Base of the plan's tables: one frozen dataclass per TOML table.
+
+    A subclass sets ``TABLE`` (its name in the file), declares its keys with :func:`key` and
+    may add ``check(where)`` (rules across its keys), ``RENAMED`` (old key -> new key, or
+    ``(new key, index)`` for one entry of a pair; read with a DeprecationWarning) and
+    ``SUBTABLES`` (name -> {key: default}: ``[table.name]`` sub-tables merged over defaults).
+    """
+
+    __slots__ = ()
+    TABLE: ClassVar[str] = ""
+    RENAMED: ClassVar[dict] = {}
+    #: old key -> the release that renamed it (0.5.0 when absent)
+    RENAMED_SINCE: ClassVar[dict] = {}
+    SUBTABLES: ClassVar[dict] = {}
+    #: (sub-table, key) -> Rule where the default's type does not say it
+    SUBTABLE_RULES: ClassVar[dict] = {}
+
+    def check(self, where: str) -> None:
+        """Rules across this table's keys (none by default)."""
+
+    @classmethod
+    def defaults(cls) -> dict:
+        """``key -> default`` (None: optional, no default), sub-tables included, TOML form."""
+        out = {f.name: _plain(f.default if f.default is not dataclasses.MISSING
+                              else f.default_factory()) for f in fields(cls)
+               if f.name != "subtables"}
+        return {**out, **copy.deepcopy(cls.SUBTABLES)}
+
+    @classmethod
+    def parse(cls, where: str, values: Mapping | None) -> Table:
+        """This table from the file's ``values`` (merged over the defaults) and checked."""
+        if values is None:
+            values = {}
+        if not isinstance(values, dict):
+            raise ConfigError(f"{where}: [{cls.TABLE}] must be a table, got {values!r}")
+        values = _renamed(where, cls, values)
+        known = [f.name for f in fields(cls) if f.name != "subtables"] + list(cls.SUBTABLES)
+        bad = sorted(set(values) - set(known))
+        if bad:
+            raise ConfigError(f"{where}: [{cls.TABLE}] unknown key(s) {bad}; allowed: "
+                              f"{', '.join(known)}")
+        kwargs = {}
+        for f in fields(cls):
+            value = values.get(f.name)
+            if value is None or f.name == "subtables":
+                continue  # None: not given (TOML has no null; a Python table may say so)
+            f.metadata["rule"].check(where, cls.TABLE, f.name, value)
+            kwargs[f.name] = _frozen(value)
+        if cls.SUBTABLES:
+            kwargs["subtables"] = _subtables(where, cls, values)
+        table = cls(**kwargs)
+        table.check(where)
+        return table
+
+    def to_dict(self) -> dict:
+        """The table in its TOML form (every key, defaults filled in)."""
+        out = {f.name: _plain(getattr(self, f.name)) for f in fields(self)
+               if f.name != "subtables"}
+        if self.SUBTABLES:
+            out.update(copy.deepcopy(self.subtables))
+        return out
+
+
+def _subtables(where: str, cls, values: dict) -> dict:
+    """The ``[table.name]`` sub-tables of ``values`` merged over their defaults, checked."""
+    out = {}
+    for name, default in cls.SUBTABLES.items():
+        given = values.get(name) or {}
+        label = f"{cls.TABLE}.{name}"
+        TABLE.check(where, cls.TABLE, name, given)
+        check_keys(where, label, given, tuple(default))
+        for k, v in given.items():
+            if v is not None:
+                cls.SUBTABLE_RULES.get((name, k), inferred_rule(default[k])).check(
+                    where, label, k, v)
+        out[name] = {**default, **{k: v for k, v in given.items() if v is not None}}
+    return out
+
+
+def _renamed(where: str, cls, values: dict) -> dict:
+    """``values`` with the old keys of ``cls.RENAMED`` under their new names (warned)."""
+    olds = [(old, t) for old, t in cls.RENAMED.items() if old in values]
+    if not olds:
+        return values
+    values, made = dict(values), set()
+    for old, target in olds:
+        new, index = (target, None) if isinstance(target, str) else target
+        if new in values and new not in made:
+            raise ConfigError(f"{where}: [{cls.TABLE}] gives both {old} (deprecated) and {new}; "
+                              f"keep only {new}")
+        value = values.pop(old)
+        if index is not None:
+            pair = list(values.get(new, cls.defaults()[new]))
+            pair[index] = value
+            value = pair
+        values[new] = value
+        made.add(new)
+        warn_deprecated(f"{where}: [{cls.TABLE}] {old}", f"{new} = ...", cls.RENAMED_SINCE.get(
+            old, "0.5.0"), stacklevel=5)
+    return values
+
+
+def built(where: str, table: str, factory, names: dict[str, str] | None = None, **kwargs):
+    """``factory(**kwargs)``, the constructor or function whose own checks are the rule of
+    these values; its ValueError or TypeError becomes a :class:`ConfigError` naming the key
+    (``names``: argument -> key, each argument its own key by default)."""
+    from rehabgp._errors import UserCodeError
+    from rehabgp._validation import keyed_message
+
+    names = {k: k for k in kwargs} if names is None else names
+    try:
+        return factory(**kwargs)
+    except UserCodeError:
+        raise
+    except (ValueError, TypeError) as exc:
+        raise ConfigError(f"{where}: {keyed_message(str(exc), names, f'[{table}] ')}") from None
+
+
+# --- the tables ---------------------------------------------------------------------------
+
+#: keys of [robot.params] / [plant.params]: the fields of RobotParams
+_PARAM_KEYS = tuple(RobotParams.default().to_dict())
+#: keys of [controller.reference]: MultiSine's arguments
+_REFERENCE_KEYS = tuple(inspect.signature(MultiSine).parameters)
+#: keys of a recorded-motion exercise: read_motion's arguments (its duration is [control] T)
+_MOTION_KEYS = tuple(k for k in inspect.signature(read_motion).parameters if k != "duration")
+#: keys of [identification.envelope]: the designer's arguments
+_ENVELOPE_KEYS = tuple(inspect.signature(design_excitation).parameters)
+#: keys of [plant.myoleg]: the MyoLeg plant's options (its activations come from [reference]
+#: source = "emg"); the module imports neither MuJoCo nor myo-sim until a plant is built
+MYOLEG_KEYS = tuple(k for k in inspect.signature(MyoLegPlant).parameters
+                    if k not in ("params", "activations"))
+_REFERENCE = sub_table(_REFERENCE_KEYS, ("amplitude", "omega"))
+
+
+@dataclass(frozen=True, slots=True)
+class ExperimentTable(Table):
+    """``[experiment]``: what runs and its seed."""
+
+    TABLE: ClassVar[str] = "experiment"
+    name: str = key("experiment", doc="used in titles and the summary")
+    description: str = key("", doc="free text")
+    seed: int = key(source=(simulate, "seed"),
+                    doc="seeds the sensor noise, the train/test split and GP restarts")
+    tasks: tuple = key(("identification",), choices=("identification", "control"),
+                       doc="the tasks to run, in order")
+
+    def check(self, where: str) -> None:
+        built(where, "experiment", check_int, {"seed": "seed"}, name="seed", value=self.seed,
+              low=0)
+
+
+@dataclass(frozen=True, slots=True)
+class RobotTable(Table):
+    """``[robot]``: the nominal model known to the estimator and the controller."""
+
+    TABLE: ClassVar[str] = "robot"
+    preset: str = key("default", choices=("default",),
+                      doc="Winter-based leg of a 75 kg subject, 0.42 m thigh, 0.43 m leg")
+    params: dict | None = key(None, rule=sub_table(_PARAM_KEYS),
+                              doc="override fields of the preset: " + ", ".join(_PARAM_KEYS))
+
+
+@dataclass(frozen=True, slots=True)
+class PlantTable(Table):
+    """``[plant]``: the true plant that is simulated."""
+
+    TABLE: ClassVar[str] = "plant"
+    # what simulate(plant=...) accepts
+    type: str = key("analytic", choices=("analytic", "mujoco", "myoleg"),
+                    doc="'analytic', 'mujoco' (the mujoco extra) or 'myoleg' (MyoSuite's leg)")
+    mass_scale: float = key(1.0, doc="multiplies masses and inertias: a model mismatch")
+    params: dict | None = key(None, rule=sub_table(_PARAM_KEYS),
+                              doc="override fields of the true plant (as [robot.params])")
+    myoleg: dict = key({}, rule=sub_table(MYOLEG_KEYS),
+                       doc="type = 'myoleg' only: " + ", ".join(MYOLEG_KEYS))
+
+    def check(self, where: str) -> None:
+        if self.myoleg and self.type != "myoleg":
+            raise ConfigError(f"{where}: [plant.myoleg] is for [plant] type = 'myoleg', got "
+                              f"{self.type!r}")
+
+
+@dataclass(frozen=True, slots=True)
+class DynamicsTable(Table):
+    """``[dynamics]``: the unknown dynamics h of the plant."""
+
+    TABLE: ClassVar[str] = "dynamics"
     # an experiment identifies something: the paper's eq. 35 rather than simulate's h = 0
-    ("dynamics", "name"): "eq35",
-    # 0.1 s integrate-and-dump windows: the averaged estimator error falls with the window
-    # length, and the paper's 40 s runs still give ~400 samples (IntegrateAndDump's 50 Hz
-    # suits short runs of the API)
-    ("identification", "sample_rate"): 10.0,
-    # the identification run logs every 10th tick: 40 s at 10 kHz logged every tick is 64 MB,
-    # and the samples are accumulated in the loop at the full rate anyway
-    ("identification", "log_every"): 10,
-    # the unknown dynamics of a robot (friction, a model error, a cuff force) are functions of
-    # the state: a GP on (q, qd) generalises to new exercises, one on t only replays the run
-    # it saw (the paper's examples, whose h depends on t, spell out ["t", "q1", "q2"])
-    ("identification", "features"): ["q1", "q2", "qd1", "qd2"],
-}
+    name: str = key("eq35", source=(simulate, "dynamics"),
+                    doc="a named scenario ('zero', 'eq35', 'eq36', 'human_force', 'friction', "
+                        "'patient') or code: 'file.py:function'")
+    options: dict = key({}, doc="options of a named scenario")
+
+
+@dataclass(frozen=True, slots=True)
+class SimulationTable(Table):
+    """``[simulation]``: the integration of the closed loop."""
+
+    TABLE: ClassVar[str] = "simulation"
+    RENAMED: ClassVar[dict] = {"method": "integrator"}
+    RENAMED_SINCE: ClassVar[dict] = {"method": "0.6.0"}
+    dt: float = key(source=(simulate, "dt"), doc="integration step [s]")
+    control_dt: float | None = key(source=(simulate, "control_dt"), rule=POSITIVE,
+                                   doc="controller and estimator period [s], a multiple of dt; "
+                                       "dt by default")
+    integrator: str = key(source=(simulate, "method"), choices=INTEGRATION_SCHEMES,
+                          doc="integration scheme of the plant")
+    q0: tuple = key(source=(simulate, "q0"), doc="initial joint angles [rad]")
+    qd0: tuple = key(source=(simulate, "qd0"), doc="initial joint rates [rad/s]")
+    torque_limit: float | tuple | None = key(source=(simulate, "torque_limit"),
+                                             rule=NUMBER_OR_PAIR,
+                                             doc="symmetric actuator limits [N m]; none by "
+                                                 "default")
+
+    def check(self, where: str) -> None:
+        tl = self.torque_limit
+        if tl is not None and any(x <= 0 for x in (tl if isinstance(tl, tuple) else (tl,))):
+            raise ConfigError(f"{where}: [simulation] torque_limit must be > 0, got "
+                              f"{_plain(tl)!r}")
+
+
+def _sensor_key(name: str, doc: str):
+    return key(source=(Sensor, name), rule=NUMBER_OR_PAIR, doc=doc)
+
+
+@dataclass(frozen=True, slots=True)
+class SensorTable(Table):
+    """``[sensor]``: the measurement; each value a number or one per joint."""
+
+    TABLE: ClassVar[str] = "sensor"
+    noise_q: float | tuple = _sensor_key("noise_q", "std of the angle noise [rad]")
+    noise_qd: float | tuple = _sensor_key("noise_qd", "std of the rate noise [rad/s]")
+    resolution_q: float | tuple = _sensor_key("resolution_q", "encoder step [rad]")
+    resolution_qd: float | tuple = _sensor_key("resolution_qd", "rate quantisation step [rad/s]")
+
+    def kwargs(self) -> dict:
+        """The :class:`~rehabgp.sim.Sensor` arguments."""
+        return {f.name: _plain(getattr(self, f.name)) for f in fields(self)}
+
 
 #: ``[estimator.<type>]`` sub-tables: the gains of each comparison estimator (``[estimator]
 #: type``), whose defaults are the constructor's (``p0_h`` of the Kalman filter is API-only)
@@ -107,365 +519,547 @@ ESTIMATOR_TABLES: dict[str, tuple[str, ...]] = {
 TABLE_OVERRIDES: dict[tuple[str, str], object] = {("estimator.kalman", "sigma_qd"): "sensor"}
 
 
-def _estimator_table(kind: str) -> dict:
-    return {k: TABLE_OVERRIDES.get((f"estimator.{kind}", k),
-                                   argument_default(ESTIMATOR_TYPES[kind], k))
-            for k in ESTIMATOR_TABLES[kind]}
+def _fte(name: str, doc: str, rule: Rule | None = None):
+    return key(source=(FiniteTimeEstimator, name), rule=rule, doc=doc)
 
 
-_C = _FROM_CONSTRUCTOR
-# section -> key -> default, in the documented order; None marks "optional, no default"
-_SCHEMA: dict[str, dict] = {
-    "experiment": {"name": "experiment", "description": "", "seed": _C,
-                   "tasks": ["identification"]},
-    "robot": {"preset": "default", "params": None},
-    "plant": {"type": "analytic", "mass_scale": 1.0, "params": None, "myoleg": {}},
-    "dynamics": {"name": _C, "options": {}},
-    "simulation": {k: _C for k in ("dt", "control_dt", "method", "q0", "qd0", "torque_limit")},
-    "sensor": {k: _C for k in ("noise_q", "noise_qd", "resolution_q", "resolution_qd")},
-    "estimator": {"type": "fte",
-                  **{k: _C for k in ("kd", "nu", "eps", "power", "variant", "boundary_layer",
-                                     "xi0")},
-                  **{kind: _estimator_table(kind) for kind in ESTIMATOR_TABLES}},
-    "identification": {"T": 40.0, "excitation": "tracking", "reference": None,
-                       "envelope": None, "passes": 1, "sample_rate": _C, "target": _C,
-                       "features": _C,
-                       "split": "random",
-                       "test_fraction": 0.3, "log_every": _C},
-    "gp": {k: _C for k in ("trend", "nugget", "n_restarts", "normalize", "omega_bounds",
-                           "method", "n_inducing")},
-    "controller": {"k1": _C, "k2": _C, "reference": _C},
-    "control": {"T": 10.0, "compensations": list(COMPENSATIONS), "metric_start": 2.0,
-                "exercises": None, "confidence": _C, "guard_beta": _C,
-                "guard_slope_margin": _C, "calibration_rate": _C,
-                **{f"online_{k}": _C for k in OnlineGPCompensation.OPTIONS}},
-    "limits": {"max_steps": MAX_STEPS, "max_log_bytes": MAX_LOG_BYTES},
-    # the controller's reference: [controller.reference] / eq. 37, or derived from EMG
-    "reference": {"source": "multisine", "emg": {}},
-    # the safety supervisor (rehabgp.safety), off by default: [simulation] torque_limit then
-    "safety": {"enabled": False,
-               **{k: _C for k in inspect.signature(SafetySupervisor).parameters}},
-}
+@dataclass(frozen=True, slots=True)
+class EstimatorTable(Table):
+    """``[estimator]``: the estimator of h; the FTE's gains here, another's in its table."""
+
+    TABLE: ClassVar[str] = "estimator"
+    RENAMED: ClassVar[dict] = {"p0": ("power", 0), "q0": ("power", 1)}
+    SUBTABLES: ClassVar[dict] = {
+        kind: {k: _plain(TABLE_OVERRIDES.get((f"estimator.{kind}", k),
+                                             argument_default(ESTIMATOR_TYPES[kind], k)))
+               for k in keys} for kind, keys in ESTIMATOR_TABLES.items()}
+    SUBTABLE_RULES: ClassVar[dict] = {
+        ("eso", "measurement"): choice(MEASUREMENTS),
+        ("kalman", "sigma_qd"): either("sensor", POSITIVE)}
+    type: str = key("fte", choices=tuple(ESTIMATOR_TYPES),
+                    doc="'fte' (the paper's, keys below) or a comparison estimator with its "
+                        "gains in [estimator.<type>]")
+    kd: float = _fte("kd", "kd * control_dt < 1 (refused >= 2, warned between)")
+    nu: float = _fte("nu", "must exceed sup ||h||_1 (checked, with a warning)")
+    eps: float = _fte("eps", "gain of the FTE's fractional-power term")
+    power: tuple = _fte("power", "(p0, q0) of the paper: odd, p0 < q0")
+    variant: str = key(source=(FiniteTimeEstimator, "variant"), choices=VARIANTS,
+                       doc="'paper' (eqs. 19-20) or 'compensated'")
+    boundary_layer: float | None = _fte("boundary_layer", "sat(psi / delta) instead of "
+                                        "sign(psi); none by default", POSITIVE)
+    xi0: tuple | None = _fte("xi0", "initial estimator state; the first measured rate by "
+                             "default", PAIR)
+    subtables: dict = field(default_factory=lambda: copy.deepcopy(EstimatorTable.SUBTABLES),
+                            metadata={"rule": TABLE, "doc": "", "source": None,
+                                      "override": False})
+
+    def gains(self, kind: str | None = None) -> dict:
+        """The ``[estimator.<kind>]`` table (``[estimator] type`` by default), defaults in."""
+        return dict(self.subtables[self.type if kind is None else kind])
 
 
-def _defaults() -> dict[str, dict]:
-    out: dict[str, dict] = {}
-    for section, keys in _SCHEMA.items():
-        out[section] = {}
-        for key, value in keys.items():
-            if (section, key) in EXPERIMENT_OVERRIDES:
-                value = EXPERIMENT_OVERRIDES[section, key]
-            elif value is _FROM_CONSTRUCTOR:
-                value = argument_default(*CONSTRUCTOR_ARGS[section, key])
-            out[section][key] = value
+@dataclass(frozen=True, slots=True)
+class IdentificationTable(Table):
+    """``[identification]``: the excitation, the sampler and the train/test split."""
+
+    TABLE: ClassVar[str] = "identification"
+    T: float = key(40.0, doc="length of the identification run [s]")
+    excitation: str = key("tracking", choices=("tracking", "designed"),
+                          doc="'tracking': FL without compensation tracking "
+                              "[identification.reference], else [controller.reference]; "
+                              "'designed': the multi-sine of [identification.envelope]")
+    reference: dict | None = key(None, rule=_REFERENCE, doc="as [controller.reference]")
+    envelope: dict | None = key(None, rule=sub_table(_ENVELOPE_KEYS),
+                                doc="design_excitation's arguments: " + ", ".join(_ENVELOPE_KEYS))
+    passes: int = key(1, doc="> 1: later passes track the excitation compensated by the GP of "
+                             "the earlier ones; the GP is fitted on every pass")
+    # 0.1 s integrate-and-dump windows: the averaged estimator error falls with the window
+    # length, and the paper's 40 s runs still give ~400 samples (IntegrateAndDump's 50 Hz
+    # suits short runs of the API)
+    sample_rate: float = key(10.0, source=(IntegrateAndDump, "rate"),
+                             doc="integrate-and-dump windows per second [Hz]")
+    target: str = key(source=(IntegrateAndDump, "target"), choices=SAMPLE_TARGETS,
+                      doc="sample targets: window mean of h_hat (the paper), or 'corrected'")
+    # the unknown dynamics of a robot (friction, a model error, a cuff force) are functions of
+    # the state: a GP on (q, qd) generalises to new exercises, one on t only replays the run
+    # it saw (the paper's examples, whose h depends on t, spell out ["t", "q1", "q2"])
+    features: tuple = key(("q1", "q2", "qd1", "qd2"),
+                          source=(IntegrateAndDump.samples, "features"),
+                          choices=tuple(FEATURES), doc="GP inputs")
+    split: str = key("random", choices=("random", "forecast"),
+                     doc="'random' (seeded) or 'forecast' (chronological)")
+    test_fraction: float = key(0.3, doc="share of the windows in the test set, in (0, 1)")
+    # the identification run logs every 10th tick: 40 s at 10 kHz logged every tick is 64 MB,
+    # and the samples are accumulated in the loop at the full rate anyway
+    log_every: int = key(10, source=(simulate, "log_every"),
+                         doc="log every N-th control tick of the identification run")
+
+    def check(self, where: str) -> None:
+        if not 0 < self.test_fraction < 1:
+            raise ConfigError(f"{where}: [identification] test_fraction must be in (0, 1), "
+                              f"got {self.test_fraction!r}")
+        if self.excitation == "designed":
+            env = self.envelope
+            if env is None or "q_max" not in env or "qd_max" not in env:
+                raise ConfigError(f"{where}: [identification] excitation = 'designed' needs "
+                                  f"[identification.envelope] with q_max and qd_max")
+            if self.reference is not None:
+                raise ConfigError(f"{where}: [identification.reference] is for excitation = "
+                                  f"'tracking'; with 'designed' the envelope defines the signal")
+        elif self.envelope is not None:
+            raise ConfigError(f"{where}: [identification.envelope] needs [identification] "
+                              f"excitation = 'designed', got {self.excitation!r}")
+        if self.passes < 1:
+            raise ConfigError(f"{where}: [identification] passes must be >= 1, got "
+                              f"{self.passes!r}")
+        if self.passes > 1 and "t" in self.features:
+            raise ConfigError(f"{where}: [identification] passes > 1 repeats the excitation "
+                              f"from t = 0, which a GP on 't' cannot tell apart; drop 't' "
+                              f"from features")
+        built(where, "identification", check_int, {"log_every": "log_every"},
+              name="log_every", value=self.log_every, low=1)
+
+    def sampler(self) -> IntegrateAndDump:
+        """The integrate-and-dump sampler of this table."""
+        return IntegrateAndDump(self.sample_rate, self.target)
+
+
+def _gp(name: str, doc: str, rule: Rule | None = None, owner=UniversalKriging):
+    return key(source=(owner, name), rule=rule, doc=doc)
+
+
+@dataclass(frozen=True, slots=True)
+class GPTable(Table):
+    """``[gp]``: the GP model of h (its values are checked by the GP's own constructor and
+    rules when the experiment is built, :func:`rehabgp.experiments.preflight.check_experiment`)."""
+
+    TABLE: ClassVar[str] = "gp"
+    RENAMED: ClassVar[dict] = {"theta_bounds": "omega_bounds", "method": "model"}
+    RENAMED_SINCE: ClassVar[dict] = {"method": "0.6.0"}
+    trend: str = key(source=(UniversalKriging, "trend"), choices=tuple(TREND_CODES),
+                     doc="'constant', 'linear' or 'quadratic'")
+    nugget: float | str = _gp("nugget", "'estimate' or a fixed value >= 0",
+                              either("estimate", _simple("a number >= 0",
+                                                         lambda v: _finite(v) and v >= 0)))
+    n_restarts: int = _gp("n_restarts", "restarts of the hyperparameter optimisation (>= 0)")
+    normalize: bool = _gp("normalize", "standardise inputs and outputs")
+    omega_bounds: tuple | None = _gp("omega_bounds", "bounds on each omega (Omega diagonal), "
+                                     "original units", PAIR)
+    model: str = key(source=(make_gp, "method"), choices=GP_METHODS,
+                     doc="'exact' (UniversalKriging) or 'sparse' (SparseUniversalKriging)")
+    n_inducing: int = _gp("n_inducing", "inducing points of the sparse model", owner=make_gp)
+
+    def check(self, where: str) -> None:
+        # the rules UniversalKriging applies when it fits (its own functions, called here once
+        # so that a wrong value is refused before anything runs)
+        built(where, "gp", check_pair, {"omega_bounds": "omega_bounds"}, name="omega_bounds",
+              value=self.omega_bounds, default=None)
+        built(where, "gp", check_int, {"n_restarts": "n_restarts"}, name="n_restarts",
+              value=self.n_restarts, low=0)
+
+    def build(self, seed: int):
+        """The unfitted GP (:func:`rehabgp.gp.make_gp`); its constructor is the rule."""
+        return make_gp(method=self.model, n_inducing=self.n_inducing, trend=self.trend,
+                       nugget=self.nugget, n_restarts=self.n_restarts, normalize=self.normalize,
+                       omega_bounds=self.omega_bounds, random_state=seed)
+
+
+@dataclass(frozen=True, slots=True)
+class ControllerTable(Table):
+    """``[controller]``: the feedback-linearisation gains and the reference."""
+
+    TABLE: ClassVar[str] = "controller"
+    k1: float = key(source=(FeedbackLinearization, "k1"), doc="position gain [1/s^2]")
+    k2: float = key(source=(FeedbackLinearization, "k2"), doc="rate gain [1/s]")
+    reference: dict | None = key(source=(FeedbackLinearization, "reference"), rule=_REFERENCE,
+                                 doc="q_d(t) = offset + sum amplitude sin(omega t + phase); "
+                                     "eq. 37 by default")
+
+
+def _exercises_test(v):
+    if isinstance(v, list | tuple) and v and all(isinstance(x, dict) for x in v):
+        return None
+    return "a non-empty list of tables ([[control.exercises]])"
+
+
+@dataclass(frozen=True, slots=True)
+class _ExercisesRule(Rule):
+    """``[[control.exercises]]``: each a named multi-sine or recorded motion."""
+
+    def check(self, where: str, table: str, name: str, value) -> None:
+        Rule.check(self, where, table, name, value)
+        names = []
+        for i, ex in enumerate(value):
+            ex_name = ex.get("name")
+            if not isinstance(ex_name, str) or not ex_name.isidentifier() or ex_name in names:
+                raise ConfigError(f"{where}: [[control.exercises]] entry {i} needs a unique "
+                                  f"name made of letters, digits and _, got {ex_name!r}")
+            names.append(ex_name)
+            body = {k: v for k, v in ex.items() if k != "name"}
+            label = f"control.exercises.{ex_name}"
+            if "file" in body:  # a recorded motion
+                check_keys(where, label, body, _MOTION_KEYS)
+                if "columns" not in body:
+                    raise ConfigError(f"{where}: [{label}] needs columns (the two angle "
+                                      f"columns)")
+            else:
+                check_keys(where, label, body, _REFERENCE_KEYS, ("amplitude", "omega"))
+
+
+def _online(name: str, doc: str, rule: Rule | None = None):
+    return key(source=(OnlineGPCompensation, name), rule=rule, doc="gp_online: " + doc)
+
+
+@dataclass(frozen=True, slots=True)
+class OnlineLearning:
+    """The settings of ``gp_online`` (``[control] online_<name>``), their checks and the
+    construction of its runtime object.
+
+    The configuration keys, the rules and the compensation they make live here, together
+    (:meth:`OnlineGPCompensation.check_options` is the rule of each value, called once).
+    """
+
+    segment: float
+    max_samples: int
+    admit_error: float
+    admit_std: float
+    refit_every: int
+
+    def check(self, where: str) -> None:
+        """The values, by the compensation's own rules (:meth:`OnlineGPCompensation.
+        check_options`)."""
+        built(where, "control", OnlineGPCompensation.check_options,
+              {k: f"online_{k}" for k in OnlineGPCompensation.OPTIONS}, **self.kwargs())
+
+    def check_segments(self, where: str, control_T: float, sample_rate: float,
+                       control_dt: float) -> None:
+        """A whole number of segments per run, of sampler windows per segment and of control
+        periods per segment."""
+        seg = self.segment
+        for what, n in (("[control] T", control_T / seg),
+                        ("the sampler window 1 / [identification] sample_rate",
+                         seg * sample_rate)):
+            if round(n) < 1 or abs(n - round(n)) > 1e-9 * n:
+                raise ConfigError(f"{where}: [control] online_segment = {seg!r} s must divide "
+                                  f"{what} into a whole number (>= 1), got {n:g}")
+        if abs(seg / control_dt - round(seg / control_dt)) > 1e-9 * seg / control_dt:
+            raise ConfigError(f"{where}: [control] online_segment = {seg!r} s must be a whole "
+                              f"number of control periods ({control_dt!r} s)")
+
+    def kwargs(self) -> dict:
+        """The :class:`OnlineGPCompensation` arguments."""
+        return {k: getattr(self, k) for k in OnlineGPCompensation.OPTIONS}
+
+    def compensation(self, gp, features, guard: dict) -> OnlineGPCompensation:
+        """The runtime object: the online compensation on ``gp`` with the loop's ``guard``."""
+        return OnlineGPCompensation(gp, features, **guard, **self.kwargs())
+
+
+@dataclass(frozen=True, slots=True)
+class ControlTable(Table):
+    """``[control]``: the control comparison, the guard of the GP compensations and the
+    settings of ``gp_online`` (:attr:`online`)."""
+
+    TABLE: ClassVar[str] = "control"
+    T: float = key(10.0, doc="length of each control run [s]")
+    compensations: tuple = key(tuple(COMPENSATIONS), choices=tuple(COMPENSATIONS),
+                               doc="the compensations compared, one run each")
+    metric_start: float = key(2.0, doc="RMS tracking error after this time [s]")
+    exercises: tuple | None = key(None, rule=_ExercisesRule(
+        "a non-empty list of tables", _exercises_test),
+        doc="[[control.exercises]] tables, each name, amplitude, omega (optional phase, "
+            "offset) as [controller.reference], or a recorded motion (file, columns); the "
+            "controller's reference alone by default")
+    confidence: tuple | None = key(source=(ConfidentGPCompensation, "confidence"), rule=PAIR,
+                                   doc="deprecated and ignored (the law before the guard)")
+    guard_beta: float = key(source=(ConfidentGPCompensation, "beta"),
+                            doc="gp_confident / gp_online: the mean shrunk toward 0 by this "
+                                "many stds")
+    guard_slope_margin: float = key(source=(ConfidentGPCompensation, "slope_margin"),
+                                    doc="held to the identified box, faded outside it with "
+                                        "slopes this share of k1, k2")
+    calibration_rate: float = key(source=(ConformalScale, "rate"), rule=POSITIVE,
+                                  doc="rate of the online calibration of the GP's std in the "
+                                      "metrics")
+    online_segment: float = _online("segment", "learning segment [s]", POSITIVE)
+    online_max_samples: int = _online("max_samples", "data budget; the oldest samples are "
+                                      "dropped first")
+    online_admit_error: float = _online("admit_error", "admit a sample if |y - mean| > this "
+                                        "many predictive stds")
+    online_admit_std: float = _online("admit_std", "... or if the latent std > this many "
+                                      "noise stds")
+    online_refit_every: int = _online("refit_every", "refit hyperparameters every N segments "
+                                      "(0: never)")
+
+    def check(self, where: str) -> None:
+        built(where, "control", ConfidentGPCompensation.check_guard,
+              {"beta": "guard_beta", "slope_margin": "guard_slope_margin"},
+              beta=self.guard_beta, slope_margin=self.guard_slope_margin)
+        self.online.check(where)
+
+    @property
+    def online(self) -> OnlineLearning:
+        """The settings of ``gp_online``."""
+        return OnlineLearning(*(getattr(self, f"online_{k}")
+                                for k in OnlineGPCompensation.OPTIONS))
+
+    def guard(self, controller: ControllerTable) -> dict:
+        """The guard of ``gp_confident`` and ``gp_online`` with the loop's gains: the keyword
+        arguments of :class:`ConfidentGPCompensation`."""
+        return {"beta": self.guard_beta, "slope_margin": self.guard_slope_margin,
+                "gains": (controller.k1, controller.k2)}
+
+    def exercise_tables(self) -> dict | None:
+        """``name -> table`` of ``[[control.exercises]]`` (None: the controller's reference)."""
+        if self.exercises is None:
+            return None
+        return {ex["name"]: {k: v for k, v in ex.items() if k != "name"}
+                for ex in self.exercises}
+
+
+@dataclass(frozen=True, slots=True)
+class LimitsTable(Table):
+    """``[limits]``: caps on the size of one simulation."""
+
+    TABLE: ClassVar[str] = "limits"
+    max_steps: int | float = key(MAX_STEPS, rule=POSITIVE,
+                                 doc="cap on T / dt of one simulation (--max-steps overrides)")
+    max_log_bytes: int | float = key(MAX_LOG_BYTES, rule=POSITIVE,
+                                     doc="cap on the logs' memory (--max-log-bytes overrides)")
+
+
+@dataclass(frozen=True, slots=True)
+class ReferenceTable(Table):
+    """``[reference]``: where the controller's reference comes from."""
+
+    TABLE: ClassVar[str] = "reference"
+    source: str = key("multisine", choices=("multisine", "emg"),
+                      doc="'multisine': [controller.reference] (eq. 37 by default); 'emg': "
+                          "derived from EMG by the calibrated transformer")
+    # keys checked against rehabgp.emg's when the front end is built (it imports lazily)
+    emg: dict = key({}, doc="EMG front end (rehabgp.emg), with source = 'emg': a synthetic "
+                            "subject (T, fs, flexion, period, calibration_T) or recordings "
+                            "(trial_csv, calibration_csv, mvc), with EMGPipeline's keys")
+
+
+def _safety_rule(name: str, default) -> Rule:
+    if name == "std_max":
+        return POSITIVE
+    if isinstance(default, list | tuple) and not isinstance(default, str):
+        return NUMBER_OR_PAIR
+    return inferred_rule(default, STOP_MODES if name == "stop_mode" else None)
+
+
+#: the meanings of the supervisor's arguments (its docstring documents them in full)
+_SAFETY_DOCS = {
+    "q_min": "range of motion, lower bounds [rad]", "q_max": "range of motion, upper [rad]",
+    "qd_max": "speed limits [rad/s]", "tau_max": "torque limits [N m]",
+    "tau_rate_max": "torque-rate limits [N m/s]",
+    "margin": "the guard stops each joint this far inside its limits [rad]",
+    "brake_accel": "deceleration of the stopping-distance estimate [rad/s^2]",
+    "brake_gain": "gain of the braking speed loop [1/s]",
+    "std_max": "soft stop when the compensation's std exceeds it; off by default",
+    "stop_time": "soft stop: torque ramp duration [s]",
+    "stop_mode": "ramp to 'hold' (nominal gravity - damping) or 'zero'",
+    "hold_damping": "damping of the holding torque [N m s/rad]",
+    "watch_estimator": "soft stop on a non-finite estimator output too"}
+
+
+def _safety_fields() -> list:
+    out = [("enabled", bool, key(False, doc="run the safety supervisor (replaces "
+                                              "[simulation] torque_limit)"))]
+    for name in inspect.signature(SafetySupervisor).parameters:
+        default = argument_default(SafetySupervisor, name)
+        out.append((name, object, key(source=(SafetySupervisor, name),
+                                      rule=_safety_rule(name, default),
+                                      doc=_SAFETY_DOCS.get(name, ""))))
     return out
 
 
-#: section -> key -> default (None: optional, no default); derived, never restated
+class _SafetyBase(Table):
+    __slots__ = ()
+    TABLE: ClassVar[str] = "safety"
+
+    def supervisor_kwargs(self) -> dict:
+        """The :class:`~rehabgp.safety.SafetySupervisor` arguments."""
+        return {f.name: _plain(getattr(self, f.name)) for f in fields(self)
+                if f.name != "enabled"}
+
+
+#: ``[safety]``: the safety supervisor (rehabgp.safety), off by default; its keys are the
+#: supervisor's arguments, read from its signature (a new argument is a new key)
+SafetyTable = dataclasses.make_dataclass("SafetyTable", _safety_fields(), bases=(_SafetyBase,),
+                                         frozen=True, slots=True,
+                                         namespace={"__module__": __name__})
+SafetyTable.__doc__ = ("``[safety]``: the safety supervisor (rehabgp.safety), off by default; "
+                       "its keys are SafetySupervisor's arguments")
+
+#: the tables of an experiment file, in the documented order
+TABLES: dict[str, type[Table]] = {cls.TABLE: cls for cls in (
+    ExperimentTable, RobotTable, PlantTable, DynamicsTable, SimulationTable, SensorTable,
+    EstimatorTable, IdentificationTable, GPTable, ControllerTable, ControlTable, LimitsTable,
+    ReferenceTable, SafetyTable)}
+
+
+# --- the plan -----------------------------------------------------------------------------
+
+@dataclass(frozen=True, slots=True)
+class ExperimentConfig:
+    """A validated experiment configuration: one frozen table per TOML table.
+
+    Made by :func:`load_config` / :func:`validate_config`; ``source`` names the file in error
+    messages and ``base_dir`` is the folder that relative paths (code, recordings, EMG files)
+    are resolved against. :meth:`to_dict` is the complete configuration in TOML form (what
+    ``config.json`` holds); :meth:`with_values` a copy with some values changed, checked again.
+    """
+
+    experiment: ExperimentTable
+    robot: RobotTable
+    plant: PlantTable
+    dynamics: DynamicsTable
+    simulation: SimulationTable
+    sensor: SensorTable
+    estimator: EstimatorTable
+    identification: IdentificationTable
+    gp: GPTable
+    controller: ControllerTable
+    control: ControlTable
+    limits: LimitsTable
+    reference: ReferenceTable
+    safety: Table
+    source: str = "<config>"
+    base_dir: str = "."
+
+    def check(self) -> None:
+        """Rules across tables (each table checked its own keys when it was parsed)."""
+        where = self.source
+        if self.reference.source == "emg" and self.controller.reference is not None:
+            raise ConfigError(f"{where}: [reference] source = 'emg' derives the reference from "
+                              f"EMG; remove [controller.reference]")
+        if self.reference.source == "emg" and self.control.exercises:
+            raise ConfigError(f"{where}: [reference] source = 'emg' derives the one exercise "
+                              f"from EMG; remove [[control.exercises]]")
+        if self.safety.enabled and self.simulation.torque_limit is not None:
+            raise ConfigError(f"{where}: [safety] enabled = true sets the torque limits "
+                              f"([safety] tau_max); remove [simulation] torque_limit")
+        comps = self.control.compensations
+        gp_comps = [c for c in comps if c in GP_COMPENSATIONS]
+        if gp_comps and "identification" not in self.experiment.tasks:
+            raise ConfigError(f"{where}: [control] compensations includes {gp_comps}, which "
+                              f"need 'identification' in [experiment] tasks")
+        if "gp_online" in comps and self.gp.model != "exact":
+            raise ConfigError(f"{where}: [control] compensations 'gp_online' updates the GP "
+                              f"(UniversalKriging.update) and needs [gp] model = 'exact', got "
+                              f"{self.gp.model!r}")
+
+    @property
+    def control_dt(self) -> float:
+        """The controller's period: ``[simulation] control_dt``, or ``dt``."""
+        sim = self.simulation
+        return sim.dt if sim.control_dt is None else sim.control_dt
+
+    def has(self, task: str) -> bool:
+        """Whether ``[experiment] tasks`` includes ``task``."""
+        return task in self.experiment.tasks
+
+    def to_dict(self) -> dict:
+        """The complete configuration (every default filled in) as TOML tables."""
+        return {name: getattr(self, name).to_dict() for name in TABLES}
+
+    def with_values(self, **tables: dict) -> ExperimentConfig:
+        """A copy with the keys of ``tables`` (table name -> {key: value}) replaced, checked
+        again as a file would be."""
+        data = self.to_dict()
+        for name, values in tables.items():
+            data.setdefault(name, {}).update(values)
+        return validate_config(data, self.source, self.base_dir)
+
+    def __getitem__(self, name: str):
+        # the configuration was a dict of dicts before 0.6.0
+        warn_deprecated(f"cfg[{name!r}]", f"cfg.{name.strip('_')}.<key> (an ExperimentConfig)",
+                        "0.6.0")
+        if name in ("_source", "_base_dir"):
+            return getattr(self, name[1:])
+        return self.to_dict()[name]
+
+
+def _defaults() -> dict[str, dict]:
+    return {name: cls.defaults() for name, cls in TABLES.items()}
+
+
+#: table -> key -> default (None: optional, no default); derived from the tables, never restated
 DEFAULTS: dict[str, dict] = _defaults()
 
-#: allowed values, from the components' own constants
-CHOICES = {
-    ("experiment", "tasks"): ("identification", "control"),
-    ("robot", "preset"): ("default",),
-    ("plant", "type"): ("analytic", "mujoco", "myoleg"),  # what simulate(plant=...) accepts
-    ("simulation", "method"): METHODS,
-    ("estimator", "type"): tuple(ESTIMATOR_TYPES),
-    ("estimator", "variant"): VARIANTS,
-    ("estimator.eso", "measurement"): MEASUREMENTS,
-    ("identification", "excitation"): ("tracking", "designed"),
-    ("identification", "features"): tuple(FEATURES),
-    ("identification", "target"): TARGETS,
-    ("identification", "split"): ("random", "forecast"),
-    ("gp", "trend"): tuple(TREND_CODES),
-    ("gp", "method"): GP_METHODS,
-    ("control", "compensations"): tuple(COMPENSATIONS),
-    ("reference", "source"): ("multisine", "emg"),
-    ("safety", "stop_mode"): STOP_MODES,
-}
+#: (table, key) -> (constructor, argument): the default is that argument's default, so that
+#: the configuration, the API and the CLI cannot disagree
+CONSTRUCTOR_ARGS: dict[tuple[str, str], tuple] = {
+    (name, f.name): f.metadata["source"] for name, cls in TABLES.items() for f in fields(cls)
+    if f.metadata.get("source") is not None}
 
-#: keys whose accepted values do not follow from the type of their default
-KINDS = {
-    ("simulation", "control_dt"): "positive",
-    ("simulation", "torque_limit"): "number or pair",
-    **{("sensor", k): "number or pair"
-       for k in ("noise_q", "noise_qd", "resolution_q", "resolution_qd")},
-    ("estimator", "boundary_layer"): "positive",
-    ("estimator", "xi0"): "pair",
-    ("estimator.kalman", "sigma_qd"): "positive or sensor",
-    ("gp", "nugget"): "nugget",
-    ("gp", "omega_bounds"): "pair",
-    ("limits", "max_steps"): "positive",
-    ("limits", "max_log_bytes"): "positive",
-    ("robot", "params"): "table",
-    ("plant", "params"): "table",
-    ("plant", "myoleg"): "table",
-    ("controller", "reference"): "table",
-    ("reference", "emg"): "table",
-    **{("safety", k): "number or pair"
-       for k in ("q_min", "q_max", "qd_max", "tau_max", "tau_rate_max", "margin")},
-    ("safety", "std_max"): "positive",
-    ("identification", "reference"): "table",
-    ("identification", "envelope"): "table",
-    ("control", "exercises"): "list of tables",
-    ("control", "confidence"): "pair",
-    ("control", "online_segment"): "positive",
-    ("control", "calibration_rate"): "positive",
-}
-#: keys of [controller.reference] and of [robot.params] / [plant.params], from the classes
-_REFERENCE_KEYS = tuple(inspect.signature(MultiSine).parameters)
-#: keys of a recorded-motion exercise: read_motion's arguments (its duration is [control] T)
-_MOTION_KEYS = tuple(k for k in inspect.signature(read_motion).parameters if k != "duration")
-#: keys of [identification.envelope]: the designer's arguments
-_ENVELOPE_KEYS = tuple(inspect.signature(design_excitation).parameters)
-_PARAM_KEYS = tuple(RobotParams.default().to_dict())
-#: keys of [plant.myoleg]: the MyoLeg plant's options (its activations come from [reference]
-#: source = "emg"); the module imports neither MuJoCo nor myo-sim until a plant is built
-MYOLEG_KEYS = tuple(k for k in inspect.signature(MyoLegPlant).parameters
-                    if k not in ("params", "activations"))
+#: the places where an experiment deliberately departs from a constructor default (each
+#: stated, with its reason, next to its key)
+EXPERIMENT_OVERRIDES: dict[tuple[str, str], object] = {
+    (name, f.name): DEFAULTS[name][f.name] for name, cls in TABLES.items()
+    for f in fields(cls) if f.metadata.get("override")}
 
 
-def _kind(value) -> str:
-    return type(value).__name__
-
-
-def _is_number(v) -> bool:
-    return isinstance(v, int | float) and not isinstance(v, bool)
-
-
-def _is_pair(v) -> bool:
-    return isinstance(v, list) and len(v) == 2 and all(_is_number(x) for x in v)
-
-
-# kind -> (test, what the message says is expected)
-_KIND_RULES = {
-    "positive": (lambda v: _is_number(v) and math.isfinite(v) and v > 0, "a finite number > 0"),
-    "pair": (lambda v: _is_pair(v) and all(math.isfinite(x) for x in v), "a list of 2 numbers"),
-    "number or pair": (lambda v: (_is_number(v) and math.isfinite(v)) or (
-        _is_pair(v) and all(math.isfinite(x) for x in v)), "a number or a list of 2 numbers"),
-    "nugget": (lambda v: v == "estimate" or (_is_number(v) and math.isfinite(v) and v >= 0),
-               "'estimate' or a number >= 0"),
-    "table": (lambda v: isinstance(v, dict), "a table"),
-    "list of tables": (lambda v: isinstance(v, list) and bool(v) and all(
-        isinstance(x, dict) for x in v), "a non-empty list of tables ([[control.exercises]])"),
-    "positive or sensor": (lambda v: v == "sensor" or (
-        _is_number(v) and math.isfinite(v) and v > 0), "'sensor' or a finite number > 0"),
-}
-
-
-def _check_value(where: str, section: str, key: str, value, default):
-    """Check the type of one value against its kind or its default (numbers interchangeable)."""
-    def fail(expected: str):
-        raise ConfigError(f"{where}: [{section}] {key} must be {expected}, got "
-                          f"{value!r} ({_kind(value)})")
-
-    allowed = CHOICES.get((section, key))
-    kind = KINDS.get((section, key))
-    if kind is not None:
-        test, expected = _KIND_RULES[kind]
-        if not test(value):
-            fail(expected)
-    elif isinstance(default, bool):
-        if not isinstance(value, bool):
-            fail("true or false")
-    elif isinstance(default, int | float):
-        if not _is_number(value):
-            fail("a number")
-        if isinstance(default, int) and not isinstance(value, int):
-            fail("an integer")
-        if not math.isfinite(value):
-            fail("a finite number")
-    elif isinstance(default, str):
-        if not isinstance(value, str):
-            fail("a string")
-        if allowed is not None and value not in allowed:
-            fail("one of " + ", ".join(repr(a) for a in allowed))
-    elif isinstance(default, list) and allowed is not None:
-        if not isinstance(value, list) or not all(isinstance(v, str) for v in value) or \
-                not value:
-            fail("a non-empty list of strings from " + ", ".join(repr(a) for a in allowed))
-        bad = [v for v in value if v not in allowed]
-        if bad:
-            fail("a list of " + ", ".join(repr(a) for a in allowed) + f" (unknown: {bad})")
-    elif isinstance(default, list):
-        if not isinstance(value, list) or len(value) != len(default) or not all(
-                _is_number(v) and math.isfinite(v) for v in value):
-            fail(f"a list of {len(default)} numbers")
-    elif isinstance(default, dict):
-        if not isinstance(value, dict):
-            fail("a table")
-    return value
-
-
-def _check_table(where: str, name: str, table, allowed: tuple) -> None:
-    """An optional sub-table whose keys must come from ``allowed``."""
-    if table is None:
-        return
-    unknown = sorted(set(table) - set(allowed))
+def _value_error(where: str, data) -> None:
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where}: the configuration must be a table")
+    unknown = sorted(set(data) - set(TABLES))
     if unknown:
-        raise ConfigError(f"{where}: [{name}] unknown key(s) {unknown}; "
-                          f"allowed: {', '.join(allowed)}")
+        raise ConfigError(f"{where}: unknown section(s) {unknown}; allowed: "
+                          f"{', '.join(TABLES)}")
 
 
-def _check_estimator_tables(where: str, cfg: dict) -> None:
-    """Merge each ``[estimator.<type>]`` the file gives over its defaults and check its keys."""
-    for kind in ESTIMATOR_TABLES:
-        section, default = f"estimator.{kind}", DEFAULTS["estimator"][kind]
-        given = cfg["estimator"][kind]
-        _check_table(where, section, given, tuple(default))
-        for key, value in given.items():
-            _check_value(where, section, key, value, default[key])
-        cfg["estimator"][kind] = {**default, **given}
-
-
-def _check_special(where: str, cfg: dict) -> None:
-    """Rules across keys that the schema of single values cannot express."""
-    _check_estimator_tables(where, cfg)
-    frac = cfg["identification"]["test_fraction"]
-    if not 0 < frac < 1:
-        raise ConfigError(f"{where}: [identification] test_fraction must be in (0, 1), "
-                          f"got {frac!r}")
-    for section in ("robot", "plant"):
-        _check_table(where, f"{section}.params", cfg[section]["params"], _PARAM_KEYS)
-    _check_table(where, "plant.myoleg", cfg["plant"]["myoleg"], MYOLEG_KEYS)
-    if cfg["plant"]["myoleg"] and cfg["plant"]["type"] != "myoleg":
-        raise ConfigError(f"{where}: [plant.myoleg] is for [plant] type = 'myoleg', got "
-                          f"{cfg['plant']['type']!r}")
-    ident, ctl = cfg["identification"], cfg["control"]
-    for name, ref in (("controller.reference", cfg["controller"]["reference"]),
-                      ("identification.reference", ident["reference"])):
-        _check_reference(where, name, ref)
-    _check_table(where, "identification.envelope", ident["envelope"], _ENVELOPE_KEYS)
-    if ident["excitation"] == "designed":
-        env = ident["envelope"]
-        if env is None or "q_max" not in env or "qd_max" not in env:
-            raise ConfigError(f"{where}: [identification] excitation = 'designed' needs "
-                              f"[identification.envelope] with q_max and qd_max")
-        if ident["reference"] is not None:
-            raise ConfigError(f"{where}: [identification.reference] is for excitation = "
-                              f"'tracking'; with 'designed' the envelope defines the signal")
-    elif ident["envelope"] is not None:
-        raise ConfigError(f"{where}: [identification.envelope] needs [identification] "
-                          f"excitation = 'designed', got {ident['excitation']!r}")
-    if ident["passes"] < 1:
-        raise ConfigError(f"{where}: [identification] passes must be >= 1, got "
-                          f"{ident['passes']!r}")
-    if ident["passes"] > 1 and "t" in ident["features"]:
-        raise ConfigError(f"{where}: [identification] passes > 1 repeats the excitation from "
-                          f"t = 0, which a GP on 't' cannot tell apart; drop 't' from features")
-    names = []
-    for i, ex in enumerate(ctl["exercises"] or ()):
-        name = ex.get("name")
-        if not isinstance(name, str) or not name.isidentifier() or name in names:
-            raise ConfigError(f"{where}: [[control.exercises]] entry {i} needs a unique name "
-                              f"made of letters, digits and _, got {name!r}")
-        names.append(name)
-        label = f"control.exercises.{name}"
-        table = {k: v for k, v in ex.items() if k != "name"}
-        if "file" in table:  # a recorded motion
-            _check_table(where, label, table, _MOTION_KEYS)
-            if "columns" not in table:
-                raise ConfigError(f"{where}: [{label}] needs columns (the two angle columns)")
-        else:
-            _check_reference(where, label, table)
-    if cfg["reference"]["source"] == "emg" and cfg["controller"]["reference"] is not None:
-        raise ConfigError(f"{where}: [reference] source = 'emg' derives the reference from "
-                          f"EMG; remove [controller.reference]")
-    if cfg["reference"]["source"] == "emg" and cfg["control"]["exercises"]:
-        raise ConfigError(f"{where}: [reference] source = 'emg' derives the one exercise from "
-                          f"EMG; remove [[control.exercises]]")
-    if cfg["safety"]["enabled"] and cfg["simulation"]["torque_limit"] is not None:
-        raise ConfigError(f"{where}: [safety] enabled = true sets the torque limits "
-                          f"([safety] tau_max); remove [simulation] torque_limit")
-    gp_comps = [c for c in ctl["compensations"] if c in GP_COMPENSATIONS]
-    if gp_comps and "identification" not in cfg["experiment"]["tasks"]:
-        raise ConfigError(f"{where}: [control] compensations includes {gp_comps}, which "
-                          f"need 'identification' in [experiment] tasks")
-    if "gp_online" in ctl["compensations"] and cfg["gp"]["method"] != "exact":
-        raise ConfigError(f"{where}: [control] compensations 'gp_online' updates the GP "
-                          f"(UniversalKriging.update) and needs [gp] method = 'exact', got "
-                          f"{cfg['gp']['method']!r}")
-
-
-def _check_reference(where: str, name: str, ref) -> None:
-    """A reference table (MultiSine's arguments): known keys, amplitude and omega present."""
-    _check_table(where, name, ref, _REFERENCE_KEYS)
-    if ref is not None and ("amplitude" not in ref or "omega" not in ref):
-        raise ConfigError(f"{where}: [{name}] needs amplitude and omega")
-
-
-#: keys renamed since 0.1, still read with a DeprecationWarning: (section, old key) -> the new
-#: key, or (new key, index) for one entry of a pair
-RENAMED_KEYS: dict[tuple[str, str], str | tuple[str, int]] = {
-    ("estimator", "p0"): ("power", 0), ("estimator", "q0"): ("power", 1),
-    ("gp", "theta_bounds"): "omega_bounds",
-}
-
-
-def _renamed(where: str, section: str, values: dict) -> dict:
-    """``values`` with the old keys of :data:`RENAMED_KEYS` under their new names (warned)."""
-    olds = [(old, t) for (sec, old), t in RENAMED_KEYS.items() if sec == section and old in values]
-    if not olds:
-        return values
-    values, made = dict(values), set()
-    for old, target in olds:
-        new, index = (target, None) if isinstance(target, str) else target
-        if new in values and new not in made:
-            raise ConfigError(f"{where}: [{section}] gives both {old} (deprecated) and {new}; "
-                              f"keep only {new}")
-        value = values.pop(old)
-        if index is not None:
-            pair = list(values.get(new, DEFAULTS[section][new]))
-            pair[index] = value
-            value = pair
-        values[new] = value
-        made.add(new)
-        warn_deprecated(f"{where}: [{section}] {old}", f"{new} = ...", "0.5.0", stacklevel=4)
-    return values
-
-
-def validate_config(data: dict, where: str = "<config>", base_dir: str | Path = ".") -> dict:
-    """Merge ``data`` over the defaults and validate it.
+def validate_config(data: dict, where: str = "<config>",
+                    base_dir: str | Path = ".") -> ExperimentConfig:
+    """Parse and validate the tables of a configuration into an :class:`ExperimentConfig`.
 
     Parameters
     ----------
     data : dict
-        Parsed TOML.
+        Parsed TOML (a missing key takes its default; ``None`` counts as missing).
     where : str
         Name of the source (file path) used in error messages.
     base_dir : path
-        Folder against which ``"file.py:function"`` dynamics references are resolved.
+        Folder against which relative paths (``"file.py:function"`` dynamics, recorded
+        motions, EMG files) are resolved.
 
     Returns
     -------
-    dict
-        The complete configuration with every default filled in, plus ``"_base_dir"``.
+    ExperimentConfig
+        The complete, frozen configuration.
+
+    Raises
+    ------
+    ConfigError
+        Naming ``where``, the ``[table] key``, the expected value and the value found.
     """
-    if not isinstance(data, dict):
-        raise ConfigError(f"{where}: the configuration must be a table")
-    unknown = sorted(set(data) - set(DEFAULTS))
-    if unknown:
-        raise ConfigError(f"{where}: unknown section(s) {unknown}; allowed: "
-                          f"{', '.join(DEFAULTS)}")
-    cfg = copy.deepcopy(DEFAULTS)
-    for section, values in data.items():
-        if not isinstance(values, dict):
-            raise ConfigError(f"{where}: [{section}] must be a table, got {values!r}")
-        values = _renamed(where, section, values)
-        bad = sorted(set(values) - set(DEFAULTS[section]))
-        if bad:
-            raise ConfigError(f"{where}: [{section}] unknown key(s) {bad}; allowed: "
-                              f"{', '.join(DEFAULTS[section])}")
-        for key, value in values.items():
-            _check_value(where, section, key, value, DEFAULTS[section][key])
-            cfg[section][key] = value
-    _check_special(where, cfg)
-    cfg["_source"] = str(where)
-    cfg["_base_dir"] = str(base_dir)
+    _value_error(where, data)
+    tables = {}
+    for name, cls in TABLES.items():  # a loop, not a comprehension: the warnings' stacklevel
+        tables[name] = cls.parse(where, data.get(name))
+    cfg = ExperimentConfig(**tables, source=str(where), base_dir=str(base_dir))
+    cfg.check()
     return cfg
 
 
-def load_config(path: str | Path) -> dict:
+def as_config(cfg) -> ExperimentConfig:
+    """``cfg`` as an :class:`ExperimentConfig`: itself, or (deprecated) the dict of tables
+    that ``validate_config`` returned before 0.6.0, validated again."""
+    if isinstance(cfg, ExperimentConfig):
+        return cfg
+    if not isinstance(cfg, Mapping):
+        raise TypeError(f"cfg must be an ExperimentConfig (rehabgp.experiments.load_config), "
+                        f"got {type(cfg).__name__}")
+    warn_deprecated("a configuration as a dict", "an ExperimentConfig (load_config or "
+                    "validate_config)", "0.6.0")
+    data = {k: v for k, v in cfg.items() if not k.startswith("_")}
+    return validate_config(data, cfg.get("_source", "<config>"), cfg.get("_base_dir", "."))
+
+
+def load_config(path: str | Path) -> ExperimentConfig:
     """Read and validate a TOML experiment configuration.
 
     Raises
@@ -496,3 +1090,141 @@ def read_toml(path: Path) -> dict:
         raise ConfigError(f"{path}: not UTF-8 text ({exc}); save it as UTF-8") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+
+
+# --- the sweep file's tables --------------------------------------------------------------
+
+#: where a sweep's runs execute ([sweep] backend)
+SWEEP_BACKENDS = ("serial", "processes", "dask")
+#: how a sweep's runs are chosen ([sweep] design)
+SWEEP_DESIGNS = ("grid", "random")
+
+@dataclass(frozen=True, slots=True)
+class SweepTable(Table):
+    """``[sweep]`` of a sweep file: the design and where it runs."""
+
+    TABLE: ClassVar[str] = "sweep"
+    name: str = key("sweep", doc="name of the sweep (runs are named NAME-index)")
+    seed: int = key(0, doc="each run's seed derives from (seed, run index) only")
+    design: str = key("grid", choices=SWEEP_DESIGNS,
+                      doc="'grid': every combination of the axes; 'random': n_runs draws")
+    n_runs: int = key(0, doc="random design: how many runs (each axis drawn uniformly, seeded)")
+    replicates: int = key(1, doc="repeat each point (axis 'replicate'; the seeds differ)")
+    backend: str = key("serial", choices=SWEEP_BACKENDS,
+                       doc="'serial', 'processes' or 'dask'")
+    workers: int = key(1, doc="local processes (--workers overrides; > 1 selects 'processes')")
+    scheduler: str = key("", doc="Dask scheduler address (--scheduler overrides; selects "
+                                 "'dask')")
+    base: str = key("", doc="an experiment TOML file, relative to the sweep file")
+
+    def check(self, where: str) -> None:
+        for name, low in (("seed", 0), ("replicates", 1), ("workers", 1)):
+            if getattr(self, name) < low:
+                raise ConfigError(f"{where}: [sweep] {name} must be >= {low}, got "
+                                  f"{getattr(self, name)}")
+        if self.design == "random" and self.n_runs < 1:
+            raise ConfigError(f"{where}: [sweep] design = 'random' needs n_runs >= 1")
+
+
+def _range_test(v):
+    ok = (isinstance(v, list | tuple) and len(v) == 2 and all(_is_number(x) for x in v)
+          and 0 < v[0] <= v[1])
+    return None if ok else "a range [low, high] with 0 < low <= high"
+
+
+@dataclass(frozen=True, slots=True)
+class PatientsTable(Table):
+    """``[patients]`` of a sweep file: the axis "patient", subjects drawn (seeded) uniformly;
+    every key is required."""
+
+    TABLE: ClassVar[str] = "patients"
+    count: int | None = key(None, rule=INTEGER, doc="how many subjects (>= 1)")
+    body_mass: tuple | None = key(None, rule=Rule("a range [low, high]", _range_test),
+                                  doc="range of the body mass [kg]")
+    height: tuple | None = key(None, rule=Rule("a range [low, high]", _range_test),
+                               doc="range of the height [m]; thigh and leg from Winter's "
+                                   "fractions")
+
+    def check(self, where: str) -> None:
+        names = [f.name for f in fields(self)]
+        if any(getattr(self, n) is None for n in names):
+            given = sorted(n for n in names if getattr(self, n) is not None)
+            raise ConfigError(f"{where}: [patients] needs exactly the keys "
+                              f"{', '.join(names)}, got {given}")
+        if self.count < 1:
+            raise ConfigError(f"{where}: [patients] count must be an integer >= 1, got "
+                              f"{self.count!r}")
+
+
+#: the tables of a sweep file with fixed keys ([base] holds experiment tables, [grid] axes)
+SWEEP_TABLES: dict[str, type[Table]] = {"sweep": SweepTable, "patients": PatientsTable}
+
+
+# --- the reference of every key -----------------------------------------------------------
+
+class KeyInfo(NamedTuple):
+    """One key of a configuration file (:func:`describe_plan`)."""
+
+    #: the TOML table, e.g. ``"simulation"`` or ``"estimator.kalman"``
+    table: str
+    #: the key
+    key: str
+    #: what a value must be, e.g. ``"a finite number > 0"`` or ``"one of 'rk4', 'euler'"``
+    type: str
+    #: the default in TOML form (None: optional, no default)
+    default: object
+    #: the key's meaning
+    meaning: str
+    #: ``"Class(argument)"`` whose default it takes, or None
+    source: str | None
+    #: the allowed strings, or None
+    choices: tuple | None
+
+
+def describe_plan(file: str = "experiment") -> tuple[KeyInfo, ...]:
+    """Every table and key of a configuration file, in the documented order.
+
+    Parameters
+    ----------
+    file : {"experiment", "sweep"}
+        The experiment file (``rehabgp run``, :data:`TABLES`) or a sweep file
+        (``rehabgp sweep``, :data:`SWEEP_TABLES`; its ``[base]`` holds experiment tables and
+        its ``[grid]`` axes).
+
+    Returns
+    -------
+    tuple of KeyInfo
+        One :class:`KeyInfo` ``(table, key, type, default, meaning, source, choices)`` per key:
+        the TOML table name (sub-tables dotted, ``"estimator.kalman"``), the key, what a value
+        must be, its default in TOML form (None: no default), its meaning, the constructor
+        argument its default comes from (``"FiniteTimeEstimator(kd)"``) or None, and the
+        allowed strings or None. A table's keys are its dataclass's fields
+        (:func:`dataclasses.fields`), each declared once with :func:`key`.
+    """
+    tables = {"experiment": TABLES, "sweep": SWEEP_TABLES}
+    if file not in tables:
+        raise ValueError(f"file must be 'experiment' or 'sweep', got {file!r}")
+    out = []
+    for name, cls in tables[file].items():
+        for f in fields(cls):
+            if f.name == "subtables":
+                continue
+            meta = f.metadata
+            src = meta.get("source")
+            default = cls.defaults()[f.name]
+            out.append(KeyInfo(name, f.name, meta["rule"].type, default, meta["doc"],
+                               None if src is None else _source_name(src),
+                               meta["rule"].choices))
+        for sub, keys in cls.SUBTABLES.items():
+            owner = ESTIMATOR_TYPES.get(sub)
+            for k, default in keys.items():
+                rule = cls.SUBTABLE_RULES.get((sub, k), inferred_rule(default))
+                out.append(KeyInfo(f"{name}.{sub}", k, rule.type, default,
+                                   f"argument {k} of {owner.__name__}" if owner else "",
+                                   _source_name((owner, k)) if owner else None, rule.choices))
+    return tuple(out)
+
+
+def _source_name(src: tuple) -> str:
+    fn, arg = src
+    return f"{getattr(fn, '__qualname__', fn)}({arg})"

@@ -13,7 +13,7 @@ without the fields that need the true h, plus ``recording.json`` (the cleaning r
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -23,7 +23,14 @@ from rehabgp._io import save_container
 from rehabgp._outputs import check_output, output_transaction
 from rehabgp._preflight import check_budget
 from rehabgp.estimators import IntegrateAndDump
-from rehabgp.experiments.config import ConfigError, read_toml, validate_config
+from rehabgp.experiments.config import (
+    ConfigError,
+    DynamicsTable,
+    ExperimentConfig,
+    as_config,
+    read_toml,
+    validate_config,
+)
 from rehabgp.experiments.figures import identification_figures
 from rehabgp.experiments.metrics import sample_metrics
 from rehabgp.experiments.pipeline import (
@@ -32,7 +39,6 @@ from rehabgp.experiments.pipeline import (
     fit_and_predict,
     fit_summary,
     join_results,
-    sampler_from_config,
     split_samples,
     stack_samples,
 )
@@ -67,7 +73,7 @@ IDENTIFY_OUTPUTS = ("metrics.json", "timing.json", "data.npz", "gp.npz", "config
                     "recording.json", "identification.png", "torques.png")
 
 
-def load_identify_config(path) -> tuple[dict, RecordingSpec]:
+def load_identify_config(path) -> tuple[ExperimentConfig, RecordingSpec]:
     """Read a TOML configuration of ``rehabgp identify``: ``(experiment configuration,
     recording spec)``; the ``[recording]`` table is optional (its defaults, documented in
     ``docs/recordings.md``), every other section is validated as by ``rehabgp run``.
@@ -89,7 +95,7 @@ def load_identify_config(path) -> tuple[dict, RecordingSpec]:
 class IdentifyPlan:
     """A recording and a configuration that passed every check (nothing written yet)."""
 
-    cfg: dict
+    cfg: ExperimentConfig
     setup: Setup
     prepared: PreparedRecording
     sampler: IntegrateAndDump
@@ -111,7 +117,8 @@ class IdentifyPlan:
         return metrics
 
 
-def plan_identify(recording, cfg: dict, spec: RecordingSpec, out, *, force: bool = False,
+def plan_identify(recording, cfg: ExperimentConfig, spec: RecordingSpec, out, *,
+                  force: bool = False,
                   max_steps: float | None = None,
                   max_log_bytes: float | None = None) -> IdentifyPlan:
     """Check the configuration, read and clean the recording, and check the output folder;
@@ -120,18 +127,19 @@ def plan_identify(recording, cfg: dict, spec: RecordingSpec, out, *, force: bool
     Raises :class:`ConfigError` (configuration), :class:`RecordingError` (the recording, one
     line naming the rows) or :class:`rehabgp._errors.OutputError`.
     """
-    where = cfg.get("_source", "<config>")
+    cfg = as_config(cfg)
+    where = cfg.source
     # a recording has its own dynamics: [dynamics] (possibly code) is neither loaded nor run
-    setup = check_experiment({**cfg, "dynamics": {"name": "zero", "options": {}}})
+    setup = check_experiment(replace(cfg, dynamics=DynamicsTable(name="zero")))
     prepared = prepare(read_table(recording, spec), spec)
-    ident = cfg["identification"]
+    ident = cfg.identification
     period = prepared.period
     try:
         setup.estimator.check_rate(period)
     except ValueError as exc:
         raise ConfigError(f"{where}: at the recording's estimator period {period:.4g} s: "
                           f"{exc}") from None
-    sampler = sampler_from_config(cfg)
+    sampler = ident.sampler()
     try:
         window = sampler.window_ticks(period)
     except ValueError as exc:
@@ -141,19 +149,19 @@ def plan_identify(recording, cfg: dict, spec: RecordingSpec, out, *, force: bool
     check_plausible_torque(prepared, setup.params)
     n_ticks = [s.t.size for s in prepared.segments]
     try:
-        check_budget([(f"segment {i} of the recording", n, n, ident["log_every"])
+        check_budget([(f"segment {i} of the recording", n, n, ident.log_every)
                       for i, n in enumerate(n_ticks)],
                      {"max_steps": "--max-steps", "max_log_bytes": "--max-log-bytes"},
-                     cfg["limits"]["max_steps"] if max_steps is None else max_steps,
-                     cfg["limits"]["max_log_bytes"] if max_log_bytes is None else max_log_bytes)
+                     cfg.limits.max_steps if max_steps is None else max_steps,
+                     cfg.limits.max_log_bytes if max_log_bytes is None else max_log_bytes)
     except ValueError as exc:
         raise ConfigError(f"{where}: {exc}") from None
     n_windows = sum(n // window for n in n_ticks)
     try:
-        split_samples(n_windows, ident["test_fraction"], ident["split"], 0)
+        split_samples(n_windows, ident.test_fraction, ident.split, 0)
     except ValueError as exc:
         raise RecordingError(f"{prepared.source}: {n_windows} sample windows of "
-                             f"{1 / ident['sample_rate']:g} s in the segments: {exc}") from None
+                             f"{1 / ident.sample_rate:g} s in the segments: {exc}") from None
     out = check_output(out, force, list(IDENTIFY_OUTPUTS))
     return IdentifyPlan(cfg, setup, prepared, sampler, Path(out), force)
 
@@ -200,7 +208,7 @@ def _check_sliding(res, estimator, source: str, i: int) -> None:
     estimator.diagnose(res, stacklevel=4)  # warns as in ``run`` when the condition fails
 
 
-def run_identify(prepared: PreparedRecording, cfg: dict, setup: Setup,
+def run_identify(prepared: PreparedRecording, cfg: ExperimentConfig, setup: Setup,
                  sampler: IntegrateAndDump | None = None) -> IdentificationOutcome:
     """Identify from a prepared recording: the estimator on each segment, the samples after
     each segment's convergence bound, the GP of ``[gp]`` fitted as by ``run_identification``.
@@ -208,21 +216,22 @@ def run_identify(prepared: PreparedRecording, cfg: dict, setup: Setup,
     ``outcome.result`` is the segments' results joined (its true-state and true-h columns NaN);
     ``outcome.metrics`` has no field that needs the true h.
     """
-    ident = cfg["identification"]
-    features = ident["features"]
-    sampler = sampler_from_config(cfg) if sampler is None else sampler
+    cfg = as_config(cfg)
+    ident = cfg.identification
+    features = ident.features
+    sampler = ident.sampler() if sampler is None else sampler
     started = time.perf_counter()
     results, parts, bounds = [], [], []
     for seg in prepared.segments:
         res = segment_result(seg, setup.estimator, setup.params, sampler, prepared.period,
-                             ident["log_every"], {"recording": prepared.source})
+                             ident.log_every, {"recording": prepared.source})
         _check_sliding(res, setup.estimator, prepared.source, len(results))
         bounds.append(setup.estimator.convergence_bound(res))
         results.append(res)
         parts.append(sampler.samples(res, discard_before="bound", features=features))
     samples = stack_samples(parts, features)
     try:
-        split_samples(len(samples), ident["test_fraction"], ident["split"], 0)
+        split_samples(len(samples), ident.test_fraction, ident.split, 0)
     except ValueError as exc:
         raise RecordingError(f"{prepared.source}: {len(samples)} sample windows after the "
                              f"estimator's convergence bound of each segment: {exc}") from None
@@ -249,7 +258,7 @@ def run_identify(prepared: PreparedRecording, cfg: dict, setup: Setup,
 def _write_identify(plan: IdentifyPlan, out: Path) -> dict:
     started = time.perf_counter()
     cfg = plan.cfg
-    title = cfg["experiment"]["name"]
+    title = cfg.experiment.name
     ident = run_identify(plan.prepared, cfg, plan.setup, plan.sampler)
     arrays = write_identification(ident, out, cfg, plan.setup.params)
     for k in ("ident_q", "ident_qd", "ident_h"):  # the truth a recording does not have
@@ -258,11 +267,10 @@ def _write_identify(plan: IdentifyPlan, out: Path) -> dict:
     arrays.pop("samples_H")
     identification_figures(ident, out, title)
     metrics = {"experiment": title, "rehabgp_version": __version__,
-               "seed": cfg["experiment"]["seed"], **ident.metrics}
+               "seed": cfg.experiment.seed, **ident.metrics}
     timing = {**ident.timing, "wall_seconds": time.perf_counter() - started}
     save_container(out / "data.npz", "rehabgp.identify", 1, metrics, arrays)
-    write_json(out / "config.json", {**{k: v for k, v in cfg.items() if not k.startswith("_")},
-                                     "recording": plan.prepared.spec.to_dict()})
+    write_json(out / "config.json", {**cfg.to_dict(), "recording": plan.prepared.spec.to_dict()})
     write_json(out / "recording.json", plan.prepared.report())
     write_json(out / "metrics.json", metrics)
     write_json(out / "timing.json", timing)

@@ -25,15 +25,14 @@ from rehabgp.control import (
 )
 from rehabgp.control.compensation import BACKOFF_LEVEL, noise_std
 from rehabgp.dynamics import PatientDynamics
-from rehabgp.emg import EMGReference
 from rehabgp.estimators import IdentificationSamples, IntegrateAndDump
 from rehabgp.experiments.clinical import clinical_metrics
+from rehabgp.experiments.config import ExperimentConfig, as_config
 from rehabgp.experiments.metrics import identification_metrics, tracking_metrics, window_bias
+from rehabgp.experiments.preflight import Setup, check_experiment
 from rehabgp.gp import ConformalScale, UniversalKriging
-from rehabgp.robot import RobotParams
-from rehabgp.signals import MultiSine, SampledReference
-from rehabgp.sim import Sensor, SimulationDiverged, SimulationResult, simulate
-from rehabgp.sim.components import Estimator
+from rehabgp.signals import MultiSine
+from rehabgp.sim import SimulationDiverged, SimulationResult, simulate
 
 __all__ = [
     "ControlOutcome",
@@ -53,35 +52,13 @@ __all__ = [
     "stack_samples",
 ]
 
-@dataclass
-class Setup:
-    """Objects built from a configuration (what ``simulate`` needs besides T and the controller)."""
-
-    params: RobotParams
-    true_params: RobotParams
-    plant: object
-    dynamics: object
-    estimator: Estimator
-    sensor: Sensor
-    reference: MultiSine | SampledReference
-    gp: object  #: the unfitted GP of [gp] (exact or sparse)
-    sim_kwargs: dict = field(default_factory=dict)
-    excitation: MultiSine | None = None  #: the identification reference
-    #: the control exercises by name ([control] exercises; the controller's reference alone)
-    exercises: dict = field(default_factory=dict)
-    #: the EMG front end's output when [reference] source = "emg"
-    emg: EMGReference | None = None
-
-
-def build_setup(cfg: dict) -> Setup:
-    """Build the robot, plant, dynamics, estimator and sensor of a validated configuration.
+def build_setup(cfg: ExperimentConfig) -> Setup:
+    """Build the robot, plant, dynamics, estimator and sensor of a configuration.
 
     This is :func:`rehabgp.experiments.preflight.check_experiment`: a value that passes the
     schema but not the constructors or the checks across keys raises :class:`ConfigError`
     naming the file and the key.
     """
-    from rehabgp.experiments.preflight import check_experiment
-
     return check_experiment(cfg)
 
 
@@ -115,7 +92,7 @@ class IdentificationOutcome:
     timing: dict = field(default_factory=dict)
 
 
-def run_identification(cfg: dict, setup: Setup | None = None,
+def run_identification(cfg: ExperimentConfig, setup: Setup | None = None,
                        progress: bool = False) -> IdentificationOutcome:
     """Run the identification algorithm of a configuration and evaluate it on the test set.
 
@@ -132,24 +109,25 @@ def run_identification(cfg: dict, setup: Setup | None = None,
     (:data:`PASS_TRACKING_LIMIT`). A divergence names its pass
     (:meth:`SimulationDiverged.in_phase`).
     """
+    cfg = as_config(cfg)
     setup = build_setup(cfg) if setup is None else setup
-    ident = cfg["identification"]
-    features = ident["features"]
-    sampler = sampler_from_config(cfg)
-    k1, k2 = cfg["controller"]["k1"], cfg["controller"]["k2"]
+    ident = cfg.identification
+    features = ident.features
+    sampler = ident.sampler()
+    k1, k2 = cfg.controller.k1, cfg.controller.k2
     parts, pass_metrics = [], []
-    for k in range(ident["passes"]):
+    for k in range(ident.passes):
         comp = "none"
         if parts:
             gp_pass = copy.deepcopy(setup.gp).fit(*_stack(parts)[1:3])
             comp = ConfidentGPCompensation(gp_pass, features, **guard_options(cfg))
         controller = FeedbackLinearization(k1, k2, reference=setup.excitation,
                                            compensation=comp)
-        phase = {"phase": "identification", "pass": k + 1, "passes": ident["passes"],
+        phase = {"phase": "identification", "pass": k + 1, "passes": ident.passes,
                  "compensation": controller.compensation.name}
-        result = in_phase(phase, simulate, ident["T"], controller=controller,
+        result = in_phase(phase, simulate, ident.T, controller=controller,
                           estimator=setup.estimator, sampler=sampler,
-                          log_every=ident["log_every"], progress=progress, **setup.sim_kwargs)
+                          log_every=ident.log_every, progress=progress, **setup.sim_kwargs)
         bound = setup.estimator.convergence_bound(result)
         parts.append(sampler.samples(result, discard_before="bound", features=features))
         pass_metrics.append(_pass_metrics(k + 1, controller, result, parts[-1], cfg, setup))
@@ -174,7 +152,7 @@ def run_identification(cfg: dict, setup: Setup | None = None,
             "sample_rmse": np.sqrt(np.mean((samples.Y - samples.H) ** 2, axis=0)).tolist(),
             "raw_chatter_rms": _raw_chatter(result, bound),
             "n_samples": len(samples),
-            "passes": ident["passes"],
+            "passes": ident.passes,
         },
         "simulation": {"n_saturated_ticks": result.n_saturated_ticks},
     }
@@ -183,15 +161,15 @@ def run_identification(cfg: dict, setup: Setup | None = None,
     return IdentificationOutcome(result, samples, train, test, gp, mean, std, metrics, timing)
 
 
-def fit_and_predict(gp, samples: IdentificationSamples, cfg: dict) -> tuple:
+def fit_and_predict(gp, samples: IdentificationSamples, cfg: ExperimentConfig) -> tuple:
     """Split ``samples`` by ``[identification] split`` and ``test_fraction`` (seeded by
     ``[experiment] seed``), fit ``gp`` on the training windows and predict the test windows.
 
     Returns ``(train, test, mean, std, fit_seconds)``.
     """
-    ident = cfg["identification"]
-    train, test = split_samples(len(samples), ident["test_fraction"], ident["split"],
-                                cfg["experiment"]["seed"])
+    ident = cfg.identification
+    train, test = split_samples(len(samples), ident.test_fraction, ident.split,
+                                cfg.experiment.seed)
     started = time.perf_counter()
     gp.fit(samples.X[train], samples.Y[train])
     fit_seconds = time.perf_counter() - started
@@ -199,12 +177,12 @@ def fit_and_predict(gp, samples: IdentificationSamples, cfg: dict) -> tuple:
     return train, test, mean, std, fit_seconds
 
 
-def fit_summary(gp, train: np.ndarray, test: np.ndarray, cfg: dict) -> dict:
+def fit_summary(gp, train: np.ndarray, test: np.ndarray, cfg: ExperimentConfig) -> dict:
     """The identification metrics that need no truth: sizes of the split, features and the
     fitted hyperparameters."""
-    ident = cfg["identification"]
-    return {"n_train": int(train.size), "n_test": int(test.size), "split": ident["split"],
-            "features": list(ident["features"]),
+    ident = cfg.identification
+    return {"n_train": int(train.size), "n_test": int(test.size), "split": ident.split,
+            "features": list(ident.features),
             "omega": np.asarray(gp.omega_).tolist(), "nugget": np.asarray(gp.nugget_).tolist(),
             "noise_std": noise_std(gp).tolist()}
 
@@ -214,12 +192,11 @@ def fit_summary(gp, train: np.ndarray, test: np.ndarray, cfg: dict) -> dict:
 PASS_TRACKING_LIMIT = 0.1
 
 
-def guard_options(cfg: dict) -> dict:
+def guard_options(cfg: ExperimentConfig) -> dict:
     """The guard of ``gp_confident`` and ``gp_online`` from ``[control]`` and the loop's gains
-    ``[controller]``: the keyword arguments of :class:`ConfidentGPCompensation`."""
-    c = cfg["controller"]
-    return {"beta": cfg["control"]["guard_beta"],
-            "slope_margin": cfg["control"]["guard_slope_margin"], "gains": (c["k1"], c["k2"])}
+    ``[controller]``: the keyword arguments of :class:`ConfidentGPCompensation`
+    (:meth:`~rehabgp.experiments.config.ControlTable.guard`)."""
+    return cfg.control.guard(cfg.controller)
 
 
 def in_phase(phase: dict, fn, *args, **kwargs):
@@ -231,15 +208,15 @@ def in_phase(phase: dict, fn, *args, **kwargs):
         raise exc.in_phase(phase) from None
 
 
-def _pass_metrics(number: int, controller, result: SimulationResult, samples, cfg: dict,
-                  setup) -> dict:
+def _pass_metrics(number: int, controller, result: SimulationResult, samples,
+                  cfg: ExperimentConfig, setup) -> dict:
     """One identification pass: its tracking of the excitation, the box its samples' inputs
     span against the designed envelope, and (compensated passes) the guard's activity. Warns
     when the pass tracked badly or its states missed part of the envelope."""
     q_ref = setup.excitation(result.t)[0]
-    late = result.t >= cfg["control"]["metric_start"]
+    late = result.t >= cfg.control.metric_start
     rms = np.sqrt(np.mean((result.q[late] - q_ref[late]) ** 2, axis=0))
-    env = cfg["identification"].get("envelope")
+    env = cfg.identification.envelope
     out = {"pass": number, "compensation": controller.compensation.name,
            "rms_tracking_error": rms.tolist(),
            "visited_q_min": result.q.min(axis=0).tolist(),
@@ -290,10 +267,10 @@ def stack_samples(parts: list, features) -> IdentificationSamples:
     """One :class:`IdentificationSamples` of several runs' (passes', segments') samples."""
     return IdentificationSamples(*_stack(parts), features=tuple(features))
 
-def sampler_from_config(cfg: dict) -> IntegrateAndDump:
+
+def sampler_from_config(cfg: ExperimentConfig) -> IntegrateAndDump:
     """The integrate-and-dump sampler of ``[identification]``."""
-    ident = cfg["identification"]
-    return IntegrateAndDump(ident["sample_rate"], ident["target"])
+    return cfg.identification.sampler()
 
 
 def _stack(parts: list) -> tuple:
@@ -458,7 +435,7 @@ def join_results(parts: list, T: float, drop_last: bool = True) -> SimulationRes
     return SimulationResult(log, samples, metadata)
 
 
-def run_control(cfg: dict, gp: UniversalKriging | None, setup: Setup | None = None,
+def run_control(cfg: ExperimentConfig, gp: UniversalKriging | None, setup: Setup | None = None,
                 progress: bool = False) -> ControlOutcome:
     """Track each exercise with feedback linearisation under each configured compensation.
 
@@ -466,12 +443,13 @@ def run_control(cfg: dict, gp: UniversalKriging | None, setup: Setup | None = No
     identifies, so does its integrate-and-dump sampler: the unseen exercises' samples give the
     coverage of the identified GP.
     """
+    cfg = as_config(cfg)
     setup = build_setup(cfg) if setup is None else setup
-    ctl, c = cfg["control"], cfg["controller"]
-    features = cfg["identification"]["features"]
-    sampler = sampler_from_config(cfg) if gp is not None else None
-    online = {k: ctl[f"online_{k}"] for k in OnlineGPCompensation.OPTIONS}
-    options = {"gp_confident": guard_options(cfg), "gp_online": {**guard_options(cfg), **online}}
+    ctl, c = cfg.control, cfg.controller
+    features = cfg.identification.features
+    sampler = cfg.identification.sampler() if gp is not None else None
+    guard = ctl.guard(c)
+    options = {"gp_confident": guard}
     supervisor = setup.sim_kwargs.get("supervisor")
     if getattr(supervisor, "std_max", None) is not None:
         # a supervisor that stops on an unsure GP needs the plain GP's std at every tick
@@ -481,18 +459,21 @@ def run_control(cfg: dict, gp: UniversalKriging | None, setup: Setup | None = No
     for ex_name, reference in setup.exercises.items():
         runs[ex_name], traces[ex_name] = {}, {}
         m_ex = per_exercise[ex_name] = {"reference": reference.to_dict()}
-        for comp in ctl["compensations"]:
-            compensation = make_compensation(
-                comp, gp if comp in GP_COMPENSATIONS else None, features,
-                **options.get(comp, {}))
-            controller = FeedbackLinearization(c["k1"], c["k2"], reference=reference,
+        for comp in ctl.compensations:
+            if comp == "gp_online":  # its settings, checks and construction: config.py
+                compensation = ctl.online.compensation(gp, features, guard)
+            else:
+                compensation = make_compensation(
+                    comp, gp if comp in GP_COMPENSATIONS else None, features,
+                    **options.get(comp, {}))
+            controller = FeedbackLinearization(c.k1, c.k2, reference=reference,
                                                compensation=compensation)
             phase = {"phase": "control", "exercise": ex_name, "compensation": comp}
             if comp == "gp_online":
-                run = in_phase(phase, run_online, ctl["T"], controller, setup.estimator,
+                run = in_phase(phase, run_online, ctl.T, controller, setup.estimator,
                                sampler, setup.sim_kwargs, features,
-                               coverage_start=ctl["metric_start"],
-                               calibration_rate=ctl["calibration_rate"])
+                               coverage_start=ctl.metric_start,
+                               calibration_rate=ctl.calibration_rate)
                 res, traces[ex_name][comp] = run.result, run.trace
                 m_ex.setdefault("online", {})[comp] = {
                     "n_admitted": run.n_admitted, "n_offered": run.n_offered,
@@ -501,7 +482,7 @@ def run_control(cfg: dict, gp: UniversalKriging | None, setup: Setup | None = No
                     "coverage95_calibrated": run.coverage95_calibrated,
                     "std_scale": run.std_scale}
             else:
-                res = in_phase(phase, simulate, ctl["T"], controller=controller,
+                res = in_phase(phase, simulate, ctl.T, controller=controller,
                                estimator=setup.estimator, sampler=sampler, progress=progress,
                                **setup.sim_kwargs)
                 if comp in GP_COMPENSATIONS:
@@ -511,19 +492,19 @@ def run_control(cfg: dict, gp: UniversalKriging | None, setup: Setup | None = No
             if isinstance(setup.dynamics, PatientDynamics) and ex_name == next(
                     iter(setup.exercises)):
                 clinical[comp] = clinical_metrics(res, reference(res.t)[0], setup.true_params,
-                                                  ctl["metric_start"],
+                                                  ctl.metric_start,
                                                   safety=supervisor is not None)
         if gp is not None:
             for comp, res in runs[ex_name].items():
-                cov = _coverage(gp, sampler, res, features, ctl["metric_start"],
-                                ctl["calibration_rate"])
+                cov = _coverage(gp, sampler, res, features, ctl.metric_start,
+                                ctl.calibration_rate)
                 for key, value in zip(("coverage95", "coverage95_calibrated", "std_scale"),
                                       cov):
                     m_ex.setdefault(key, {})[comp] = value
     first = next(iter(setup.exercises))
     keys = ("rms_error", "max_abs_torque", "torque_roughness")
     metrics = {"control": {**{k: per_exercise[first][k] for k in keys},
-                           "metric_start": ctl["metric_start"], "exercises": per_exercise}}
+                           "metric_start": ctl.metric_start, "exercises": per_exercise}}
     if clinical:
         metrics["clinical"] = clinical
     envelope = None
@@ -535,12 +516,12 @@ def run_control(cfg: dict, gp: UniversalKriging | None, setup: Setup | None = No
 
 
 def _exercise_metrics(m_ex: dict, comp: str, res: SimulationResult, reference: MultiSine,
-                      ctl: dict, trace) -> None:
+                      ctl, trace) -> None:
     """Add one run's tracking metrics (whole run after metric_start and its last half), and
     its GP's confidence along the run, to the exercise's metrics."""
     q_ref = reference(res.t)[0]
-    m = tracking_metrics(res.t, res.q, q_ref, res.tau, ctl["metric_start"])
-    late = tracking_metrics(res.t, res.q, q_ref, res.tau, res.t[0] + 0.5 * ctl["T"])
+    m = tracking_metrics(res.t, res.q, q_ref, res.tau, ctl.metric_start)
+    late = tracking_metrics(res.t, res.q, q_ref, res.tau, res.t[0] + 0.5 * ctl.T)
     for key, value in (*m.items(), ("rms_error_last_half", late["rms_error"])):
         m_ex.setdefault(key, {})[comp] = value
     if trace is not None:

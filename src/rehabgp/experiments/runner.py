@@ -21,7 +21,7 @@ from rehabgp._parallel import process_map
 from rehabgp._validation import check_int
 from rehabgp.control import GP_COMPENSATIONS
 from rehabgp.control.compensator import INFO_KEY, compensator_info
-from rehabgp.experiments.config import load_config
+from rehabgp.experiments.config import ExperimentConfig, as_config, load_config
 from rehabgp.experiments.figures import (
     GUARDED,
     control_figures,
@@ -62,28 +62,26 @@ def example_config_path(name: str) -> Path:
     return Path(str(resources.files("rehabgp.experiments") / "configs" / f"{name}.toml"))
 
 
-def planned_outputs(cfg: dict) -> list[str]:
+def planned_outputs(cfg: ExperimentConfig) -> list[str]:
     """The files :func:`run_experiment` writes for ``cfg``, relative to its folder."""
-    tasks = cfg["experiment"]["tasks"]
     files = ["metrics.json", "timing.json", "data.npz", "config.json", "torques.png"]
-    if "identification" in tasks:
+    identifies, comps = cfg.has("identification"), cfg.control.compensations
+    if identifies:
         files.append("gp.npz")
-    if "control" in tasks:
+    if cfg.has("control"):
         files += ["joint1.png", "joint2.png", "exercises.png"]
-        if "identification" in tasks and any(
-                c in GP_COMPENSATIONS for c in cfg["control"]["compensations"]):
+        if identifies and any(c in GP_COMPENSATIONS for c in comps):
             files.append("gp_std.png")
-        if "identification" in tasks and any(
-                c in GUARDED for c in cfg["control"]["compensations"]):
+        if identifies and any(c in GUARDED for c in comps):
             files.append("guard.png")
-        if "identification" in tasks:
+        if identifies:
             files += ["identification/identification.png", "identification/torques.png",
                       "coverage.png"]
     else:
         files.append("identification.png")
-    if cfg["reference"]["source"] == "emg":
+    if cfg.reference.source == "emg":
         files.append("emg.png")
-    if cfg["safety"]["enabled"] and "control" in tasks:
+    if cfg.safety.enabled and cfg.has("control"):
         files.append("safety.png")
     return files
 
@@ -110,7 +108,7 @@ def _decimate(res, every: int) -> dict:
             "h_hat": res.h_hat[::every]}
 
 
-def write_identification(ident, out: Path, cfg: dict, params) -> dict:
+def write_identification(ident, out: Path, cfg: ExperimentConfig, params) -> dict:
     """Save an identification's GP as ``out/gp.npz`` (deterministic bytes, with what
     :meth:`rehabgp.Compensator.load` needs besides the model: features, the nominal robot
     ``params`` and the guard of ``cfg``); return its arrays for ``data.npz``:
@@ -120,10 +118,9 @@ def write_identification(ident, out: Path, cfg: dict, params) -> dict:
               "train": ident.train, "test": ident.test, "test_mean": ident.mean,
               "test_std": ident.std}
     arrays.update({f"ident_{k}": v for k, v in _decimate(ident.result, 10).items()})
-    info = compensator_info(cfg["identification"]["features"], params,
-                            {"beta": cfg["control"]["guard_beta"],
-                             "slope_margin": cfg["control"]["guard_slope_margin"],
-                             "gains": [cfg["controller"]["k1"], cfg["controller"]["k2"]]})
+    guard = cfg.control.guard(cfg.controller)
+    info = compensator_info(list(cfg.identification.features), params,
+                            {**guard, "gains": list(guard["gains"])})
     ident.gp.save(out / "gp.npz", info={INFO_KEY: info})  # deterministic bytes already
     return arrays
 
@@ -138,7 +135,8 @@ class ExperimentPlan:
     """Configurations that passed every check, and where their outputs go.
 
     Made by :func:`plan_experiment` or :func:`plan_reproduce` (the validation phase: nothing
-    has run or been written); :meth:`run` is the run phase.
+    has run or been written); :meth:`run` is the run phase. Each entry's configuration is an
+    :class:`~rehabgp.experiments.config.ExperimentConfig`.
     """
 
     out: Path
@@ -217,7 +215,7 @@ def _run_entry(job: tuple) -> tuple[dict, dict]:
     return _write_experiment(cfg, check_experiment(cfg, **checks), folder, quiet=True)
 
 
-def plan_experiment(cfg: dict, out: str | Path, *, force: bool = False,
+def plan_experiment(cfg: ExperimentConfig, out: str | Path, *, force: bool = False,
                     allow_outside: bool = False, allow_import: bool = False,
                     max_steps: float | None = None,
                     max_log_bytes: float | None = None) -> ExperimentPlan:
@@ -226,10 +224,11 @@ def plan_experiment(cfg: dict, out: str | Path, *, force: bool = False,
     Raises :class:`ConfigError`, :class:`rehabgp._errors.OutputError` or, for user code that
     fails when loaded, :class:`rehabgp._errors.UserCodeError`.
     """
+    cfg = as_config(cfg)
     checks = {"allow_outside": allow_outside, "allow_import": allow_import,
               "max_steps": max_steps, "max_log_bytes": max_log_bytes}
     setup = check_experiment(cfg, **checks)
-    plan = ExperimentPlan(Path(out), force, [(cfg["experiment"]["name"], cfg, setup, "")],
+    plan = ExperimentPlan(Path(out), force, [(cfg.experiment.name, cfg, setup, "")],
                           checks=checks)
     check_output(plan.out, force, plan.planned())
     return plan
@@ -257,7 +256,7 @@ def plan_reproduce(example: str, out: str | Path, *, force: bool = False,
     return plan
 
 
-def run_experiment(cfg: dict, out: str | Path, quiet: bool = False,
+def run_experiment(cfg: ExperimentConfig, out: str | Path, quiet: bool = False,
                    print_summary: bool = True, **options) -> dict:
     """Run the tasks of a validated configuration and write its outputs into ``out``.
 
@@ -269,7 +268,7 @@ def run_experiment(cfg: dict, out: str | Path, quiet: bool = False,
     ``max_log_bytes``); a folder that already holds files needs ``force=True``.
     """
     plan = plan_experiment(cfg, out, **options)
-    return plan.run(quiet=quiet, print_summary=print_summary)[cfg["experiment"]["name"]]
+    return plan.run(quiet=quiet, print_summary=print_summary)[plan.entries[0][0]]
 
 
 def _partial_metrics_path(out: Path) -> Path:
@@ -289,16 +288,17 @@ def _partial_metrics_path(out: Path) -> Path:
                       f"to it")
 
 
-def _write_experiment(cfg: dict, setup, out: Path, quiet: bool) -> tuple[dict, dict]:
+def _write_experiment(cfg: ExperimentConfig, setup, out: Path,
+                      quiet: bool) -> tuple[dict, dict]:
     """Run one configuration and write its outputs into the (temporary) folder ``out``;
     returns ``(metrics, timing)``."""
     out.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
-    tasks = cfg["experiment"]["tasks"]
-    title = cfg["experiment"]["name"]
+    tasks = cfg.experiment.tasks
+    title = cfg.experiment.name
     progress = not quiet
     metrics: dict = {"experiment": title, "rehabgp_version": __version__,
-                     "seed": cfg["experiment"]["seed"]}
+                     "seed": cfg.experiment.seed}
     timing: dict = {}
     arrays: dict = {}
     ident = None
@@ -341,7 +341,7 @@ def _write_experiment(cfg: dict, setup, out: Path, quiet: bool) -> tuple[dict, d
     timing["wall_seconds"] = time.perf_counter() - started
     metrics = _json_safe(metrics)
     save_container(out / "data.npz", "rehabgp.experiment", 1, metrics, arrays)
-    _write_json(out / "config.json", {k: v for k, v in cfg.items() if not k.startswith("_")})
+    _write_json(out / "config.json", cfg.to_dict())
     _write_json(out / "metrics.json", metrics)
     _write_json(out / "timing.json", _json_safe(timing))
     return metrics, timing

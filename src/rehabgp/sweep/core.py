@@ -24,7 +24,16 @@ from rehabgp._outputs import _Lock, _write_manifest, check_output, read_manifest
 from rehabgp._parallel import process_map
 from rehabgp.estimators import ESTIMATOR_TYPES
 from rehabgp.estimators._common import observed_convergence_time
-from rehabgp.experiments.config import ConfigError, load_config, read_toml, validate_config
+from rehabgp.experiments.config import (
+    SWEEP_BACKENDS,
+    ConfigError,
+    ExperimentConfig,
+    PatientsTable,
+    SweepTable,
+    load_config,
+    read_toml,
+    validate_config,
+)
 from rehabgp.robot import RobotParams
 
 __all__ = ["BACKENDS", "MAX_RUNS", "SweepError", "SweepPlan", "execute_run", "load_sweep",
@@ -37,8 +46,7 @@ MAX_RUNS = 500
 #: already take minutes and hundreds of MB before any work; split a larger design
 MAX_RUNS_HARD = 100_000
 
-BACKENDS = ("serial", "processes", "dask")
-DESIGNS = ("grid", "random")
+BACKENDS = SWEEP_BACKENDS
 
 #: Winter's segment lengths as fractions of body height: thigh (hip to knee) and leg (knee to
 #: ankle), D. A. Winter, *Biomechanics and Motor Control of Human Movement*, fig. 4.1
@@ -47,9 +55,6 @@ THIGH_OF_HEIGHT, LEG_OF_HEIGHT = 0.245, 0.246
 #: bumped when the per-run record changes, so that older run files are not reused
 RECORD_VERSION = 1
 
-_SWEEP_KEYS = {"name": "sweep", "seed": 0, "design": "grid", "n_runs": 0, "replicates": 1,
-               "backend": "serial", "workers": 1, "scheduler": "", "base": ""}
-_PATIENT_KEYS = ("count", "body_mass", "height")
 #: named axes of [grid] and where each goes in the experiment configuration
 _AXES = {"estimator": ("estimator", "type"), "scenario": ("dynamics", "name"),
          "noise_qd": ("sensor", "noise_qd")}
@@ -64,28 +69,23 @@ def _fail(where: str, message: str):
     raise SweepError(f"{where}: {message}")
 
 
-def _check_scalar(where, section, key, value, default):
-    ok = (isinstance(value, bool) is isinstance(default, bool)) and (
-        isinstance(value, type(default)) or (isinstance(default, float)
-                                             and isinstance(value, int)))
-    if not ok:
-        _fail(where, f"[{section}] {key} must be {type(default).__name__}, got {value!r}")
-
-
-@dataclass
+@dataclass(frozen=True)
 class SweepSpec:
-    """A validated sweep file."""
+    """A validated sweep file: its ``[sweep]`` and ``[patients]`` tables
+    (:class:`~rehabgp.experiments.config.SweepTable`, ``PatientsTable``), the experiment
+    tables of ``[base]`` as written (each run's configuration is validated when it is built)
+    and the axes of ``[grid]``."""
 
     where: str
     base_dir: Path
-    sweep: dict
+    sweep: SweepTable
     base: dict
     grid: dict
-    patients: dict | None
+    patients: PatientsTable | None
 
     def to_dict(self) -> dict:
-        return {"sweep": self.sweep, "base": self.base, "grid": self.grid,
-                "patients": self.patients}
+        return {"sweep": self.sweep.to_dict(), "base": self.base, "grid": self.grid,
+                "patients": None if self.patients is None else self.patients.to_dict()}
 
 
 def load_sweep(path: str | Path) -> SweepSpec:
@@ -103,23 +103,12 @@ def validate_sweep(data: dict, where: str = "<sweep>", base_dir: str | Path = ".
     unknown = sorted(set(data) - set(_SECTIONS))
     if unknown:
         _fail(where, f"unknown section(s) {unknown}; allowed: {', '.join(_SECTIONS)}")
-    sweep = dict(_SWEEP_KEYS)
-    given = data.get("sweep", {})
-    bad = sorted(set(given) - set(_SWEEP_KEYS))
-    if bad:
-        _fail(where, f"[sweep] unknown key(s) {bad}; allowed: {', '.join(_SWEEP_KEYS)}")
-    for key, value in given.items():
-        _check_scalar(where, "sweep", key, value, _SWEEP_KEYS[key])
-        sweep[key] = value
-    for key, choices in (("design", DESIGNS), ("backend", BACKENDS)):
-        if sweep[key] not in choices:
-            _fail(where, f"[sweep] {key} must be one of {', '.join(choices)}, got "
-                         f"{sweep[key]!r}")
-    for key, low in (("seed", 0), ("replicates", 1), ("workers", 1)):
-        if sweep[key] < low:
-            _fail(where, f"[sweep] {key} must be >= {low}, got {sweep[key]}")
-    if sweep["design"] == "random" and sweep["n_runs"] < 1:
-        _fail(where, "[sweep] design = 'random' needs n_runs >= 1")
+    try:
+        sweep = SweepTable.parse(where, data.get("sweep"))
+        patients = None if data.get("patients") is None else PatientsTable.parse(
+            where, data["patients"])
+    except ConfigError as exc:
+        raise SweepError(str(exc)) from None
     grid = data.get("grid", {})
     if not isinstance(grid, dict):
         _fail(where, "[grid] must be a table")
@@ -132,21 +121,6 @@ def validate_sweep(data: dict, where: str = "<sweep>", base_dir: str | Path = ".
     bad = [v for v in grid.get("estimator", []) if v not in ESTIMATOR_TYPES]
     if bad:
         _fail(where, f"[grid] estimator: unknown {bad}; known: {', '.join(ESTIMATOR_TYPES)}")
-    patients = data.get("patients")
-    if patients is not None:
-        bad = sorted(set(patients) - set(_PATIENT_KEYS))
-        if bad or set(patients) != set(_PATIENT_KEYS):
-            _fail(where, f"[patients] needs exactly the keys {', '.join(_PATIENT_KEYS)}, got "
-                         f"{sorted(patients)}")
-        if not isinstance(patients["count"], int) or patients["count"] < 1:
-            _fail(where, f"[patients] count must be an integer >= 1, got {patients['count']!r}")
-        for key in ("body_mass", "height"):
-            r = patients[key]
-            if not (isinstance(r, list) and len(r) == 2 and all(
-                    isinstance(x, int | float) and not isinstance(x, bool) for x in r)
-                    and 0 < r[0] <= r[1]):
-                _fail(where, f"[patients] {key} must be a range [low, high] with "
-                             f"0 < low <= high, got {r!r}")
     base = data.get("base", {})
     if not isinstance(base, dict):
         _fail(where, "[base] must be a table of experiment sections")
@@ -157,11 +131,11 @@ def _patients(spec: SweepSpec) -> list[dict]:
     """Seeded draws of body mass and height, uniform in the ranges; segment lengths from
     Winter's fractions of height."""
     p = spec.patients
-    rng = np.random.default_rng(np.random.SeedSequence([spec.sweep["seed"], 0x9A71E]))
+    rng = np.random.default_rng(np.random.SeedSequence([spec.sweep.seed, 0x9A71E]))
     out = []
-    for _ in range(p["count"]):
-        mass = float(rng.uniform(*p["body_mass"]))
-        height = float(rng.uniform(*p["height"]))
+    for _ in range(p.count):
+        mass = float(rng.uniform(*p.body_mass))
+        height = float(rng.uniform(*p.height))
         params = RobotParams.from_anthropometry(mass, THIGH_OF_HEIGHT * height,
                                                 LEG_OF_HEIGHT * height)
         out.append({"body_mass": round(mass, 3), "height": round(height, 4),
@@ -172,26 +146,26 @@ def _patients(spec: SweepSpec) -> list[dict]:
 def _axes(spec: SweepSpec) -> dict[str, list]:
     axes = dict(spec.grid)
     if spec.patients is not None:
-        axes["patient"] = list(range(spec.patients["count"]))
-    axes["replicate"] = list(range(spec.sweep["replicates"]))
+        axes["patient"] = list(range(spec.patients.count))
+    axes["replicate"] = list(range(spec.sweep.replicates))
     return axes
 
 
 def _n_runs(spec: SweepSpec) -> int:
     """How many runs :func:`_designs` makes, counted without making them."""
-    if spec.sweep["design"] == "random":
-        return spec.sweep["n_runs"]
+    if spec.sweep.design == "random":
+        return spec.sweep.n_runs
     return math.prod(len(v) for v in _axes(spec).values())
 
 
 def _designs(spec: SweepSpec) -> list[dict]:
     axes = _axes(spec)
     names = list(axes)
-    if spec.sweep["design"] == "grid":
+    if spec.sweep.design == "grid":
         return [dict(zip(names, combo)) for combo in itertools.product(*axes.values())]
     points = []
-    for i in range(spec.sweep["n_runs"]):
-        rng = np.random.default_rng(np.random.SeedSequence([spec.sweep["seed"], i, 1]))
+    for i in range(spec.sweep.n_runs):
+        rng = np.random.default_rng(np.random.SeedSequence([spec.sweep.seed, i, 1]))
         points.append({n: axes[n][int(rng.integers(len(axes[n])))] for n in names})
     return points
 
@@ -209,22 +183,22 @@ def _set(data: dict, dotted: str, value) -> None:
     node[key] = value
 
 
-def _code_digest(cfg: dict) -> str | None:
+def _code_digest(cfg: ExperimentConfig) -> str | None:
     """SHA-256 of the file of ``[dynamics] name = "file.py:function"`` (None for a named
     scenario or a module): an edited function must not reuse the results of the old one."""
-    name = cfg["dynamics"]["name"]
+    name = cfg.dynamics.name
     if ":" not in name or not name.split(":")[0].endswith(".py"):
         return None
-    path = Path(cfg.get("_base_dir", ".")) / name.split(":")[0]
+    path = Path(cfg.base_dir) / name.split(":")[0]
     try:
         return hashlib.sha256(path.read_bytes()).hexdigest()
     except OSError:
         return None
 
 
-def _config_hash(cfg: dict) -> str:
-    clean = {k: v for k, v in cfg.items() if not k.startswith("_")}
-    text = json.dumps({"record": RECORD_VERSION, "config": clean, "code": _code_digest(cfg)},
+def _config_hash(cfg: ExperimentConfig) -> str:
+    text = json.dumps({"record": RECORD_VERSION, "config": cfg.to_dict(),
+                       "code": _code_digest(cfg)},
                       sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()[:20]
 
@@ -243,7 +217,7 @@ def _sweep_hint(message: str) -> str:
 class Run:
     index: int
     values: dict
-    cfg: dict
+    cfg: ExperimentConfig
     hash: str
 
 
@@ -251,8 +225,8 @@ def _build_runs(spec: SweepSpec, limits: dict) -> list[Run]:
     from rehabgp.experiments.preflight import check_experiment
 
     base: dict = {}
-    if spec.sweep["base"]:
-        path = spec.base_dir / spec.sweep["base"]
+    if spec.sweep.base:
+        path = spec.base_dir / spec.sweep.base
         load_config(path)  # checked on its own, its errors naming it
         # its tables as written: the validated form holds defaults (None) that are not values
         base = read_toml(path)
@@ -274,8 +248,8 @@ def _build_runs(spec: SweepSpec, limits: dict) -> list[Run]:
                              height=patients[value]["height"])
             elif axis != "replicate":
                 _set(data, axis, value)
-        _set(data, "experiment.seed", run_seed(spec.sweep["seed"], index))
-        _set(data, "experiment.name", f"{spec.sweep['name']}-{index}")
+        _set(data, "experiment.seed", run_seed(spec.sweep.seed, index))
+        _set(data, "experiment.name", f"{spec.sweep.name}-{index}")
         where = f"{spec.where} run {index} ({', '.join(f'{k}={v}' for k, v in values.items())})"
         try:
             cfg = validate_config(data, where=where, base_dir=spec.base_dir)
@@ -296,7 +270,8 @@ def _finite(x) -> float:
 def execute_run(task: dict) -> dict:
     """Run one experiment of a sweep (any backend's worker calls this); returns its record.
 
-    ``task`` holds ``index``, ``hash``, ``values`` and ``cfg`` (a validated configuration).
+    ``task`` holds ``index``, ``hash``, ``values`` and ``cfg`` (an
+    :class:`~rehabgp.experiments.config.ExperimentConfig`).
     BLAS runs on one thread, so that a run gives the same numbers in every backend.
     """
     from threadpoolctl import threadpool_limits
@@ -307,7 +282,7 @@ def execute_run(task: dict) -> dict:
 
     cfg = task["cfg"]
     record = {"index": task["index"], "hash": task["hash"], "values": task["values"],
-              "seed": cfg["experiment"]["seed"], "status": "ok", "metrics": {},
+              "seed": cfg.experiment.seed, "status": "ok", "metrics": {},
               "warnings": [], "record_version": RECORD_VERSION}
     started = time.perf_counter()
     simulated = 0.0
@@ -317,10 +292,10 @@ def execute_run(task: dict) -> dict:
             setup = check_experiment(cfg)
             m = record["metrics"]
             gp = None
-            if "identification" in cfg["experiment"]["tasks"]:
+            if cfg.has("identification"):
                 ident = run_identification(cfg, setup)
                 gp = ident.gp
-                simulated += cfg["identification"]["T"]
+                simulated += cfg.identification.T
                 e, outs = ident.metrics["estimator"], ident.metrics["identification"]["outputs"]
                 diag = setup.estimator.diagnose(ident.result, warn=False)
                 for j in range(2):
@@ -331,10 +306,10 @@ def execute_run(task: dict) -> dict:
                 m["convergence_observed"] = _finite(observed_convergence_time(ident.result))
                 m["condition_ok"] = bool(diag.get("satisfied", True))
                 m["n_samples"] = e["n_samples"]
-            if "control" in cfg["experiment"]["tasks"]:
+            if cfg.has("control"):
                 ctl = run_control(cfg, gp, setup).metrics["control"]
-                simulated += cfg["control"]["T"] * len(cfg["control"]["compensations"])
-                for comp in cfg["control"]["compensations"]:
+                simulated += cfg.control.T * len(cfg.control.compensations)
+                for comp in cfg.control.compensations:
                     for j in range(2):
                         m[f"rms_error_{comp}_{j + 1}"] = ctl["rms_error"][comp][j]
                         m[f"torque_roughness_{comp}_{j + 1}"] = ctl["torque_roughness"][comp][j]
@@ -355,8 +330,8 @@ def _loop_key(task: dict) -> str:
     """Runs with the same key use the same compiled loops (estimator and dynamics kinds), so
     one worker loading them once serves them all."""
     cfg = task["cfg"]
-    return json.dumps([cfg["estimator"]["type"], cfg["dynamics"]["name"], cfg["plant"]["type"],
-                       cfg["experiment"]["tasks"], cfg["control"]["compensations"]])
+    return json.dumps([cfg.estimator.type, cfg.dynamics.name, cfg.plant.type,
+                       cfg.experiment.tasks, cfg.control.compensations])
 
 
 def _groups(tasks: list[dict]) -> list[list[dict]]:
@@ -502,7 +477,7 @@ class SweepPlan:
                       "record_path": None if path is None else str(path / f"{r.hash}.json")}
                      for r in self.pending]
             if not quiet:
-                print(f"sweep {self.spec.sweep['name']}: {len(self.runs)} runs, "
+                print(f"sweep {self.spec.sweep.name}: {len(self.runs)} runs, "
                       f"{len(self.runs) - len(tasks)} already done, {len(tasks)} to run on "
                       f"{self.backend}", file=sys.stderr, flush=True)
             func = _BACKEND_FUNCS[self.backend]
@@ -609,10 +584,10 @@ def plan_sweep(spec: SweepSpec, out: str | Path, *, force: bool = False, confirm
         check_output(out, force, planned)
     elif not (out / RUNS_DIR).is_dir() and os.path.lexists(out / RUNS_DIR):
         raise SweepError(f"--out {out}: {out / RUNS_DIR} is not a folder")
-    backend = spec.sweep["backend"]
-    workers = spec.sweep["workers"] if workers is None else workers
-    if scheduler is None and spec.sweep["scheduler"]:
-        scheduler = spec.sweep["scheduler"]
+    backend = spec.sweep.backend
+    workers = spec.sweep.workers if workers is None else workers
+    if scheduler is None and spec.sweep.scheduler:
+        scheduler = spec.sweep.scheduler
     if scheduler is not None:
         backend = "dask"
     elif workers > 1 and backend == "serial":
