@@ -74,7 +74,7 @@ def variant(base: dict, plant: str) -> dict:
     if plant != "myoleg":  # the nominal robot itself: the same loop, no leg
         raw["plant"] = {"type": plant}
         if plant == "mujoco":
-            raw["simulation"]["method"] = "rk4"
+            raw["simulation"]["integrator"] = "rk4"
     return validate_config(raw)
 
 
@@ -95,7 +95,7 @@ def accuracy(T: float = 10.0) -> None:
 
     def run(plant, dt):
         return rg.simulate(T, dt, control_dt=1e-3, params=setup.params, plant=plant,
-                           controller=ctrl, q0=cfg["simulation"]["q0"], log_every=1)
+                           controller=ctrl, q0=list(cfg.simulation.q0), log_every=1)
 
     wall = time.perf_counter()
     ref = run(MyoLegPlant(robot), 1e-4)

@@ -122,7 +122,7 @@ def test_patients_come_from_anthropometry_within_the_ranges(serial_out):
     assert 60 <= mass <= 90 and 1.6 <= height <= 1.9
     cfg = plan_sweep(load_sweep(tmp / "s.toml"), tmp / "elsewhere").runs[0].cfg
     expected = RobotParams.from_anthropometry(mass, THIGH_OF_HEIGHT * height, 0.246 * height)
-    assert cfg["robot"]["params"]["m1"] == pytest.approx(expected.m1, rel=1e-3)
+    assert cfg.robot.params["m1"] == pytest.approx(expected.m1, rel=1e-3)
 
 
 def test_resume_skips_finished_runs(serial_out, tmp_path):
@@ -181,5 +181,5 @@ def test_a_base_file_with_optional_keys_is_taken_as_written(tmp_path):
     path = write(tmp_path, f'[sweep]\nbase = "{example_config_path("generalization_friction")}"'
                            '\n[grid]\n"plant.mass_scale" = [1.0, 1.2]\n')
     runs = _build_runs(load_sweep(path), {})
-    assert [r.cfg["plant"]["mass_scale"] for r in runs] == [1.0, 1.2]
-    assert runs[0].cfg["control"]["exercises"][0]["name"] == "inside"
+    assert [r.cfg.plant.mass_scale for r in runs] == [1.0, 1.2]
+    assert runs[0].cfg.control.exercises[0]["name"] == "inside"

@@ -30,7 +30,7 @@ def test_default_is_the_fte_with_todays_keys():
 
 def test_sub_table_gains_are_used_and_merged_with_the_defaults():
     cfg = validate_config({"estimator": {"type": "eso", "eso": {"bandwidth": 30.0}}})
-    assert cfg["estimator"]["eso"] == {"bandwidth": 30.0, "measurement": "position"}
+    assert cfg.estimator.gains("eso") == {"bandwidth": 30.0, "measurement": "position"}
     assert check_experiment(cfg).estimator.bandwidth == 30.0
 
 

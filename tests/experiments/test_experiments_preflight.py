@@ -21,7 +21,7 @@ REFUSED = {
     "k1_negative": ("[controller]\nk1 = -30\n", ["[controller] k1 must be > 0", "-30"]),
     "seed_negative": ("[experiment]\nseed = -1\n", ["[experiment] seed must be >= 0", "-1"]),
     "mass_scale": ("[plant]\nmass_scale = -2.0\n", ["[plant] mass_scale must be > 0", "-2.0"]),
-    "robot_param": ("[robot.params]\nm1 = -1.0\n", ["[params] m1", "-1"]),
+    "robot_param": ("[robot.params]\nm1 = -1.0\n", ["[robot.params] m1", "-1"]),
     "omega_bounds": ("[gp]\nomega_bounds = [0.0, 1.0]\n",
                      ["[gp] omega_bounds[0] must be > 0", "0.0"]),
     "omega_bounds_order": ("[gp]\nomega_bounds = [5.0, 1.0]\n",

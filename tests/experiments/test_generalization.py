@@ -360,8 +360,8 @@ def test_compensation_names_are_registered():
                                 {"name": "a", "amplitude": 0.1, "omega": 2.0}]}}, "unique"),
     ({"control": {"exercises": []}}, "non-empty list of tables"),
     ({"identification": {"passes": 2, "features": ["t", "q1"]}}, "drop 't'"),
-    ({"experiment": {"tasks": ["identification", "control"]}, "gp": {"method": "sparse"},
-      "control": {"compensations": ["gp_online"]}}, "method = 'exact'"),
+    ({"experiment": {"tasks": ["identification", "control"]}, "gp": {"model": "sparse"},
+      "control": {"compensations": ["gp_online"]}}, "model = 'exact'"),
 ])
 def test_config_rejects(data, match):
     with pytest.raises(ConfigError, match=match):
@@ -385,5 +385,4 @@ def test_config_builds_exercises_and_excitation():
         validate_config({"identification": {"target": "psi"}})
     cfg = validate_config({"control": {"online_segment": 0.3}})
     with pytest.raises(ConfigError, match="online_segment"):
-        check_experiment({**cfg, "experiment": {**cfg["experiment"],
-                                                "tasks": ["identification", "control"]}})
+        check_experiment(cfg.with_values(experiment={"tasks": ["identification", "control"]}))

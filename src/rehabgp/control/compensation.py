@@ -675,7 +675,7 @@ class OnlineGPCompensation(ConfidentGPCompensation):
                  refit_every: int = 0, confidence=None) -> None:
         if gp is not None and not hasattr(gp, "update"):
             raise TypeError(f"compensation 'gp_online' needs a GP with update() "
-                            f"(UniversalKriging, [gp] method = 'exact'), got {describe(gp)}")
+                            f"(UniversalKriging, [gp] model = 'exact'), got {describe(gp)}")
         super().__init__(gp, features, beta, slope_margin, gains, confidence=confidence)
         opts = self.check_options(segment, max_samples, admit_error, admit_std, refit_every)
         self.segment, self.max_samples, self.admit_error, self.admit_std, \

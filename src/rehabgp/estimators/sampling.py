@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rehabgp._deprecation import deprecated_alias
+from rehabgp._deprecation import deprecated_alias, warn_deprecated
 from rehabgp._validation import as_array, check_choice, check_real
 from rehabgp.sim.layout import (
     SAMPLE_COLUMNS,
@@ -27,7 +27,7 @@ from rehabgp.sim.layout import (
 
 __all__ = [
     "FEATURES",
-    "TARGETS",
+    "SAMPLE_TARGETS",
     "TRUTHS",
     "IdentificationSamples",
     "IntegrateAndDump",
@@ -40,8 +40,9 @@ FEATURES = {name: SAMPLE_COLUMNS.index(col) for name, col in
             (("t", "t"), ("q1", "y_q1"), ("q2", "y_q2"), ("qd1", "y_qd1"), ("qd2", "y_qd2"))}
 
 #: what a sample's target is: the window mean of the estimator output (the paper), or that mean
-#: corrected by the change of the FTE's error state psi across the window
-TARGETS = ("estimate", "corrected")
+#: corrected by the change of the FTE's error state psi across the window (``[identification]
+#: target``; named apart from the fault injector's targets)
+SAMPLE_TARGETS = ("estimate", "corrected")
 
 #: what a sample's truth ``H`` is: the window mean of ``h_true`` (everything the nominal model
 #: lacks, what the estimator estimates) or of the scenario's h
@@ -106,7 +107,7 @@ class IntegrateAndDump:
     def __post_init__(self) -> None:
         object.__setattr__(self, "rate", check_real("rate", self.rate, low=0.0,
                                                     low_inclusive=False))
-        object.__setattr__(self, "target", check_choice("target", self.target, TARGETS))
+        object.__setattr__(self, "target", check_choice("target", self.target, SAMPLE_TARGETS))
 
     def window_ticks(self, control_dt: float) -> int:
         """Number of control ticks per window; raises if it is not a whole number."""
@@ -256,3 +257,10 @@ def moving_average(signal, window: int) -> np.ndarray:
     c = np.cumsum(x, axis=0)
     c = np.concatenate([np.zeros((1, *x.shape[1:])), c], axis=0)
     return (c[window:] - c[:-window]) / window
+
+
+def __getattr__(name):
+    if name == "TARGETS":  # the name before 0.6.0
+        warn_deprecated(f"{__name__}.TARGETS", f"{__name__}.SAMPLE_TARGETS", "0.6.0")
+        return SAMPLE_TARGETS
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

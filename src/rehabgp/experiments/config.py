@@ -41,8 +41,7 @@ from rehabgp.control import (
 from rehabgp.estimators import ESTIMATOR_TYPES
 from rehabgp.estimators.eso import MEASUREMENTS
 from rehabgp.estimators.fte import VARIANTS, FiniteTimeEstimator
-from rehabgp.estimators.sampling import FEATURES, IntegrateAndDump
-from rehabgp.estimators.sampling import TARGETS as SAMPLE_TARGETS
+from rehabgp.estimators.sampling import FEATURES, SAMPLE_TARGETS, IntegrateAndDump
 from rehabgp.gp import ConformalScale, UniversalKriging, make_gp
 from rehabgp.gp.base import check_pair
 from rehabgp.gp.sparse import GP_METHODS
@@ -55,7 +54,7 @@ from rehabgp.sim import Sensor, simulate
 from rehabgp.sim.myoleg import MyoLegPlant
 from rehabgp.sim.plants import METHODS as INTEGRATION_SCHEMES
 
-__all__ = ["CONSTRUCTOR_ARGS", "DEFAULTS", "ESTIMATOR_TABLES", "EXPERIMENT_OVERRIDES",
+__all__ = ["CHOICES", "CONSTRUCTOR_ARGS", "DEFAULTS", "ESTIMATOR_TABLES", "EXPERIMENT_OVERRIDES",
            "SWEEP_TABLES", "TABLES", "ConfigError", "ExperimentConfig", "KeyInfo", "Rule",
            "as_config", "describe_plan", "key", "load_config", "read_toml", "validate_config"]
 
@@ -712,30 +711,28 @@ def _online(name: str, doc: str, rule: Rule | None = None):
 
 @dataclass(frozen=True, slots=True)
 class OnlineLearning:
-    """The settings of ``gp_online`` (``[control] online_<name>``), their checks and the
-    construction of its runtime object.
+    """The settings of ``gp_online``, their checks and the construction of its runtime object.
 
-    The configuration keys, the rules and the compensation they make live here, together
-    (:meth:`OnlineGPCompensation.check_options` is the rule of each value, called once).
+    ``options`` maps each :class:`OnlineGPCompensation` argument to its value (``[control]
+    online_<argument>``, a key declared once in :class:`ControlTable`). The compensation's
+    own :meth:`~OnlineGPCompensation.check_options` is the rule of the values; the rules that
+    need the run (whole segments) are :meth:`check_segments`; :meth:`compensation` makes the
+    object the loop runs. They live here, beside the keys, so that one compensation's
+    configuration, checks and construction are read in one place.
     """
 
-    segment: float
-    max_samples: int
-    admit_error: float
-    admit_std: float
-    refit_every: int
+    options: dict
 
     def check(self, where: str) -> None:
-        """The values, by the compensation's own rules (:meth:`OnlineGPCompensation.
-        check_options`)."""
+        """The values, by the compensation's own rules."""
         built(where, "control", OnlineGPCompensation.check_options,
-              {k: f"online_{k}" for k in OnlineGPCompensation.OPTIONS}, **self.kwargs())
+              {k: f"online_{k}" for k in self.options}, **self.options)
 
     def check_segments(self, where: str, control_T: float, sample_rate: float,
                        control_dt: float) -> None:
         """A whole number of segments per run, of sampler windows per segment and of control
         periods per segment."""
-        seg = self.segment
+        seg = self.options["segment"]
         for what, n in (("[control] T", control_T / seg),
                         ("the sampler window 1 / [identification] sample_rate",
                          seg * sample_rate)):
@@ -746,13 +743,10 @@ class OnlineLearning:
             raise ConfigError(f"{where}: [control] online_segment = {seg!r} s must be a whole "
                               f"number of control periods ({control_dt!r} s)")
 
-    def kwargs(self) -> dict:
-        """The :class:`OnlineGPCompensation` arguments."""
-        return {k: getattr(self, k) for k in OnlineGPCompensation.OPTIONS}
-
     def compensation(self, gp, features, guard: dict) -> OnlineGPCompensation:
-        """The runtime object: the online compensation on ``gp`` with the loop's ``guard``."""
-        return OnlineGPCompensation(gp, features, **guard, **self.kwargs())
+        """The runtime object: the online compensation on ``gp`` with the loop's ``guard``
+        (:meth:`ControlTable.guard`)."""
+        return OnlineGPCompensation(gp, features, **guard, **self.options)
 
 
 @dataclass(frozen=True, slots=True)
@@ -792,22 +786,26 @@ class ControlTable(Table):
                                       "(0: never)")
 
     def check(self, where: str) -> None:
+        guard = self._arguments("guard_")
         built(where, "control", ConfidentGPCompensation.check_guard,
-              {"beta": "guard_beta", "slope_margin": "guard_slope_margin"},
-              beta=self.guard_beta, slope_margin=self.guard_slope_margin)
+              {arg: f"guard_{arg}" for arg in guard}, **guard)
         self.online.check(where)
+
+    def _arguments(self, prefix: str) -> dict:
+        """``argument -> value`` of the keys named ``prefix<argument>``: each key's default is
+        that constructor argument's (so a new guard or online key is one line here)."""
+        return {f.metadata["source"][1]: getattr(self, f.name) for f in fields(self)
+                if f.name.startswith(prefix)}
 
     @property
     def online(self) -> OnlineLearning:
-        """The settings of ``gp_online``."""
-        return OnlineLearning(*(getattr(self, f"online_{k}")
-                                for k in OnlineGPCompensation.OPTIONS))
+        """The settings of ``gp_online`` (the ``online_*`` keys)."""
+        return OnlineLearning(self._arguments("online_"))
 
     def guard(self, controller: ControllerTable) -> dict:
-        """The guard of ``gp_confident`` and ``gp_online`` with the loop's gains: the keyword
-        arguments of :class:`ConfidentGPCompensation`."""
-        return {"beta": self.guard_beta, "slope_margin": self.guard_slope_margin,
-                "gains": (controller.k1, controller.k2)}
+        """The guard of ``gp_confident`` and ``gp_online`` (the ``guard_*`` keys) with the
+        loop's gains: the keyword arguments of :class:`ConfidentGPCompensation`."""
+        return {**self._arguments("guard_"), "gains": (controller.k1, controller.k2)}
 
     def exercise_tables(self) -> dict | None:
         """``name -> table`` of ``[[control.exercises]]`` (None: the controller's reference)."""
@@ -1228,3 +1226,8 @@ def describe_plan(file: str = "experiment") -> tuple[KeyInfo, ...]:
 def _source_name(src: tuple) -> str:
     fn, arg = src
     return f"{getattr(fn, '__qualname__', fn)}({arg})"
+
+
+#: (table, key) -> the allowed strings, for the keys that have them (from :func:`describe_plan`)
+CHOICES: dict[tuple[str, str], tuple] = {(k.table, k.key): k.choices for k in describe_plan()
+                                         if k.choices is not None}

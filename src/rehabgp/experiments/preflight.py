@@ -296,8 +296,8 @@ def _robots(cfg: ExperimentConfig) -> tuple[RobotParams, RobotParams]:
     """The nominal robot of ``[robot]`` and the true plant's of ``[plant]``; the plant's
     packages are present."""
     where, plant = cfg.source, cfg.plant
-    params = _params(where, "robot", cfg.robot.params, None)
-    true_params = _params(where, "plant", plant.params, params)
+    params = _params(where, "robot.params", cfg.robot.params, None)
+    true_params = _params(where, "plant.params", plant.params, params)
     if plant.mass_scale != 1.0:
         true_params = built(where, "plant", true_params.scaled, {"factor": "mass_scale"},
                             factor=plant.mass_scale)

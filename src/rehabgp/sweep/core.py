@@ -307,12 +307,13 @@ def execute_run(task: dict) -> dict:
                 m["condition_ok"] = bool(diag.get("satisfied", True))
                 m["n_samples"] = e["n_samples"]
             if cfg.has("control"):
-                ctl = run_control(cfg, gp, setup).metrics["control"]
+                control = run_control(cfg, gp, setup).metrics["control"]
                 simulated += cfg.control.T * len(cfg.control.compensations)
                 for comp in cfg.control.compensations:
                     for j in range(2):
-                        m[f"rms_error_{comp}_{j + 1}"] = ctl["rms_error"][comp][j]
-                        m[f"torque_roughness_{comp}_{j + 1}"] = ctl["torque_roughness"][comp][j]
+                        m[f"rms_error_{comp}_{j + 1}"] = control["rms_error"][comp][j]
+                        m[f"torque_roughness_{comp}_{j + 1}"] = \
+                            control["torque_roughness"][comp][j]
         except SimulationDiverged as exc:
             record["status"] = f"diverged: {exc}"
         except (ValueError, ArithmeticError) as exc:
