@@ -29,7 +29,8 @@ from rehabgp.estimators import IdentificationSamples, IntegrateAndDump
 from rehabgp.experiments.clinical import clinical_metrics
 from rehabgp.experiments.config import ExperimentConfig, as_config
 from rehabgp.experiments.metrics import identification_metrics, tracking_metrics, window_bias
-from rehabgp.experiments.preflight import Setup, check_experiment
+from rehabgp.experiments.preflight import check_experiment
+from rehabgp.experiments.setup import Setup
 from rehabgp.gp import ConformalScale, UniversalKriging
 from rehabgp.signals import MultiSine
 from rehabgp.sim import SimulationDiverged, SimulationResult, simulate

@@ -15,18 +15,17 @@ import functools
 import importlib.util
 import math
 import warnings
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from rehabgp._defaults import argument_default
 from rehabgp._errors import UserCodeError, exit_description, exits_raise
-from rehabgp._preflight import check_budget, check_estimator_step, ticks
 from rehabgp._validation import as_array
 from rehabgp.control import FeedbackLinearization
+from rehabgp.core.components import is_kernel
+from rehabgp.core.preflight import check_budget, check_estimator_step, ticks
 from rehabgp.dynamics import make_scenario, resolve_reference
-from rehabgp.emg import EMGReference
 from rehabgp.estimators import ESTIMATOR_TYPES, FiniteTimeEstimator, IntegrateAndDump, KalmanFilter
 from rehabgp.experiments.config import (
     _PARAM_KEYS,
@@ -35,34 +34,14 @@ from rehabgp.experiments.config import (
     as_config,
     built,
 )
+from rehabgp.experiments.setup import Setup
 from rehabgp.recordings.motion import read_motion
 from rehabgp.robot import RobotParams
 from rehabgp.safety import SafetySupervisor
-from rehabgp.signals import MultiSine, SampledReference, design_excitation, paper_reference
+from rehabgp.signals import MultiSine, design_excitation, paper_reference
 from rehabgp.sim import JointLimits, Sensor
-from rehabgp.sim.components import Estimator, is_kernel
 
-__all__ = ["Setup", "check_experiment", "guard_user_function"]
-
-
-@dataclass
-class Setup:
-    """Objects built from a configuration (what ``simulate`` needs besides T and the controller)."""
-
-    params: RobotParams
-    true_params: RobotParams
-    plant: object
-    dynamics: object
-    estimator: Estimator
-    sensor: Sensor
-    reference: MultiSine | SampledReference
-    gp: object  #: the unfitted GP of [gp] (exact or sparse)
-    sim_kwargs: dict = field(default_factory=dict)
-    excitation: MultiSine | None = None  #: the identification reference
-    #: the control exercises by name ([control] exercises; the controller's reference alone)
-    exercises: dict = field(default_factory=dict)
-    #: the EMG front end's output when [reference] source = "emg"
-    emg: EMGReference | None = None
+__all__ = ["check_experiment", "guard_user_function"]
 
 
 def guard_user_function(fn, ref: str):
