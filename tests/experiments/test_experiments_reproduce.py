@@ -226,9 +226,7 @@ def test_data_npz_loadable(repro, name):
 def test_config_json_is_the_full_configuration(repro):
     root, _ = repro
     written = _strict_json(root / "example3" / "config.json")
-    expected = {k: v for k, v in load_config(example_config_path("example3")).items()
-                if not k.startswith("_")}
-    assert written == expected
+    assert written == load_config(example_config_path("example3")).to_dict()
 
 
 def test_determinism_same_config_same_arrays(tmp_path):

@@ -55,8 +55,12 @@ from rehabgp.sim.myoleg import MyoLegPlant
 from rehabgp.sim.plants import METHODS as INTEGRATION_SCHEMES
 
 __all__ = ["CHOICES", "CONSTRUCTOR_ARGS", "DEFAULTS", "ESTIMATOR_TABLES", "EXPERIMENT_OVERRIDES",
-           "SWEEP_TABLES", "TABLES", "ConfigError", "ExperimentConfig", "KeyInfo", "Rule",
-           "as_config", "describe_plan", "key", "load_config", "read_toml", "validate_config"]
+           "SWEEP_TABLES", "TABLES", "ConfigError", "ControlTable", "ControllerTable",
+           "DynamicsTable", "EstimatorTable", "ExperimentConfig", "ExperimentTable", "GPTable",
+           "IdentificationTable", "KeyInfo", "LimitsTable", "OnlineLearning", "PatientsTable",
+           "PlantTable", "ReferenceTable", "RobotTable", "Rule", "SafetyTable", "SensorTable",
+           "SimulationTable", "SweepTable", "Table", "as_config", "built", "describe_plan", "key",
+           "load_config", "read_toml", "validate_config"]
 
 
 class ConfigError(ValueError):
@@ -974,8 +978,9 @@ class ExperimentConfig:
 
     def __getitem__(self, name: str):
         # the configuration was a dict of dicts before 0.6.0
-        warn_deprecated(f"cfg[{name!r}]", f"cfg.{name.strip('_')}.<key> (an ExperimentConfig)",
-                        "0.6.0")
+        # a read-only copy: a changed configuration is cfg.with_values(<table>={...})
+        warn_deprecated(f"cfg[{name!r}]", f"cfg.{name.strip('_')}.<key> (an ExperimentConfig, "
+                        f"read-only; cfg.with_values(...) for a changed copy)", "0.6.0")
         if name in ("_source", "_base_dir"):
             return getattr(self, name[1:])
         return self.to_dict()[name]
