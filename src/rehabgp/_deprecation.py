@@ -22,22 +22,14 @@ import warnings
 __all__ = ["deprecated_alias", "moved_module", "moved_names", "renamed_keywords",
            "warn_deprecated"]
 
-#: the release that may remove what 0.5.0 deprecates (see the policy above, :func:`removal_of`)
+#: the release that may remove what 0.5.0 deprecates (see the policy above)
 REMOVAL = "0.7.0"
-
-
-def removal_of(since: str) -> str:
-    """The first release that may remove what ``since`` deprecates: one full minor release
-    later (0.5.0 -> 0.7.0)."""
-    major, minor, *_ = (int(x) for x in since.split("."))
-    return f"{major}.{minor + 2}.0"
 
 
 def warn_deprecated(old: str, new: str, since: str, stacklevel: int = 3) -> None:
     """Warn that ``old`` is deprecated since ``since`` in favour of ``new``."""
     warnings.warn(f"{old} is deprecated since rehabgp {since} and will be removed in "
-                  f"{removal_of(since)}; use {new} instead", DeprecationWarning,
-                  stacklevel=stacklevel)
+                  f"{REMOVAL}; use {new} instead", DeprecationWarning, stacklevel=stacklevel)
 
 
 def renamed_keywords(since: str, **renames):
