@@ -58,7 +58,6 @@ from rehabgp.gp import (
     point_mean,
     point_mean_std,
     point_workspace,
-    predict_mean_point,
 )
 
 STARTS = 3  # optimiser starts for every method (first + 2 restarts)
@@ -200,17 +199,6 @@ def _mean_loop(Z, reps, pm, work, out):
     for _ in range(reps):
         for i in range(Z.shape[0]):
             point_mean(pm, Z[i], work, out)
-            acc += out[0]
-    return acc
-
-
-@numba.njit
-def _compat_loop(Z, reps, pm, work, out):
-    acc = 0.0
-    for _ in range(reps):
-        for i in range(Z.shape[0]):
-            predict_mean_point(Z[i], pm.centers, pm.x_shift, pm.x_scale, pm.omega, pm.alpha,
-                               pm.beta, pm.trend_code, pm.y_shift, pm.y_scale, out)
             acc += out[0]
     return acc
 
@@ -451,7 +439,6 @@ def run(args, gpt):
     pm = ours.point_model()
     w, mo, so = point_workspace(pm), np.empty(1), np.empty(1)
     mean_exact = exact_mean_us(ours, Xt)
-    mean_compat = per_call_us(_compat_loop, Z, 20, pm, w, mo)
     std_exact = per_call_us(_std_loop, Z, 2, pm, w, mo, so, repeats=3)
     sp = sparse[max(sparse)][0]
     Zs = np.ascontiguousarray(sparse[max(sparse)][2][:200])
@@ -467,8 +454,6 @@ def run(args, gpt):
     sk = (time.perf_counter() - t0) / 100 * 1e6
     print("\n4. single-point prediction from a numba loop (microseconds; best / median):")
     print(f"  exact n=1000 mean           : {mean_exact[0]:8.2f} / {mean_exact[1]:.2f}")
-    print(f"  exact n=1000 mean, predict_mean_point (compiled_arrays, no work buffer): "
-          f"{mean_compat[0]:.2f} / {mean_compat[1]:.2f}")
     print(f"  exact n=1000 mean+std       : {std_exact[0]:8.2f} / {std_exact[1]:.2f}")
     print(f"  sparse m={M_SPARSE} d=4 mean        : {mean_sp[0]:8.2f} / {mean_sp[1]:.2f}")
     print(f"  sparse m={M_SPARSE} d=4 mean+std    : {std_sp[0]:8.2f} / {std_sp[1]:.2f}")

@@ -117,7 +117,6 @@ def test_joint_limits_describe():
     ("rehabgp.estimators.fte", "check_sliding_condition", "rehabgp.estimators.diagnostics"),
     ("rehabgp.estimators.fte", "SlidingConditionWarning", "rehabgp.estimators.diagnostics"),
     ("rehabgp.control.feedback_linearization", "COMPENSATIONS", "rehabgp.control.compensation"),
-    ("rehabgp.gp.fast", "FastPredictor", "rehabgp.gp.base"),
 ])
 def test_moved_names(old, name, new):
     with pytest.warns(DeprecationWarning, match=rf"{old}.{name} .*use {new}.{name} instead"):
@@ -153,3 +152,31 @@ def test_the_command_line_shows_a_renamed_key_as_one_warning_line(tmp_path, caps
     assert err[0] == (f"rehabgp: warning: {cfg}: [estimator] p0 is deprecated since rehabgp "
                       f"0.5.0 and will be removed in {REMOVAL}; use power = ... instead")
     assert err[1].startswith("rehabgp: error: ") and len(err) == 2
+
+
+def test_point_predictors_of_0_5_warn_and_equal_point_mean():
+    """Deprecated in 0.6.0 (the second copy of the compiled point mean is gone): each still
+    gives what point_mean / point_mean_std on point_model() give."""
+    from rehabgp.gp import FastPredictor, UniversalKriging, point_mean, point_workspace
+    from rehabgp.gp import predict_mean_point as from_package
+    from rehabgp.gp.point import predict_mean_point
+
+    assert predict_mean_point is from_package
+    rng = np.random.default_rng(4)
+    X = rng.uniform(-1, 1, (30, 2))
+    model = UniversalKriging(random_state=0).fit(X, np.sin(X).sum(axis=1))
+    pm = model.point_model()
+    ref = np.empty(1)
+    point_mean(pm, X[3], point_workspace(pm), ref)
+    later = r"deprecated since rehabgp 0.6.0 and will be removed in 0.8.0"
+    with pytest.warns(DeprecationWarning, match=rf"compiled_arrays\(\) is {later}.*point_model"):
+        arrays = model.compiled_arrays()
+    out = np.empty(1)
+    with pytest.warns(DeprecationWarning, match=rf"predict_mean_point is {later}"):
+        predict_mean_point(X[3], *arrays, out)
+    assert out[0] == ref[0]  # the same compiled kernel on the same arrays, one process
+    with pytest.warns(DeprecationWarning, match=rf"fast_predictor\(\) is {later}") as record:
+        fp = model.fast_predictor()
+    assert len(record) == 1 and fp(X[3]) == ref[0]
+    with pytest.warns(DeprecationWarning, match=rf"FastPredictor is {later}"):
+        FastPredictor(pm, pm, True)

@@ -18,14 +18,22 @@ import warnings
 
 __all__ = ["deprecated_alias", "moved_names", "renamed_keywords", "warn_deprecated"]
 
+def removal(since: str) -> str:
+    """The release that may remove what ``since`` deprecates: it works through every release
+    of the next minor one (0.5.0 -> 0.7.0, 0.6.0 -> 0.8.0)."""
+    major, minor = (int(part) for part in since.split(".")[:2])
+    return f"{major}.{minor + 2}.0"
+
+
 #: the release that may remove what 0.5.0 deprecates (see the policy above)
-REMOVAL = "0.7.0"
+REMOVAL = removal("0.5.0")
 
 
 def warn_deprecated(old: str, new: str, since: str, stacklevel: int = 3) -> None:
     """Warn that ``old`` is deprecated since ``since`` in favour of ``new``."""
     warnings.warn(f"{old} is deprecated since rehabgp {since} and will be removed in "
-                  f"{REMOVAL}; use {new} instead", DeprecationWarning, stacklevel=stacklevel)
+                  f"{removal(since)}; use {new} instead", DeprecationWarning,
+                  stacklevel=stacklevel)
 
 
 def renamed_keywords(since: str, **renames):

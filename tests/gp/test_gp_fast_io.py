@@ -36,6 +36,7 @@ def fitted(request):
     return model, Xt
 
 
+@pytest.mark.filterwarnings("ignore::DeprecationWarning")  # deprecated 0.6.0, see test_deprecation
 def test_compiled_arrays_layout(fitted):
     model, _ = fitted
     arrs = model.compiled_arrays()
@@ -53,6 +54,7 @@ def test_compiled_arrays_layout(fitted):
     np.testing.assert_allclose(omega / x_scale**2, model.omega_, rtol=1e-14)
 
 
+@pytest.mark.filterwarnings("ignore::DeprecationWarning")  # deprecated 0.6.0, see test_deprecation
 def test_predict_mean_point_equals_predict(fitted):
     model, Xt = fitted
     arrs = model.compiled_arrays()
@@ -77,6 +79,7 @@ def test_point_mean_std_equals_predict(fitted, noise):
         np.testing.assert_allclose(mo, ref_m[i], rtol=1e-10, atol=1e-12)
 
 
+@pytest.mark.filterwarnings("ignore::DeprecationWarning")  # deprecated 0.6.0, see test_deprecation
 def test_fast_predictor_wrapper(fitted):
     model, Xt = fitted
     fp = model.fast_predictor()
@@ -90,6 +93,7 @@ def test_fast_predictor_wrapper(fitted):
         fp(Xt[0, :2])
 
 
+@pytest.mark.filterwarnings("ignore::DeprecationWarning")  # deprecated 0.6.0, see test_deprecation
 def test_fast_predictor_single_output_returns_floats():
     X, y = design(smooth3d, 30, [-1] * 3, [1] * 3, seed=33, noise=0.05)
     model = UniversalKriging(trend="linear", random_state=0).fit(X, y)
@@ -104,14 +108,6 @@ def test_fast_predictor_single_output_returns_floats():
 def _loop(Z, pm, work, mo, res):
     for i in range(Z.shape[0]):
         point_mean(pm, Z[i], work, mo)
-        res[i] = mo[0]
-
-
-@numba.njit
-def _loop_compat(Z, arrs, mo, res):
-    for i in range(Z.shape[0]):
-        predict_mean_point(Z[i], arrs[0], arrs[1], arrs[2], arrs[3], arrs[4], arrs[5], arrs[6],
-                           arrs[7], arrs[8], mo)
         res[i] = mo[0]
 
 
@@ -168,9 +164,6 @@ def test_callable_from_numba_without_allocation(fitted):
     model, Xt = fitted
     pm = model.point_model()
     work, mo, so, res = point_workspace(pm), np.empty(2), np.empty(2), np.empty(len(Xt))
-    arrs = model.compiled_arrays()
-    _loop_compat(Xt, arrs, mo, res)  # compile
-    np.testing.assert_allclose(res, model.predict(Xt)[:, 0], rtol=0, atol=1e-10)
     _loop(Xt, pm, work, mo, res)
     _loop_std(Xt, pm, work, mo, so, res)
     np.testing.assert_allclose(res, model.predict(Xt, return_std=True)[1][:, 1], rtol=1e-10,
@@ -184,7 +177,6 @@ def test_callable_from_numba_without_allocation(fitted):
         before = rtsys.get_allocation_stats().alloc
         _loop(Z, pm, work, mo, res)
         _loop_std(Z, pm, work, mo, so, res)
-        _loop_compat(Z, arrs, mo, res)
         return rtsys.get_allocation_stats().alloc - before
 
     nrt.memsys_enable_stats()
@@ -195,6 +187,7 @@ def test_callable_from_numba_without_allocation(fitted):
     assert few == many
 
 
+@pytest.mark.filterwarnings("ignore::DeprecationWarning")  # deprecated 0.6.0, see test_deprecation
 def test_callable_trend_is_not_compilable():
     X, y = design(smooth3d, 30, [-1] * 3, [1] * 3, seed=34)
     model = UniversalKriging(trend=lambda Z: np.ones((len(Z), 1)), optimize=False).fit(X, y)
@@ -277,6 +270,7 @@ def test_load_foreign_and_future_files(fitted, tmp_path):
 
 
 @pytest.mark.parametrize("d", [1, 2, 4, 5, 7])
+@pytest.mark.filterwarnings("ignore::DeprecationWarning")  # deprecated 0.6.0, see test_deprecation
 def test_fast_predictor_any_dimension(d):
     """d <= 4 takes the scalar fast path, larger d the generic loop; both equal predict()."""
     rng = np.random.default_rng(d)

@@ -174,6 +174,7 @@ def test_bad_prediction_and_likelihood_arguments(data):
         model.log_likelihood(1.0, -0.1)
 
 
+@pytest.mark.filterwarnings("ignore::DeprecationWarning")  # compiled_arrays, fast_predictor
 def test_unfitted_model_errors():
     model = UniversalKriging()
     for call in (lambda: model.predict(np.zeros((1, 1))), model.compiled_arrays,

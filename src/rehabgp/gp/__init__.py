@@ -8,10 +8,11 @@ callable from numba-compiled loops; :class:`ConformalScale` keeps a predictive s
 calibrated online.
 """
 
-from .base import MEMORY_LIMIT, FastPredictor
+from .base import MEMORY_LIMIT
 from .calibration import ConformalScale
+from .fast import FastPredictor, predict_mean_point  # deprecated (0.6.0), until 0.8.0
 from .kriging import UniversalKriging
-from .point import PointModel, point_mean, point_mean_std, point_workspace, predict_mean_point
+from .point import PointModel, point_mean, point_mean_std, point_workspace
 from .sparse import SparseUniversalKriging, load_gp, make_gp
 from .trend import polynomial_basis
 

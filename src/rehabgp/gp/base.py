@@ -2,25 +2,30 @@
 
 Both are written as a kriging predictor on ``m`` centres (the training inputs, or inducing
 points) with per-output arrays ``alpha, beta, L1, L2, c2, Ft, G, sigma2`` (see
-:mod:`rehabgp.gp.point`), so prediction, the compiled point model, persistence and the
-validation of inputs and hyperparameters live here once.
+:mod:`rehabgp.gp.point`), so the hyperparameters and their validation, the scaling of the
+data, prediction and the compiled point model live here once. What differs is in the models:
+the objective on all data and the factorisation at the optimum (``_full_objective``,
+``_sigma2_at``, ``_finalize``), and their own arrays in a file (the hooks of
+:class:`~rehabgp.gp.persistence.Persistence`). The search of the hyperparameters is
+:class:`~rehabgp.gp.search.LikelihoodSearch`.
 """
 
 from __future__ import annotations
 
-import hashlib
-import json
-import warnings
-from numbers import Integral
-
 import numpy as np
-from scipy import linalg, optimize
+from scipy import linalg
 
-from .._io import FormatError, load_container, save_container
+from .._deprecation import warn_deprecated
 from .._validation import as_array, check_int, check_real, describe
 from .factor import _blas_threads
+from .fast import FastPredictor
 from .kernels import corr_cross, corr_sym
-from .point import PointModel, point_mean, point_mean_std, point_workspace
+from .persistence import (
+    Persistence,
+    _digest,  # noqa: F401 - the digest of a file, read from here by tests
+)
+from .point import PointModel
+from .search import LikelihoodSearch
 from .trend import TREND_CODES, mu_original, polynomial_basis
 
 __all__ = ["MEMORY_LIMIT", "FastPredictor", "KrigingBase", "check_pair"]
@@ -32,9 +37,6 @@ MEMORY_LIMIT = 2 * 1024**3
 DEFAULT_OMEGA_BOUNDS = (1e-5, 1e3)
 DEFAULT_OMEGA0 = 0.5
 DEFAULT_NUGGET0 = 1e-2
-#: before the full-data refinement of a subsample optimum, every omega is raised to at least this
-#: fraction of its start (see ``KrigingBase._refine``)
-OMEGA_FLOOR = 0.1
 #: default lower nugget bound: 100 machine epsilons (SMT's fixed nugget); noise-free data have
 #: their likelihood maximum at lambda -> 0, so a larger bound would cap the likelihood
 DEFAULT_NUGGET_BOUNDS = (100.0 * np.finfo(float).eps, 10.0)
@@ -66,12 +68,10 @@ def _gib(nbytes: float) -> str:
     return f"{nbytes / 1024**3:.2f} GiB"
 
 
-class KrigingBase:
+class KrigingBase(Persistence):
     """Shared estimator machinery; see :class:`rehabgp.gp.UniversalKriging` for the API."""
 
     _PARAMS: tuple = _COMMON
-    _FORMAT = ""
-    _FORMAT_VERSION = 3
     #: L-BFGS-B's relative-reduction stopping tolerance (scipy's default)
     _FTOL = 2.220446049250313e-09
 
@@ -211,7 +211,15 @@ class KrigingBase:
         else:
             y_shift, y_scale = np.zeros(m), np.ones(m)
 
-        # hyperparameter starts and bounds in scaled units (omega_s = omega_orig * x_scale^2)
+        starts, bounds, estimate, rng = self._search_space(d, x_scale, x_std)
+        self._rng = rng
+        self._set_data(X, Y2, x_shift, x_scale, y_shift, y_scale)
+        return starts, bounds, estimate
+
+    def _search_space(self, d, x_scale, x_std):
+        """Starts and log bounds of ``[omega, lambda]`` in scaled units
+        (``omega_s = omega_orig * x_scale^2``), whether lambda is estimated, and the seeded
+        generator that drew the restarts."""
         to_s = x_scale**2
         std_to_s = to_s / x_std**2  # standardised -> scaled
         if self.omega_bounds is None:
@@ -250,9 +258,7 @@ class KrigingBase:
         if self.optimize:
             for _ in range(int(self.n_restarts)):
                 starts.append(rng.uniform(log_lo, log_hi))
-        self._rng = rng
-        self._set_data(X, Y2, x_shift, x_scale, y_shift, y_scale)
-        return starts, list(zip(log_lo, log_hi)), estimate
+        return starts, list(zip(log_lo, log_hi)), estimate, rng
 
     def _set_data(self, X, Y2, x_shift, x_scale, y_shift, y_scale) -> None:
         self._x_shift, self._x_scale = x_shift, x_scale
@@ -265,111 +271,28 @@ class KrigingBase:
         self.n_features_in_, self.n_outputs_ = X.shape[1], Y2.shape[1]
 
     def _fit_outputs(self, starts, bounds, estimate) -> None:
-        """Optimise every output (restarts on a subsample, see ``restart_subsample``), then
-        factorise at the optimum; ``self._work`` holds reused buffers during the fit."""
-        n, m = self._Ys.shape
+        """Optimise every output (restarts on a subsample, see ``restart_subsample``; the
+        search is :class:`~rehabgp.gp.search.LikelihoodSearch`), then factorise at the
+        optimum."""
+        n = self._Ys.shape[0]
         sub, rs = None, self.restart_subsample
         if self.optimize and rs is not None and n > rs:
             sub = np.sort(self._rng.choice(n, rs, replace=False))
-        omega, lam = np.empty((m, self._Xs.shape[1])), np.empty(m)
-        self._work = {}
-        try:
-            with _blas_threads():
-                for j in range(m):
-                    omega[j], lam[j] = self._optimize_output(j, starts, bounds, estimate, sub)
-                self._finalize(omega, lam)
-        finally:
-            del self._work
+        search = LikelihoodSearch(self._Xs, self._B, self._Ys, self._sigma2_at, self._FTOL,
+                                  self.optimize, None if estimate else float(self.nugget),
+                                  self._full_objective())
+        with _blas_threads():
+            omega, lam = search.run(starts, bounds, sub)
+            self._finalize(omega, lam)
 
-    def _objective(self, phi, j, idx, estimate, fixed_lam, gradient=True):
-        """Negative log-likelihood (or bound) and gradient at ``phi = log [omega, lambda]``.
-
-        ``idx``: the subsample to evaluate on (None: all data); the subclass's
-        ``_evaluate(X, B, ys, omega, lam, full, gradient)`` returns ``(value, gradient or
-        None)``. With ``gradient=False`` the gradient is not computed and None is returned.
-        """
-        d = self._Xs.shape[1]
-        X, B, ys = self._Xs, self._B, self._Ys[:, j]
-        if idx is not None:
-            X, B, ys = np.ascontiguousarray(X[idx]), B[idx], ys[idx]
-        lam = float(np.exp(phi[d])) if estimate else fixed_lam
-        failed = (1e300, np.zeros(d + 1) if gradient else None)
-        try:
-            value, g = self._evaluate(X, B, ys, np.exp(phi[:d]), lam, idx is None, gradient)
-        except np.linalg.LinAlgError:
-            return failed
-        if not np.isfinite(value) or (gradient and g is None):
-            return failed
-        return -value, (-g if gradient else None)
-
-    def _optimize_output(self, j, starts, bounds, estimate, subsample=None):
-        """Multi-start L-BFGS-B of :meth:`_objective` for output ``j``.
-
-        With ``subsample`` (an index array) every start runs on those samples and only the best
-        optimum is refined on all data (:meth:`_refine`). Returns ``(omega, lam)`` in scaled
-        units.
-        """
-        d = self._Xs.shape[1]
-        x0 = starts[0]
-        fixed_lam = None if estimate else float(self.nugget)
-        lam0 = float(np.exp(x0[d])) if estimate else fixed_lam
-        ys = self._Ys[:, j]
-        if self._sigma2_at(j, np.exp(x0[:d]), lam0) <= 1e-24 * max(float(ys @ ys) / ys.size,
-                                                                   1e-300):
-            warnings.warn(
-                f"output {j}: the trend reproduces the data exactly (e.g. constant targets); "
-                "hyperparameters are not optimised and the predictive std is 0",
-                RuntimeWarning,
-                stacklevel=4,
-            )
-            return np.exp(x0[:d]), lam0
-        if not self.optimize:
-            return np.exp(x0[:d]), lam0
-        nvar = d + 1 if estimate else d
-
-        def run(x, idx):
-            def fun(phi):
-                f, g = self._objective(phi, j, idx, estimate, fixed_lam)
-                return f, g[:nvar]
-
-            return optimize.minimize(fun, x[:nvar], jac=True, method="L-BFGS-B",
-                                     bounds=bounds[:nvar],
-                                     options={"maxiter": 500, "ftol": self._FTOL})
-
-        best = min((run(x, subsample) for x in starts), key=lambda r: r.fun)
-        if subsample is not None:
-            best = self._refine(best.x, x0[:nvar], bounds[:nvar], lambda x: run(x, None),
-                                lambda x: self._objective(x, j, None, estimate, fixed_lam,
-                                                              gradient=False)[0])
-        omega = np.exp(best.x[:d])
-        lam = float(np.exp(best.x[d])) if estimate else fixed_lam
-        return omega, lam
+    def _full_objective(self):
+        """The objective on all data, ``(X, B, ys, omega, lam, gradient) -> (value, grad)``;
+        None: the exact concentrated likelihood."""
+        return None
 
     def _weights(self) -> np.ndarray:
         """``alpha`` (n_out, m), the weights of the correlations in the mean (eq. 11)."""
         return self._alpha
-
-    def _refine(self, x, x0, bounds, refine, value):
-        """Refine the best subsample optimum ``x`` (log hyperparameters) on all data.
-
-        A subsample can nearly drop an input that matters weakly (omega -> 0), and the
-        full-data refinement cannot leave that plateau: the gradient in ``log omega`` vanishes
-        with ``omega`` (measured: d = 4, n = 1500-5000, one input at 0.2-0.7 % of its start,
-        RMSE twice the right optimum's, exact and sparse model alike). So the refinement starts
-        from ``x`` with every omega raised to at least ``OMEGA_FLOOR`` times its start ``x0``
-        (the likelihood lowers it again if the input does not matter), and from ``x`` as found
-        too only when its value, unrefined, already beats the refined raised start.
-        ``refine(x)`` runs L-BFGS-B on all data, ``value(x)`` is the full-data objective (to
-        minimise); ``bounds`` are the log bounds. Returns the best ``OptimizeResult``.
-        """
-        d = self._Xs.shape[1]
-        raised = x.copy()
-        hi = np.array([b[1] for b in bounds[:d]])
-        raised[:d] = np.minimum(np.maximum(x[:d], x0[:d] + np.log(OMEGA_FLOOR)), hi)
-        best = refine(raised)
-        if np.any(raised != x) and value(x) < best.fun:
-            best = min(best, refine(x), key=lambda r: r.fun)
-        return best
 
     def _set_outputs(self, omega_s, lam, jitter, ll, arrays, fitted=None) -> None:
         """Store the hyperparameters, the per-output prediction arrays and the fitted attributes.
@@ -469,6 +392,7 @@ class KrigingBase:
         r = np.empty((ns, nc))
         tri = linalg.solve_triangular
         alpha = self._weights()
+        sparse = self._L2.shape[1] > 0  # the second factor: empty for the exact model
         with _blas_threads():
             for j in range(m):
                 corr_cross(Zs, self._centers, self._omega_s[j], r)
@@ -476,7 +400,7 @@ class KrigingBase:
                 if not (return_std or return_cov):
                     continue
                 V = tri(self._L1[j], r.T, lower=True, check_finite=False)
-                V2 = tri(self._L2[j], V, lower=True, check_finite=False) if self._sparse else V
+                V2 = tri(self._L2[j], V, lower=True, check_finite=False) if sparse else V
                 W = tri(self._gchol[j], self._ft[j].T @ V2 - bst.T, lower=True,
                         check_finite=False)
                 noise = self._lam[j] if include_noise else 0.0
@@ -484,7 +408,7 @@ class KrigingBase:
                 c2 = self._c2[j]
                 if return_std:
                     var = 1.0 + noise - np.einsum("ij,ij->j", V, V) + np.einsum("ij,ij->j", W, W)
-                    if self._sparse:
+                    if sparse:
                         var += c2 * np.einsum("ij,ij->j", V2, V2)
                     std[:, j] = np.sqrt(np.maximum(var, 0.0) * s2)
                 else:
@@ -492,7 +416,7 @@ class KrigingBase:
                     corr_sym(Zs, self._omega_s[j], noise, c, True)
                     c -= V.T @ V
                     c += W.T @ W
-                    if self._sparse:
+                    if sparse:
                         c += c2 * (V2.T @ V2)
                     cov[:, :, j] = s2 * c
         mean = self._y_shift + self._y_scale * mean
@@ -537,306 +461,15 @@ class KrigingBase:
         )
 
     def compiled_arrays(self) -> tuple:
-        """The first nine fields of :meth:`point_model`, for ``point.predict_mean_point``.
-
-        Returns ``(centers, x_shift, x_scale, omega, alpha, beta, trend_code, y_shift,
-        y_scale)`` (kept for the simulator until it takes a :class:`PointModel`).
-        """
+        """Deprecated (0.6.0): the first nine fields of :meth:`point_model`, for the
+        deprecated ``predict_mean_point``; use :meth:`point_model` instead."""
+        warn_deprecated(f"{type(self).__name__}.compiled_arrays()", "point_model()", "0.6.0")
         return tuple(self.point_model()[:9])
 
     def fast_predictor(self) -> FastPredictor:
-        """A :class:`FastPredictor` calling the compiled point functions from Python."""
+        """Deprecated (0.6.0): a :class:`~rehabgp.gp.fast.FastPredictor`; use
+        :func:`~rehabgp.gp.point.point_mean_std` on :meth:`point_model` instead."""
+        warn_deprecated(f"{type(self).__name__}.fast_predictor()",
+                        "rehabgp.gp.point_mean_std on point_model()", "0.6.0")
         return FastPredictor(self.point_model(), self.point_model(include_noise=True),
-                             self._y1d)
-
-    # ------------------------------------------------------------------ persistence
-    def _meta(self) -> dict:
-        meta = {}
-        for k in self._PARAMS:
-            v = getattr(self, k)
-            if isinstance(v, np.ndarray):
-                v = v.tolist()
-            elif isinstance(v, tuple):
-                v = list(v)
-            elif k == "random_state" and not (v is None or isinstance(v, Integral)):
-                v = None  # a Generator is not serialisable
-            elif isinstance(v, np.generic):
-                v = v.item()
-            meta[k] = v
-        return {"params": meta, "y1d": bool(self._y1d)}
-
-    def save(self, path, info: dict | None = None):
-        """Save the fitted model to ``path`` (an npz container, exactly that name), atomically.
-
-        The file (format version 3) holds the format name and version, the constructor
-        arguments and every fitted array that :meth:`predict`, ``update`` and
-        :meth:`point_model` use, as they are in memory (the data, the scaling, the
-        hyperparameters, the factors and weights, the fitted attributes), with a SHA-256
-        digest of them: :meth:`load` copies them back and recomputes nothing, so the loaded
-        model predicts bit for bit what this one predicts, on any CPU. A
-        ``numpy.random.Generator`` random_state is stored as None. Missing parent folders are
-        created; the file is written to a temporary file in the same folder and moved into
-        place.
-
-        Parameters
-        ----------
-        path : str or Path
-        info : dict, optional
-            JSON-serialisable description of how the model is meant to be used, stored in the
-            metadata and returned by :meth:`read_info` (the pipeline stores what
-            :class:`rehabgp.Compensator` needs: the GP's input features, the nominal robot
-            parameters and the confidence thresholds). Files without it stay readable.
-
-        Raises
-        ------
-        ValueError
-            Unfitted model, callable trend (not serialisable), or ``info`` not a JSON table.
-        """
-        self._check_fitted()
-        if self._trend_code < 0:
-            raise ValueError("save() needs a named trend; a callable trend cannot be saved")
-        meta = self._meta()
-        if info is not None:
-            if not isinstance(info, dict):
-                raise TypeError(f"info must be a dict, got {describe(info)}")
-            try:
-                meta["info"] = json.loads(json.dumps(info, allow_nan=False))
-            except (TypeError, ValueError) as exc:
-                raise ValueError(f"info must be JSON-serialisable: {exc}") from None
-        arrays = self._state()
-        meta["digest"] = _digest(meta, arrays)
-        # stored, not deflated: factors are noise-like bits (deflate saved 4 % of 8 MB at
-        # n = 1000 and took 30 times as long, 0.73 s against 0.024 s, measured)
-        return save_container(path, self._FORMAT, self._FORMAT_VERSION, meta, arrays,
-                              compress=False)
-
-    @classmethod
-    def read_info(cls, path) -> dict:
-        """The ``info`` table stored by :meth:`save` (empty if none was given)."""
-        meta = cls._read(path)[0]
-        info = meta.get("info", {})
-        if not isinstance(info, dict):
-            raise FormatError(f"{path}: the stored info is not a table")
-        return info
-
-    @classmethod
-    def load(cls, path):
-        """Load a model written by :meth:`save` (any format version).
-
-        Version 3 (this release): the stored arrays are checked (names, shapes, finiteness,
-        digest) and copied back, nothing is recomputed. Versions 1 and 2 stored only the data,
-        the scaling and the hyperparameters: the model is refactorised at those
-        hyperparameters (as ``fit(optimize=False)`` would) and its log-likelihood checked
-        against the stored one to within the round-off of a refactorisation (see
-        ``_restore_refactorised``), so it predicts what the saved model predicted to
-        round-off, not bit for bit.
-
-        Raises
-        ------
-        rehabgp._io.FormatError
-            (a ``ValueError``) The file is missing, corrupt, of another kind, of an unknown
-            format version, or internally inconsistent.
-        """
-        meta, arrays, version = cls._read(path)
-        need = cls._factor_bytes(arrays)
-        if need > MAX_LOAD_FACTOR_BYTES:
-            raise FormatError(
-                f"{path}: rebuilding this model's factorisation needs {need / 2**30:.3g} GiB "
-                f"(X of shape {np.shape(arrays.get('X'))}), more than load() allocates "
-                f"({MAX_LOAD_FACTOR_BYTES / 2**30:g} GiB); a model this large is a forged "
-                f"file or needs the sparse GP")
-        try:
-            params = {k: (tuple(v) if isinstance(v, list) and k.endswith("bounds") else v)
-                      for k, v in meta["params"].items()}
-            model = cls(**params)
-            model._check_hyper()
-            y1d = bool(meta["y1d"])
-            if version >= 3:
-                if meta.get("digest") != _digest(meta, arrays):
-                    raise ValueError("the stored arrays do not match their digest (the file "
-                                     "was altered after it was saved)")
-                model._restore(arrays, y1d)
-            else:
-                model._restore_refactorised(arrays, y1d)
-        except (KeyError, ValueError, TypeError, IndexError) as exc:
-            raise FormatError(f"{path}: not a valid {cls._FORMAT} file: {exc}") from None
-        return model
-
-    @classmethod
-    def _read(cls, path):
-        """``(metadata, arrays, format_version)`` of a saved model."""
-        return load_container(path, cls._FORMAT, cls._FORMAT_VERSION, with_version=True)
-
-    # format 3: every fitted array, copied back by _restore
-    def _state(self) -> dict:
-        """Every fitted array (format 3): the shared ones here, the model's own from
-        :meth:`_model_state`; the fitted attributes under their own names."""
-        state = {"X": self.X_train_, "Y": self.y_train_, "Xs": self._Xs, "B": self._B,
-                 "Ys": self._Ys, "x_shift": self._x_shift, "x_scale": self._x_scale,
-                 "y_shift": self._y_shift, "y_scale": self._y_scale, "omega_s": self._omega_s,
-                 "lam_s": self._lam, "jitter_s": self._jitter, "sigma2_s": self._sigma2_s}
-        state.update({k: np.asarray(getattr(self, k)) for k in _FITTED})
-        state.update(self._model_state())
-        return state
-
-    def _state_shapes(self, n, d, m, p, y1d, data) -> dict:
-        """The shape of every array of :meth:`_state` (sizes from ``n, d, m, p`` and, for the
-        model's own, from ``data``)."""
-        one = (lambda *s: s) if y1d else (lambda *s: (m, *s))
-        return {"X": (n, d), "Y": (n, m), "Xs": (n, d), "B": (n, p), "Ys": (n, m),
-                "x_shift": (d,), "x_scale": (d,), "y_shift": (m,), "y_scale": (m,),
-                "omega_s": (m, d), "lam_s": (m,), "jitter_s": (m,), "sigma2_s": (m,),
-                "omega_": one(d), "nugget_": one(), "jitter_": one(), "mu_": one(p),
-                "sigma2_": one(), "log_likelihood_": one(), **self._model_shapes(n, d, m, p, data)}
-
-    @classmethod
-    def _factor_bytes(cls, arrays: dict) -> int:
-        """Bytes of the matrices :meth:`load` rebuilds from ``arrays``, known before it builds
-        them: n x n per output for the exact model."""
-        n, outputs = _rows(arrays, "X"), _cols(arrays, "Y")
-        return 8 * outputs * n * n
-
-    def _restore(self, data: dict, y1d: bool) -> None:
-        """Copy back the arrays of :meth:`_state` after checking their names and shapes."""
-        n, d = np.shape(data["X"]) if np.ndim(data["X"]) == 2 else (-1, -1)
-        m = np.shape(data["Y"])[1] if np.ndim(data["Y"]) == 2 else -1
-        p = np.shape(data["B"])[1] if np.ndim(data["B"]) == 2 else -1
-        if min(n, d, m, p) < 1:
-            raise ValueError("X, Y and B must be non-empty 2-D arrays")
-        shapes = self._state_shapes(n, d, m, p, y1d, data)
-        if set(data) != set(shapes):
-            raise ValueError(f"arrays missing: {sorted(set(shapes) - set(data))}, unknown: "
-                             f"{sorted(set(data) - set(shapes))}")
-        arr = {k: np.require(as_array(k, data[k], shape=s,
-                                      allow_nonfinite=k == "log_likelihood_"), requirements="C")
-               for k, s in shapes.items()}
-        if np.any(arr["x_scale"] <= 0) or np.any(arr["y_scale"] <= 0):
-            raise ValueError("scales must be > 0")
-        self._y1d = y1d
-        self._trend_code = TREND_CODES[self.trend]
-        if polynomial_basis(np.zeros((1, d)), self._trend_code).shape[1] != p:
-            raise ValueError(f"B must have as many columns as the {self.trend} trend has "
-                             f"basis functions for d={d}, got {p}")
-        self._x_shift, self._x_scale = arr["x_shift"], arr["x_scale"]
-        self._y_shift, self._y_scale = arr["y_shift"], arr["y_scale"]
-        self._Xs, self._B, self._p, self._Ys = arr["Xs"], arr["B"], p, arr["Ys"]
-        self.X_train_, self.y_train_ = arr["X"], arr["Y"]
-        self.n_features_in_, self.n_outputs_ = d, m
-        fitted = {k: float(arr[k]) if arr[k].ndim == 0 else arr[k] for k in _FITTED}
-        fitted["sigma2_s"] = arr["sigma2_s"]
-        self._restore_model(arr, fitted)
-
-    # formats 1 and 2: data, scaling and hyperparameters only
-    def _restore_refactorised(self, data: dict, y1d: bool) -> None:
-        """Rebuild a format-1 or -2 model: refactorise at the stored hyperparameters.
-
-        Those files hold the data, the scaling, the hyperparameters (the nugget without the
-        jitter, which the factorisation finds again) and the log-likelihood, which is checked.
-        """
-        X = as_array("X", data["X"], ndim=2)
-        Y = as_array("Y", data["Y"], ndim=2)
-        n, d = X.shape
-        m = Y.shape[1]
-        shapes = {"Y": (n, m), "x_shift": (d,), "x_scale": (d,), "y_shift": (m,),
-                  "y_scale": (m,), "omega_s": (m, d), "lam": (m,), "log_likelihood": (m,)}
-        arr = {k: as_array(k, data[k], shape=s, allow_nonfinite=k == "log_likelihood")
-               for k, s in shapes.items()}
-        if np.any(arr["x_scale"] <= 0) or np.any(arr["y_scale"] <= 0):
-            raise ValueError("scales must be > 0")
-        self._y1d = y1d
-        self._trend_code = TREND_CODES[self.trend]
-        self._set_data(X, Y, arr["x_shift"], arr["x_scale"], arr["y_shift"], arr["y_scale"])
-        self._restore_extra(data)
-        with _blas_threads(), warnings.catch_warnings():  # BLAS threads as at fit
-            warnings.simplefilter("ignore", RuntimeWarning)  # jitter, if any, was warned at fit
-            self._finalize(arr["omega_s"], arr["lam"])
-        # The refactorisation reproduces the fit's log-likelihood only to round-off, which
-        # grows with the conditioning: two backward-stable Cholesky factorisations of
-        # K = R + lam I (another BLAS blocking, SIMD width or FMA) differ by |dK| ~ n eps |K|,
-        # |K| <= n + lam, which moves log|K| and n log sigma2_hat by up to about
-        # n kappa n eps with kappa(K) <= (n + lam) / lam (R is positive semi-definite with
-        # entries <= 1; the sparse model's lam I + A A^T has the same bound). So a file saved
-        # with a tiny nugget (jitter) is checked loosely, as its numbers allow; 1e-8 relative
-        # covers the rest.
-        ll_new = np.atleast_1d(self.log_likelihood_)
-        lam = np.maximum(self._lam, 1e-300)
-        tol = 1e-8 * (1.0 + np.abs(arr["log_likelihood"])) + \
-            n * n * (n + lam) / lam * np.finfo(float).eps
-        same = (ll_new == arr["log_likelihood"]) | (np.abs(ll_new - arr["log_likelihood"])
-                                                   <= tol)
-        if not np.all(same):
-            raise ValueError("stored log-likelihood does not match the stored data")
-
-    def _restore_extra(self, data: dict) -> None:
-        """The model's own arrays of a format-1 or -2 file, before the refactorisation."""
-
-    def _model_state(self) -> dict:  # pragma: no cover - every model defines it
-        raise NotImplementedError
-
-    def _model_shapes(self, n, d, m, p, data) -> dict:  # pragma: no cover - every model has it
-        raise NotImplementedError
-
-    def _restore_model(self, arr: dict, fitted: dict) -> None:  # pragma: no cover
-        raise NotImplementedError
-
-
-#: the fitted attributes, stored under their own names
-_FITTED = ("omega_", "nugget_", "jitter_", "mu_", "sigma2_", "log_likelihood_")
-
-
-def _digest(meta: dict, arrays: dict) -> str:
-    """SHA-256 of the constructor arguments and of every array's name, dtype, shape and bytes."""
-    h = hashlib.sha256(json.dumps([meta["params"], meta["y1d"]], sort_keys=True).encode())
-    for k in sorted(arrays):
-        a = np.ascontiguousarray(arrays[k])
-        h.update(f"{k}:{a.dtype.str}:{a.shape}".encode())
-        h.update(a.tobytes())
-    return h.hexdigest()
-
-
-#: the largest factorisation :meth:`KrigingBase.load` rebuilds, in bytes (1 GiB: an exact model of
-#: 8192 training points with two outputs); checked from the arrays' shapes before any is built
-MAX_LOAD_FACTOR_BYTES = 2**30
-
-
-def _rows(arrays: dict, key: str) -> int:
-    shape = np.shape(arrays.get(key, ()))
-    return int(shape[0]) if len(shape) >= 1 else 0
-
-
-def _cols(arrays: dict, key: str) -> int:
-    shape = np.shape(arrays.get(key, ()))
-    return int(shape[1]) if len(shape) >= 2 else 1
-
-
-class FastPredictor:
-    """Python wrapper around :func:`~rehabgp.gp.point.point_mean_std` of a fitted model.
-
-    Built by ``fast_predictor()``; holds the model's :class:`PointModel` (latent and noisy) and
-    a work buffer, so it is not thread-safe: use one per thread.
-    """
-
-    def __init__(self, model: PointModel, noisy: PointModel, single_output: bool) -> None:
-        self.model, self._noisy = model, noisy
-        self.n_features = model.centers.shape[1]
-        self.n_outputs = model.omega.shape[0]
-        self._single = single_output
-        self._work = point_workspace(model)
-        self._mean = np.empty(self.n_outputs)
-        self._std = np.empty(self.n_outputs)
-
-    def __call__(self, z, return_std: bool = False, include_noise: bool = False):
-        """Predict at one point ``z`` (d,) in original units; floats for a 1-D-``Y`` model.
-
-        ``return_std`` adds the std (latent, or of a noisy sample with ``include_noise``).
-        """
-        z = as_array("z", z, shape=(self.n_features,))
-        if return_std:
-            pm = self._noisy if include_noise else self.model
-            point_mean_std(pm, z, self._work, self._mean, self._std)
-            if self._single:
-                return float(self._mean[0]), float(self._std[0])
-            return self._mean.copy(), self._std.copy()
-        point_mean(self.model, z, self._work, self._mean)
-        return float(self._mean[0]) if self._single else self._mean.copy()
-
+                             self._y1d, _warn=False)

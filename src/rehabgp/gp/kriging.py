@@ -38,6 +38,7 @@ from .factor import (
     loglik,
     nonfinite,
 )
+from .persistence import read_format_1
 
 __all__ = ["UniversalKriging"]
 
@@ -51,7 +52,8 @@ def _float_array(name: str, value) -> np.ndarray:
 FORMAT_NAME = "rehabgp.gp.UniversalKriging"
 #: 3: every fitted array stored and copied back on load (bit for bit); 2: the shared rehabgp
 #: container (``rehabgp._io``) with the data and hyperparameters only (refactorised on load);
-#: 1: plain npz with ``theta0``/``theta_bounds`` (read by :func:`_read_v1`, then as 2)
+#: 1: plain npz with ``theta0``/``theta_bounds`` (read by
+#: :func:`rehabgp.gp.persistence.read_format_1`, then as 2)
 FORMAT_VERSION = 3
 #: attributes that follow the live samples: :meth:`UniversalKriging.update` drops them and the
 #: first access rebuilds them from the stream (``UniversalKriging.__getattr__``)
@@ -97,7 +99,7 @@ class UniversalKriging(KrigingBase):
         With more samples than this, every start runs on a seeded random subsample of this size
         and only the best optimum is refined on all data: the restarts then cost O(1) in n and
         the full-data optimisation starts next to its optimum. Omegas the subsample nearly
-        dropped (below 10 % of their start, ``rehabgp.gp.base.OMEGA_FLOOR``) are raised to that
+        dropped (below 10 % of their start, ``rehabgp.gp.search.OMEGA_FLOOR``) are raised to that
         floor before the refinement, which could not leave that plateau of the likelihood
         otherwise. None: every start on all data.
     max_samples : int or None, default None
@@ -146,7 +148,6 @@ class UniversalKriging(KrigingBase):
     _PARAMS = (*KrigingBase._PARAMS, "restart_subsample", "max_samples")
     _FORMAT = FORMAT_NAME
     _FORMAT_VERSION = FORMAT_VERSION
-    _sparse = False
     theta_ = deprecated_alias("omega_", "0.5.0")  # the 0.1 name
 
     # 0.1 spellings: theta0=, theta_bounds= (omega0=, omega_bounds= since 0.2)
@@ -219,13 +220,6 @@ class UniversalKriging(KrigingBase):
         """Re-optimise the hyperparameters on the current training data (after updates)."""
         self._check_fitted()
         return self.fit(self.X_train_, self.y_train_[:, 0] if self._y1d else self.y_train_)
-
-    def _evaluate(self, X, B, ys, omega, lam, full, gradient):
-        n = X.shape[0]
-        buf = self._work.get(n)
-        if buf is None:
-            buf = self._work[n] = np.empty((n, n))
-        return concentrated(X, B, ys, omega, lam, buf, gradient=gradient)
 
     def _sigma2_at(self, j, omega, lam) -> float:
         return factorize(self._Xs, self._B, self._Ys[:, j], omega, lam).sigma2
@@ -490,34 +484,8 @@ class UniversalKriging(KrigingBase):
         try:
             return super()._read(path)
         except FormatError:
-            legacy = _read_v1(path)
+            legacy = read_format_1(path, FORMAT_NAME)
             if legacy is None:
                 raise
             return (*legacy, 1)
 
-
-def _read_v1(path):
-    """``(metadata, arrays)`` of a format-1 file (plain npz, ``theta`` names), else None."""
-    try:
-        with np.load(path, allow_pickle=False) as f:
-            data = {k: f[k] for k in f.files}
-    except Exception:
-        return None
-    if str(data.get("format", "")) != FORMAT_NAME or int(data.get("format_version", -1)) != 1:
-        return None
-    try:
-        t0, tb = data["theta0"], data["theta_bounds"]
-        nug, rs = float(data["nugget"]), int(data["random_state"])
-        params = {
-            "trend": str(data["trend"]),
-            "omega0": None if np.all(np.isnan(t0)) else (float(t0) if t0.ndim == 0
-                                                         else t0.tolist()),
-            "omega_bounds": None if np.all(np.isnan(tb)) else [float(v) for v in tb],
-            "nugget": "estimate" if nug < 0 else nug,
-            "nugget_bounds": [float(v) for v in data["nugget_bounds"]],
-            "optimize": bool(data["optimize"]), "n_restarts": int(data["n_restarts"]),
-            "normalize": bool(data["normalize"]), "random_state": None if rs < 0 else rs,
-        }
-        return {"params": params, "y1d": bool(data["y1d"])}, data
-    except (KeyError, ValueError, TypeError):
-        return None

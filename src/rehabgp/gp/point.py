@@ -29,8 +29,7 @@ import numpy as np
 from .kernels import exp_neg, wsqdist_t
 from .trend import basis_dot
 
-__all__ = ["PointModel", "point_mean", "point_mean_std", "point_workspace",
-           "predict_mean_point"]
+__all__ = ["PointModel", "point_mean", "point_mean_std", "point_workspace"]
 
 
 class PointModel(NamedTuple):
@@ -193,44 +192,10 @@ def point_mean_std(model, z, work, out_mean, out_std):  # pragma: no cover - com
         out_std[j] = model.y_scale[j] * math.sqrt(max(var, 0.0) * model.sigma2[j])
 
 
-@numba.njit(cache=True)
-def _sqdist_raw(Xs, i, z, x_shift, x_scale, w):  # pragma: no cover - compiled
-    """Scaled squared distance of centre ``Xs[i]`` to ``z`` scaled on the fly."""
-    s = 0.0
-    for k in range(Xs.shape[1]):
-        t = Xs[i, k] - (z[k] - x_shift[k]) / x_scale[k]
-        s += w[k] * t * t
-    return s
+def __getattr__(name):
+    # the deprecated wrapper of 0.2 lives in rehabgp.gp.fast until 0.8.0 (fast imports point)
+    if name == "predict_mean_point":
+        from .fast import predict_mean_point
 
-
-@numba.njit(cache=True)
-def predict_mean_point(z, Xs, x_shift, x_scale, omega, alpha, beta, trend_code, y_shift, y_scale,
-                       out):  # pragma: no cover - compiled
-    """Compatibility wrapper: :func:`point_mean` on the ``compiled_arrays()`` tuple.
-
-    Allocation-free without a work buffer: the scaled point is formed on the fly, once per
-    dimension for a block of four centres (the (m, d) centres are read row by row, four
-    exponentials in flight); :func:`point_mean` on a :class:`PointModel` vectorises fully and is
-    what new code should use.
-    """
-    m, d = Xs.shape
-    for j in range(omega.shape[0]):
-        w = omega[j]
-        acc = basis_dot(z, x_shift, x_scale, trend_code, beta[j], beta[j, :0])
-        i = 0
-        while i + 4 <= m:
-            s0 = s1 = s2 = s3 = 0.0
-            for k in range(d):
-                zk, wk = (z[k] - x_shift[k]) / x_scale[k], w[k]
-                t0, t1, t2, t3 = Xs[i, k] - zk, Xs[i + 1, k] - zk, Xs[i + 2, k] - zk, \
-                    Xs[i + 3, k] - zk
-                s0 += wk * t0 * t0
-                s1 += wk * t1 * t1
-                s2 += wk * t2 * t2
-                s3 += wk * t3 * t3
-            acc += (alpha[j, i] * exp_neg(-s0) + alpha[j, i + 1] * exp_neg(-s1)
-                    + alpha[j, i + 2] * exp_neg(-s2) + alpha[j, i + 3] * exp_neg(-s3))
-            i += 4
-        for r in range(i, m):
-            acc += alpha[j, r] * exp_neg(-_sqdist_raw(Xs, r, z, x_shift, x_scale, w))
-        out[j] = y_shift[j] + y_scale[j] * acc
+        return predict_mean_point
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -29,10 +29,11 @@ from scipy.linalg import lapack
 
 from .._io import FormatError, container_format
 from .._validation import as_array, check_choice, check_int
-from .base import DEFAULT_NUGGET_BOUNDS, KrigingBase, _cols, _rows
-from .factor import cholesky_corr, concentrated, loglik
+from .base import DEFAULT_NUGGET_BOUNDS, KrigingBase
+from .factor import cholesky_corr, loglik
 from .kernels import corr_cross, grad_cross, wsqdist
 from .kriging import UniversalKriging
+from .persistence import _cols, _rows
 
 __all__ = ["SparseUniversalKriging", "load_gp", "make_gp"]
 
@@ -175,7 +176,6 @@ class SparseUniversalKriging(KrigingBase):
 
     _PARAMS = (*KrigingBase._PARAMS, "n_inducing", "inducing", "restart_subsample")
     _FORMAT = FORMAT_NAME
-    _sparse = True
     #: the bound is an approximation: a relative change of 1e-7 (~1e-3 nats at n = 10^4) is far
     #: below its gap to the exact likelihood, and stopping there halves the full-data iterations
     _FTOL = 1e-7
@@ -224,15 +224,16 @@ class SparseUniversalKriging(KrigingBase):
         self._fit_outputs(starts, bounds, estimate)
         return self
 
-    def _evaluate(self, X, B, ys, omega, lam, full, gradient):
-        if full:
-            value, g, _ = sgpr(X, B, ys, self._Z, omega, lam, gradient=gradient)
+    def _full_objective(self):
+        """The collapsed bound on all data (the subsamples use the exact likelihood, see
+        ``restart_subsample``)."""
+        Z = self._Z
+
+        def bound(X, B, ys, omega, lam, gradient):
+            value, g, _ = sgpr(X, B, ys, Z, omega, lam, gradient=gradient)
             return value, g
-        n = X.shape[0]  # the exact likelihood of the subsample, see restart_subsample
-        buf = self._work.get(n)
-        if buf is None:
-            buf = self._work[n] = np.empty((n, n))
-        return concentrated(X, B, ys, omega, lam, buf, gradient=gradient)
+
+        return bound
 
     def _sigma2_at(self, j, omega, lam) -> float:
         return sgpr(self._Xs, self._B, self._Ys[:, j], self._Z, omega, lam, posterior=True)[2][
