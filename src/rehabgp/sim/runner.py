@@ -2,17 +2,24 @@
 
 from __future__ import annotations
 
+import copy
+import inspect
 import math
 import time
 import warnings
+from collections.abc import Callable
+from dataclasses import dataclass, fields
+from typing import NamedTuple
 
 import numpy as np
 
 from rehabgp import __version__
+from rehabgp._errors import UserCodeError
 from rehabgp._preflight import MAX_LOG_BYTES, MAX_STEPS, check_budget, ticks
 from rehabgp._progress import Progress
 from rehabgp._validation import as_array, check_int, check_real, describe
 from rehabgp.control import ZeroTorque
+from rehabgp.control.compensation import OnlineGPCompensation
 from rehabgp.dynamics.scenarios import make_scenario, zero
 from rehabgp.estimators.sampling import IntegrateAndDump
 from rehabgp.robot.params import RobotParams
@@ -22,6 +29,7 @@ from rehabgp.sim.components import (
     Dynamics,
     Estimator,
     FaultInjector,
+    Integrator,
     LoopContext,
     NoEstimator,
     Supervisor,
@@ -29,13 +37,15 @@ from rehabgp.sim.components import (
 from rehabgp.sim.compose import compose_loop
 from rehabgp.sim.faults import FaultMonitor, NoFaults
 from rehabgp.sim.integrators import make_integrator
+from rehabgp.sim.plants import METHODS as PYTHON_METHODS
 from rehabgp.sim.plants import AnalyticPlant, Plant
 from rehabgp.sim.result import SimulationDiverged, SimulationResult
 from rehabgp.sim.sensor import JointLimits, Sensor
 from rehabgp.sim.supervisors import TorqueLimit
 from rehabgp.sim.workspace import LoopModel, new_data
 
-__all__ = ["Simulation", "SimulationInterrupted", "simulate"]
+__all__ = ["OnlineLearningWarning", "Simulation", "SimulationInterrupted", "SimulationOptions",
+           "simulate"]
 
 
 def _resolve_plant(plant, true_params: RobotParams) -> Plant:
@@ -57,21 +67,26 @@ def _resolve_plant(plant, true_params: RobotParams) -> Plant:
 
 def _checked_h(h):
     """Wrap a user callable so that a wrong shape, a non-finite value or an exception fails
-    clearly, naming the function and the time."""
+    as the user's error (:class:`~rehabgp._errors.UserCodeError`, a ``ValueError``), naming
+    the function and the time; one that is already a ``UserCodeError`` (the CLI's guard of a
+    ``"file.py:function"``) passes unchanged."""
     name = getattr(h, "__qualname__", repr(h))
+
+    def fail(t, what, cause=None):
+        raise UserCodeError(f"error in your function {name} at t = {t:.6g} s: {what}",
+                            function=name, time=float(t)) from cause
 
     def wrapped(t, q, qd):
         try:
             out = np.asarray(h(t, q, qd), dtype=float)
+        except UserCodeError:
+            raise
         except Exception as exc:
-            raise ValueError(f"dynamics {name!r} raised {type(exc).__name__} at t = {t:.6g} s: "
-                             f"{exc}") from exc
+            fail(t, f"raised {type(exc).__name__}: {exc}", exc)
         if out.shape != (2,):
-            raise ValueError(f"dynamics {name!r} must return shape (2,), got {out.shape} at "
-                             f"t = {t:.6g} s")
+            fail(t, f"returned shape {out.shape}; it must return 2 numbers (rad/s^2)")
         if not np.all(np.isfinite(out)):
-            raise ValueError(f"dynamics {name!r} returned a non-finite value {out} at "
-                             f"t = {t:.6g} s")
+            fail(t, f"returned a non-finite value {out.tolist()}")
         return out
 
     return wrapped
@@ -87,35 +102,70 @@ def _kernel_h(dyn: Dynamics, p, s):
     return h
 
 
-def simulate(
-    T: float,
-    dt: float = 1e-4,
-    *,
-    params: RobotParams | None = None,
-    true_params: RobotParams | None = None,
-    plant=None,
-    dynamics="zero",
-    dynamics_options: dict | None = None,
-    controller: Controller | None = None,
-    estimator: Estimator | None = None,
-    sensor: Sensor | None = None,
-    sampler: IntegrateAndDump | None = None,
-    control_dt: float | None = None,
-    torque_limit=None,
-    supervisor: Supervisor | None = None,
-    joint_limits: JointLimits | None = None,
-    faults: FaultInjector | None = None,
-    monitor: FaultMonitor | None = None,
-    q0=(0.0, 0.0),
-    qd0=(0.0, 0.0),
-    t0: float = 0.0,
-    method="rk4",
-    log_every: int = 1,
-    seed: int = 0,
-    progress: bool = False,
-    max_steps: float = MAX_STEPS,
-    max_log_bytes: float = MAX_LOG_BYTES,
-) -> SimulationResult:
+class OnlineLearningWarning(UserWarning):
+    """An online-learning compensation is run where it cannot learn (:func:`simulate`)."""
+
+
+@dataclass(frozen=True)
+class SimulationOptions:
+    """The keyword options of :func:`simulate` and :class:`Simulation`, written once.
+
+    Both take ``(T, dt=1e-4, **options)`` with these names and defaults (``simulate`` adds
+    ``progress``); their signatures are built from this class (:func:`_signature`), and the
+    meaning of each is documented in :func:`simulate`.
+    """
+
+    params: RobotParams | None = None
+    true_params: RobotParams | None = None
+    plant: Plant | str | None = None
+    dynamics: Dynamics | str | Callable = "zero"
+    dynamics_options: dict | None = None
+    controller: Controller | None = None
+    estimator: Estimator | None = None
+    sensor: Sensor | None = None
+    sampler: IntegrateAndDump | None = None
+    control_dt: float | None = None
+    torque_limit: float | np.ndarray | None = None
+    supervisor: Supervisor | None = None
+    joint_limits: JointLimits | None = None
+    faults: FaultInjector | None = None
+    monitor: FaultMonitor | None = None
+    q0: np.ndarray | tuple = (0.0, 0.0)
+    qd0: np.ndarray | tuple = (0.0, 0.0)
+    t0: float = 0.0
+    method: Integrator | str = "rk4"
+    log_every: int = 1
+    seed: int = 0
+    max_steps: float = MAX_STEPS
+    max_log_bytes: float = MAX_LOG_BYTES
+
+    @classmethod
+    def of(cls, caller: str, options: dict) -> SimulationOptions:
+        """The options of a call, refusing a keyword that is not one (TypeError)."""
+        unknown = sorted(set(options) - _OPTION_NAMES)
+        if unknown:
+            raise TypeError(f"{caller}() got an unexpected keyword argument {unknown[0]!r}")
+        return cls(**options)
+
+
+_OPTION_NAMES = frozenset(f.name for f in fields(SimulationOptions))
+
+
+def _signature(progress: bool) -> inspect.Signature:
+    """``(T, dt=1e-4, *, <SimulationOptions>)``, with ``progress`` after ``seed`` if asked."""
+    kw = inspect.Parameter.KEYWORD_ONLY
+    params = [inspect.Parameter("T", inspect.Parameter.POSITIONAL_OR_KEYWORD, annotation="float"),
+              inspect.Parameter("dt", inspect.Parameter.POSITIONAL_OR_KEYWORD, default=1e-4,
+                                annotation="float")]
+    for f in fields(SimulationOptions):
+        params.append(inspect.Parameter(f.name, kw, default=f.default, annotation=f.type))
+        if f.name == "seed" and progress:
+            params.append(inspect.Parameter("progress", kw, default=False, annotation="bool"))
+    return inspect.Signature(params, return_annotation="SimulationResult" if progress else None)
+
+
+def simulate(T: float, dt: float = 1e-4, *, progress: bool = False,
+             **options) -> SimulationResult:
     """Simulate the robot in closed loop with a fixed-step integrator.
 
     The controller and estimator run every ``control_dt`` on the measured state and hold their
@@ -211,15 +261,17 @@ def simulate(
     Simulation : the same run, advanced piece by piece (for example to update a learned model
         between segments).
     """
-    return Simulation(
-        T, dt, params=params, true_params=true_params, plant=plant, dynamics=dynamics,
-        dynamics_options=dynamics_options, controller=controller, estimator=estimator,
-        sensor=sensor, sampler=sampler, control_dt=control_dt, torque_limit=torque_limit,
-        supervisor=supervisor, joint_limits=joint_limits, faults=faults, monitor=monitor,
-        q0=q0, qd0=qd0, t0=t0,
-        method=method, log_every=log_every, seed=seed, max_steps=max_steps,
-        max_log_bytes=max_log_bytes,
-    ).run(progress=progress)
+    if isinstance(getattr(options.get("controller"), "compensation", None),
+                  OnlineGPCompensation):
+        warnings.warn(
+            "simulate() runs an OnlineGPCompensation with its current GP and does not learn "
+            "(nothing can update the model during one call): use "
+            "rehabgp.experiments.pipeline.run_online to learn while the exercise runs, or "
+            "ConfidentGPCompensation for a fixed model", OnlineLearningWarning, stacklevel=2)
+    return Simulation(T, dt, **options).run(progress=progress)
+
+
+simulate.__signature__ = _signature(progress=True)
 
 
 #: wall-clock time one compiled chunk aims at, s: Ctrl-C is seen between chunks
@@ -255,158 +307,29 @@ class Simulation:
     >>> result = sim.result()
     """
 
-    def __init__(
-        self,
-        T: float,
-        dt: float = 1e-4,
-        *,
-        params: RobotParams | None = None,
-        true_params: RobotParams | None = None,
-        plant=None,
-        dynamics="zero",
-        dynamics_options: dict | None = None,
-        controller: Controller | None = None,
-        estimator: Estimator | None = None,
-        sensor: Sensor | None = None,
-        sampler: IntegrateAndDump | None = None,
-        control_dt: float | None = None,
-        torque_limit=None,
-        supervisor: Supervisor | None = None,
-        joint_limits: JointLimits | None = None,
-        faults: FaultInjector | None = None,
-        monitor: FaultMonitor | None = None,
-        q0=(0.0, 0.0),
-        qd0=(0.0, 0.0),
-        t0: float = 0.0,
-        method="rk4",
-        log_every: int = 1,
-        seed: int = 0,
-        max_steps: float = MAX_STEPS,
-        max_log_bytes: float = MAX_LOG_BYTES,
-    ) -> None:
-        dt = check_real("dt", dt, low=0.0, low_inclusive=False)
-        T = check_real("T", T, low=0.0, low_inclusive=False)
-        if T < dt:
-            raise ValueError(f"T must be >= dt = {dt}, got {T}")
-        t0 = check_real("t0", t0)
-        steps, n_ticks = ticks(T, dt, control_dt, _NAMES)
-        control_dt = dt if control_dt is None else control_dt
-        nsub = round(control_dt / dt)
-        control_dt = nsub * dt
-        integrator = make_integrator(method)
-        log_every = check_int("log_every", log_every, low=1)
-        check_budget([(f"T = {T!r} at dt = {dt!r}", steps, n_ticks, log_every)],
-                     {"max_steps": "max_steps", "max_log_bytes": "max_log_bytes"},
-                     check_real("max_steps", max_steps, low=1.0),
-                     check_real("max_log_bytes", max_log_bytes, low=1.0))
-        seed = check_int("seed", seed, low=0)
-        q0 = as_array("q0", q0, shape=(2,))
-        qd0 = as_array("qd0", qd0, shape=(2,))
-
-        params = RobotParams.coerce(params)
-        true_params = params if true_params is None else RobotParams.coerce(true_params,
-                                                                              "true_params")
-        plant = _resolve_plant(plant, true_params)
-        h = make_scenario(dynamics, plant.params, **(dynamics_options or {}))
-
-        if controller is not None and not isinstance(controller, Controller):
-            raise TypeError(f"controller must be a Controller (for example FeedbackLinearization), "
-                            f"got {describe(controller)}")
-        if estimator is not None and not isinstance(estimator, Estimator):
-            raise TypeError(f"estimator must be an Estimator (for example FiniteTimeEstimator), "
-                            f"got {describe(estimator)}")
-        ctrl = ZeroTorque() if controller is None else controller
-        if ctrl.compensation.needs_estimator and estimator is None:
-            raise ValueError(f"controller compensation {ctrl.compensation.name!r} needs an "
-                             f"estimator")
-        sensor = Sensor() if sensor is None else sensor
-        if not isinstance(sensor, Sensor):
-            raise TypeError(f"sensor must be a Sensor, got {describe(sensor)}")
-        joint_limits = JointLimits() if joint_limits is None else joint_limits
-        if not isinstance(joint_limits, JointLimits):
-            raise TypeError(f"joint_limits must be a JointLimits, got {describe(joint_limits)}")
-        if sampler is not None and not isinstance(sampler, IntegrateAndDump):
-            raise TypeError(f"sampler must be an IntegrateAndDump, got {describe(sampler)}")
-        if sampler is not None and estimator is None:
-            raise ValueError("a sampler needs an estimator whose output it averages")
-        if supervisor is None:
-            supervisor = TorqueLimit(torque_limit)
-        elif torque_limit is not None:
-            raise ValueError("give torque_limit or a supervisor, not both")
-        elif not isinstance(supervisor, Supervisor):
-            raise TypeError(f"supervisor must be a Supervisor, got {describe(supervisor)}")
-        faults = NoFaults() if faults is None else faults
-        if not isinstance(faults, FaultInjector):
-            raise TypeError(f"faults must be a FaultInjector (for example Faults), got "
-                            f"{describe(faults)}")
-        monitor = FaultMonitor() if monitor is None else monitor
-        if not isinstance(monitor, FaultMonitor):
-            raise TypeError(f"monitor must be a FaultMonitor, got {describe(monitor)}")
-
-        x0 = np.concatenate([q0, qd0])
-        for i in range(2):
-            if not (joint_limits.q_min[i] <= q0[i] <= joint_limits.q_max[i]) or \
-                    abs(qd0[i]) > joint_limits.qd_max[i]:
-                raise ValueError(f"initial state q0={q0.tolist()}, qd0={qd0.tolist()} is outside "
-                                 f"the joint limits {joint_limits.to_dict()}")
-
-        if estimator is not None:
-            estimator.check_rate(control_dt)
-        compiled = plant.compiled_integration() and isinstance(h, Dynamics)
-        components = {
-            "dynamics": h if isinstance(h, Dynamics) else zero(plant.params),
-            "estimator": NoEstimator() if estimator is None else estimator,
-            "compensation": ctrl.compensation, "controller": ctrl, "supervisor": supervisor,
-            "integrator": integrator, "faults": faults,
-        }
-        ctx = LoopContext(params, plant.params, dt, control_dt, t0, x0)
+    def __init__(self, T: float, dt: float = 1e-4, **options) -> None:
+        o = SimulationOptions.of("Simulation", options)
+        run = _check_run(T, dt, o)
+        parts = _check_parts(o, run)
+        components = _assemble(parts, run)
+        ctx = LoopContext(parts.params, parts.plant.params, run.dt, run.control_dt, run.t0,
+                          run.x0)
         p = {kind: comp.params(ctx) for kind, comp in components.items()}
-        states = {kind: np.array(comp.initial_state(ctx), dtype=float)
-                  for kind, comp in components.items()}
         mod = compose_loop(components)
-
-        sample_every = sampler.window_ticks(control_dt) if sampler is not None else 0
-        n_samples = n_ticks // sample_every if sample_every else 0
-        m = LoopModel(
-            dt=dt, t0=t0, nsub=nsub, log_every=log_every, sample_every=sample_every,
-            noisy=sensor.noisy, mv_nom=params.packed(), mv_true=plant.params.packed(),
-            noise_std=sensor.std(), resolution=sensor.resolution(),
-            q_min=np.array(joint_limits.q_min), q_max=np.array(joint_limits.q_max),
-            qd_max=np.array(joint_limits.qd_max),
-            mon_step=monitor.step_bounds(control_dt, joint_limits, sensor),
-            mon_frozen=monitor.frozen_ticks, mon_max=monitor.max_output,
-            mon_est=estimator is not None)
-        d = new_data(x0, states, -(-n_ticks // log_every), n_samples)
-        rng = np.random.default_rng(seed)
+        m, d = _workspace(parts, run, components, ctx)
+        compiled = parts.plant.compiled_integration() and isinstance(parts.h, Dynamics)
         h_fn = None
         if not compiled:
-            h_fn = (_kernel_h(h, p["dynamics"], d.dyn_s) if isinstance(h, Dynamics)
-                    else _checked_h(h))
+            h_fn = (_kernel_h(parts.h, p["dynamics"], d.dyn_s) if isinstance(parts.h, Dynamics)
+                    else _checked_h(parts.h))
 
-        metadata = {
-            "rehabgp_version": __version__,
-            "T": T, "dt": dt, "control_dt": control_dt, "t0": t0, "n_ticks": n_ticks,
-            "method": integrator.name, "log_every": log_every, "seed": seed,
-            "q0": q0.tolist(), "qd0": qd0.tolist(),
-            "params": params.to_dict(), "plant": plant.to_dict(),
-            "dynamics": h.to_dict() if isinstance(h, Dynamics) else
-            {"name": getattr(dynamics, "__name__", str(dynamics)), "callable": True},
-            "controller": controller.to_dict() if controller is not None else None,
-            "estimator": estimator.to_dict() if estimator is not None else None,
-            "sensor": sensor.to_dict(), "sampler": sampler.to_dict() if sampler else None,
-            "supervisor": supervisor.to_dict(), "integrator": integrator.to_dict(),
-            "torque_limit": getattr(supervisor, "tau_max", np.full(2, np.inf)).tolist(),
-            "joint_limits": joint_limits.to_dict(),
-            "faults": faults.to_dict(), "monitor": monitor.to_dict(),
-            "loop": "compiled" if compiled else "python", "loop_key": mod.key,
-        }
-
-        self._mod, self._m, self._d, self._p, self._rng = mod, m, d, p, rng
-        self._components, self._ctx, self._h_fn, self._plant = components, ctx, h_fn, plant
-        self._sensor, self._estimator, self._sampler = sensor, estimator, sampler
-        self._joint_limits, self._integrator = joint_limits, integrator
-        self.n_ticks, self.control_dt, self.compiled, self.metadata = (
-            n_ticks, control_dt, compiled, metadata)
+        self._mod, self._m, self._d, self._p = mod, m, d, p
+        self._rng = np.random.default_rng(run.seed)
+        self._components, self._ctx, self._h_fn, self._plant = components, ctx, h_fn, parts.plant
+        self._sensor, self._estimator, self._sampler = parts.sensor, o.estimator, o.sampler
+        self._joint_limits, self._integrator = parts.joint_limits, run.integrator
+        self.n_ticks, self.control_dt, self.compiled = run.n_ticks, run.control_dt, compiled
+        self.metadata = _metadata(o, run, parts, components, compiled, mod.key)
         self._status, self._wall, self._qdd_warned = L.STATUS_OK, 0.0, False
 
     # --- progress ------------------------------------------------------------------------
@@ -440,7 +363,10 @@ class Simulation:
 
         It must supply the same kernels as the one it replaces (so the compiled loop stays the
         same); its parameters may differ in values and array sizes. Its state is reset to its
-        :meth:`~rehabgp.sim.components.Component.initial_state` unless ``keep_state``.
+        :meth:`~rehabgp.sim.components.Component.initial_state` unless ``keep_state``. The
+        caller's objects are not changed (a new compensation goes into a copy of the
+        controller), and :attr:`metadata` describes the components in use from then on, with
+        ``metadata["replaced"]`` listing each replacement's ``kind`` and ``time``.
         """
         old = self._components.get(kind)
         if old is None or kind == "integrator":
@@ -452,11 +378,18 @@ class Simulation:
         self._components[kind] = component
         self._p[kind] = component.params(self._ctx)
         if kind == "compensation":
-            self._components["controller"].compensation = component
+            controller = copy.copy(self._components["controller"])
+            controller.compensation = component
+            self._components["controller"] = controller
+        if kind == "estimator":
+            self._estimator = component
         if not keep_state:
             field = _STATE_FIELD[kind]
             self._d = self._d._replace(
                 **{field: np.array(component.initial_state(self._ctx), dtype=float)})
+        self.metadata = {**self.metadata, **_component_metadata(self._components, kind),
+                         "replaced": [*self.metadata.get("replaced", ()),
+                                      {"kind": kind, "time": self.time}]}
 
     # --- running -------------------------------------------------------------------------
     def advance(self, duration: float | None = None, progress=None) -> int:
@@ -569,6 +502,199 @@ class Simulation:
         if self._estimator is not None and not result.fault.any():
             self._estimator.diagnose(result, stacklevel=4)
         return result
+
+
+Simulation.__signature__ = _signature(progress=False)
+
+class _Run(NamedTuple):
+    """The checked size and timing of a run."""
+
+    T: float
+    dt: float
+    t0: float
+    control_dt: float
+    nsub: int
+    n_ticks: int
+    log_every: int
+    seed: int
+    q0: np.ndarray
+    qd0: np.ndarray
+    x0: np.ndarray
+    integrator: Integrator
+
+
+class _Parts(NamedTuple):
+    """The checked parts of a run, defaults filled in."""
+
+    params: RobotParams
+    plant: Plant
+    h: Dynamics | Callable
+    controller: Controller
+    sensor: Sensor
+    joint_limits: JointLimits
+    estimator: Estimator | None
+    sampler: IntegrateAndDump | None
+    supervisor: Supervisor
+    faults: FaultInjector
+    monitor: FaultMonitor
+
+
+def _check_run(T, dt, o: SimulationOptions) -> _Run:
+    """Validation of the timing, the size (step and log budgets) and the initial state."""
+    dt = check_real("dt", dt, low=0.0, low_inclusive=False)
+    T = check_real("T", T, low=0.0, low_inclusive=False)
+    if T < dt:
+        raise ValueError(f"T must be >= dt = {dt}, got {T}")
+    t0 = check_real("t0", o.t0)
+    steps, n_ticks = ticks(T, dt, o.control_dt, _NAMES)
+    control_dt = dt if o.control_dt is None else o.control_dt
+    nsub = round(control_dt / dt)
+    control_dt = nsub * dt
+    integrator = make_integrator(o.method)
+    log_every = check_int("log_every", o.log_every, low=1)
+    check_budget([(f"T = {T!r} at dt = {dt!r}", steps, n_ticks, log_every)],
+                 {"max_steps": "max_steps", "max_log_bytes": "max_log_bytes"},
+                 check_real("max_steps", o.max_steps, low=1.0),
+                 check_real("max_log_bytes", o.max_log_bytes, low=1.0))
+    seed = check_int("seed", o.seed, low=0)
+    q0 = as_array("q0", o.q0, shape=(2,))
+    qd0 = as_array("qd0", o.qd0, shape=(2,))
+    return _Run(T, dt, t0, control_dt, nsub, n_ticks, log_every, seed, q0, qd0,
+                np.concatenate([q0, qd0]), integrator)
+
+
+def _check_type(name: str, value, cls, example: str = ""):
+    if not isinstance(value, cls):
+        raise TypeError(f"{name} must be a{'n' if cls.__name__[0] in 'AEIOU' else ''} "
+                        f"{cls.__name__}{example}, got {describe(value)}")
+    return value
+
+
+def _check_parts(o: SimulationOptions, run: _Run) -> _Parts:
+    """Validation of the parts of the loop and their defaults (in the order of the checks of
+    0.5, so that the first problem reported stays the same)."""
+    params = RobotParams.coerce(o.params)
+    true_params = params if o.true_params is None else RobotParams.coerce(o.true_params,
+                                                                          "true_params")
+    plant = _resolve_plant(o.plant, true_params)
+    h = make_scenario(o.dynamics, plant.params, **(o.dynamics_options or {}))
+    if o.controller is not None:
+        _check_type("controller", o.controller, Controller, " (for example FeedbackLinearization)")
+    if o.estimator is not None:
+        _check_type("estimator", o.estimator, Estimator, " (for example FiniteTimeEstimator)")
+    ctrl = ZeroTorque() if o.controller is None else o.controller
+    if ctrl.compensation.needs_estimator and o.estimator is None:
+        raise ValueError(f"controller compensation {ctrl.compensation.name!r} needs an "
+                         f"estimator")
+    sensor = _check_type("sensor", Sensor() if o.sensor is None else o.sensor, Sensor)
+    joint_limits = _check_type("joint_limits",
+                               JointLimits() if o.joint_limits is None else o.joint_limits,
+                               JointLimits)
+    if o.sampler is not None:
+        _check_type("sampler", o.sampler, IntegrateAndDump)
+        if o.estimator is None:
+            raise ValueError("a sampler needs an estimator whose output it averages")
+    if o.supervisor is None:
+        supervisor = TorqueLimit(o.torque_limit)
+    elif o.torque_limit is not None:
+        raise ValueError("give torque_limit or a supervisor, not both")
+    else:
+        supervisor = _check_type("supervisor", o.supervisor, Supervisor)
+    faults = _check_type("faults", NoFaults() if o.faults is None else o.faults, FaultInjector,
+                         " (for example Faults)")
+    monitor = _check_type("monitor", FaultMonitor() if o.monitor is None else o.monitor,
+                          FaultMonitor)
+    for i in range(2):
+        if not (joint_limits.q_min[i] <= run.q0[i] <= joint_limits.q_max[i]) or \
+                abs(run.qd0[i]) > joint_limits.qd_max[i]:
+            raise ValueError(f"initial state q0={run.q0.tolist()}, qd0={run.qd0.tolist()} is "
+                             f"outside the joint limits {joint_limits.to_dict()}")
+    if o.estimator is not None:
+        o.estimator.check_rate(run.control_dt)
+    _check_python_integration(plant, h, run.integrator)
+    return _Parts(params, plant, h, ctrl, sensor, joint_limits, o.estimator, o.sampler,
+                  supervisor, faults, monitor)
+
+
+def _check_python_integration(plant: Plant, h, integrator: Integrator) -> None:
+    """A Python ``h`` makes the analytic plant step in Python, where only the built-in
+    schemes exist: refuse another integrator here, naming the actual problem."""
+    if isinstance(h, Dynamics) or not plant.compiled_integration() or \
+            integrator.name in PYTHON_METHODS:
+        return
+    name = getattr(h, "__qualname__", repr(h))
+    raise ValueError(
+        f"the integrator {type(integrator).__name__} (name {integrator.name!r}) runs only in "
+        f"the compiled loop, but dynamics {name!r} is a plain Python function, so the plant "
+        f"is stepped from Python, by {' or '.join(map(repr, PYTHON_METHODS))} only: compile "
+        f"h with numba.njit (signature h(t, q, qd) -> array of 2) or give method="
+        f"{PYTHON_METHODS[0]!r}")
+
+
+def _assemble(parts: _Parts, run: _Run) -> dict:
+    """The loop's components by kind."""
+    return {
+        "dynamics": parts.h if isinstance(parts.h, Dynamics) else zero(parts.plant.params),
+        "estimator": NoEstimator() if parts.estimator is None else parts.estimator,
+        "compensation": parts.controller.compensation, "controller": parts.controller,
+        "supervisor": parts.supervisor, "integrator": run.integrator, "faults": parts.faults,
+    }
+
+
+def _workspace(parts: _Parts, run: _Run, components: dict, ctx: LoopContext):
+    """The loop's constants (:class:`LoopModel`) and its state and log arrays."""
+    sampler, sensor, limits = parts.sampler, parts.sensor, parts.joint_limits
+    sample_every = sampler.window_ticks(run.control_dt) if sampler is not None else 0
+    n_samples = run.n_ticks // sample_every if sample_every else 0
+    m = LoopModel(
+        dt=run.dt, t0=run.t0, nsub=run.nsub, log_every=run.log_every,
+        sample_every=sample_every, noisy=sensor.noisy, mv_nom=parts.params.packed(),
+        mv_true=parts.plant.params.packed(), noise_std=sensor.std(),
+        resolution=sensor.resolution(), q_min=np.array(limits.q_min),
+        q_max=np.array(limits.q_max), qd_max=np.array(limits.qd_max),
+        mon_step=parts.monitor.step_bounds(run.control_dt, limits, sensor),
+        mon_frozen=parts.monitor.frozen_ticks, mon_max=parts.monitor.max_output,
+        mon_est=parts.estimator is not None)
+    states = {kind: np.array(comp.initial_state(ctx), dtype=float)
+              for kind, comp in components.items()}
+    return m, new_data(run.x0, states, -(-run.n_ticks // run.log_every), n_samples)
+
+
+def _metadata(o: SimulationOptions, run: _Run, parts: _Parts, components: dict,
+              compiled: bool, loop_key) -> dict:
+    """What the result records about the run (``SimulationResult.metadata``)."""
+    h = parts.h
+    return {
+        "rehabgp_version": __version__,
+        "T": run.T, "dt": run.dt, "control_dt": run.control_dt, "t0": run.t0,
+        "n_ticks": run.n_ticks, "method": run.integrator.name, "log_every": run.log_every,
+        "seed": run.seed, "q0": run.q0.tolist(), "qd0": run.qd0.tolist(),
+        "params": parts.params.to_dict(), "plant": parts.plant.to_dict(),
+        "dynamics": h.to_dict() if isinstance(h, Dynamics) else
+        {"name": getattr(o.dynamics, "__name__", str(o.dynamics)), "callable": True},
+        "controller": o.controller.to_dict() if o.controller is not None else None,
+        "estimator": parts.estimator.to_dict() if parts.estimator is not None else None,
+        "sensor": parts.sensor.to_dict(),
+        "sampler": parts.sampler.to_dict() if parts.sampler else None,
+        **_component_metadata(components, "supervisor"),
+        "integrator": run.integrator.to_dict(),
+        "joint_limits": parts.joint_limits.to_dict(),
+        "faults": parts.faults.to_dict(), "monitor": parts.monitor.to_dict(),
+        "loop": "compiled" if compiled else "python", "loop_key": loop_key,
+    }
+
+
+def _component_metadata(components: dict, kind: str) -> dict:
+    """The metadata entries that describe the component of ``kind`` (after a replace)."""
+    comp = components[kind]
+    if kind in ("compensation", "controller"):
+        return {"controller": components["controller"].to_dict()}
+    if kind == "supervisor":
+        return {"supervisor": comp.to_dict(),
+                "torque_limit": getattr(comp, "tau_max", np.full(2, np.inf)).tolist()}
+    if kind == "estimator" and isinstance(comp, NoEstimator):
+        return {"estimator": None}
+    return {kind: comp.to_dict()}
 
 
 _STATE_FIELD = {"dynamics": "dyn_s", "estimator": "est_s", "compensation": "comp_s",
