@@ -232,6 +232,11 @@ class ObserverBase(Estimator):
         """Raise ValueError when the estimator cannot run at ``control_dt``; the default
         accepts every period."""
 
+    def check_rate(self, control_dt: float) -> None:
+        """:meth:`check_discretisation`, so that :func:`rehabgp.simulate`, a replay and
+        ``rehabgp identify`` refuse what ``rehabgp run`` refuses, with the same message."""
+        self.check_discretisation(control_dt)
+
     def __repr__(self) -> str:
         d = self.to_dict()
         d.pop("type")

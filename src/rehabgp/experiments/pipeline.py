@@ -9,6 +9,7 @@ predictor.
 from __future__ import annotations
 
 import copy
+import math
 import time
 import warnings
 from dataclasses import dataclass, field
@@ -32,7 +33,7 @@ from rehabgp.experiments.preflight import check_experiment
 from rehabgp.experiments.setup import Setup
 from rehabgp.gp import ConformalScale, UniversalKriging
 from rehabgp.signals import MultiSine
-from rehabgp.sim import SimulationDiverged, SimulationResult, simulate
+from rehabgp.sim import Simulation, SimulationDiverged, SimulationResult, simulate
 
 __all__ = [
     "ControlOutcome",
@@ -361,18 +362,20 @@ def run_online(T: float, controller: FeedbackLinearization, estimator, sampler: 
     wrong (:meth:`OnlineGPCompensation.admit`) are added with ``UniversalKriging.update``
     (fixed hyperparameters, at most ``max_samples`` kept, oldest dropped first), and the
     compensation is rebuilt on the updated model for the next segment. Refits, if asked, happen
-    between segments. Segment ``i`` seeds its sensor noise with ``seed + i``; the model is a
-    copy, the controller's own GP is not changed. Before a segment's samples are learned, those
+    between segments. The model is a copy: the caller's controller, compensation, estimator
+    and GP are not changed. Before a segment's samples are learned, those
     of windows starting at or after ``coverage_start`` are scored against the model the segment
     ran with (:attr:`OnlineRun.coverage95_prequential`), and against its std calibrated online
     at ``calibration_rate`` (:class:`ConformalScale`; every sample moves the scale). The
     calibration is measured, not acted on: the weights use the model's own std.
 
-    Implementation: chained :func:`rehabgp.simulate` calls. A segment runs one extra control
-    tick whose logged row is the exact state at the segment's end (the log holds the state at
-    each tick before the plant advances, and ``xi = psi + measured qd``); that row is dropped
-    and the next segment starts from it, so the joined run equals one continuous run up to the
-    sensor-noise stream.
+    Implementation: one :class:`rehabgp.Simulation` of ``T`` advanced a segment at a time
+    (:meth:`~rehabgp.Simulation.advance`), its compensation swapped for one on the updated
+    model between segments (:meth:`~rehabgp.Simulation.replace`; the compensation's state,
+    whose size follows the model's, starts afresh). The run is continuous: one sensor-noise
+    stream (``seed``), every other component's state carried over. A window whose target
+    needs the next window's first tick (``target = "corrected"``) is offered with the next
+    segment's samples.
     """
     comp = controller.compensation
     if not isinstance(comp, OnlineGPCompensation):
@@ -383,30 +386,31 @@ def run_online(T: float, controller: FeedbackLinearization, estimator, sampler: 
     if n_seg < 1 or abs(n_seg * comp.segment - T) > 1e-9 * T:
         raise ValueError(f"T = {T} s must be a whole number (>= 1) of the compensation's "
                          f"segments of {comp.segment} s")
+    phase = {"phase": "control", "compensation": comp.name}
     gp = copy.deepcopy(comp.gp)
-    kw = dict(sim_kwargs)
-    q0, qd0 = np.asarray(kw.pop("q0"), float), np.asarray(kw.pop("qd0"), float)
-    seed, t0 = kw.pop("seed", 0), kw.pop("t0", 0.0)
-    dtc = kw["control_dt"] if kw.get("control_dt") is not None else kw.get("dt", 1e-4)
-    est_data = estimator.to_dict()
-    traces, parts, covered = [], [], []
+    seg_comp = comp.with_gp(gp)
+    ctrl = FeedbackLinearization(controller.k1, controller.k2, controller.reference,
+                                 compensation=seg_comp)
+    sim = in_phase(phase, Simulation, T, controller=ctrl, estimator=estimator, sampler=sampler,
+                   log_every=1, **sim_kwargs)
+    dtc = sim.control_dt
+    traces, covered = [], []
     n_admitted = n_offered = 0
+    offered_until = -math.inf  # mid-time of the last sample offered
     cal = ConformalScale(2, 0.95, calibration_rate)
     for i in range(n_seg):
-        seg_comp = comp.with_gp(gp)
-        ctrl = FeedbackLinearization(controller.k1, controller.k2, controller.reference,
-                                     compensation=seg_comp)
-        est = type(estimator).from_dict(est_data)
-        res = in_phase({"phase": "control", "compensation": comp.name}, simulate,
-                       comp.segment + dtc, controller=ctrl, estimator=est, sampler=sampler,
-                       q0=q0, qd0=qd0, t0=t0 + i * comp.segment, seed=seed + i,
-                       log_every=1, **kw)
-        q0, qd0 = res.q[-1], res.qd[-1]
-        est_data = {**est_data, "xi0": (res.psi[-1] + res.y[-1, 2:]).tolist()}
-        parts.append(res)
-        tr = confidence_trace(seg_comp, res)
-        traces.append(tuple(a[tr[0] < res.t[-1]] for a in tr))  # not the extra tick
-        data = sampler.samples(res, discard_before="bound", features=features)
+        first = sim.ticks_done
+        sim.advance(comp.segment)  # stops early, without raising, on a divergence
+        # at the end (or after a divergence, raised as simulate raises it) run() finishes
+        result = in_phase(phase, sim.run) if sim.done else sim.result()
+        segment = SimulationResult(result.log[first:sim.ticks_done], None, result.metadata)
+        traces.append(confidence_trace(seg_comp, segment))
+        data = sampler.samples(result, discard_before="bound", features=features)
+        new = data.t > offered_until
+        data = IdentificationSamples(data.t[new], data.X[new], data.Y[new], data.H[new],
+                                     data.features)
+        if len(data):
+            offered_until = float(data.t[-1])
         covered.append(_score(gp, data, sampler.starts_after(data.t, dtc, coverage_start),
                               cal))
         keep = seg_comp.admit(data.X, data.Y)
@@ -416,7 +420,10 @@ def run_online(T: float, controller: FeedbackLinearization, estimator, sampler: 
             gp.update(data.X[keep], data.Y[keep], max_samples=comp.max_samples)
         if comp.refit_every and (i + 1) % comp.refit_every == 0 and i + 1 < n_seg:
             gp.refit()
-    result = join_results(parts, T)
+        if i + 1 < n_seg:
+            seg_comp = comp.with_gp(gp)
+            sim.replace("compensation", seg_comp)
+    result.metadata["segments"] = n_seg
     trace = tuple(np.concatenate([tr[k] for tr in traces]) for k in range(len(traces[0])))
     hits = np.concatenate(covered)
     coverage = hits.mean(axis=0).tolist() if hits.size else [float("nan")] * 2

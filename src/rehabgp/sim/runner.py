@@ -376,18 +376,22 @@ class Simulation:
         if component.checked_kernels() != old.checked_kernels():
             raise ValueError(f"the new {kind} must have the same kernels as the old "
                              f"({type(old).__name__}); build a new Simulation instead")
+        field = _STATE_FIELD[kind]
+        state = np.array(component.initial_state(self._ctx), dtype=float)
+        if keep_state and state.shape != getattr(self._d, field).shape:
+            # the kernels would read and write the old state's memory with the new sizes
+            raise ValueError(f"keep_state=True needs a state of the same size: the new {kind} "
+                             f"has {state.size} entries, the old {getattr(self._d, field).size}")
         self._components[kind] = component
         self._p[kind] = component.params(self._ctx)
+        if not keep_state:
+            self._d = self._d._replace(**{field: state})
         if kind == "compensation":
             controller = copy.copy(self._components["controller"])
             controller.compensation = component
             self._components["controller"] = controller
         if kind == "estimator":
             self._estimator = component
-        if not keep_state:
-            field = _STATE_FIELD[kind]
-            self._d = self._d._replace(
-                **{field: np.array(component.initial_state(self._ctx), dtype=float)})
         self.metadata = {**self.metadata, **_component_metadata(self._components, kind),
                          "replaced": [*self.metadata.get("replaced", ()),
                                       {"kind": kind, "time": self.time}]}
