@@ -19,7 +19,6 @@ from rehabgp._io import (
     atomic_write,
     clean_stale_temporaries,
     load_container,
-    rewrite_npz_deterministic,
     save_container,
 )
 
@@ -111,17 +110,6 @@ def test_same_arrays_give_identical_bytes(tmp_path):
     assert _sha(a) == _sha(b)
     with zipfile.ZipFile(a) as zf:
         assert {i.date_time for i in zf.infolist()} == {(1980, 1, 1, 0, 0, 0)}
-    # an npz of another writer, normalised
-    for name, when in (("c.npz", (2020, 5, 6, 7, 8, 10)), ("d.npz", (2031, 1, 2, 3, 4, 6))):
-        with zipfile.ZipFile(tmp_path / name, "w") as zf:
-            for key, value in arrays.items():
-                zf.writestr(zipfile.ZipInfo(f"{key}.npy", date_time=when), _npy(value))
-    assert _sha(tmp_path / "c.npz") != _sha(tmp_path / "d.npz")
-    rewrite_npz_deterministic(tmp_path / "c.npz")
-    rewrite_npz_deterministic(tmp_path / "d.npz")
-    assert _sha(tmp_path / "c.npz") == _sha(tmp_path / "d.npz")
-    with np.load(tmp_path / "c.npz") as data:
-        np.testing.assert_array_equal(data["x"], arrays["x"])
 
 
 def _forged_npz(path: Path, shape, dtype="<f8", payload=b"") -> Path:

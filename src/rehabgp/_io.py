@@ -31,7 +31,6 @@ __all__ = [
     "clean_stale_temporaries",
     "container_format",
     "load_container",
-    "rewrite_npz_deterministic",
     "save_container",
     "write_npz",
 ]
@@ -163,25 +162,6 @@ def write_npz(fh, arrays: dict[str, np.ndarray], compress: bool = True) -> None:
             with zf.open(_zipinfo(f"{name}.npy", compress), mode="w",
                          force_zip64=True) as member:
                 np.lib.format.write_array(member, np.asanyarray(value), allow_pickle=False)
-
-
-def rewrite_npz_deterministic(path: str | Path) -> Path:
-    """Rewrite a zip (an npz written by another writer) with fixed timestamps, atomically.
-
-    The members' bytes are unchanged; only the zip metadata that depends on when and where the
-    file was written is normalised.
-    """
-    path = Path(path)
-
-    def write(tmp: Path) -> None:
-        with zipfile.ZipFile(path) as src, zipfile.ZipFile(tmp, "w") as dst:
-            for info in src.infolist():
-                with src.open(info) as inp, dst.open(_zipinfo(info.filename), "w",
-                                                     force_zip64=True) as out:
-                    while chunk := inp.read(1 << 20):
-                        out.write(chunk)
-
-    return atomic_write(path, write, suffix=".npz")
 
 
 def save_container(path: str | Path, kind: str, version: int, metadata: dict,

@@ -300,7 +300,10 @@ def test_mujoco_plant_is_stateless_between_calls():
 def test_mujoco_plant_interface_and_to_dict():
     p = PARAM_SETS["small_subject"]
     plant = MujocoPlant(p, integrator="euler")
-    assert isinstance(plant, Plant) and MujocoPlant.compiled is False
+    assert isinstance(plant, Plant) and plant.compiled_integration() is False
+    with pytest.warns(DeprecationWarning, match=r"MujocoPlant.compiled is deprecated since "
+                                                r"rehabgp 0.6.0.*use compiled_integration"):
+        assert plant.compiled is False
     assert plant.model.opt.integrator == mujoco.mjtIntegrator.mjINT_EULER
     assert MujocoPlant().model.opt.integrator == mujoco.mjtIntegrator.mjINT_RK4
     assert MujocoPlant().params == RobotParams.default()

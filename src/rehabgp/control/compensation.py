@@ -124,7 +124,7 @@ def _gp_value(t, y, est, h, p, s, out):  # pragma: no cover - compiled
 
 @njit(cache=True, error_model="numpy")
 def _legacy_confidence_weight(mean, std, k_min, k_max):  # pragma: no cover - compiled
-    # the law before issue 20, relative to |mean| (see the module's __getattr__)
+    # the law before 0.5, relative to |mean| (see the module's __getattr__)
     a = abs(mean)
     if not a > 0.0:
         return 0.0
@@ -464,7 +464,7 @@ class ConfidentGPCompensation(GPCompensation):
     bound (a soft threshold), by the distance outside the box, and capped: ``c`` always lies
     between 0 and ``m``.
 
-    Property (issue 20; docs/generalization.md). With feedback linearisation on the plant's
+    Property (docs/generalization.md, "The guard"). With feedback linearisation on the plant's
     own inertia the tracking error obeys ``e'' + k2 e' + k1 e = h(x) - c(x)``. Assume
 
     - (A1) calibration: ``|h_j(y) - m_j(y)| <= beta s_j(y)`` at the points ``y`` of the box
@@ -518,7 +518,7 @@ class ConfidentGPCompensation(GPCompensation):
         :attr:`rehabgp.gp.ConformalScale.scale_`); applied in the compiled model and in
         :meth:`evaluate`. Default 1.
     confidence : optional
-        Deprecated (the thresholds on ``std / |mean|`` of the law before issue 20): ignored
+        Deprecated (the thresholds on ``std / |mean|`` of the law before 0.5): ignored
         with a DeprecationWarning.
     """
 
@@ -738,7 +738,7 @@ def make_compensation(spec, gp=None, features=("t", "q1", "q2"), **options) -> C
 
 
 def __getattr__(name):
-    if name == "confidence_weight":  # the law before issue 20, kept for old code
+    if name == "confidence_weight":  # the law before 0.5, kept for old code
         warnings.warn("confidence_weight (relative to |mean|) is deprecated: the guarded law "
                       "is guarded_value", DeprecationWarning, stacklevel=2)
         return _legacy_confidence_weight

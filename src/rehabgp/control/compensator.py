@@ -1,4 +1,4 @@
-"""A deployable GP compensator for a user's own controller (issue 14, points 4-5).
+"""A deployable GP compensator for a user's own controller.
 
 ``Compensator.load("gp.npz").step(t, q, qd)`` returns the torque to *add* to the user's
 torque, ``tau_comp = -M(q) c`` with ``c`` the learned unknown dynamics h at (t, q, qd)
@@ -309,7 +309,7 @@ class Compensator:
         Nominal robot model for ``M(q)``.
     mode : {"mean", "confident"}
     confidence : optional
-        Deprecated and ignored (the thresholds of the law before issue 20).
+        Deprecated and ignored (the thresholds of the law before 0.5).
     with_std : bool
         Evaluate the std (O(m^2) sparse, O(n^2) exact); without it ``std`` is NaN, which the
         "confident" mode does not allow.
@@ -426,7 +426,7 @@ class Compensator:
             except (TypeError, ValueError) as exc:
                 raise FormatError(f"{path}: the stored {INFO_KEY!r} table has invalid "
                                   f"features: {exc}") from None
-        if guard is None:  # a file of the law before issue 20 has "confidence" instead
+        if guard is None:  # a file of the law before 0.5 has "confidence" instead
             guard = stored.get("guard")
         return cls(gp, features, params, mode, confidence, with_std, guard)
 

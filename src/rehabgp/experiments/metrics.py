@@ -1,4 +1,4 @@
-"""Evaluation metrics of identification and tracking (issue 5's definitions)."""
+"""Evaluation metrics of identification and tracking."""
 
 from __future__ import annotations
 

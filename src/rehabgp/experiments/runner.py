@@ -41,11 +41,11 @@ __all__ = ["ALL", "EXAMPLES", "REPRODUCTIONS", "ExperimentPlan", "example_config
 #: reproducible experiments: name -> the shipped configurations it runs (in configs/)
 REPRODUCTIONS = {
     "example1": ("example1",), "example2": ("example2",), "example3": ("example3",),
-    # identification on a designed excitation, control on unseen exercises (issue 9)
+    # identification on a designed excitation, control on unseen exercises
     "generalization": ("generalization_friction", "generalization_human_force"),
-    # a spastic knee following an EMG-derived reference, supervisor active (issue 12)
+    # a spastic knee following an EMG-derived reference, supervisor active
     "patient": ("patient",),
-    # MyoSuite's musculoskeletal leg as the patient (issue 19; the myoleg extra)
+    # MyoSuite's musculoskeletal leg as the patient (the myoleg extra)
     "myoleg": ("myoleg",),
 }
 #: every shipped configuration

@@ -180,6 +180,27 @@ def prepare(table: Table, spec: RecordingSpec) -> PreparedRecording:
     src = table.source
     if len(table) < 2:
         raise RecordingError(f"{src}: {len(table)} data row(s), need at least 2")
+    data, col = _converted(table, spec)  # step 1
+    rows = np.asarray(table.rows)
+    issues: list[Issue] = []
+    data, rows = _drop_nonfinite(data, rows, col, spec, issues, src)  # step 2
+    data, rows = _ordered(data, rows, spec, issues, src)  # step 3
+    period, max_gap = _check_units(data, rows, col, spec, src)  # step 4
+    data, rows, brk = _cut_saturation(data, rows, col, spec, issues, src)  # step 5
+    diff = SavitzkyGolay(spec.savgol_window, spec.savgol_order)
+    segments = _segments(data, rows, brk, col, spec, period, max_gap, diff, issues,
+                         src)  # steps 6 and 7
+    if spec.has_rates:  # step 8
+        rates = {"source": "measured"}
+    else:
+        longest = max(segments, key=lambda s: s.t.size)
+        rates = {"source": "estimated",
+                 **diff.properties(period, angle_noise(longest.y[:, :2]))}
+    return PreparedRecording(segments, period, issues, spec, src, len(table), rates)
+
+
+def _converted(table: Table, spec: RecordingSpec) -> tuple[np.ndarray, dict]:
+    """The mapped columns as one float array in s, rad and rad/s, and each name's column."""
     c = table.columns
     scale_t = 1.0 if table.format == "ros2" else TIME_UNITS[spec.time_unit]
     ang = ANGLE_UNITS[spec.angle_unit]
@@ -193,20 +214,25 @@ def prepare(table: Table, spec: RecordingSpec) -> PreparedRecording:
     data[:, 1:3] *= ang
     if spec.has_rates:
         data[:, 5:7] *= ang
-    col = {n: i for i, n in enumerate(names)}
-    rows = np.asarray(table.rows)
-    issues: list[Issue] = []
+    return data, {n: i for i, n in enumerate(names)}
 
+
+def _drop_nonfinite(data, rows, col: dict, spec: RecordingSpec, issues: list, src: str):
+    """Rows with an empty, non-numeric or non-finite mapped cell dropped."""
     bad = ~np.isfinite(data).all(axis=1)
     if bad.any():
-        which = [f"{n} ({getattr(spec, n)!r})" for n in names
+        which = [f"{n} ({getattr(spec, n)!r})" for n in col
                  if not np.isfinite(data[:, col[n]]).all()]
         issues.append(Issue("nan", rows[bad], "dropped",
                             f"empty, non-numeric or non-finite cells in {', '.join(which)}"))
         data, rows = data[~bad], rows[~bad]
     if data.shape[0] < 2:
         raise RecordingError(f"{src}: fewer than 2 rows with every mapped column a number")
+    return data, rows
 
+
+def _ordered(data, rows, spec: RecordingSpec, issues: list, src: str):
+    """Backward time stamps refused (or sorted with ``sort``), repeated ones dropped."""
     back = np.flatnonzero(np.diff(data[:, 0]) < 0) + 1
     if back.size:
         if not spec.sort:
@@ -224,7 +250,12 @@ def prepare(table: Table, spec: RecordingSpec) -> PreparedRecording:
         keep = np.ones(data.shape[0], dtype=bool)
         keep[dup] = False
         data, rows = data[keep], rows[keep]
+    return data, rows
 
+
+def _check_units(data, rows, col: dict, spec: RecordingSpec, src: str) -> tuple[float, float]:
+    """Angles, rates and the median time step refused when implausible (wrong units); returns
+    the estimator period and ``max_gap``, s."""
     limits = JointLimits()
     unit_hint = ("are they in degrees? set [recording] angle_unit = 'deg'"
                  if spec.angle_unit == "rad" else "check [recording] angle_unit")
@@ -251,7 +282,12 @@ def prepare(table: Table, spec: RecordingSpec) -> PreparedRecording:
     if max_gap < period:
         raise RecordingError(f"{src}: [recording] max_gap = {max_gap!r} s is shorter than the "
                              f"estimator period {period:.4g} s")
+    return period, max_gap
 
+
+def _cut_saturation(data, rows, col: dict, spec: RecordingSpec, issues: list, src: str):
+    """Torque saturation plateaus refused, kept or cut out (``saturation``); returns the data,
+    its rows and the mask of the rows where a segment starts after a cut."""
     tau_names = ["tau1", "tau2"] + (["tau_measured1", "tau_measured2"]
                                     if spec.has_measured_torque else [])
     sat = np.zeros(data.shape[0], dtype=bool)
@@ -273,6 +309,13 @@ def prepare(table: Table, spec: RecordingSpec) -> PreparedRecording:
             data, rows, brk = data[~sat], rows[~sat], brk[~sat]
     if data.shape[0] < 2:
         raise RecordingError(f"{src}: nothing left after cutting out the saturation plateaus")
+    return data, rows, brk
+
+
+def _segments(data, rows, brk, col: dict, spec: RecordingSpec, period: float, max_gap: float,
+              diff: SavitzkyGolay, issues: list, src: str) -> list[Segment]:
+    """The recording split at gaps longer than ``max_gap`` (and at the cuts ``brk``), short
+    segments dropped, each of the others on the estimator's grid (:func:`_segment`)."""
     steps = np.diff(data[:, 0])
     gap = np.r_[False, steps > max_gap]
     if gap.any():
@@ -280,11 +323,9 @@ def prepare(table: Table, spec: RecordingSpec) -> PreparedRecording:
         issues.append(Issue("gap", rows[gap], "split",
                             f"time steps of {lengths} s longer than max_gap = {max_gap:.4g} s "
                             f"before these rows; segments processed separately"))
-    brk |= gap
+    brk = brk | gap
     starts = np.flatnonzero(np.r_[True, brk[1:]])
     stops = np.r_[starts[1:], data.shape[0]]
-
-    diff = SavitzkyGolay(spec.savgol_window, spec.savgol_order)
     segments, short = [], []
     for a, b in zip(starts, stops):
         part = data[a:b]
@@ -301,13 +342,7 @@ def prepare(table: Table, spec: RecordingSpec) -> PreparedRecording:
         raise RecordingError(f"{src}: no segment of at least min_segment = "
                              f"{spec.min_segment:g} s remains after the cleaning "
                              f"({len(issues)} kind(s) of problem; see the rows reported)")
-    if spec.has_rates:
-        rates = {"source": "measured"}
-    else:
-        longest = max(segments, key=lambda s: s.t.size)
-        rates = {"source": "estimated",
-                 **diff.properties(period, angle_noise(longest.y[:, :2]))}
-    return PreparedRecording(segments, period, issues, spec, src, len(table), rates)
+    return segments
 
 
 def _segment(part: np.ndarray, rows: np.ndarray, col: dict, spec: RecordingSpec,

@@ -51,8 +51,6 @@ class MujocoPlant(Plant):
       order, but their trajectories differ by O(dt).
     """
 
-    compiled = False
-
     def __init__(self, params: RobotParams | None = None, integrator: str = "rk4") -> None:
         super().__init__(params)
         self.integrator = check_choice("integrator", integrator, METHODS)

@@ -469,8 +469,6 @@ class MyoLegPlant(Plant):
         False: the unreduced bilateral model (for measuring the reduction; slow).
     """
 
-    compiled = False
-
     def __init__(self, params: RobotParams | None = None, *, posture: str = "seated",
                  held: Mapping | None = None, muscles: str = "passive",
                  muscle_scale: float = 1.0, segments: str = "myoleg",

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from rehabgp._deprecation import deprecated_alias
+from rehabgp._deprecation import deprecated_alias, warn_deprecated
 from rehabgp._validation import check_choice
 from rehabgp.core.integrators import INTEGRATORS
 from rehabgp.robot import kernels as K
@@ -45,6 +45,13 @@ class Plant:
     def compiled_integration(self) -> bool:
         """Whether the compiled loop may integrate this plant itself (not calling advance)."""
         return False
+
+    @property
+    def compiled(self) -> bool:
+        """Deprecated (0.6.0; the constant ``False`` of the MuJoCo and MyoLeg plants): use
+        :meth:`compiled_integration`."""
+        warn_deprecated(f"{type(self).__name__}.compiled", "compiled_integration()", "0.6.0")
+        return self.compiled_integration()
 
     def advance(self, t: float, x: np.ndarray, tau: np.ndarray, n_steps: int, dt: float,
                 method: str, h) -> np.ndarray:
