@@ -85,7 +85,7 @@ def _checked_h(h):
         except Exception as exc:
             fail(t, f"raised {type(exc).__name__}: {exc}", exc)
         if out.shape != (2,):
-            fail(t, f"returned shape {out.shape}; it must return 2 numbers (rad/s^2)")
+            fail(t, f"must return shape (2,), got {out.shape}")
         if not np.all(np.isfinite(out)):
             fail(t, f"returned a non-finite value {out.tolist()}")
         return out
