@@ -20,6 +20,7 @@ from __future__ import annotations
 import inspect
 import math
 import warnings
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
@@ -34,6 +35,7 @@ __all__ = [
     "DiscreteStabilityWarning",
     "EstimatorConditionWarning",
     "FirstOrderObserver",
+    "GainParams",
     "LinearObserver",
     "ObserverBase",
     "nominal_f",
@@ -316,6 +318,12 @@ class LinearObserver(ObserverBase):
         return {}
 
 
+class GainParams(NamedTuple):
+    """Parameters of a first-order observer's kernels."""
+
+    gain: float  #: bandwidth, 1/s
+
+
 class FirstOrderObserver(LinearObserver):
     """A linear observer whose estimate follows its target through ``x' = gain (target - x)``
     (the NDOB on h, the momentum observer on ``M h``): explicit Euler multiplies the error by
@@ -333,8 +341,8 @@ class FirstOrderObserver(LinearObserver):
     def __init__(self, gain: float = 50.0) -> None:
         self.gain = check_real("gain", gain, low=0.0, low_inclusive=False)
 
-    def params(self, ctx=None) -> np.ndarray:
-        return np.array([self.gain])
+    def params(self, ctx=None) -> GainParams:
+        return GainParams(self.gain)
 
     def error_transition(self, control_dt: float, joint: int = 0) -> np.ndarray:
         """``[[1 - gain dt]]`` (the same on both joints)."""

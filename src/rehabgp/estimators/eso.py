@@ -6,13 +6,15 @@ Gao, "Scaling and bandwidth-parameterization based controller tuning", ACC 2003 
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 from numba import njit
 
 from rehabgp._validation import check_choice, check_real
 from rehabgp.estimators._common import LinearObserver, nominal_f
 
-__all__ = ["MEASUREMENTS", "ExtendedStateObserver", "eso_step"]
+__all__ = ["MEASUREMENTS", "ESOParams", "ESOState", "ExtendedStateObserver", "eso_step"]
 
 MEASUREMENTS = ("position", "rate")
 
@@ -32,21 +34,37 @@ def eso_step(z0, z1, z2, q, qd, f, b1, b2, b3, position, dtc):
     return z0, z1 + dtc * (z2 + f + b1 * e), z2 + dtc * b2 * e
 
 
+class ESOParams(NamedTuple):
+    """Parameters of the observer's kernels: the gains :attr:`ExtendedStateObserver.gains`."""
+
+    b1: float
+    b2: float
+    b3: float
+    position: bool  #: the position form (else the rate form)
+
+
+class ESOState(NamedTuple):
+    """Carried state of the observer's kernels, per joint."""
+
+    z0: np.ndarray  #: (2,) estimate of q (position form), rad
+    z1: np.ndarray  #: (2,) estimate of qd, rad/s
+    z2: np.ndarray  #: (2,) estimate of h, rad/s^2
+
+
 @njit(cache=True, error_model="numpy")
 def _output_kernel(t, y, mv, p, s, out):  # pragma: no cover - compiled
-    # s = [z0, z1, z2] per joint; out = [z2 (h_hat) per joint, innovation per joint]
+    # out = [z2 (h_hat) per joint, innovation per joint]
     for i in range(2):
-        out[i] = s[3 * i + 2]
-        out[2 + i] = y[i] - s[3 * i] if p[3] > 0.0 else y[2 + i] - s[3 * i + 1]
+        out[i] = s.z2[i]
+        out[2 + i] = y[i] - s.z0[i] if p.position else y[2 + i] - s.z1[i]
 
 
 @njit(cache=True, error_model="numpy")
 def _update_kernel(t, y, tau, mv, p, s, out, dtc):  # pragma: no cover - compiled
     f = nominal_f(mv, y, tau)
     for i in range(2):
-        j = 3 * i
-        s[j], s[j + 1], s[j + 2] = eso_step(s[j], s[j + 1], s[j + 2], y[i], y[2 + i], f[i],
-                                            p[0], p[1], p[2], p[3] > 0.0, dtc)
+        s.z0[i], s.z1[i], s.z2[i] = eso_step(s.z0[i], s.z1[i], s.z2[i], y[i], y[2 + i], f[i],
+                                             p.b1, p.b2, p.b3, p.position, dtc)
 
 
 class ExtendedStateObserver(LinearObserver):
@@ -91,15 +109,12 @@ class ExtendedStateObserver(LinearObserver):
     def kernels(self):
         return {"output": _output_kernel, "update": _update_kernel}
 
-    def params(self, ctx=None) -> np.ndarray:
-        return np.array([*self.gains, 1.0 if self.measurement == "position" else 0.0])
+    def params(self, ctx=None) -> ESOParams:
+        return ESOParams(*self.gains, self.measurement == "position")
 
-    def state_size(self) -> int:
-        return 6
-
-    def initial_state(self, ctx) -> np.ndarray:
+    def initial_state(self, ctx) -> ESOState:
         x0 = np.asarray(ctx.x0, dtype=float)
-        return np.array([x0[0], x0[2], 0.0, x0[1], x0[3], 0.0])
+        return ESOState(z0=x0[:2].copy(), z1=x0[2:].copy(), z2=np.zeros(2))
 
     def error_matrix(self) -> np.ndarray:
         """Continuous error dynamics ``A`` of one joint (eigenvalues all ``-w``)."""

@@ -9,6 +9,7 @@ chatter band) is here, and the checks of a run built on it are in
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
@@ -21,7 +22,7 @@ from rehabgp.robot import kernels as K
 from rehabgp.sim.components import Estimator
 from rehabgp.sim.sensor import JointLimits
 
-__all__ = ["FiniteTimeEstimator"]
+__all__ = ["FTEParams", "FTEState", "FiniteTimeEstimator"]
 
 VARIANTS = ("paper", "compensated")
 VARIANT_CODES = {"paper": 0, "compensated": 1}
@@ -66,21 +67,38 @@ def fte_output(mv, xi1, xi2, q1, q2, qd1, qd2, kd, nu, eps, expo, delta, variant
     return h1, h2, psi1, psi2, p1, p2
 
 
+class FTEParams(NamedTuple):
+    """Parameters of the estimator's kernels."""
+
+    kd: float  #: linear gain, 1/s
+    nu: float  #: switching gain, rad/s^2
+    eps: float  #: gain of the fractional-power term
+    exponent: float  #: fractional power p0 / q0
+    delta: float  #: boundary-layer width, rad/s (0: the discontinuous sign)
+    variant: int  #: VARIANT_CODES of the variant
+
+
+class FTEState(NamedTuple):
+    """Carried state of the estimator's kernels."""
+
+    xi: np.ndarray  #: (2,) the estimator's state, rad/s
+    drift: np.ndarray  #: (2,) the nominal drift p of the last output, kept for the update
+
+
 @njit(cache=True, error_model="numpy")
 def _output_kernel(t, y, mv, p, s, out):  # pragma: no cover - compiled
-    # p = [kd, nu, eps, exponent, delta, variant]; s = [xi1, xi2, p1, p2] (p kept for update)
-    h1, h2, ps1, ps2, p1, p2 = fte_output(mv, s[0], s[1], y[0], y[1], y[2], y[3], p[0], p[1],
-                                          p[2], p[3], p[4], int(p[5]))
+    h1, h2, ps1, ps2, p1, p2 = fte_output(mv, s.xi[0], s.xi[1], y[0], y[1], y[2], y[3], p.kd,
+                                          p.nu, p.eps, p.exponent, p.delta, p.variant)
     out[0], out[1], out[2], out[3] = h1, h2, ps1, ps2
-    s[2], s[3] = p1, p2
+    s.drift[0], s.drift[1] = p1, p2
 
 
 @njit(cache=True, error_model="numpy")
 def _update_kernel(t, y, tau, mv, p, s, out, dtc):  # pragma: no cover - compiled
     # xi' = hhat + p + M^-1 tau for both variants, explicit Euler at the control rate
     m1, m2 = K.solve_mass(mv, y[1], tau[0], tau[1])
-    s[0] += dtc * (out[0] + s[2] + m1)
-    s[1] += dtc * (out[1] + s[3] + m2)
+    s.xi[0] += dtc * (out[0] + s.drift[0] + m1)
+    s.xi[1] += dtc * (out[1] + s.drift[1] + m2)
 
 
 class FiniteTimeEstimator(Estimator):
@@ -181,25 +199,31 @@ class FiniteTimeEstimator(Estimator):
     def kernels(self):
         return {"output": _output_kernel, "update": _update_kernel}
 
-    def params(self, ctx=None) -> np.ndarray:
-        return np.array([self.kd, self.nu, self.eps, self.exponent,
-                         self.boundary_layer or 0.0, VARIANT_CODES[self.variant]])
+    def params(self, ctx=None) -> FTEParams:
+        return FTEParams(self.kd, self.nu, self.eps, self.exponent, self.boundary_layer or 0.0,
+                         VARIANT_CODES[self.variant])
 
-    def state_size(self) -> int:
-        return 4
-
-    def initial_state(self, ctx) -> np.ndarray:
+    def initial_state(self, ctx) -> FTEState:
         # xi0 defaults to the first (noise-free) velocity, so that psi0 = 0
         xi = ctx.x0[2:] if self.xi0 is None else self.xi0
-        return np.array([xi[0], xi[1], 0.0, 0.0])
+        return FTEState(xi=np.array([xi[0], xi[1]], dtype=float), drift=np.zeros(2))
 
-    def check_rate(self, control_dt: float) -> None:
+    def check_discretisation(self, control_dt: float, *, qd_max: float | None = None,
+                             names: dict | None = None) -> None:
         """The explicit-Euler conditions of :func:`rehabgp._preflight.check_estimator_step`:
         ``kd dt < 2`` (warned from 1) and a switching step ``nu dt`` below a tenth of the
-        default joint-rate envelope."""
-        check_estimator_step(self.kd, self.nu, control_dt,
-                             {"kd": "kd", "nu": "nu", "control_dt": "control_dt"},
-                             JointLimits().qd_max[0])
+        joint-rate envelope ``qd_max`` (rad/s; the default joint limits' when None)."""
+        names = {"kd": "kd", "nu": "nu", "control_dt": "control_dt", **(names or {})}
+        check_estimator_step(self.kd, self.nu, control_dt, names,
+                             JointLimits().qd_max[0] if qd_max is None else qd_max)
+
+    def planned_bound(self, control_dt: float, qd0=None) -> float:
+        """Lemma-1 bound from the planned initial error ``xi0 - qd0`` (0 when ``xi0`` is the
+        first measured rate), s."""
+        if self.xi0 is None:
+            return self.convergence_time_bound(np.zeros(2))
+        qd0 = np.zeros(2) if qd0 is None else as_array("qd0", qd0, shape=(2,))
+        return self.convergence_time_bound(self.xi0 - qd0)
 
     def convergence_bound(self, result) -> float:
         """Lemma-1 bound for a run, from its first logged error ``result.psi[0]``, in s."""

@@ -7,6 +7,8 @@ the DLR-III lightweight manipulator arm", IROS 2006.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 from numba import njit
 
@@ -14,15 +16,22 @@ from rehabgp.estimators._common import FirstOrderObserver
 from rehabgp.robot import kernels as K
 from rehabgp.robot.model import KneeRobot
 
-__all__ = ["MomentumObserver"]
+__all__ = ["MomentumObserver", "MomentumState"]
+
+
+class MomentumState(NamedTuple):
+    """Carried state of the observer's kernels."""
+
+    integral: np.ndarray  #: (2,) the integral I of tau + C^T qd - Q + r, N m s
+    p0: np.ndarray  #: (2,) the momentum M(q0) qd0 at the initial state, N m s
 
 
 @njit(cache=True, error_model="numpy")
 def _output_kernel(t, y, mv, p, s, out):  # pragma: no cover - compiled
-    # s = [I1, I2, p01, p02]; r = K_O (M qd - p0 - I); h_hat = M^-1 r; out[2:4] = r
+    # r = K_O (M qd - p0 - I); h_hat = M^-1 r; out[2:4] = r
     m1, m2 = K.mass_times(mv, y[1], y[2], y[3])
-    r1 = p[0] * (m1 - s[2] - s[0])
-    r2 = p[0] * (m2 - s[3] - s[1])
+    r1 = p.gain * (m1 - s.p0[0] - s.integral[0])
+    r2 = p.gain * (m2 - s.p0[1] - s.integral[1])
     out[0], out[1] = K.solve_mass(mv, y[1], r1, r2)
     out[2], out[3] = r1, r2
 
@@ -32,8 +41,8 @@ def _update_kernel(t, y, tau, mv, p, s, out, dtc):  # pragma: no cover - compile
     # I' = tau + C^T qd - Q + r
     c11, c12, c21, c22 = K.coriolis_matrix(mv, y[1], y[2], y[3])
     g1, g2 = K.gravity(mv, y[0], y[1])
-    s[0] += dtc * (tau[0] + c11 * y[2] + c21 * y[3] - g1 + out[2])
-    s[1] += dtc * (tau[1] + c12 * y[2] + c22 * y[3] - g2 + out[3])
+    s.integral[0] += dtc * (tau[0] + c11 * y[2] + c21 * y[3] - g1 + out[2])
+    s.integral[1] += dtc * (tau[1] + c12 * y[2] + c22 * y[3] - g2 + out[3])
 
 
 class MomentumObserver(FirstOrderObserver):
@@ -60,10 +69,7 @@ class MomentumObserver(FirstOrderObserver):
     def kernels(self):
         return {"output": _output_kernel, "update": _update_kernel}
 
-    def state_size(self) -> int:
-        return 4
-
-    def initial_state(self, ctx) -> np.ndarray:
+    def initial_state(self, ctx) -> MomentumState:
         x0 = np.asarray(ctx.x0, dtype=float)
         p0 = KneeRobot(ctx.params).mass_matrix(x0[:2]) @ x0[2:]
-        return np.array([0.0, 0.0, p0[0], p0[1]])
+        return MomentumState(integral=np.zeros(2), p0=np.array([p0[0], p0[1]]))

@@ -7,6 +7,7 @@ the random-walk disturbance model as in Simon, *Optimal State Estimation*, Wiley
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 import scipy.linalg
@@ -15,10 +16,20 @@ from numba import njit
 from rehabgp._validation import as_array, check_real
 from rehabgp.estimators._common import LinearObserver, nominal_f
 
-__all__ = ["KalmanFilter", "kf_correct", "kf_predict"]
+__all__ = ["KalmanFilter", "KalmanParams", "KalmanState", "kf_correct", "kf_predict"]
 
-#: state entries per joint: prior (qd, h, P11, P12, P22), then the posterior of the tick
-BLOCK = 10
+class KalmanParams(NamedTuple):
+    """Parameters of the filter's kernels."""
+
+    q_h: float  #: process noise intensity of h, (rad/s^2)^2 / s
+    r: np.ndarray  #: (2,) variance of the measured rate per joint, (rad/s)^2
+
+
+class KalmanState(NamedTuple):
+    """Carried state of the filter's kernels: per joint (rows) ``(qd, h, P11, P12, P22)``."""
+
+    prior: np.ndarray  #: (2, 5) the prior of the tick
+    post: np.ndarray  #: (2, 5) its posterior, which the update propagates
 
 
 @njit(cache=True, error_model="numpy")
@@ -42,12 +53,12 @@ def kf_predict(x1, x2, p11, p12, p22, f, q, dtc):
 
 @njit(cache=True, error_model="numpy")
 def _output_kernel(t, y, mv, p, s, out):  # pragma: no cover - compiled
-    # p = [q_h, r1, r2]; out = [h_hat (posterior) per joint, posterior std of h per joint]
+    # out = [h_hat (posterior) per joint, posterior std of h per joint]
     for i in range(2):
-        j = BLOCK * i
-        post = kf_correct(s[j], s[j + 1], s[j + 2], s[j + 3], s[j + 4], y[2 + i], p[1 + i])
+        a = s.prior[i]
+        post = kf_correct(a[0], a[1], a[2], a[3], a[4], y[2 + i], p.r[i])
         for k in range(5):
-            s[j + 5 + k] = post[k]
+            s.post[i, k] = post[k]
         out[i] = post[1]
         out[2 + i] = math.sqrt(post[4])
 
@@ -56,10 +67,10 @@ def _output_kernel(t, y, mv, p, s, out):  # pragma: no cover - compiled
 def _update_kernel(t, y, tau, mv, p, s, out, dtc):  # pragma: no cover - compiled
     f = nominal_f(mv, y, tau)
     for i in range(2):
-        j = BLOCK * i + 5
-        nxt = kf_predict(s[j], s[j + 1], s[j + 2], s[j + 3], s[j + 4], f[i], p[0], dtc)
+        b = s.post[i]
+        nxt = kf_predict(b[0], b[1], b[2], b[3], b[4], f[i], p.q_h, dtc)
         for k in range(5):
-            s[j - 5 + k] = nxt[k]
+            s.prior[i, k] = nxt[k]
 
 
 class KalmanFilter(LinearObserver):
@@ -145,19 +156,16 @@ class KalmanFilter(LinearObserver):
     def kernels(self):
         return {"output": _output_kernel, "update": _update_kernel}
 
-    def params(self, ctx=None) -> np.ndarray:
-        return np.array([self.q_h, self.sigma_qd[0] ** 2, self.sigma_qd[1] ** 2])
+    def params(self, ctx=None) -> KalmanParams:
+        return KalmanParams(self.q_h, np.array([self.sigma_qd[0] ** 2, self.sigma_qd[1] ** 2]))
 
-    def state_size(self) -> int:
-        return 2 * BLOCK
-
-    def initial_state(self, ctx) -> np.ndarray:
-        s = np.zeros(2 * BLOCK)
+    def initial_state(self, ctx) -> KalmanState:
+        s = KalmanState(prior=np.zeros((2, 5)), post=np.zeros((2, 5)))
         for i in range(2):
             if self.p0_h is None:
                 P = self.steady_state(ctx.control_dt, i)[0]
             else:
                 P = np.diag([self.sigma_qd[i] ** 2, self.p0_h])
-            s[BLOCK * i: BLOCK * i + 5] = [ctx.x0[2 + i], 0.0, P[0, 0], P[0, 1], P[1, 1]]
+            s.prior[i] = [ctx.x0[2 + i], 0.0, P[0, 0], P[0, 1], P[1, 1]]
         return s
 

@@ -17,8 +17,8 @@ __all__ = ["DisturbanceObserver"]
 
 @njit(cache=True, error_model="numpy")
 def _output_kernel(t, y, mv, p, s, out):  # pragma: no cover - compiled
-    # s = [z1, z2]; h_hat = z + L qd
-    out[0], out[1] = s[0] + p[0] * y[2], s[1] + p[0] * y[3]
+    # s: the observer's z (2,); h_hat = z + L qd
+    out[0], out[1] = s[0] + p.gain * y[2], s[1] + p.gain * y[3]
     out[2], out[3] = np.nan, np.nan
 
 
@@ -26,8 +26,8 @@ def _output_kernel(t, y, mv, p, s, out):  # pragma: no cover - compiled
 def _update_kernel(t, y, tau, mv, p, s, out, dtc):  # pragma: no cover - compiled
     # z' = -L z - L (L qd + f) = -L (h_hat + f)
     f1, f2 = nominal_f(mv, y, tau)
-    s[0] -= dtc * p[0] * (out[0] + f1)
-    s[1] -= dtc * p[0] * (out[1] + f2)
+    s[0] -= dtc * p.gain * (out[0] + f1)
+    s[1] -= dtc * p.gain * (out[1] + f2)
 
 
 class DisturbanceObserver(FirstOrderObserver):
@@ -50,9 +50,6 @@ class DisturbanceObserver(FirstOrderObserver):
 
     def kernels(self):
         return {"output": _output_kernel, "update": _update_kernel}
-
-    def state_size(self) -> int:
-        return 2
 
     def initial_state(self, ctx) -> np.ndarray:
         return -self.gain * np.asarray(ctx.x0[2:], dtype=float)  # h_hat(0) = 0

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import warnings
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
@@ -26,7 +27,7 @@ from rehabgp.estimators._common import (
 )
 from rehabgp.estimators.diagnostics import _local_mean, require_estimator
 
-__all__ = ["SuperTwistingGainWarning", "SuperTwistingObserver", "super_twisting_step"]
+__all__ = ["STSMOParams", "STSMOState", "SuperTwistingGainWarning", "SuperTwistingObserver", "super_twisting_step"]
 
 
 class SuperTwistingGainWarning(EstimatorConditionWarning):
@@ -64,19 +65,33 @@ def _unit_reaching_time(e0, s0, alpha, lam, step, t_max):  # pragma: no cover - 
     return math.inf
 
 
+class STSMOParams(NamedTuple):
+    """Parameters of the observer's kernels."""
+
+    alpha: float  #: gain of the integral (twisting) term, rad/s^3
+    lam: float  #: gain of the square-root term
+
+
+class STSMOState(NamedTuple):
+    """Carried state of the observer's kernels, per joint."""
+
+    v: np.ndarray  #: (2,) the observer's rate, rad/s
+    z: np.ndarray  #: (2,) the estimate of h, rad/s^2
+
+
 @njit(cache=True, error_model="numpy")
 def _output_kernel(t, y, mv, p, s, out):  # pragma: no cover - compiled
-    # s = [v1, v2, z1, z2]; out = [z1, z2, e1, e2]
+    # out = [z1, z2, e1, e2]
     for i in range(2):
-        out[i] = s[2 + i]
-        out[2 + i] = y[2 + i] - s[i]
+        out[i] = s.z[i]
+        out[2 + i] = y[2 + i] - s.v[i]
 
 
 @njit(cache=True, error_model="numpy")
 def _update_kernel(t, y, tau, mv, p, s, out, dtc):  # pragma: no cover - compiled
     f1, f2 = nominal_f(mv, y, tau)
-    s[0], s[2] = super_twisting_step(out[2], s[0], s[2], f1, p[0], p[1], dtc)
-    s[1], s[3] = super_twisting_step(out[3], s[1], s[3], f2, p[0], p[1], dtc)
+    s.v[0], s.z[0] = super_twisting_step(out[2], s.v[0], s.z[0], f1, p.alpha, p.lam, dtc)
+    s.v[1], s.z[1] = super_twisting_step(out[3], s.v[1], s.z[1], f2, p.alpha, p.lam, dtc)
 
 
 class SuperTwistingObserver(ObserverBase):
@@ -121,15 +136,12 @@ class SuperTwistingObserver(ObserverBase):
     def kernels(self):
         return {"output": _output_kernel, "update": _update_kernel}
 
-    def params(self, ctx=None) -> np.ndarray:
-        return np.array([self.alpha, self.lam])
+    def params(self, ctx=None) -> STSMOParams:
+        return STSMOParams(self.alpha, self.lam)
 
-    def state_size(self) -> int:
-        return 4
-
-    def initial_state(self, ctx) -> np.ndarray:
+    def initial_state(self, ctx) -> STSMOState:
         # v starts at the first rate (e0 = 0), z at 0 (h_hat = 0)
-        return np.array([ctx.x0[2], ctx.x0[3], 0.0, 0.0])
+        return STSMOState(v=np.array(ctx.x0[2:], dtype=float), z=np.zeros(2))
 
     # --- theory ------------------------------------------------------------------------------
     @property
@@ -185,7 +197,7 @@ class SuperTwistingObserver(ObserverBase):
         t = _unit_reaching_time(e, s, self.alpha, self.lam, 1e-3 / self.alpha, t_max)
         return k * t
 
-    def planned_bound(self, control_dt: float) -> float:
+    def planned_bound(self, control_dt: float, qd0=None) -> float:
         """:meth:`convergence_time` for ``e0 = 0`` and ``|h(0)| = alpha`` rad/s^2 (an
         assumption, used only to size the identification before the run), s."""
         return self.convergence_time(0.0, self.alpha)

@@ -9,10 +9,9 @@ from __future__ import annotations
 import numpy as np
 
 from rehabgp._deprecation import deprecated_alias
-from rehabgp._validation import check_choice
 from rehabgp.robot import kernels as K
 from rehabgp.robot.params import RobotParams
-from rehabgp.sim.integrators import INTEGRATORS
+from rehabgp.sim.integrators import INTEGRATORS, make_integrator
 
 __all__ = ["AnalyticPlant", "Plant"]
 
@@ -85,7 +84,8 @@ class AnalyticPlant(Plant):
     """The rigid-body equations of SPEC section 1, integrated by explicit RK4 or Euler.
 
     With compiled dynamics the simulator integrates this plant inside its compiled loop; with a
-    custom Python ``h`` it calls :meth:`advance`, which integrates the same equations in Python.
+    custom Python ``h`` it calls :meth:`advance`, which runs the same integrator kernel on the
+    same equations in Python.
     A subclass that overrides :meth:`advance` is always stepped through it.
     """
 
@@ -97,26 +97,25 @@ class AnalyticPlant(Plant):
         return type(self).advance is AnalyticPlant.advance
 
     def advance(self, t, x, tau, n_steps, dt, method, h):
-        method = check_choice("method", method, METHODS)
-        mv, t1, t2 = self._mv, float(tau[0]), float(tau[1])
-        state = np.array(x, dtype=float)
+        """:meth:`Plant.advance` through the integrator component ``method`` (a name of
+        :data:`~rehabgp.sim.integrators.INTEGRATORS` or an
+        :class:`~rehabgp.sim.components.Integrator`): its ``step`` kernel, the one the compiled
+        loop inlines, runs here as Python with a Python state derivative."""
+        integrator = make_integrator(method)
+        step = integrator.checked_kernels()["step"].py_func
+        mv = self._mv
+        first = []  # the first stage's acceleration: the plant's own at the start
 
-        def deriv(ti, s):
-            hh = h(ti, s[:2], s[2:])
-            a = K.acceleration(mv, s[0], s[1], s[2], s[3], t1, t2, hh[0], hh[1])
-            return np.array([s[2], s[3], a[0], a[1]])
+        def deriv(ti, q1, q2, qd1, qd2, tau1, tau2, a):
+            hh = h(ti, np.array([q1, q2]), np.array([qd1, qd2]))
+            a1, a2 = K.acceleration(mv, q1, q2, qd1, qd2, tau1, tau2, hh[0], hh[1])
+            if not first:
+                first.append((a1, a2))
+            return qd1, qd2, a1, a2
 
-        self.last_qdd = np.full(2, np.nan)
+        q1, q2, qd1, qd2 = (float(v) for v in x)
+        t1, t2 = float(tau[0]), float(tau[1])
         for i in range(n_steps):
-            ti = t + i * dt
-            k1 = deriv(ti, state)
-            if i == 0:
-                self.last_qdd = k1[2:].copy()
-            if method == "euler":
-                state = state + dt * k1
-                continue
-            k2 = deriv(ti + 0.5 * dt, state + 0.5 * dt * k1)
-            k3 = deriv(ti + 0.5 * dt, state + 0.5 * dt * k2)
-            k4 = deriv(ti + dt, state + dt * k3)
-            state = state + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-        return state
+            q1, q2, qd1, qd2 = step(deriv, t + i * dt, dt, q1, q2, qd1, qd2, t1, t2, None)
+        self.last_qdd = np.array(first[0] if first else (np.nan, np.nan))
+        return np.array([q1, q2, qd1, qd2])
