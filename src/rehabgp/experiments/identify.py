@@ -18,17 +18,16 @@ from pathlib import Path
 
 import numpy as np
 
-from rehabgp import __version__
 from rehabgp._io import save_container
 from rehabgp._outputs import check_output, output_transaction
-from rehabgp._preflight import check_budget
+from rehabgp._version import __version__
+from rehabgp.core.preflight import check_budget
 from rehabgp.estimators import IntegrateAndDump
 from rehabgp.experiments.config import ConfigError, read_toml, validate_config
 from rehabgp.experiments.figures import identification_figures
 from rehabgp.experiments.metrics import sample_metrics
 from rehabgp.experiments.pipeline import (
     IdentificationOutcome,
-    Setup,
     fit_and_predict,
     fit_summary,
     join_results,
@@ -38,6 +37,7 @@ from rehabgp.experiments.pipeline import (
 )
 from rehabgp.experiments.preflight import check_experiment
 from rehabgp.experiments.runner import write_identification, write_json
+from rehabgp.experiments.setup import Setup
 from rehabgp.recordings import (
     PreparedRecording,
     RecordingError,

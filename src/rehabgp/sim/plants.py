@@ -9,9 +9,9 @@ from __future__ import annotations
 import numpy as np
 
 from rehabgp._deprecation import deprecated_alias
+from rehabgp.core.integrators import INTEGRATORS, make_integrator
 from rehabgp.robot import kernels as K
 from rehabgp.robot.params import RobotParams
-from rehabgp.sim.integrators import INTEGRATORS, make_integrator
 
 __all__ = ["AnalyticPlant", "Plant"]
 
