@@ -76,7 +76,6 @@ def _plan_simulate(args: argparse.Namespace):
         MAX_LOG_BYTES,
         MAX_STEPS,
         check_budget,
-        check_estimator_step,
         ticks,
     )
 
@@ -91,8 +90,8 @@ def _plan_simulate(args: argparse.Namespace):
     control_dt = args.dt if args.control_dt is None else args.control_dt
     estimator = rg.FiniteTimeEstimator() if args.estimator else None
     if estimator is not None:
-        check_estimator_step(estimator.kd, estimator.nu, control_dt, names,
-                             float(np.min(rg.JointLimits().qd_max)))
+        estimator.check_discretisation(control_dt, qd_max=float(np.min(rg.JointLimits().qd_max)),
+                                       names=names)
     elif args.compensation == "fte":
         raise CliError("--compensation fte needs the estimator (drop --no-estimator)")
     controller = None if args.controller == "none" else rg.FeedbackLinearization(

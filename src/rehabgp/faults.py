@@ -167,6 +167,13 @@ class FaultParams(NamedTuple):
     ring: int  #: length of the torque ring buffer: 1 + the largest total delay
 
 
+class FaultState(NamedTuple):
+    """Carried state of the :class:`Faults` kernels."""
+
+    hold: np.ndarray  #: (n, 4) per spec, the last sample of each channel before its window
+    ring: np.ndarray  #: (ring, 2) the supervisor's outputs of the last ticks, slot k % ring
+
+
 # --- kernels -----------------------------------------------------------------------------
 
 
@@ -177,7 +184,6 @@ def _channels(channel, n):  # pragma: no cover - compiled
 
 @njit(cache=True, error_model="numpy")
 def _faults_measure(t, k, y, p, s):  # pragma: no cover - compiled
-    # s[4 i + ch] keeps the last sample of a "hold" spec's channels before its window
     mask = np.int64(0)
     for i in range(p.kind.shape[0]):
         if p.target[i] != _T_MEASUREMENT:
@@ -187,12 +193,12 @@ def _faults_measure(t, k, y, p, s):  # pragma: no cover - compiled
         for ch in range(lo, hi):
             if not on:
                 if kind == F_HOLD:
-                    s[4 * i + ch] = y[ch]
+                    s.hold[i, ch] = y[ch]
                 continue
             if kind == F_DROPOUT:
                 y[ch] = math.nan
             elif kind == F_HOLD:
-                y[ch] = s[4 * i + ch]
+                y[ch] = s.hold[i, ch]
             else:
                 y[ch] += p.magnitude[i]
             mask |= fault_bit(kind, ch)
@@ -240,11 +246,9 @@ def jitter_draw(seed, i, k, top):  # pragma: no cover - compiled
 
 @njit(cache=True, error_model="numpy")
 def _faults_torque(t, k, tau1, tau2, p, s):  # pragma: no cover - compiled
-    # s[4 n:] is the ring buffer of the supervisor's outputs, slot k % ring, two per slot
-    n = p.kind.shape[0]
-    base, ring = 4 * n, p.ring
-    slot = base + 2 * (k % ring)
-    s[slot], s[slot + 1] = tau1, tau2
+    n, ring = p.kind.shape[0], p.ring
+    slot = k % ring
+    s.ring[slot, 0], s.ring[slot, 1] = tau1, tau2
     mask, late = np.int64(0), np.int64(0)
     for i in range(n):
         if p.k0[i] <= k < p.k1[i] and (p.kind[i] == F_DELAY or p.kind[i] == F_JITTER):
@@ -252,8 +256,8 @@ def _faults_torque(t, k, tau1, tau2, p, s):  # pragma: no cover - compiled
             late += top if p.kind[i] == F_DELAY else jitter_draw(p.seed, i, k, top)
             mask |= fault_bit(p.kind[i], 0) | fault_bit(p.kind[i], 1)
     if late > 0:
-        slot = base + 2 * ((k - late) % ring)
-        tau1, tau2 = s[slot], s[slot + 1]
+        slot = (k - late) % ring
+        tau1, tau2 = s.ring[slot, 0], s.ring[slot, 1]
     for i in range(n):
         kind = p.kind[i]
         if p.target[i] != _T_TORQUE or kind == F_DELAY or kind == F_JITTER \
@@ -360,15 +364,10 @@ class Faults(FaultInjector):
                                 for f in self.faults], dtype=float),
             seed=self.seed, ring=self.ring)
 
-    def state_size(self) -> int:
-        # the hold slots (four per spec), then the torque ring buffer (two per slot)
-        return 4 * len(self.faults) + 2 * self.ring
-
-    def initial_state(self, ctx) -> np.ndarray:
+    def initial_state(self, ctx) -> FaultState:
         # a hold from the first tick repeats the initial state; the ring starts at zero torque
-        s = np.zeros(self.state_size())
-        s[: 4 * len(self.faults)] = np.tile(ctx.x0, len(self.faults))
-        return s
+        return FaultState(hold=np.tile(np.asarray(ctx.x0, dtype=float), (len(self.faults), 1)),
+                          ring=np.zeros((self.ring, 2)))
 
     def to_dict(self) -> dict:
         return {"type": "Faults", "seed": self.seed,

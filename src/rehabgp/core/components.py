@@ -50,6 +50,7 @@ it calls recompiles the loop.
 
 from __future__ import annotations
 
+import inspect
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -57,7 +58,7 @@ import numpy as np
 from numba import njit
 from numba.core.dispatcher import Dispatcher
 
-from rehabgp._deprecation import deprecated_alias
+from rehabgp._deprecation import deprecated_alias, warn_deprecated
 from rehabgp._validation import describe
 from rehabgp.robot.params import RobotParams
 
@@ -70,15 +71,67 @@ __all__ = [
     "FaultInjector",
     "Integrator",
     "LoopContext",
+    "Monitor",
     "NoEstimator",
     "Supervisor",
+    "check_arity",
+    "fresh_state",
     "is_kernel",
+    "kernel_name",
 ]
 
 
 def is_kernel(fn) -> bool:
     """Whether ``fn`` is a numba-compiled function (a CPU dispatcher) the loop can call."""
     return isinstance(fn, Dispatcher)
+
+
+def _parse_signature(spec: str) -> tuple[tuple[str, ...], int | None]:
+    """``("name(a, b) -> (r1, r2)")`` -> the argument names and the number of returned values
+    (None: the return value is not used; 1: one scalar)."""
+    head, _, ret = spec.partition("->")
+    args = tuple(a.strip() for a in head[head.index("(") + 1: head.rindex(")")].split(","))
+    ret = ret.strip()
+    if not ret:
+        return args, None
+    return args, ret.count(",") + 1 if ret.startswith("(") else 1
+
+
+def kernel_name(fn) -> str:
+    """``module.qualname (file:line)`` of a kernel, for messages."""
+    py = getattr(fn, "py_func", fn)
+    code = getattr(py, "__code__", None)
+    where = f" ({code.co_filename}:{code.co_firstlineno})" if code is not None else ""
+    return f"{getattr(py, '__module__', '?')}.{getattr(py, '__qualname__', repr(py))}{where}"
+
+
+def check_arity(fn, spec: str, what: str) -> None:
+    """TypeError unless the Python function behind kernel ``fn`` takes the arguments of
+    ``spec`` positionally; the message names ``what`` (the slot), the function and ``spec``."""
+    py = getattr(fn, "py_func", fn)
+    n = len(_parse_signature(spec)[0])
+    try:
+        sig = inspect.signature(py)
+    except (TypeError, ValueError):  # a builtin without a signature: numba types it
+        return
+    params = list(sig.parameters.values())
+    if any(p.kind is p.VAR_POSITIONAL for p in params):
+        return
+    positional = [p for p in params if p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD)]
+    required = [p for p in positional if p.default is p.empty]
+    kw_required = [p for p in params if p.kind is p.KEYWORD_ONLY and p.default is p.empty]
+    if not len(required) <= n <= len(positional) or kw_required:
+        raise TypeError(f"{what} is {kernel_name(fn)} with the signature {py.__name__}{sig}; "
+                        f"it must take {n} arguments: {spec}")
+
+
+def fresh_state(state) -> Any:
+    """A component's initial state as the loop carries it: a float64 array (at least one
+    entry), or a NamedTuple of float64 arrays (each copied)."""
+    if isinstance(state, tuple) and hasattr(state, "_fields"):
+        return type(state)(*(np.array(v, dtype=float) for v in state))
+    s = np.array(state, dtype=float).reshape(-1)
+    return s if s.size else np.zeros(1)
 
 
 @dataclass(frozen=True)
@@ -97,6 +150,12 @@ class LoopContext:
         Start time in s.
     x0 : ndarray, shape (4,)
         Initial true state ``[q1, q2, qd1, qd2]``.
+    joint_limits : JointLimits, optional
+        The run's safety envelope (the defaults when None).
+    sensor : Sensor, optional
+        The run's sensor model (a perfect one when None).
+    estimator : bool
+        Whether an estimator runs (its output is then checked by the monitor).
     """
 
     params: RobotParams
@@ -105,17 +164,24 @@ class LoopContext:
     control_dt: float
     t0: float
     x0: np.ndarray
+    joint_limits: Any = None
+    sensor: Any = None
+    estimator: bool = True
 
 
 class Component:
     """Base of every loop component.
 
-    A subclass sets :attr:`kind` and :attr:`KERNELS` (the names :meth:`kernels` must return)
-    and implements :meth:`kernels`; :meth:`params`, :meth:`state_size` and
-    :meth:`initial_state` default to "no parameters, no state".
+    A kind sets :attr:`kind` and :attr:`SIGNATURES` (the kernels :meth:`kernels` must return,
+    by name, with the signature the loop calls them with; :attr:`KERNELS` are their names); a
+    component implements :meth:`kernels`; :meth:`params` and :meth:`initial_state` default to
+    "no parameters, no state". Parameters are any numba-compatible value (a NamedTuple of
+    floats and arrays names them); the state is a float64 array or a NamedTuple of float64
+    arrays, which the kernels change in place.
     """
 
     kind: ClassVar[str] = "component"
+    SIGNATURES: ClassVar[dict[str, str]] = {}
     KERNELS: ClassVar[tuple[str, ...]] = ()
 
     def kernels(self) -> dict[str, Any]:
@@ -130,8 +196,9 @@ class Component:
         """Number of floats of carried state (and scratch) the kernels use."""
         return 0
 
-    def initial_state(self, ctx: LoopContext) -> np.ndarray:
-        """Initial carried state, shape ``(max(1, state_size()),)``."""
+    def initial_state(self, ctx: LoopContext) -> Any:
+        """Initial carried state: a float64 array (by default ``max(1, state_size())`` zeros)
+        or a NamedTuple of float64 arrays."""
         return np.zeros(max(1, self.state_size()))
 
     def to_dict(self) -> dict:
@@ -141,17 +208,25 @@ class Component:
     describe = deprecated_alias("to_dict", "0.5.0", method=True)  # the 0.1 name
 
     def checked_kernels(self) -> dict[str, Any]:
-        """:meth:`kernels`, checked to be exactly :attr:`KERNELS` and compiled."""
+        """:meth:`kernels`, checked to be exactly :attr:`KERNELS`, compiled, and taking the
+        arguments of :attr:`SIGNATURES` (TypeError naming the function and the signature)."""
         ks = self.kernels()
         if not isinstance(ks, dict) or set(ks) != set(self.KERNELS):
             got = sorted(ks) if isinstance(ks, dict) else describe(ks)
             raise TypeError(f"{type(self).__name__}.kernels() must return the {self.kind} "
                             f"kernels {list(self.KERNELS)}, got {got}")
         for name, fn in ks.items():
+            what = f"{type(self).__name__}.kernels()[{name!r}]"
             if not is_kernel(fn):
-                raise TypeError(f"{type(self).__name__}.kernels()[{name!r}] must be a "
-                                f"numba.njit function, got {describe(fn)}")
+                raise TypeError(f"{what} must be a numba.njit function, got {describe(fn)}")
+            check_arity(fn, self.SIGNATURES[name], what)
         return ks
+
+    def user_function(self, name: str) -> tuple[Any, str]:
+        """The function to name in an error about kernel ``name`` and the signature it must
+        have: the kernel itself (a wrapper such as :class:`~rehabgp.dynamics.UserDynamics`
+        names the user's function it calls)."""
+        return self.kernels()[name], self.SIGNATURES[name]
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}()"
@@ -167,7 +242,8 @@ class Dynamics(Component):
     """
 
     kind = "dynamics"
-    KERNELS = ("h", "update")
+    SIGNATURES = {"h": "h(t, x, p, s) -> (h1, h2)", "update": "update(t, x, p, s, dtc)"}
+    KERNELS = tuple(SIGNATURES)
 
 
 class Estimator(Component):
@@ -179,13 +255,20 @@ class Estimator(Component):
     """
 
     kind = "estimator"
-    KERNELS = ("output", "update")
+    SIGNATURES = {"output": "output(t, y, mv, p, s, out)",
+                  "update": "update(t, y, tau, mv, p, s, out, dtc)"}
+    KERNELS = tuple(SIGNATURES)
     #: estimator classes by name, for rebuilding one from result metadata
     registry: ClassVar[dict[str, type]] = {}
 
     def __init_subclass__(cls, **kwargs) -> None:
         super().__init_subclass__(**kwargs)
         Estimator.registry[cls.__name__] = cls
+        if "check_rate" in vars(cls) and "check_discretisation" not in vars(cls):
+            # an estimator written for 0.5 overrides the old name: the loop calls the new one
+            warn_deprecated(f"{cls.__name__}.check_rate()", "check_discretisation()", "0.6.0")
+            old = vars(cls)["check_rate"]
+            cls.check_discretisation = lambda self, control_dt, **kw: old(self, control_dt)
 
     @classmethod
     def from_dict(cls, data: dict) -> Estimator:
@@ -200,14 +283,25 @@ class Estimator(Component):
         """
         return {}
 
+    def check_discretisation(self, control_dt: float, *, qd_max: float | None = None,
+                             names: dict | None = None) -> None:
+        """Refuse (ValueError) or warn about a period at which the discretised estimator is
+        unstable or meaningless; called by :func:`rehabgp.simulate` and the experiment's
+        checks before anything runs. ``qd_max`` is the joint-rate envelope (rad/s, the default
+        joint limits' when None) and ``names`` maps a parameter (``"control_dt"``, a gain) to
+        how the caller spells it in the message. The base estimator accepts every period."""
+        return None
+
+    def planned_bound(self, control_dt: float, qd0=None) -> float:
+        """Convergence bound known before a run at ``control_dt`` from the initial rates
+        ``qd0`` (to size the identification's samples), s; the base estimator has none (0)."""
+        return 0.0
+
     def convergence_bound(self, result) -> float:
         """Time from the start of ``result`` after which the theory guarantees the output, s."""
         return 0.0
 
-    def check_rate(self, control_dt: float) -> None:
-        """Refuse (ValueError) or warn about a period at which the discretised estimator is
-        unstable or meaningless; called by :func:`rehabgp.simulate` before anything runs."""
-        return None
+    check_rate = deprecated_alias("check_discretisation", "0.6.0", method=True)  # the 0.5 name
 
 
 class Compensation(Component):
@@ -217,7 +311,8 @@ class Compensation(Component):
     """
 
     kind = "compensation"
-    KERNELS = ("value",)
+    SIGNATURES = {"value": "value(t, y, est, h, p, s, out)"}
+    KERNELS = tuple(SIGNATURES)
     #: registry name ("none", "fte", "gp", "oracle", ...)
     name: ClassVar[str] = "custom"
     #: whether the source needs an estimator in the loop
@@ -231,7 +326,8 @@ class Controller(Component):
     """Torque law. Kernel: ``torque(t, y, c, mv, p, s) -> (tau1, tau2)`` in N m."""
 
     kind = "controller"
-    KERNELS = ("torque",)
+    SIGNATURES = {"torque": "torque(t, y, c, mv, p, s) -> (tau1, tau2)"}
+    KERNELS = tuple(SIGNATURES)
     #: the compensation source whose ``out`` reaches the kernel as ``c``
     compensation: Compensation
 
@@ -247,7 +343,8 @@ class Supervisor(Component):
     """
 
     kind = "supervisor"
-    KERNELS = ("filter",)
+    SIGNATURES = {"filter": "filter(t, y, tc1, tc2, est, c, p, s) -> (tau1, tau2, flag)"}
+    KERNELS = tuple(SIGNATURES)
 
 
 class Integrator(Component):
@@ -259,7 +356,8 @@ class Integrator(Component):
     """
 
     kind = "integrator"
-    KERNELS = ("step",)
+    SIGNATURES = {"step": "step(f, t, dt, q1, q2, qd1, qd2, tau1, tau2, a) -> (q1, q2, qd1, qd2)"}
+    KERNELS = tuple(SIGNATURES)
     order: ClassVar[int] = 0
     name: ClassVar[str] = "custom"
 
@@ -282,7 +380,29 @@ class FaultInjector(Component):
     """
 
     kind = "faults"
-    KERNELS = ("measure", "estimate", "compensation", "torque")
+    SIGNATURES = {"measure": "measure(t, k, y, p, s) -> code",
+                  "estimate": "estimate(t, k, est, p, s) -> code",
+                  "compensation": "compensation(t, k, c, p, s) -> code",
+                  "torque": "torque(t, k, tau1, tau2, p, s) -> (tau1, tau2, code, age)"}
+    KERNELS = tuple(SIGNATURES)
+
+
+class Monitor(Component):
+    """Detection of implausible signals at every tick (it changes nothing).
+
+    Kernel: ``check(t, y, est, c, ts1, ts2, tau1, tau2, late, tau_last, p, s) -> alarm``: the
+    measurement ``y`` (4), the estimator's ``est`` and the compensation's ``c`` (4 each), the
+    supervisor's command ``ts``, the torque ``tau`` the plant receives (finite: after the
+    loop's guard), ``late`` its delay in ticks and ``tau_last`` the torque applied at the tick
+    before (2); returns the int bit mask of the alarms
+    (:func:`rehabgp.core.monitor.fault_bit`). :class:`rehabgp.core.monitor.FaultMonitor` is the
+    built-in.
+    """
+
+    kind = "monitor"
+    SIGNATURES = {"check": "check(t, y, est, c, ts1, ts2, tau1, tau2, late, tau_last, p, s) "
+                           "-> alarm"}
+    KERNELS = tuple(SIGNATURES)
 
 
 # --- kernels shared by the built-ins ------------------------------------------------------

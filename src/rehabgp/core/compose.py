@@ -36,10 +36,10 @@ import numba
 import numpy as np
 
 from rehabgp.core import loop as loop_template
-from rehabgp.core.components import Component, is_kernel
+from rehabgp.core.components import Component, _parse_signature, is_kernel, kernel_name
 from rehabgp.core.loop_cache import cache_dir, prune, touch
 
-__all__ = ["cache_dir", "compose_loop"]
+__all__ = ["cache_dir", "compose_loop", "kernel_typing_error"]
 
 _MODULES: dict[str, ModuleType] = {}
 #: identities of the kernels met so far in this process (kept alive with them: numba freezes
@@ -204,6 +204,47 @@ def compose_loop(components: dict[str, Component],
     mod.key = key
     _MODULES[key] = mod
     return mod
+
+
+def _returns_fit(ret, n: int | None) -> bool:
+    """Whether numba's return type ``ret`` is what a signature with ``n`` returned values
+    needs (None: anything; 1: an integer code; n: an n-tuple of numbers, or a 1-d array,
+    which the loop unpacks)."""
+    if n is None:
+        return True
+    if n == 1:
+        return isinstance(ret, numba.types.Integer | numba.types.Boolean)
+    if isinstance(ret, numba.types.Array):
+        return ret.ndim == 1
+    return isinstance(ret, numba.types.BaseTuple) and len(ret) == n and all(
+        isinstance(e, numba.types.Number | numba.types.Boolean) for e in ret)
+
+
+def kernel_typing_error(components: dict[str, Component], arguments: dict,
+                        error: Exception) -> Exception:
+    """The error to raise for ``error``, a numba typing error of the loop composed of
+    ``components``: a TypeError naming the kernel that does not compile with the arguments the
+    loop passes (``arguments``: ``(kind, kernel) -> args``, the template's
+    ``kernel_arguments``) or returns the wrong shape, with the signature its slot expects;
+    ``error`` itself when every kernel types alone."""
+    for (kind, name), args in arguments.items():
+        comp = components.get(kind)
+        if comp is None:
+            continue
+        fn = comp.checked_kernels()[name]
+        shown, spec = comp.user_function(name)
+        what = f"the {kind} kernel {name!r} of {type(comp).__name__}, {kernel_name(shown)},"
+        types = tuple(numba.typeof(a) for a in args)
+        try:
+            fn.compile(types)
+        except numba.core.errors.TypingError as exc:
+            detail = " ".join(line.strip() for line in str(exc).splitlines()[1:3])
+            return TypeError(f"{what} does not compile with the arguments the loop passes "
+                             f"({', '.join(map(str, types))}); it must be {spec}: {detail}")
+        ret = fn.overloads[types].signature.return_type
+        if not _returns_fit(ret, _parse_signature(spec)[1]):
+            return TypeError(f"{what} returns {ret}; it must be {spec}")
+    return error
 
 
 def _load(path: Path, source: str, name: str) -> ModuleType:

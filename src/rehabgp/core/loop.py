@@ -29,11 +29,12 @@ torque because it is the actuator's safe state (safe torque off): it needs no hi
 itself be stale or faulty, and it does not prolong a command whose inputs have failed; a
 non-finite command typically persists as long as its cause (a dropped-out sensor, a NaN
 estimator), and holding a torque open-loop for that long is the more dangerous choice. The
-monitor (:func:`_monitor`) flags implausible signals; its thresholds are those of a
-:class:`~rehabgp.faults.FaultMonitor` in the model.
+monitor, a component (:class:`~rehabgp.core.monitor.FaultMonitor`), then flags implausible
+signals.
 
 Data follows Pinocchio's split: ``m`` is the constant :class:`~rehabgp.core.workspace.LoopModel`
-of the run and ``d`` the mutable :class:`~rehabgp.core.workspace.LoopData` workspace.
+of the run and ``d`` the mutable :class:`~rehabgp.core.workspace.LoopData` workspace; ``p``
+bundles the components' parameters (:class:`~rehabgp.core.workspace.LoopParams`).
 """
 
 from __future__ import annotations
@@ -60,19 +61,7 @@ from rehabgp.core.layout import (
     SAMPLE_SIZE,
     SAMPLE_SOURCE,
 )
-from rehabgp.core.monitor import (
-    A_COMP_HUGE,
-    A_COMP_NONFINITE,
-    A_EST_HUGE,
-    A_EST_NONFINITE,
-    A_TAU_LATE,
-    A_TAU_MISMATCH,
-    A_TAU_NONFINITE,
-    A_Y_FROZEN,
-    A_Y_JUMP,
-    A_Y_NONFINITE,
-    fault_bit,
-)
+from rehabgp.core.monitor import A_TAU_NONFINITE, fault_bit
 from rehabgp.robot import kernels as K
 
 # --- component kernels: bound per combination by rehabgp.core.compose -----------------------
@@ -88,6 +77,7 @@ flt_measure = None  # measure(t, k, y, p, s) -> code
 flt_estimate = None  # estimate(t, k, est, p, s) -> code
 flt_compensation = None  # compensation(t, k, c, p, s) -> code
 flt_torque = None  # torque(t, k, tau1, tau2, p, s) -> (tau1, tau2, code, age)
+mon_check = None  # check(t, y, est, c, ts1, ts2, tau1, tau2, late, tau_last, p, s) -> alarm
 
 KERNEL_SLOTS = {
     ("dynamics", "h"): "dyn_h", ("dynamics", "update"): "dyn_update",
@@ -96,6 +86,7 @@ KERNEL_SLOTS = {
     ("supervisor", "filter"): "sup_filter", ("integrator", "step"): "integ_step",
     ("faults", "measure"): "flt_measure", ("faults", "estimate"): "flt_estimate",
     ("faults", "compensation"): "flt_compensation", ("faults", "torque"): "flt_torque",
+    ("monitor", "check"): "mon_check",
 }
 
 STATUS_OK, STATUS_NONFINITE, STATUS_LIMIT = 0, 1, 2
@@ -116,11 +107,23 @@ def tick_time(m, d):  # pragma: no cover - compiled
 
 @njit(inline="always", error_model="numpy")
 def deriv(t, q1, q2, qd1, qd2, tau1, tau2, a):  # pragma: no cover - compiled
-    """State derivative of the analytic plant with the unknown dynamics (integrator's ``f``)."""
-    mv, dp, ds, hx = a
+    """State derivative of the analytic plant with the unknown dynamics (integrator's ``f``).
+
+    The first call after :func:`run_chunk` armed ``stage`` (a record of
+    :data:`~rehabgp.core.layout.FIRST_STAGE`) keeps its acceleration when it is at the tick's
+    start: the integrator's first stage is the plant's own acceleration there, which
+    ``h_true`` needs, so it is not evaluated a second time (a scheme whose first stage is
+    elsewhere leaves ``kept`` unset and :func:`run_chunk` evaluates it).
+    """
+    mv, dp, ds, hx, stage = a
     hx[0], hx[1], hx[2], hx[3] = q1, q2, qd1, qd2
     h1, h2 = dyn_h(t, hx, dp, ds)
     a1, a2 = K.acceleration(mv, q1, q2, qd1, qd2, tau1, tau2, h1, h2)
+    st = stage[0]
+    if st.armed:
+        st.armed = False
+        if t == st.t and q1 == st.q1 and q2 == st.q2 and qd1 == st.qd1 and qd2 == st.qd2:
+            st.qdd1, st.qdd2, st.kept = a1, a2, True
     return qd1, qd2, a1, a2
 
 
@@ -178,57 +181,11 @@ def _guard(tau1, tau2):  # pragma: no cover - compiled
 
 
 @njit(inline="always", error_model="numpy")
-def _output_alarms(v, bound, nonfinite, huge):  # pragma: no cover - compiled
-    alarm = np.int64(0)
-    for j in range(2):
-        if not math.isfinite(v[j]):
-            alarm |= fault_bit(nonfinite, j)
-        elif abs(v[j]) > bound:
-            alarm |= fault_bit(huge, j)
-    return alarm
-
-
-@njit(inline="always", error_model="numpy")
-def _monitor(m, d, ts1, ts2, tau1, tau2, late):  # pragma: no cover - compiled
-    """Alarms of the tick: implausible measurements and outputs, a late or wrong torque.
-
-    Called with the supervisor's output ``ts`` and the applied torque ``tau`` of the tick,
-    before ``tau`` replaces the last one in ``d.tau``.
-    """
-    y, mon = d.y, d.mon
-    alarm = np.int64(0)
-    for i in range(4):
-        v, last = y[i], mon[i]
-        if not math.isfinite(v):
-            alarm |= fault_bit(A_Y_NONFINITE, i)
-        elif abs(v - last) > m.mon_step[i]:
-            alarm |= fault_bit(A_Y_JUMP, i)
-        # a frozen channel repeats exactly while the torque of its joint moves
-        if v != last:
-            mon[4 + i] = 0.0
-        elif (tau1 if i % 2 == 0 else tau2) != d.tau[i % 2]:
-            mon[4 + i] += 1.0
-        if mon[4 + i] >= m.mon_frozen:
-            alarm |= fault_bit(A_Y_FROZEN, i)
-        mon[i] = v
-    if m.mon_est:
-        alarm |= _output_alarms(d.est_out, m.mon_max, A_EST_NONFINITE, A_EST_HUGE)
-    alarm |= _output_alarms(d.comp_out, m.mon_max, A_COMP_NONFINITE, A_COMP_HUGE)
-    if late > 0:
-        alarm |= fault_bit(A_TAU_LATE, 0)
-    else:
-        if math.isfinite(ts1) and tau1 != ts1:
-            alarm |= fault_bit(A_TAU_MISMATCH, 0)
-        if math.isfinite(ts2) and tau2 != ts2:
-            alarm |= fault_bit(A_TAU_MISMATCH, 1)
-    return alarm
-
-
-@njit(inline="always", error_model="numpy")
-def control_tick(t, m, d, z, h1, h2, est_p, comp_p, ctrl_p, sup_p, flt_p):  # pragma: no cover
+def control_tick(t, m, d, z, h1, h2, p):  # pragma: no cover - compiled
     """One control tick at time ``t`` with the scenario's unknown dynamics ``(h1, h2)`` at ``t``.
 
-    ``z`` is the tick's row of standard normal draws (4). Fills ``d.row``, advances the estimator
+    ``z`` is the tick's row of standard normal draws (4), ``p`` the components' parameters
+    (:class:`~rehabgp.core.workspace.LoopParams`). Fills ``d.row``, advances the estimator
     and returns the torque the plant receives (always finite) and the tick's fault and alarm
     masks, which :func:`finish_tick` records with the row. (Counting them there rather than
     here keeps the tick's counter updates in one place: split, the loop ran 20-30 % slower at a
@@ -240,28 +197,30 @@ def control_tick(t, m, d, z, h1, h2, est_p, comp_p, ctrl_p, sup_p, flt_p):  # pr
     for i in range(4):
         row[L_X + i] = x[i]
         y[i] = _measure(x[i], m.noise_std[i], m.resolution[i], z[i])
-    fault = flt_measure(t, k, y, flt_p, d.flt_s)
+    fault = flt_measure(t, k, y, p.faults, d.flt_s)
     for i in range(4):
         row[L_Y + i] = y[i]
     d.h[0], d.h[1] = h1, h2
     row[L_H], row[L_H + 1] = h1, h2
 
     eo = d.est_out
-    est_output(t, y, m.mv_nom, est_p, d.est_s, eo)
-    fault |= flt_estimate(t, k, eo, flt_p, d.flt_s)
+    est_output(t, y, m.mv_nom, p.estimator, d.est_s, eo)
+    fault |= flt_estimate(t, k, eo, p.faults, d.flt_s)
     row[L_HHAT], row[L_HHAT + 1], row[L_AUX], row[L_AUX + 1] = eo[0], eo[1], eo[2], eo[3]
     # the oracle's h: h_true of the previous tick (this tick's needs the acceleration it causes)
-    comp_value(t, y, eo, d.h_true, comp_p, d.comp_s, d.comp_out)
-    fault |= flt_compensation(t, k, d.comp_out, flt_p, d.flt_s)
-    tc1, tc2 = ctrl_torque(t, y, d.comp_out, m.mv_nom, ctrl_p, d.ctrl_s)
-    ts1, ts2, flag = sup_filter(t, y, tc1, tc2, eo, d.comp_out, sup_p, d.sup_s)
-    ta1, ta2, fault_tau, late = flt_torque(t, k, ts1, ts2, flt_p, d.flt_s)
+    comp_value(t, y, eo, d.h_true, p.compensation, d.comp_s, d.comp_out)
+    fault |= flt_compensation(t, k, d.comp_out, p.faults, d.flt_s)
+    tc1, tc2 = ctrl_torque(t, y, d.comp_out, m.mv_nom, p.controller, d.ctrl_s)
+    ts1, ts2, flag = sup_filter(t, y, tc1, tc2, eo, d.comp_out, p.supervisor, d.sup_s)
+    ta1, ta2, fault_tau, late = flt_torque(t, k, ts1, ts2, p.faults, d.flt_s)
     tau1, tau2, alarm = _guard(ta1, ta2)
-    alarm |= _monitor(m, d, ts1, ts2, tau1, tau2, late)
+    # the monitor sees the torque applied before this tick's replaces it in d.tau
+    alarm |= mon_check(t, y, eo, d.comp_out, ts1, ts2, tau1, tau2, late, d.tau, p.monitor,
+                       d.mon_s)
     d.tau[0], d.tau[1] = tau1, tau2
     row[L_TAU], row[L_TAU + 1], row[L_TAU_CMD], row[L_TAU_CMD + 1] = tau1, tau2, tc1, tc2
     row[L_FLAG] = flag
-    est_update(t, y, d.tau, m.mv_nom, est_p, d.est_s, eo, m.nsub * m.dt)
+    est_update(t, y, d.tau, m.mv_nom, p.estimator, d.est_s, eo, m.nsub * m.dt)
     return tau1, tau2, fault | fault_tau, alarm
 
 
@@ -309,9 +268,9 @@ def py_tick_time(m, d):  # pragma: no cover - compiled
 
 
 @njit(cache=True, error_model="numpy")
-def py_control_tick(t, m, d, z, h1, h2, est_p, comp_p, ctrl_p, sup_p, flt_p):  # pragma: no cover
+def py_control_tick(t, m, d, z, h1, h2, p):  # pragma: no cover - compiled
     """:func:`control_tick` for the Python driver."""
-    return control_tick(t, m, d, z, h1, h2, est_p, comp_p, ctrl_p, sup_p, flt_p)
+    return control_tick(t, m, d, z, h1, h2, p)
 
 
 @njit(cache=True, error_model="numpy")
@@ -333,30 +292,56 @@ def py_check_state(m, d):  # pragma: no cover - compiled
 
 
 @njit(cache=True, error_model="numpy")
-def run_chunk(n_ticks, m, d, noise, dyn_p, est_p, comp_p, ctrl_p, sup_p, flt_p):  # pragma: no cover
+def run_chunk(n_ticks, m, d, noise, p):  # pragma: no cover - compiled
     """Run ``n_ticks`` control ticks of the analytic plant; returns the status.
 
     On failure the offending state, reached at the end of the last tick, is left in ``d.x``.
     """
-    a = (m.mv_true, dyn_p, d.dyn_s, d.hx)
+    a = (m.mv_true, p.dynamics, d.dyn_s, d.hx, d.stage)
+    st = d.stage[0]
     x = d.x
     for k in range(n_ticks):
         step0 = d.count[0].tick * m.nsub
         t = tick_time(m, d)
-        h1, h2 = dyn_h(t, x, dyn_p, d.dyn_s)
+        h1, h2 = dyn_h(t, x, p.dynamics, d.dyn_s)
         z = noise[k] if m.noisy else noise[0]
-        tau1, tau2, fault, alarm = control_tick(t, m, d, z, h1, h2, est_p, comp_p, ctrl_p,
-                                                sup_p, flt_p)
-        advance_dynamics(t, m, d, dyn_p)
+        tau1, tau2, fault, alarm = control_tick(t, m, d, z, h1, h2, p)
+        advance_dynamics(t, m, d, p.dynamics)
         x1, x2, x3, x4 = x[0], x[1], x[2], x[3]
-        # the plant's acceleration at the tick's start: the integrator's first stage
-        _, _, qdd1, qdd2 = deriv(t, x1, x2, x3, x4, tau1, tau2, a)
-        finish_tick(m, d, qdd1, qdd2, fault, alarm)
+        # keep the integrator's first stage: the plant's acceleration at the tick's start
+        st.armed, st.kept, st.t, st.q1, st.q2, st.qd1, st.qd2 = True, False, t, x1, x2, x3, x4
         for i in range(m.nsub):
             ts = m.t0 + (step0 + i) * m.dt
             x1, x2, x3, x4 = integ_step(deriv, ts, m.dt, x1, x2, x3, x4, tau1, tau2, a)
+        if st.kept:
+            qdd1, qdd2 = st.qdd1, st.qdd2
+        else:
+            st.armed = False
+            _, _, qdd1, qdd2 = deriv(t, x[0], x[1], x[2], x[3], tau1, tau2, a)
+        finish_tick(m, d, qdd1, qdd2, fault, alarm)
         x[0], x[1], x[2], x[3] = x1, x2, x3, x4
         status = check_state(m, d)
         if status != STATUS_OK:
             return status
     return STATUS_OK
+
+
+def kernel_arguments(m, d, p) -> dict:
+    """Arguments of the types the loop passes to each kernel, by ``(kind, kernel)`` (to type a
+    kernel alone when the loop does not compile; the integrator's ``step`` is left out)."""
+    t, k, dtc, y, tau = 0.0, 0, m.nsub * m.dt, d.y, d.tau
+    eo, co = d.est_out, d.comp_out
+    return {
+        ("dynamics", "h"): (t, d.x, p.dynamics, d.dyn_s),
+        ("dynamics", "update"): (t, d.x, p.dynamics, d.dyn_s, dtc),
+        ("estimator", "output"): (t, y, m.mv_nom, p.estimator, d.est_s, eo),
+        ("estimator", "update"): (t, y, tau, m.mv_nom, p.estimator, d.est_s, eo, dtc),
+        ("compensation", "value"): (t, y, eo, d.h_true, p.compensation, d.comp_s, co),
+        ("controller", "torque"): (t, y, co, m.mv_nom, p.controller, d.ctrl_s),
+        ("supervisor", "filter"): (t, y, 0.0, 0.0, eo, co, p.supervisor, d.sup_s),
+        ("faults", "measure"): (t, k, y, p.faults, d.flt_s),
+        ("faults", "estimate"): (t, k, eo, p.faults, d.flt_s),
+        ("faults", "compensation"): (t, k, co, p.faults, d.flt_s),
+        ("faults", "torque"): (t, k, 0.0, 0.0, p.faults, d.flt_s),
+        ("monitor", "check"): (t, y, eo, co, 0.0, 0.0, 0.0, 0.0, k, tau, p.monitor, d.mon_s),
+    }

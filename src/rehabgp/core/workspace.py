@@ -3,19 +3,19 @@
 As Pinocchio separates ``model`` from ``data``: :class:`LoopModel` holds what is fixed for a
 run (steps, rates, the nominal and true robot, the sensor, the safety envelope) and
 :class:`LoopData` everything the loop writes (state, measurement, the component states, the
-log and the samples). Both are NamedTuples of scalars and arrays, which numba accepts and
-accesses by field name.
+log and the samples); :class:`LoopParams` bundles the components' parameters. All are
+NamedTuples of scalars and arrays, which numba accepts and accesses by field name.
 """
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 
-from rehabgp.core.layout import COUNTERS, LOG_SIZE, SAMPLE_SIZE
+from rehabgp.core.layout import COUNTERS, FIRST_STAGE, LOG_SIZE, SAMPLE_SIZE
 
-__all__ = ["LoopData", "LoopModel", "new_data"]
+__all__ = ["STATE_FIELDS", "LoopData", "LoopModel", "LoopParams", "new_data"]
 
 
 class LoopModel(NamedTuple):
@@ -34,10 +34,19 @@ class LoopModel(NamedTuple):
     q_min: np.ndarray  #: (2,) joint limits, rad
     q_max: np.ndarray
     qd_max: np.ndarray  #: (2,) speed limits, rad/s
-    mon_step: np.ndarray  #: (4,) fault monitor: bound of |y_k - y_{k-1}| per channel
-    mon_frozen: int  #: fault monitor: ticks of a repeated channel flagged as frozen
-    mon_max: float  #: fault monitor: bound of |h_hat| and |c|
-    mon_est: bool  #: whether the monitor checks the estimator's output (one runs)
+
+
+class LoopParams(NamedTuple):
+    """The components' parameters (each :meth:`~rehabgp.core.components.Component.params`),
+    one bundle for the loop: constant during a run, swapped between chunks by ``replace``."""
+
+    dynamics: Any
+    estimator: Any
+    compensation: Any
+    controller: Any
+    supervisor: Any
+    faults: Any
+    monitor: Any
 
 
 class LoopData(NamedTuple):
@@ -60,20 +69,27 @@ class LoopData(NamedTuple):
     ctrl_s: np.ndarray
     sup_s: np.ndarray
     flt_s: np.ndarray
-    mon: np.ndarray  #: (8,) fault monitor: last y (4), ticks each repeated while tau moved
+    mon_s: np.ndarray
+    stage: np.ndarray  #: (1,) record of FIRST_STAGE: the integrator's first stage of the tick
     log: np.ndarray  #: (n_log, LOG_SIZE)
     samples: np.ndarray  #: (n_samples, SAMPLE_SIZE)
 
 
+#: the LoopData field of each kind's carried state
+STATE_FIELDS = {"dynamics": "dyn_s", "estimator": "est_s", "compensation": "comp_s",
+                "controller": "ctrl_s", "supervisor": "sup_s", "faults": "flt_s",
+                "monitor": "mon_s"}
+
+
 def new_data(x0, states: dict, n_log: int, n_samples: int) -> LoopData:
-    """A fresh workspace with the initial state and the components' initial states."""
+    """A fresh workspace with the initial state and the components' initial states (kind ->
+    state, see :data:`STATE_FIELDS`)."""
     return LoopData(
         x=np.array(x0, dtype=float), y=np.zeros(4), h=np.zeros(2), h_true=np.zeros(2),
         tau=np.zeros(2),
         est_out=np.zeros(4), comp_out=np.zeros(4), hx=np.zeros(4), row=np.zeros(LOG_SIZE),
         acc=np.zeros(SAMPLE_SIZE), count=np.zeros(1, dtype=COUNTERS),
-        dyn_s=states["dynamics"], est_s=states["estimator"], comp_s=states["compensation"],
-        ctrl_s=states["controller"], sup_s=states["supervisor"], flt_s=states["faults"],
-        mon=np.concatenate([np.full(4, np.nan), np.zeros(4)]),
+        **{field: states[kind] for kind, field in STATE_FIELDS.items()},
+        stage=np.zeros(1, dtype=FIRST_STAGE),
         log=np.zeros((n_log, LOG_SIZE)), samples=np.zeros((n_samples, SAMPLE_SIZE)),
     )

@@ -23,7 +23,7 @@ from numba import njit
 
 from rehabgp._errors import UserCodeError, exit_description, exits_raise
 from rehabgp._validation import as_array, check_real, describe
-from rehabgp.core.components import Dynamics, is_kernel, no_update_dynamics
+from rehabgp.core.components import Dynamics, check_arity, is_kernel, no_update_dynamics
 from rehabgp.dynamics import kernels as HK
 from rehabgp.dynamics.patient import patient
 from rehabgp.robot.params import RobotParams
@@ -115,16 +115,17 @@ def _adapter(fn, with_params: bool):
     loop's error model, so that it is optimised together with the loop like a built-in.
     """
     inner = njit(inline="always", error_model="numpy")(fn.py_func)
+    # unpacked, so that a result of another length fails to compile (named by the loop)
     if with_params:
         @njit(inline="always", error_model="numpy")
         def h(t, x, p, s):  # pragma: no cover - compiled
-            r = inner(t, x[0:2], x[2:4], p)
-            return float(r[0]), float(r[1])
+            r0, r1 = inner(t, x[0:2], x[2:4], p)
+            return float(r0), float(r1)
     else:
         @njit(inline="always", error_model="numpy")
         def h(t, x, p, s):  # pragma: no cover - compiled
-            r = inner(t, x[0:2], x[2:4])
-            return float(r[0]), float(r[1])
+            r0, r1 = inner(t, x[0:2], x[2:4])
+            return float(r0), float(r1)
     return h
 
 
@@ -158,8 +159,17 @@ class UserDynamics(Dynamics):
                             f"a plain Python callable runs through the Python loop instead")
         self.fn = fn
         self.p = None if params is None else as_array("params", params, ndim=1)
+        check_arity(fn, self._signature(), "fn")
         self.name = name or getattr(fn, "__name__", "user")
         self._kernel = _adapter(fn, self.p is not None)
+
+    def _signature(self) -> str:
+        return "h(t, q, qd, p) -> (h1, h2)" if self.p is not None else "h(t, q, qd) -> (h1, h2)"
+
+    def user_function(self, name: str):
+        if name == "h":
+            return self.fn, self._signature()
+        return super().user_function(name)
 
     def kernels(self):
         return {"h": self._kernel, "update": no_update_dynamics}

@@ -226,14 +226,6 @@ class ObserverBase(Estimator):
         """:func:`observed_convergence_time` of a run of this estimator, s."""
         return observed_convergence_time(result, tol)
 
-    def planned_bound(self, control_dt: float) -> float:
-        """Convergence bound known before a run (to size the identification's samples), s."""
-        raise NotImplementedError
-
-    def check_discretisation(self, control_dt: float) -> None:
-        """Raise ValueError when the estimator cannot run at ``control_dt``; the default
-        accepts every period."""
-
     def __repr__(self) -> str:
         d = self.to_dict()
         d.pop("type")
@@ -269,17 +261,23 @@ class LinearObserver(ObserverBase):
         sign from tick to tick (the explicit-Euler analogue of ``gain x dt > 1``)."""
         return bool(np.any(self._eigenvalues(control_dt).real < -1e-12))
 
-    def check_discretisation(self, control_dt: float) -> None:
-        """Refuse an unstable discretisation (spectral radius of ``Phi`` >= 1)."""
-        dtc = check_real("control_dt", control_dt, low=0.0, low_inclusive=False)
+    def check_discretisation(self, control_dt: float, *, qd_max: float | None = None,
+                             names: dict | None = None) -> None:
+        """Refuse an unstable discretisation (spectral radius of ``Phi`` >= 1); ``qd_max`` is
+        not used, ``names`` spells the gain and ``control_dt`` as the caller does."""
+        names = names or {}
+        gain, period = names.get(self.gain_name, self.gain_name), names.get("control_dt",
+                                                                            "control_dt")
+        dtc = check_real(period, control_dt, low=0.0, low_inclusive=False)
         rho = self.spectral_radius(dtc)
         if rho >= 1.0:
             raise ValueError(
-                f"{self.gain_name} x control_dt = {self.gain_product(dtc):.3g}: the discretised "
-                f"error dynamics of {type(self).__name__} diverge (spectral radius {rho:.4g} >= "
-                f"1); lower {self.gain_name} or control_dt")
+                f"{gain} x {period} = {self.gain_product(dtc):.3g}: the discretised error "
+                f"dynamics of {type(self).__name__} diverge (spectral radius {rho:.4g} >= 1); "
+                f"lower {gain} or {period}")
 
-    def planned_bound(self, control_dt: float) -> float:
+    def planned_bound(self, control_dt: float, qd0=None) -> float:
+        """:func:`settling_time` of ``Phi`` at ``control_dt`` (``qd0`` is not used), s."""
         return max(settling_time(self.error_transition(control_dt, j), control_dt)
                    for j in (0, 1))
 

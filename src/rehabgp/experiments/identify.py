@@ -127,7 +127,7 @@ def plan_identify(recording, cfg: dict, spec: RecordingSpec, out, *, force: bool
     ident = cfg["identification"]
     period = prepared.period
     try:
-        setup.estimator.check_rate(period)
+        setup.estimator.check_discretisation(period)
     except ValueError as exc:
         raise ConfigError(f"{where}: at the recording's estimator period {period:.4g} s: "
                           f"{exc}") from None

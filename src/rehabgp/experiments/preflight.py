@@ -23,7 +23,7 @@ from rehabgp._errors import UserCodeError, exit_description, exits_raise
 from rehabgp._validation import as_array, check_int, keyed_message
 from rehabgp.control import ConfidentGPCompensation, FeedbackLinearization, OnlineGPCompensation
 from rehabgp.core.components import is_kernel
-from rehabgp.core.preflight import check_budget, check_estimator_step, ticks
+from rehabgp.core.preflight import check_budget, ticks
 from rehabgp.dynamics import make_scenario, resolve_reference
 from rehabgp.estimators import ESTIMATOR_TYPES, FiniteTimeEstimator, IntegrateAndDump, KalmanFilter
 from rehabgp.experiments.config import _PARAM_KEYS, ConfigError
@@ -326,11 +326,8 @@ def check_experiment(cfg: dict, *, allow_outside: bool = False, allow_import: bo
         check_budget(runs, step_names,
                      cfg["limits"]["max_steps"] if max_steps is None else max_steps,
                      cfg["limits"]["max_log_bytes"] if max_log_bytes is None else max_log_bytes)
-        if isinstance(estimator, FiniteTimeEstimator):
-            check_estimator_step(estimator.kd, estimator.nu, control_dt, _names("simulation"),
-                                 float(np.min(limits.qd_max)))
-        else:
-            estimator.check_discretisation(control_dt)
+        estimator.check_discretisation(control_dt, qd_max=float(np.min(limits.qd_max)),
+                                       names=_names("simulation"))
     except ValueError as exc:
         raise ConfigError(f"{where}: {exc}") from None
 
@@ -442,13 +439,7 @@ def _check_sample_count(where: str, cfg: dict, estimator, n_windows: int,
                         control_dt: float) -> None:
     """Enough windows must remain after the estimator's convergence bound for the split."""
     ident = cfg["identification"]
-    if isinstance(estimator, FiniteTimeEstimator):
-        xi0 = estimator.xi0
-        psi0 = np.zeros(2) if xi0 is None else xi0 - np.asarray(cfg["simulation"]["qd0"],
-                                                                  float)
-        bound = estimator.convergence_time_bound(psi0)
-    else:
-        bound = estimator.planned_bound(control_dt)
+    bound = estimator.planned_bound(control_dt, qd0=cfg["simulation"]["qd0"])
     # one window of margin: the bound of the run uses the first *measured* rate
     n = n_windows - math.ceil(bound * ident["sample_rate"]) - 1
     n_test = max(1, round(ident["test_fraction"] * n))

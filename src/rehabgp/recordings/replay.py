@@ -17,7 +17,7 @@ import numpy as np
 
 from rehabgp._version import __version__
 from rehabgp.core import layout as L
-from rehabgp.core.components import Estimator, LoopContext
+from rehabgp.core.components import Estimator, LoopContext, fresh_state
 from rehabgp.core.compose import compose_loop
 from rehabgp.estimators.sampling import IntegrateAndDump, integrate_and_dump
 from rehabgp.recordings import replay_template
@@ -45,7 +45,7 @@ def estimate(estimator: Estimator, params: RobotParams, t, y, tau, period: float
     tau : ndarray, shape (n, 2)
         Torque of each tick, held over the period, N m.
     period : float
-        Estimator period, s (checked by ``estimator.check_rate``).
+        Estimator period, s (checked by ``estimator.check_discretisation``).
     """
     if not isinstance(estimator, Estimator):
         raise TypeError(f"estimator must be an Estimator, got {type(estimator).__name__}")
@@ -56,10 +56,10 @@ def estimate(estimator: Estimator, params: RobotParams, t, y, tau, period: float
     if t.ndim != 1 or y.shape != (n, 4) or tau.shape != (n, 2) or n < 1:
         raise ValueError(f"t, y and tau must have shapes (n,), (n, 4) and (n, 2) with n >= 1, "
                          f"got {t.shape}, {y.shape} and {tau.shape}")
-    estimator.check_rate(period)
+    estimator.check_discretisation(period)
     ctx = LoopContext(params, params, period, period, float(t[0]), y[0].copy())
     p = estimator.params(ctx)
-    s = np.array(estimator.initial_state(ctx), dtype=np.float64)
+    s = fresh_state(estimator.initial_state(ctx))
     mod = compose_loop({"estimator": estimator}, template=replay_template)
     out = np.empty((n, 4))
     mod.run_estimator(t, y, tau, params.packed(), p, s, float(period), out)

@@ -98,8 +98,8 @@ class AnalyticPlant(Plant):
 
     def advance(self, t, x, tau, n_steps, dt, method, h):
         """:meth:`Plant.advance` through the integrator component ``method`` (a name of
-        :data:`~rehabgp.sim.integrators.INTEGRATORS` or an
-        :class:`~rehabgp.sim.components.Integrator`): its ``step`` kernel, the one the compiled
+        :data:`~rehabgp.core.integrators.INTEGRATORS` or an
+        :class:`~rehabgp.core.components.Integrator`): its ``step`` kernel, the one the compiled
         loop inlines, runs here as Python with a Python state derivative."""
         integrator = make_integrator(method)
         step = integrator.checked_kernels()["step"].py_func

@@ -6,6 +6,7 @@ import math
 import time
 import warnings
 
+import numba
 import numpy as np
 
 from rehabgp._progress import Progress
@@ -21,13 +22,14 @@ from rehabgp.core.components import (
     LoopContext,
     NoEstimator,
     Supervisor,
+    fresh_state,
 )
-from rehabgp.core.compose import compose_loop
+from rehabgp.core.compose import compose_loop, kernel_typing_error
 from rehabgp.core.integrators import make_integrator
 from rehabgp.core.monitor import FaultMonitor
 from rehabgp.core.preflight import MAX_LOG_BYTES, MAX_STEPS, check_budget, ticks
 from rehabgp.core.sensor import JointLimits, Sensor
-from rehabgp.core.workspace import LoopModel, new_data
+from rehabgp.core.workspace import STATE_FIELDS, LoopModel, LoopParams, new_data
 from rehabgp.dynamics.scenarios import make_scenario, zero
 from rehabgp.estimators.sampling import IntegrateAndDump
 from rehabgp.faults import NoFaults
@@ -352,18 +354,18 @@ class Simulation:
                                  f"the joint limits {joint_limits.to_dict()}")
 
         if estimator is not None:
-            estimator.check_rate(control_dt)
+            estimator.check_discretisation(control_dt)
         compiled = plant.compiled_integration() and isinstance(h, Dynamics)
         components = {
             "dynamics": h if isinstance(h, Dynamics) else zero(plant.params),
             "estimator": NoEstimator() if estimator is None else estimator,
             "compensation": ctrl.compensation, "controller": ctrl, "supervisor": supervisor,
-            "integrator": integrator, "faults": faults,
+            "integrator": integrator, "faults": faults, "monitor": monitor,
         }
-        ctx = LoopContext(params, plant.params, dt, control_dt, t0, x0)
+        ctx = LoopContext(params, plant.params, dt, control_dt, t0, x0, joint_limits=joint_limits,
+                          sensor=sensor, estimator=estimator is not None)
         p = {kind: comp.params(ctx) for kind, comp in components.items()}
-        states = {kind: np.array(comp.initial_state(ctx), dtype=float)
-                  for kind, comp in components.items()}
+        states = {kind: fresh_state(comp.initial_state(ctx)) for kind, comp in components.items()}
         mod = compose_loop(components)
 
         sample_every = sampler.window_ticks(control_dt) if sampler is not None else 0
@@ -373,10 +375,7 @@ class Simulation:
             noisy=sensor.noisy, mv_nom=params.packed(), mv_true=plant.params.packed(),
             noise_std=sensor.std(), resolution=sensor.resolution(),
             q_min=np.array(joint_limits.q_min), q_max=np.array(joint_limits.q_max),
-            qd_max=np.array(joint_limits.qd_max),
-            mon_step=monitor.step_bounds(control_dt, joint_limits, sensor),
-            mon_frozen=monitor.frozen_ticks, mon_max=monitor.max_output,
-            mon_est=estimator is not None)
+            qd_max=np.array(joint_limits.qd_max))
         d = new_data(x0, states, -(-n_ticks // log_every), n_samples)
         rng = np.random.default_rng(seed)
         h_fn = None
@@ -455,9 +454,8 @@ class Simulation:
         if kind == "compensation":
             self._components["controller"].compensation = component
         if not keep_state:
-            field = _STATE_FIELD[kind]
             self._d = self._d._replace(
-                **{field: np.array(component.initial_state(self._ctx), dtype=float)})
+                **{STATE_FIELDS[kind]: fresh_state(component.initial_state(self._ctx))})
 
     # --- running -------------------------------------------------------------------------
     def advance(self, duration: float | None = None, progress=None) -> int:
@@ -493,13 +491,19 @@ class Simulation:
         return self.ticks_done - start
 
     def _run_ticks(self, n: int) -> None:
-        mod, m, d, p = self._mod, self._m, self._d, self._p
-        args = (p["estimator"], p["compensation"], p["controller"], p["supervisor"],
-                p["faults"])
+        params = LoopParams(**{kind: self._p[kind] for kind in LoopParams._fields})
+        try:
+            self._run_ticks_with(n, params)
+        except numba.core.errors.TypingError as exc:  # a kernel that does not fit its slot
+            raise kernel_typing_error(self._components, self._mod.kernel_arguments(
+                self._m, self._d, params), exc) from None
+
+    def _run_ticks_with(self, n: int, p: LoopParams) -> None:
+        mod, m, d = self._mod, self._m, self._d
         noisy = self._sensor.noisy
         noise = self._rng.standard_normal((n, 4)) if noisy else np.zeros((1, 4))
         if self.compiled:
-            self._status = mod.run_chunk(n, m, d, noise, p["dynamics"], *args)
+            self._status = mod.run_chunk(n, m, d, noise, p)
             return
         h_fn, nsub, dt = self._h_fn, m.nsub, m.dt
         for k in range(n):
@@ -507,8 +511,8 @@ class Simulation:
             x = d.x.copy()
             h1, h2 = h_fn(t, x[:2], x[2:])
             *tau, fault, alarm = mod.py_control_tick(t, m, d, noise[k] if noisy else noise[0],
-                                                     h1, h2, *args)
-            mod.py_advance_dynamics(t, m, d, p["dynamics"])
+                                                     h1, h2, p)
+            mod.py_advance_dynamics(t, m, d, p.dynamics)
             d.x[:] = self._plant.advance(t, x, np.array(tau), nsub, dt, self._integrator.name,
                                          h_fn)
             qdd = self._plant.last_qdd
@@ -571,6 +575,3 @@ class Simulation:
             self._estimator.diagnose(result, stacklevel=4)
         return result
 
-
-_STATE_FIELD = {"dynamics": "dyn_s", "estimator": "est_s", "compensation": "comp_s",
-                "controller": "ctrl_s", "supervisor": "sup_s", "faults": "flt_s"}
