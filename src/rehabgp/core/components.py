@@ -242,7 +242,8 @@ class Dynamics(Component):
     """
 
     kind = "dynamics"
-    SIGNATURES = {"h": "h(t, x, p, s) -> (h1, h2)", "update": "update(t, x, p, s, dtc)"}
+    SIGNATURES: ClassVar[dict[str, str]] = {"h": "h(t, x, p, s) -> (h1, h2)",
+                                            "update": "update(t, x, p, s, dtc)"}
     KERNELS = tuple(SIGNATURES)
 
 
@@ -255,8 +256,8 @@ class Estimator(Component):
     """
 
     kind = "estimator"
-    SIGNATURES = {"output": "output(t, y, mv, p, s, out)",
-                  "update": "update(t, y, tau, mv, p, s, out, dtc)"}
+    SIGNATURES: ClassVar[dict[str, str]] = {
+        "output": "output(t, y, mv, p, s, out)", "update": "update(t, y, tau, mv, p, s, out, dtc)"}
     KERNELS = tuple(SIGNATURES)
     #: estimator classes by name, for rebuilding one from result metadata
     registry: ClassVar[dict[str, type]] = {}
@@ -311,7 +312,7 @@ class Compensation(Component):
     """
 
     kind = "compensation"
-    SIGNATURES = {"value": "value(t, y, est, h, p, s, out)"}
+    SIGNATURES: ClassVar[dict[str, str]] = {"value": "value(t, y, est, h, p, s, out)"}
     KERNELS = tuple(SIGNATURES)
     #: registry name ("none", "fte", "gp", "oracle", ...)
     name: ClassVar[str] = "custom"
@@ -326,7 +327,7 @@ class Controller(Component):
     """Torque law. Kernel: ``torque(t, y, c, mv, p, s) -> (tau1, tau2)`` in N m."""
 
     kind = "controller"
-    SIGNATURES = {"torque": "torque(t, y, c, mv, p, s) -> (tau1, tau2)"}
+    SIGNATURES: ClassVar[dict[str, str]] = {"torque": "torque(t, y, c, mv, p, s) -> (tau1, tau2)"}
     KERNELS = tuple(SIGNATURES)
     #: the compensation source whose ``out`` reaches the kernel as ``c``
     compensation: Compensation
@@ -343,7 +344,8 @@ class Supervisor(Component):
     """
 
     kind = "supervisor"
-    SIGNATURES = {"filter": "filter(t, y, tc1, tc2, est, c, p, s) -> (tau1, tau2, flag)"}
+    SIGNATURES: ClassVar[dict[str, str]] = {
+        "filter": "filter(t, y, tc1, tc2, est, c, p, s) -> (tau1, tau2, flag)"}
     KERNELS = tuple(SIGNATURES)
 
 
@@ -356,7 +358,8 @@ class Integrator(Component):
     """
 
     kind = "integrator"
-    SIGNATURES = {"step": "step(f, t, dt, q1, q2, qd1, qd2, tau1, tau2, a) -> (q1, q2, qd1, qd2)"}
+    SIGNATURES: ClassVar[dict[str, str]] = {
+        "step": "step(f, t, dt, q1, q2, qd1, qd2, tau1, tau2, a) -> (q1, q2, qd1, qd2)"}
     KERNELS = tuple(SIGNATURES)
     order: ClassVar[int] = 0
     name: ClassVar[str] = "custom"
@@ -380,10 +383,11 @@ class FaultInjector(Component):
     """
 
     kind = "faults"
-    SIGNATURES = {"measure": "measure(t, k, y, p, s) -> code",
-                  "estimate": "estimate(t, k, est, p, s) -> code",
-                  "compensation": "compensation(t, k, c, p, s) -> code",
-                  "torque": "torque(t, k, tau1, tau2, p, s) -> (tau1, tau2, code, age)"}
+    SIGNATURES: ClassVar[dict[str, str]] = {
+        "measure": "measure(t, k, y, p, s) -> code",
+        "estimate": "estimate(t, k, est, p, s) -> code",
+        "compensation": "compensation(t, k, c, p, s) -> code",
+        "torque": "torque(t, k, tau1, tau2, p, s) -> (tau1, tau2, code, age)"}
     KERNELS = tuple(SIGNATURES)
 
 
@@ -400,8 +404,8 @@ class Monitor(Component):
     """
 
     kind = "monitor"
-    SIGNATURES = {"check": "check(t, y, est, c, ts1, ts2, tau1, tau2, late, tau_last, p, s) "
-                           "-> alarm"}
+    SIGNATURES: ClassVar[dict[str, str]] = {
+        "check": "check(t, y, est, c, ts1, ts2, tau1, tau2, late, tau_last, p, s) -> alarm"}
     KERNELS = tuple(SIGNATURES)
 
 

@@ -9,7 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["COUNTERS", "FIRST_STAGE", "LOG_COLUMNS", "SAMPLE_COLUMNS", "SAMPLE_FIRST", "SAMPLE_SOURCE"]
+__all__ = ["COUNTERS", "FIRST_STAGE", "LOG_COLUMNS", "SAMPLE_COLUMNS", "SAMPLE_FIRST",
+           "SAMPLE_SOURCE"]
 
 #: one row per logged control tick, at the tick's time before the plant advances; ``h`` is the
 #: scenario's unknown dynamics at the tick, ``h_true`` everything the controller's nominal model

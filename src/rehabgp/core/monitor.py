@@ -3,8 +3,9 @@ the monitor component with its thresholds.
 
 The monitor, a component of kind ``"monitor"`` (:class:`FaultMonitor`, kernel
 :func:`monitor_check`), runs in every loop (:mod:`rehabgp.core.loop`, whose guard replaces a
-non-finite torque by zero) and flags, per tick, what it detects with its thresholds. Injected faults (:mod:`rehabgp.faults`) and detections are logged as
-bit masks of the same layout (:func:`fault_bit`).
+non-finite torque by zero) and flags, per tick, what it detects with its thresholds. Injected
+faults (:mod:`rehabgp.faults`) and detections are logged as bit masks of the same layout
+(:func:`fault_bit`).
 """
 
 from __future__ import annotations

@@ -27,7 +27,8 @@ from rehabgp.estimators._common import (
 )
 from rehabgp.estimators.diagnostics import _local_mean, require_estimator
 
-__all__ = ["STSMOParams", "STSMOState", "SuperTwistingGainWarning", "SuperTwistingObserver", "super_twisting_step"]
+__all__ = ["STSMOParams", "STSMOState", "SuperTwistingGainWarning", "SuperTwistingObserver",
+           "super_twisting_step"]
 
 
 class SuperTwistingGainWarning(EstimatorConditionWarning):
