@@ -283,7 +283,7 @@ def test_faults_and_monitor_arguments_are_checked():
         FaultMonitor(frozen_ticks=0)
     with pytest.raises(TypeError, match=r"faults must be a FaultInjector"):
         rg.simulate(0.01, 1e-3, faults=[Fault("hold", 0.0)])
-    with pytest.raises(TypeError, match=r"monitor must be a FaultMonitor"):
+    with pytest.raises(TypeError, match=r"monitor must be a Monitor \(for example FaultMonitor\)"):
         rg.simulate(0.01, 1e-3, monitor={"frozen_ticks": 3})
     assert len(FAULT_KINDS) * 4 <= 53 and len(ALARMS) * 4 <= 53  # exact in a float64 column
 

@@ -269,16 +269,51 @@ def test_the_key_is_the_same_in_every_process():
         from rehabgp.core.loop import KERNEL_SLOTS
         from rehabgp.faults import NoFaults
         from rehabgp.core.integrators import make_integrator
+        from rehabgp.core.monitor import FaultMonitor
         from rehabgp.safety.limits import TorqueLimit
         p = rg.RobotParams.default()
         comps = {"dynamics": rg.dynamics.SCENARIOS["friction"](p),
                  "estimator": rg.FiniteTimeEstimator(),
                  "compensation": rg.FeedbackLinearization().compensation,
                  "controller": rg.FeedbackLinearization(), "supervisor": TorqueLimit(None),
-                 "integrator": make_integrator("rk4"), "faults": NoFaults()}
+                 "integrator": make_integrator("rk4"), "faults": NoFaults(),
+                 "monitor": FaultMonitor()}
         print(compose._key(compose._bindings(comps, KERNEL_SLOTS), compose.loop_template))
         """)
     keys = {subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                            check=True, env={**os.environ, "PYTHONHASHSEED": seed}).stdout
             for seed in ("1", "2")}
     assert len(keys) == 1 and len(keys.pop().strip()) == 20
+
+
+def test_the_key_follows_a_helper_reached_through_a_submodule_attribute(tmp_path, monkeypatch):
+    """``P.sub.f``: the kernel reads the package ``P``, which holds the module ``sub``, whose
+    attribute ``f`` it calls; editing ``f`` (and only what is reached) changes the key."""
+    def load(body):
+        pkg = tmp_path / "fr_pkg"
+        pkg.mkdir(exist_ok=True)
+        (pkg / "__init__.py").write_text("from fr_pkg import sub\n")
+        (pkg / "sub.py").write_text(textwrap.dedent(f"""
+            from numba import njit
+
+            @njit
+            def f(x):
+                return {body}
+        """))
+        (tmp_path / "fr_pkernel.py").write_text(textwrap.dedent("""
+            from numba import njit
+            import fr_pkg as P
+
+            @njit
+            def h(t, x, p, s):
+                return P.sub.f(x[0]), 0.0
+        """))
+        monkeypatch.syspath_prepend(str(tmp_path))
+        for name in ("fr_pkg", "fr_pkg.sub", "fr_pkernel"):
+            sys.modules.pop(name, None)
+        importlib.invalidate_caches()
+        return _kernel_identity(importlib.import_module("fr_pkernel").h)
+
+    base = load("2.0 * x")
+    assert load("2.0 * x") == base
+    assert load("3.0 * x") != base

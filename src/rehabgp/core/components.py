@@ -1,6 +1,7 @@
 """Interfaces of the closed-loop components: what each kind supplies to the compiled loop.
 
-:func:`rehabgp.simulate` composes seven kinds of component around the plant:
+:func:`rehabgp.simulate` composes eight kinds of component around the plant (each kind's
+:attr:`~Component.SIGNATURES` holds its kernels' signatures, checked when it is bound):
 
 ==============  ===========================  ================================================
 kind            built-ins                    kernels (numba ``njit`` functions)
@@ -19,14 +20,17 @@ faults          ``NoFaults``, ``Faults``     ``measure(t, k, y, p, s) -> code``,
                                              ``compensation(t, k, c, p, s) -> code``,
                                              ``torque(t, k, tau1, tau2, p, s)
                                              -> (tau1, tau2, code, age)``
+monitor         ``FaultMonitor``             ``check(t, y, est, c, ts1, ts2, tau1, tau2,
+                                             late, tau_last, p, s) -> alarm``
 ==============  ===========================  ================================================
 
 Arguments: ``t`` time in s; ``x`` the true state ``[q1, q2, qd1, qd2]`` and ``y`` the measured
 one (float64 arrays of 4, read-only); ``mv`` the packed nominal model
 (:meth:`RobotParams.packed`); ``p`` the component's parameters (returned by :meth:`params`,
-any numba-compatible value: a float64 array, a tuple or a NamedTuple of arrays, constant
-during the run); ``s`` its carried state (float64 array of :meth:`state_size` entries, at least
-one, mutable; also usable as scratch space); ``out`` a float64 array of 4 the kernel fills:
+any numba-compatible value, constant during the run: the built-ins return a NamedTuple, so that
+kernels read parameters by name); ``s`` its carried state (a float64 array, at least one entry,
+also usable as scratch space, or a NamedTuple of float64 arrays; mutable, changed in place);
+``out`` a float64 array of 4 the kernel fills:
 the estimator's ``[h_hat1, h_hat2, aux1, aux2]`` (``aux`` is a diagnostic such as the FTE's
 psi, NaN when there is none) and the compensation's ``[c1, c2, std1, std2]`` (std NaN when the
 source has none); ``est`` the estimator's ``out``; ``h`` the true unknown dynamics ``h_true``
@@ -38,7 +42,9 @@ tau2, a)`` (the state derivative, a 4-tuple) with the opaque argument ``a`` it w
 A fault injector's kernels get the tick index ``k`` (int) and change the signal they are given
 in place (``y``, ``est``, ``c``) or return the torque the plant receives; ``code`` is the int
 bit mask of the faults they injected (:func:`rehabgp.faults.fault_bit`) and ``age`` the
-number of ticks by which the applied torque is late (0 when on time).
+number of ticks by which the applied torque is late (0 when on time). The monitor's ``check``
+gets the supervisor's command ``ts``, the applied (finite) torque ``tau``, its delay ``late``
+and the torque ``tau_last`` applied at the tick before, and returns the alarms' bit mask.
 
 The loop (:mod:`rehabgp.core.loop`) is specialised for each combination of kernels and cached on
 disk (:mod:`rehabgp.core.compose`), so a user's component runs exactly as fast as a built-in:

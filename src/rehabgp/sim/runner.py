@@ -20,6 +20,7 @@ from rehabgp.core.components import (
     Estimator,
     FaultInjector,
     LoopContext,
+    Monitor,
     NoEstimator,
     Supervisor,
     fresh_state,
@@ -175,9 +176,9 @@ def simulate(
         and the applied torque (:class:`~rehabgp.faults.Faults`); none by default. The
         specs are recorded in ``metadata["faults"]``, the injected and detected faults per tick
         in the ``fault`` and ``alarm`` log columns (see :meth:`SimulationResult.events`).
-    monitor : FaultMonitor, optional
-        Thresholds of the loop's fault monitor (:class:`~rehabgp.faults.FaultMonitor`,
-        its defaults when omitted). Whatever the faults, the plant never receives a non-finite
+    monitor : Monitor, optional
+        The loop's fault monitor, a component (:class:`~rehabgp.core.monitor.FaultMonitor`
+        with its defaults when omitted). Whatever the faults, the plant never receives a non-finite
         torque: the loop applies zero torque on that joint instead and raises an alarm.
     q0, qd0 : array_like, shape (2,)
         Initial joint angles (rad) and rates (rad/s).
@@ -343,8 +344,9 @@ class Simulation:
             raise TypeError(f"faults must be a FaultInjector (for example Faults), got "
                             f"{describe(faults)}")
         monitor = FaultMonitor() if monitor is None else monitor
-        if not isinstance(monitor, FaultMonitor):
-            raise TypeError(f"monitor must be a FaultMonitor, got {describe(monitor)}")
+        if not isinstance(monitor, Monitor):
+            raise TypeError(f"monitor must be a Monitor (for example FaultMonitor), got "
+                            f"{describe(monitor)}")
 
         x0 = np.concatenate([q0, qd0])
         for i in range(2):
