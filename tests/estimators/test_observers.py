@@ -14,7 +14,6 @@ import scipy.signal
 from numba import njit
 
 import rehabgp as rg
-from rehabgp.core.components import estimator_from_dict
 from rehabgp.dynamics import UserDynamics
 from rehabgp.estimators import (
     ESTIMATOR_TYPES,
@@ -28,6 +27,7 @@ from rehabgp.estimators import (
 )
 from rehabgp.estimators._common import settling_time
 from rehabgp.robot import KneeRobot
+from rehabgp.sim.result import estimator_from_dict
 
 DTC = 1e-3
 H_CONST = np.array([0.5, -1.0])

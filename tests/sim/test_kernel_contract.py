@@ -81,7 +81,7 @@ def _h_three_values(t, q, qd):
 def test_user_dynamics_check_the_users_function():
     with pytest.raises(TypeError, match=r"_h_two_args.*h\(t, q, qd\)"):
         UserDynamics(_h_two_args)
-    with pytest.raises(TypeError, match=r"_h_three_values.*UniTuple\(float64 x 3\)"):
+    with pytest.raises(TypeError, match=r"_h_three_values.*h\(t, q, qd\) -> \(h1, h2\)"):
         rg.simulate(0.01, 1e-3, dynamics=_h_three_values)
 
 
@@ -122,7 +122,7 @@ def test_check_rate_is_the_deprecated_spelling_of_check_discretisation():
 def test_an_estimator_overriding_the_old_name_is_still_checked_before_a_run():
     calls = []
     with pytest.warns(DeprecationWarning, match="check_rate"):
-        class OldStyle(rg.DisturbanceObserver):
+        class OldStyle(rg.estimators.DisturbanceObserver):
             def check_rate(self, control_dt):
                 calls.append(control_dt)
                 raise ValueError("refused by the old check")
@@ -137,7 +137,7 @@ def test_planned_bound_is_one_call_for_every_estimator():
     fte = rg.FiniteTimeEstimator(xi0=(0.5, -0.2))
     assert fte.planned_bound(1e-3, qd0=(0.1, 0.1)) == fte.convergence_time_bound([0.4, -0.3])
     assert rg.FiniteTimeEstimator().planned_bound(1e-3) == 0.0
-    ndob = rg.DisturbanceObserver(gain=50.0)
+    ndob = rg.estimators.DisturbanceObserver(gain=50.0)
     r = rg.simulate(0.05, 1e-3, estimator=ndob)
     assert ndob.planned_bound(1e-3) == ndob.convergence_bound(r) > 0.0
 
