@@ -178,8 +178,8 @@ def simulate(
         in the ``fault`` and ``alarm`` log columns (see :meth:`SimulationResult.events`).
     monitor : Monitor, optional
         The loop's fault monitor, a component (:class:`~rehabgp.core.monitor.FaultMonitor`
-        with its defaults when omitted). Whatever the faults, the plant never receives a non-finite
-        torque: the loop applies zero torque on that joint instead and raises an alarm.
+        with its defaults when omitted). Whatever the faults, the plant never receives a
+        non-finite torque: the loop applies zero torque on that joint instead and raises an alarm.
     q0, qd0 : array_like, shape (2,)
         Initial joint angles (rad) and rates (rad/s).
     t0 : float
