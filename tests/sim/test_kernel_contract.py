@@ -203,10 +203,10 @@ class _LateEuler(rg.core.components.Integrator):
 
 
 def test_h_true_is_the_acceleration_at_the_ticks_start_whatever_the_first_stage():
-    """RK4's first stage is the plant's acceleration at the tick's start and is reused for
-    h_true; a scheme whose first stage is elsewhere gets it evaluated there instead. Without
-    a model mismatch h_true is then the scenario's h up to rounding (1e-9 rad/s^2: the
-    acceleration and M^-1 tau are O(10) here, subtracted in float64)."""
+    """h_true comes from the plant's acceleration at the tick's start, whatever the scheme
+    evaluates first (here: the step's middle). Without a model mismatch it is the scenario's h
+    up to rounding (1e-9 rad/s^2: the acceleration and M^-1 tau are O(10) here, subtracted in
+    float64)."""
     kw = dict(dynamics="eq35", controller=FL(), control_dt=1e-3, qd0=(0.2, -0.1))
     for method in ("rk4", _LateEuler()):
         r = rg.simulate(0.05, 1e-4, method=method, **kw)

@@ -9,8 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["COUNTERS", "FIRST_STAGE", "LOG_COLUMNS", "SAMPLE_COLUMNS", "SAMPLE_FIRST",
-           "SAMPLE_SOURCE"]
+__all__ = ["COUNTERS", "LOG_COLUMNS", "SAMPLE_COLUMNS", "SAMPLE_FIRST", "SAMPLE_SOURCE"]
 
 #: one row per logged control tick, at the tick's time before the plant advances; ``h`` is the
 #: scenario's unknown dynamics at the tick, ``h_true`` everything the controller's nominal model
@@ -70,12 +69,4 @@ COUNTERS = np.dtype([
     ("sat", np.int64),  # ticks at which the supervisor intervened (flag != 0)
     ("fault", np.int64),  # OR of the fault masks since the last logged row
     ("alarm", np.int64),  # OR of the alarm masks since the last logged row
-], align=True)
-
-#: the integrator's first stage of a tick, kept for h_true (rehabgp.core.loop.deriv): armed at
-#: the tick's start (t, q1, q2, qd1, qd2), kept with the acceleration (qdd1, qdd2) it computed
-FIRST_STAGE = np.dtype([
-    ("armed", np.bool_), ("kept", np.bool_), ("t", np.float64), ("q1", np.float64),
-    ("q2", np.float64), ("qd1", np.float64), ("qd2", np.float64), ("qdd1", np.float64),
-    ("qdd2", np.float64),
 ], align=True)

@@ -107,23 +107,11 @@ def tick_time(m, d):  # pragma: no cover - compiled
 
 @njit(inline="always", error_model="numpy")
 def deriv(t, q1, q2, qd1, qd2, tau1, tau2, a):  # pragma: no cover - compiled
-    """State derivative of the analytic plant with the unknown dynamics (integrator's ``f``).
-
-    The first call after :func:`run_chunk` armed ``stage`` (a record of
-    :data:`~rehabgp.core.layout.FIRST_STAGE`) keeps its acceleration when it is at the tick's
-    start: the integrator's first stage is the plant's own acceleration there, which
-    ``h_true`` needs, so it is not evaluated a second time (a scheme whose first stage is
-    elsewhere leaves ``kept`` unset and :func:`run_chunk` evaluates it).
-    """
-    mv, dp, ds, hx, stage = a
+    """State derivative of the analytic plant with the unknown dynamics (integrator's ``f``)."""
+    mv, dp, ds, hx = a
     hx[0], hx[1], hx[2], hx[3] = q1, q2, qd1, qd2
     h1, h2 = dyn_h(t, hx, dp, ds)
     a1, a2 = K.acceleration(mv, q1, q2, qd1, qd2, tau1, tau2, h1, h2)
-    st = stage[0]
-    if st.armed:
-        st.armed = False
-        if t == st.t and q1 == st.q1 and q2 == st.q2 and qd1 == st.qd1 and qd2 == st.qd2:
-            st.qdd1, st.qdd2, st.kept = a1, a2, True
     return qd1, qd2, a1, a2
 
 
@@ -181,15 +169,17 @@ def _guard(tau1, tau2):  # pragma: no cover - compiled
 
 
 @njit(inline="always", error_model="numpy")
-def control_tick(t, m, d, z, h1, h2, p):  # pragma: no cover - compiled
+def control_tick(t, m, d, z, h1, h2, est_p, comp_p, ctrl_p, sup_p, flt_p,
+                 mon_p):  # pragma: no cover - compiled
     """One control tick at time ``t`` with the scenario's unknown dynamics ``(h1, h2)`` at ``t``.
 
-    ``z`` is the tick's row of standard normal draws (4), ``p`` the components' parameters
-    (:class:`~rehabgp.core.workspace.LoopParams`). Fills ``d.row``, advances the estimator
-    and returns the torque the plant receives (always finite) and the tick's fault and alarm
-    masks, which :func:`finish_tick` records with the row. (Counting them there rather than
-    here keeps the tick's counter updates in one place: split, the loop ran 20-30 % slower at a
-    10 kHz control rate.)
+    ``z`` is the tick's row of standard normal draws (4), ``*_p`` the components' parameters
+    (the fields of :class:`~rehabgp.core.workspace.LoopParams`, which :func:`run_chunk` takes
+    out of the bundle once per chunk rather than at every tick). Fills ``d.row``, advances
+    the estimator and returns the torque the plant receives (always finite) and the tick's
+    fault and alarm masks, which :func:`finish_tick` records with the row. (Counting them there
+    rather than here keeps the tick's counter updates in one place: split, the loop ran 20-30 %
+    slower at a 10 kHz control rate.)
     """
     row, x, y = d.row, d.x, d.y
     k = d.count[0].tick
@@ -197,30 +187,30 @@ def control_tick(t, m, d, z, h1, h2, p):  # pragma: no cover - compiled
     for i in range(4):
         row[L_X + i] = x[i]
         y[i] = _measure(x[i], m.noise_std[i], m.resolution[i], z[i])
-    fault = flt_measure(t, k, y, p.faults, d.flt_s)
+    fault = flt_measure(t, k, y, flt_p, d.flt_s)
     for i in range(4):
         row[L_Y + i] = y[i]
     d.h[0], d.h[1] = h1, h2
     row[L_H], row[L_H + 1] = h1, h2
 
     eo = d.est_out
-    est_output(t, y, m.mv_nom, p.estimator, d.est_s, eo)
-    fault |= flt_estimate(t, k, eo, p.faults, d.flt_s)
+    est_output(t, y, m.mv_nom, est_p, d.est_s, eo)
+    fault |= flt_estimate(t, k, eo, flt_p, d.flt_s)
     row[L_HHAT], row[L_HHAT + 1], row[L_AUX], row[L_AUX + 1] = eo[0], eo[1], eo[2], eo[3]
     # the oracle's h: h_true of the previous tick (this tick's needs the acceleration it causes)
-    comp_value(t, y, eo, d.h_true, p.compensation, d.comp_s, d.comp_out)
-    fault |= flt_compensation(t, k, d.comp_out, p.faults, d.flt_s)
-    tc1, tc2 = ctrl_torque(t, y, d.comp_out, m.mv_nom, p.controller, d.ctrl_s)
-    ts1, ts2, flag = sup_filter(t, y, tc1, tc2, eo, d.comp_out, p.supervisor, d.sup_s)
-    ta1, ta2, fault_tau, late = flt_torque(t, k, ts1, ts2, p.faults, d.flt_s)
+    comp_value(t, y, eo, d.h_true, comp_p, d.comp_s, d.comp_out)
+    fault |= flt_compensation(t, k, d.comp_out, flt_p, d.flt_s)
+    tc1, tc2 = ctrl_torque(t, y, d.comp_out, m.mv_nom, ctrl_p, d.ctrl_s)
+    ts1, ts2, flag = sup_filter(t, y, tc1, tc2, eo, d.comp_out, sup_p, d.sup_s)
+    ta1, ta2, fault_tau, late = flt_torque(t, k, ts1, ts2, flt_p, d.flt_s)
     tau1, tau2, alarm = _guard(ta1, ta2)
     # the monitor sees the torque applied before this tick's replaces it in d.tau
-    alarm |= mon_check(t, y, eo, d.comp_out, ts1, ts2, tau1, tau2, late, d.tau, p.monitor,
+    alarm |= mon_check(t, y, eo, d.comp_out, ts1, ts2, tau1, tau2, late, d.tau, mon_p,
                        d.mon_s)
     d.tau[0], d.tau[1] = tau1, tau2
     row[L_TAU], row[L_TAU + 1], row[L_TAU_CMD], row[L_TAU_CMD + 1] = tau1, tau2, tc1, tc2
     row[L_FLAG] = flag
-    est_update(t, y, d.tau, m.mv_nom, p.estimator, d.est_s, eo, m.nsub * m.dt)
+    est_update(t, y, d.tau, m.mv_nom, est_p, d.est_s, eo, m.nsub * m.dt)
     return tau1, tau2, fault | fault_tau, alarm
 
 
@@ -269,8 +259,9 @@ def py_tick_time(m, d):  # pragma: no cover - compiled
 
 @njit(cache=True, error_model="numpy")
 def py_control_tick(t, m, d, z, h1, h2, p):  # pragma: no cover - compiled
-    """:func:`control_tick` for the Python driver."""
-    return control_tick(t, m, d, z, h1, h2, p)
+    """:func:`control_tick` for the Python driver, with the parameters' bundle ``p``."""
+    return control_tick(t, m, d, z, h1, h2, p.estimator, p.compensation, p.controller,
+                        p.supervisor, p.faults, p.monitor)
 
 
 @njit(cache=True, error_model="numpy")
@@ -297,28 +288,25 @@ def run_chunk(n_ticks, m, d, noise, p):  # pragma: no cover - compiled
 
     On failure the offending state, reached at the end of the last tick, is left in ``d.x``.
     """
-    a = (m.mv_true, p.dynamics, d.dyn_s, d.hx, d.stage)
-    st = d.stage[0]
+    dyn_p, est_p, comp_p, ctrl_p = p.dynamics, p.estimator, p.compensation, p.controller
+    sup_p, flt_p, mon_p = p.supervisor, p.faults, p.monitor
+    a = (m.mv_true, dyn_p, d.dyn_s, d.hx)
     x = d.x
     for k in range(n_ticks):
         step0 = d.count[0].tick * m.nsub
         t = tick_time(m, d)
-        h1, h2 = dyn_h(t, x, p.dynamics, d.dyn_s)
+        h1, h2 = dyn_h(t, x, dyn_p, d.dyn_s)
         z = noise[k] if m.noisy else noise[0]
-        tau1, tau2, fault, alarm = control_tick(t, m, d, z, h1, h2, p)
-        advance_dynamics(t, m, d, p.dynamics)
+        tau1, tau2, fault, alarm = control_tick(t, m, d, z, h1, h2, est_p, comp_p, ctrl_p,
+                                                sup_p, flt_p, mon_p)
+        advance_dynamics(t, m, d, dyn_p)
         x1, x2, x3, x4 = x[0], x[1], x[2], x[3]
-        # keep the integrator's first stage: the plant's acceleration at the tick's start
-        st.armed, st.kept, st.t, st.q1, st.q2, st.qd1, st.qd2 = True, False, t, x1, x2, x3, x4
+        # the plant's acceleration at the tick's start: the integrator's first stage
+        _, _, qdd1, qdd2 = deriv(t, x1, x2, x3, x4, tau1, tau2, a)
+        finish_tick(m, d, qdd1, qdd2, fault, alarm)
         for i in range(m.nsub):
             ts = m.t0 + (step0 + i) * m.dt
             x1, x2, x3, x4 = integ_step(deriv, ts, m.dt, x1, x2, x3, x4, tau1, tau2, a)
-        if st.kept:
-            qdd1, qdd2 = st.qdd1, st.qdd2
-        else:
-            st.armed = False
-            _, _, qdd1, qdd2 = deriv(t, x[0], x[1], x[2], x[3], tau1, tau2, a)
-        finish_tick(m, d, qdd1, qdd2, fault, alarm)
         x[0], x[1], x[2], x[3] = x1, x2, x3, x4
         status = check_state(m, d)
         if status != STATUS_OK:

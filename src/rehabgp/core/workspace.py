@@ -13,7 +13,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from rehabgp.core.layout import COUNTERS, FIRST_STAGE, LOG_SIZE, SAMPLE_SIZE
+from rehabgp.core.layout import COUNTERS, LOG_SIZE, SAMPLE_SIZE
 
 __all__ = ["STATE_FIELDS", "LoopData", "LoopModel", "LoopParams", "new_data"]
 
@@ -70,7 +70,6 @@ class LoopData(NamedTuple):
     sup_s: np.ndarray
     flt_s: np.ndarray
     mon_s: np.ndarray
-    stage: np.ndarray  #: (1,) record of FIRST_STAGE: the integrator's first stage of the tick
     log: np.ndarray  #: (n_log, LOG_SIZE)
     samples: np.ndarray  #: (n_samples, SAMPLE_SIZE)
 
@@ -90,6 +89,5 @@ def new_data(x0, states: dict, n_log: int, n_samples: int) -> LoopData:
         est_out=np.zeros(4), comp_out=np.zeros(4), hx=np.zeros(4), row=np.zeros(LOG_SIZE),
         acc=np.zeros(SAMPLE_SIZE), count=np.zeros(1, dtype=COUNTERS),
         **{field: states[kind] for kind, field in STATE_FIELDS.items()},
-        stage=np.zeros(1, dtype=FIRST_STAGE),
         log=np.zeros((n_log, LOG_SIZE)), samples=np.zeros((n_samples, SAMPLE_SIZE)),
     )
