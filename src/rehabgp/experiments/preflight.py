@@ -24,7 +24,7 @@ from rehabgp._errors import UserCodeError, exit_description, exits_raise
 from rehabgp._validation import as_array
 from rehabgp.control import FeedbackLinearization
 from rehabgp.core.components import is_kernel
-from rehabgp.core.preflight import check_budget, check_estimator_step, ticks
+from rehabgp.core.preflight import check_budget, ticks
 from rehabgp.dynamics import make_scenario, resolve_reference
 from rehabgp.estimators import ESTIMATOR_TYPES, FiniteTimeEstimator, IntegrateAndDump, KalmanFilter
 from rehabgp.experiments.config import (
@@ -344,11 +344,9 @@ def _check_runs(cfg: ExperimentConfig, estimator, max_steps, max_log_bytes) -> i
                             "max_log_bytes": "[limits] max_log_bytes or --max-log-bytes"},
                      limits.max_steps if max_steps is None else max_steps,
                      limits.max_log_bytes if max_log_bytes is None else max_log_bytes)
-        if isinstance(estimator, FiniteTimeEstimator):
-            check_estimator_step(estimator.kd, estimator.nu, cfg.control_dt,
-                                 _names("simulation"), float(np.min(JointLimits().qd_max)))
-        else:
-            estimator.check_discretisation(cfg.control_dt)
+        estimator.check_discretisation(cfg.control_dt,
+                                       qd_max=float(np.min(JointLimits().qd_max)),
+                                       names=_names("simulation"))
     except ValueError as exc:
         raise ConfigError(f"{where}: {exc}") from None
     return ident_ticks
@@ -449,12 +447,7 @@ def sensor_rate_sigma(noise_qd, resolution_qd) -> list[float]:
 def _check_sample_count(cfg: ExperimentConfig, estimator, n_windows: int) -> None:
     """Enough windows must remain after the estimator's convergence bound for the split."""
     ident = cfg.identification
-    if isinstance(estimator, FiniteTimeEstimator):
-        xi0 = estimator.xi0
-        psi0 = np.zeros(2) if xi0 is None else xi0 - np.asarray(cfg.simulation.qd0, float)
-        bound = estimator.convergence_time_bound(psi0)
-    else:
-        bound = estimator.planned_bound(cfg.control_dt)
+    bound = estimator.planned_bound(cfg.control_dt, qd0=cfg.simulation.qd0)
     # one window of margin: the bound of the run uses the first *measured* rate
     n = n_windows - math.ceil(bound * ident.sample_rate) - 1
     n_test = max(1, round(ident.test_fraction * n))

@@ -11,6 +11,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, fields
 from typing import NamedTuple
 
+import numba
 import numpy as np
 
 from rehabgp._errors import UserCodeError
@@ -27,15 +28,17 @@ from rehabgp.core.components import (
     FaultInjector,
     Integrator,
     LoopContext,
+    Monitor,
     NoEstimator,
     Supervisor,
+    fresh_state,
 )
-from rehabgp.core.compose import compose_loop
+from rehabgp.core.compose import compose_loop, kernel_typing_error
 from rehabgp.core.integrators import make_integrator
 from rehabgp.core.monitor import FaultMonitor
 from rehabgp.core.preflight import MAX_LOG_BYTES, MAX_STEPS, check_budget, ticks
 from rehabgp.core.sensor import JointLimits, Sensor
-from rehabgp.core.workspace import LoopModel, new_data
+from rehabgp.core.workspace import STATE_FIELDS, LoopModel, LoopParams, new_data
 from rehabgp.dynamics.scenarios import make_scenario, zero
 from rehabgp.estimators.sampling import IntegrateAndDump
 from rehabgp.faults import NoFaults
@@ -223,10 +226,10 @@ def simulate(T: float, dt: float = 1e-4, *, progress: bool = False,
         and the applied torque (:class:`~rehabgp.faults.Faults`); none by default. The
         specs are recorded in ``metadata["faults"]``, the injected and detected faults per tick
         in the ``fault`` and ``alarm`` log columns (see :meth:`SimulationResult.events`).
-    monitor : FaultMonitor, optional
-        Thresholds of the loop's fault monitor (:class:`~rehabgp.core.monitor.FaultMonitor`,
-        its defaults when omitted). Whatever the faults, the plant never receives a non-finite
-        torque: the loop applies zero torque on that joint instead and raises an alarm.
+    monitor : Monitor, optional
+        The loop's fault monitor, a component (:class:`~rehabgp.core.monitor.FaultMonitor`
+        with its defaults when omitted). Whatever the faults, the plant never receives a
+        non-finite torque: the loop applies zero torque on that joint instead and raises an alarm.
     q0, qd0 : array_like, shape (2,)
         Initial joint angles (rad) and rates (rad/s).
     t0 : float
@@ -314,7 +317,8 @@ class Simulation:
         parts = _check_parts(o, run)
         components = _assemble(parts, run)
         ctx = LoopContext(parts.params, parts.plant.params, run.dt, run.control_dt, run.t0,
-                          run.x0)
+                          run.x0, joint_limits=parts.joint_limits, sensor=parts.sensor,
+                          estimator=parts.estimator is not None)
         p = {kind: comp.params(ctx) for kind, comp in components.items()}
         mod = compose_loop(components)
         m, d = _workspace(parts, run, components, ctx)
@@ -376,12 +380,13 @@ class Simulation:
         if component.checked_kernels() != old.checked_kernels():
             raise ValueError(f"the new {kind} must have the same kernels as the old "
                              f"({type(old).__name__}); build a new Simulation instead")
-        field = _STATE_FIELD[kind]
-        state = np.array(component.initial_state(self._ctx), dtype=float)
-        if keep_state and state.shape != getattr(self._d, field).shape:
+        field = STATE_FIELDS[kind]
+        state = fresh_state(component.initial_state(self._ctx))
+        if keep_state and _state_shapes(state) != _state_shapes(getattr(self._d, field)):
             # the kernels would read and write the old state's memory with the new sizes
             raise ValueError(f"keep_state=True needs a state of the same size: the new {kind} "
-                             f"has {state.size} entries, the old {getattr(self._d, field).size}")
+                             f"has {_state_shapes(state)}, the old "
+                             f"{_state_shapes(getattr(self._d, field))}")
         self._components[kind] = component
         self._p[kind] = component.params(self._ctx)
         if not keep_state:
@@ -430,13 +435,19 @@ class Simulation:
         return self.ticks_done - start
 
     def _run_ticks(self, n: int) -> None:
-        mod, m, d, p = self._mod, self._m, self._d, self._p
-        args = (p["estimator"], p["compensation"], p["controller"], p["supervisor"],
-                p["faults"])
+        params = LoopParams(**{kind: self._p[kind] for kind in LoopParams._fields})
+        try:
+            self._run_ticks_with(n, params)
+        except numba.core.errors.TypingError as exc:  # a kernel that does not fit its slot
+            raise kernel_typing_error(self._components, self._mod.kernel_arguments(
+                self._m, self._d, params), exc) from None
+
+    def _run_ticks_with(self, n: int, p: LoopParams) -> None:
+        mod, m, d = self._mod, self._m, self._d
         noisy = self._sensor.noisy
         noise = self._rng.standard_normal((n, 4)) if noisy else np.zeros((1, 4))
         if self.compiled:
-            self._status = mod.run_chunk(n, m, d, noise, p["dynamics"], *args)
+            self._status = mod.run_chunk(n, m, d, noise, p)
             return
         h_fn, nsub, dt = self._h_fn, m.nsub, m.dt
         for k in range(n):
@@ -444,8 +455,8 @@ class Simulation:
             x = d.x.copy()
             h1, h2 = h_fn(t, x[:2], x[2:])
             *tau, fault, alarm = mod.py_control_tick(t, m, d, noise[k] if noisy else noise[0],
-                                                     h1, h2, *args)
-            mod.py_advance_dynamics(t, m, d, p["dynamics"])
+                                                     h1, h2, p)
+            mod.py_advance_dynamics(t, m, d, p.dynamics)
             d.x[:] = self._plant.advance(t, x, np.array(tau), nsub, dt, self._integrator.name,
                                          h_fn)
             qdd = self._plant.last_qdd
@@ -608,14 +619,14 @@ def _check_parts(o: SimulationOptions, run: _Run) -> _Parts:
     faults = _check_type("faults", NoFaults() if o.faults is None else o.faults, FaultInjector,
                          " (for example Faults)")
     monitor = _check_type("monitor", FaultMonitor() if o.monitor is None else o.monitor,
-                          FaultMonitor)
+                          Monitor, " (for example FaultMonitor)")
     for i in range(2):
         if not (joint_limits.q_min[i] <= run.q0[i] <= joint_limits.q_max[i]) or \
                 abs(run.qd0[i]) > joint_limits.qd_max[i]:
             raise ValueError(f"initial state q0={run.q0.tolist()}, qd0={run.qd0.tolist()} is "
                              f"outside the joint limits {joint_limits.to_dict()}")
     if o.estimator is not None:
-        o.estimator.check_rate(run.control_dt)
+        o.estimator.check_discretisation(run.control_dt)
     _check_python_integration(plant, h, run.integrator)
     return _Parts(params, plant, h, ctrl, sensor, joint_limits, o.estimator, o.sampler,
                   supervisor, faults, monitor)
@@ -643,6 +654,7 @@ def _assemble(parts: _Parts, run: _Run) -> dict:
         "estimator": NoEstimator() if parts.estimator is None else parts.estimator,
         "compensation": parts.controller.compensation, "controller": parts.controller,
         "supervisor": parts.supervisor, "integrator": run.integrator, "faults": parts.faults,
+        "monitor": parts.monitor,
     }
 
 
@@ -656,12 +668,8 @@ def _workspace(parts: _Parts, run: _Run, components: dict, ctx: LoopContext):
         sample_every=sample_every, noisy=sensor.noisy, mv_nom=parts.params.packed(),
         mv_true=parts.plant.params.packed(), noise_std=sensor.std(),
         resolution=sensor.resolution(), q_min=np.array(limits.q_min),
-        q_max=np.array(limits.q_max), qd_max=np.array(limits.qd_max),
-        mon_step=parts.monitor.step_bounds(run.control_dt, limits, sensor),
-        mon_frozen=parts.monitor.frozen_ticks, mon_max=parts.monitor.max_output,
-        mon_est=parts.estimator is not None)
-    states = {kind: np.array(comp.initial_state(ctx), dtype=float)
-              for kind, comp in components.items()}
+        q_max=np.array(limits.q_max), qd_max=np.array(limits.qd_max))
+    states = {kind: fresh_state(comp.initial_state(ctx)) for kind, comp in components.items()}
     return m, new_data(run.x0, states, -(-run.n_ticks // run.log_every), n_samples)
 
 
@@ -689,6 +697,11 @@ def _metadata(o: SimulationOptions, run: _Run, parts: _Parts, components: dict,
     }
 
 
+def _state_shapes(state) -> list:
+    """The shapes of a component's state: one array or a NamedTuple of arrays."""
+    return [np.shape(v) for v in state] if isinstance(state, tuple) else [np.shape(state)]
+
+
 def _component_metadata(components: dict, kind: str) -> dict:
     """The metadata entries that describe the component of ``kind`` (after a replace)."""
     comp = components[kind]
@@ -701,6 +714,3 @@ def _component_metadata(components: dict, kind: str) -> dict:
         return {"estimator": None}
     return {kind: comp.to_dict()}
 
-
-_STATE_FIELD = {"dynamics": "dyn_s", "estimator": "est_s", "compensation": "comp_s",
-                "controller": "ctrl_s", "supervisor": "sup_s", "faults": "flt_s"}
