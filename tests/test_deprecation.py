@@ -106,7 +106,7 @@ def test_describe_is_to_dict(make):
 
 
 def test_joint_limits_describe():
-    from rehabgp.sim.sensor import JointLimits
+    from rehabgp.core.sensor import JointLimits
 
     lim = JointLimits()
     with pytest.warns(DeprecationWarning, match=r"JointLimits.describe\(\) .*use to_dict\(\)"):
@@ -117,7 +117,6 @@ def test_joint_limits_describe():
     ("rehabgp.estimators.fte", "check_sliding_condition", "rehabgp.estimators.diagnostics"),
     ("rehabgp.estimators.fte", "SlidingConditionWarning", "rehabgp.estimators.diagnostics"),
     ("rehabgp.control.feedback_linearization", "COMPENSATIONS", "rehabgp.control.compensation"),
-    ("rehabgp.gp.fast", "FastPredictor", "rehabgp.gp.base"),
 ])
 def test_moved_names(old, name, new):
     with pytest.warns(DeprecationWarning, match=rf"{old}.{name} .*use {new}.{name} instead"):
@@ -125,6 +124,50 @@ def test_moved_names(old, name, new):
     assert value is getattr(importlib.import_module(new), name)
     with pytest.raises(AttributeError, match=r"has no attribute 'not_a_name'"):
         importlib.import_module(old).not_a_name
+
+
+#: the 0.5 module paths of the loop core and the components that left rehabgp.sim in 0.6.0
+MOVED_MODULES = [
+    ("components", "Estimator", "rehabgp.core.components"),
+    ("components", "LoopContext", "rehabgp.core.components"),
+    ("components", "estimator_from_dict", "rehabgp.sim.result"),
+    ("compose", "compose_loop", "rehabgp.core.compose"),
+    ("faults", "Faults", "rehabgp.faults"),
+    ("faults", "FAULT_KINDS", "rehabgp.faults"),
+    ("faults", "FaultMonitor", "rehabgp.core.monitor"),
+    ("faults", "ALARMS", "rehabgp.core.monitor"),
+    ("integrators", "make_integrator", "rehabgp.core.integrators"),
+    ("layout", "LOG_SIZE", "rehabgp.core.layout"),
+    ("loop", "run_chunk", "rehabgp.core.loop"),
+    ("loop_cache", "cache_dir", "rehabgp.core.loop_cache"),
+    ("sensor", "JointLimits", "rehabgp.core.sensor"),
+    ("supervisors", "TorqueLimit", "rehabgp.safety.limits"),
+    ("workspace", "new_data", "rehabgp.core.workspace"),
+]
+
+
+@pytest.mark.parametrize(("old", "name", "new"), MOVED_MODULES)
+def test_moved_modules(old, name, new):
+    old = f"rehabgp.sim.{old}"
+    namespace: dict = {}
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        exec(compile(f"import {old} as M\nfrom {old} import {name}", __file__, "exec"), namespace)
+    assert [str(w.message) for w in caught] == [
+        f"{old}.{name} is deprecated since rehabgp 0.6.0 and will be removed in {REMOVAL}; "
+        f"use {new}.{name} instead"]
+    assert caught[0].filename == __file__  # the warning points at the importing line
+    assert namespace[name] is getattr(importlib.import_module(new), name)
+    assert namespace["M"] is importlib.import_module(old)
+    with pytest.raises(AttributeError, match=rf"module '{old}' has no attribute 'not_a_name'"):
+        namespace["M"].not_a_name
+
+
+def test_every_moved_module_is_covered():
+    from rehabgp.sim import _MOVED
+
+    assert {old for old, _, _ in MOVED_MODULES} == set(_MOVED)
+    assert all(importlib.import_module(t) for targets in _MOVED.values() for t in targets)
 
 
 def test_renamed_configuration_keys():
@@ -135,12 +178,39 @@ def test_renamed_configuration_keys():
     messages = " | ".join(str(w.message) for w in record)
     assert "[estimator] p0 is deprecated" in messages and "use power = ..." in messages
     assert "[gp] theta_bounds is deprecated" in messages and "use omega_bounds = ..." in messages
-    for cfg in (old, new):
-        cfg.pop("_source")
     assert old == new
     with pytest.raises(ConfigError, match=r"\[estimator\] gives both p0 \(deprecated\) and "
                                           r"power; keep only power"):
         validate_config({"estimator": {"p0": 3, "power": [3, 5]}})
+
+
+def test_configuration_keys_renamed_in_0_6():
+    """``method`` named both the plant's integration scheme and the GP's model: the old
+    spellings still read, with a warning naming the new key."""
+    control = {"compensations": ["none", "gp"]}  # gp_online needs the exact model
+    new = validate_config({"simulation": {"integrator": "euler"}, "gp": {"model": "sparse"},
+                           "control": control})
+    with pytest.warns(DeprecationWarning) as record:
+        old = validate_config({"simulation": {"method": "euler"}, "gp": {"method": "sparse"},
+                               "control": control})
+    messages = " | ".join(str(w.message) for w in record)
+    assert "[simulation] method is deprecated since rehabgp 0.6.0" in messages
+    assert "use integrator = ..." in messages and "use model = ..." in messages
+    assert old == new and old.simulation.integrator == "euler" and old.gp.model == "sparse"
+
+
+def test_a_configuration_as_a_dict_still_works():
+    """Before 0.6.0 the configuration was a dict of dicts: one passed to the experiment layer
+    is validated again (warned), and indexing a plan by table still reads (warned)."""
+    from rehabgp.experiments.config import as_config
+
+    cfg = validate_config({"gp": {"trend": "linear"}}, where="old.toml")
+    with pytest.warns(DeprecationWarning, match=r"cfg\['gp'\] is deprecated"):
+        table = cfg["gp"]
+    assert table["trend"] == "linear"
+    legacy = {**cfg.to_dict(), "_source": "old.toml", "_base_dir": "."}
+    with pytest.warns(DeprecationWarning, match="a configuration as a dict is deprecated"):
+        assert as_config(legacy) == cfg
 
 
 def test_the_command_line_shows_a_renamed_key_as_one_warning_line(tmp_path, capsys):
@@ -153,3 +223,31 @@ def test_the_command_line_shows_a_renamed_key_as_one_warning_line(tmp_path, caps
     assert err[0] == (f"rehabgp: warning: {cfg}: [estimator] p0 is deprecated since rehabgp "
                       f"0.5.0 and will be removed in {REMOVAL}; use power = ... instead")
     assert err[1].startswith("rehabgp: error: ") and len(err) == 2
+
+
+def test_point_predictors_of_0_5_warn_and_equal_point_mean():
+    """Deprecated in 0.6.0 (the second copy of the compiled point mean is gone): each still
+    gives what point_mean / point_mean_std on point_model() give."""
+    from rehabgp.gp import FastPredictor, UniversalKriging, point_mean, point_workspace
+    from rehabgp.gp import predict_mean_point as from_package
+    from rehabgp.gp.point import predict_mean_point
+
+    assert predict_mean_point is from_package
+    rng = np.random.default_rng(4)
+    X = rng.uniform(-1, 1, (30, 2))
+    model = UniversalKriging(random_state=0).fit(X, np.sin(X).sum(axis=1))
+    pm = model.point_model()
+    ref = np.empty(1)
+    point_mean(pm, X[3], point_workspace(pm), ref)
+    later = r"deprecated since rehabgp 0.6.0 and will be removed in 0.8.0"
+    with pytest.warns(DeprecationWarning, match=rf"compiled_arrays\(\) is {later}.*point_model"):
+        arrays = model.compiled_arrays()
+    out = np.empty(1)
+    with pytest.warns(DeprecationWarning, match=rf"predict_mean_point is {later}"):
+        predict_mean_point(X[3], *arrays, out)
+    assert out[0] == ref[0]  # the same compiled kernel on the same arrays, one process
+    with pytest.warns(DeprecationWarning, match=rf"fast_predictor\(\) is {later}") as record:
+        fp = model.fast_predictor()
+    assert len(record) == 1 and fp(X[3]) == ref[0]
+    with pytest.warns(DeprecationWarning, match=rf"FastPredictor is {later}"):
+        FastPredictor(pm, pm, True)

@@ -71,14 +71,13 @@ def _plan_simulate(args: argparse.Namespace):
 
     import rehabgp as rg
     from rehabgp._outputs import check_output, output_transaction, sibling_path
-    from rehabgp._preflight import (
+    from rehabgp._validation import check_int, keyed_message
+    from rehabgp.core.preflight import (
         MAX_LOG_BYTES,
         MAX_STEPS,
         check_budget,
-        check_estimator_step,
         ticks,
     )
-    from rehabgp._validation import check_int, keyed_message
 
     names = {"T": "--T", "dt": "--dt", "control_dt": "--control-dt", "kd": "the estimator's kd",
              "nu": "the estimator's nu"}
@@ -91,8 +90,8 @@ def _plan_simulate(args: argparse.Namespace):
     control_dt = args.dt if args.control_dt is None else args.control_dt
     estimator = rg.FiniteTimeEstimator() if args.estimator else None
     if estimator is not None:
-        check_estimator_step(estimator.kd, estimator.nu, control_dt, names,
-                             float(np.min(rg.JointLimits().qd_max)))
+        estimator.check_discretisation(control_dt, qd_max=float(np.min(rg.JointLimits().qd_max)),
+                                       names=names)
     elif args.compensation == "fte":
         raise CliError("--compensation fte needs the estimator (drop --no-estimator)")
     controller = None if args.controller == "none" else rg.FeedbackLinearization(
@@ -197,7 +196,7 @@ def _plan_sweep(args: argparse.Namespace):
 
 
 def _plan_cache(args: argparse.Namespace):
-    from rehabgp.sim import loop_cache
+    from rehabgp.core import loop_cache
 
     loop_cache.limits()  # a malformed bound is an input error, reported before anything runs
     if args.action == "info":
@@ -230,8 +229,8 @@ def _default(name: str):
     """Default of a ``simulate`` option: the constructor's (see SIMULATE_DEFAULTS)."""
     from rehabgp._defaults import argument_default
     from rehabgp.control.feedback_linearization import FeedbackLinearization
+    from rehabgp.core.sensor import Sensor
     from rehabgp.sim.runner import simulate
-    from rehabgp.sim.sensor import Sensor
 
     if name in CLI_OVERRIDES:
         return CLI_OVERRIDES[name]
@@ -243,10 +242,7 @@ def _default(name: str):
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of the ``rehabgp`` command."""
-    from rehabgp import SCENARIOS, __version__
-    from rehabgp._preflight import LOG_COLUMNS, MAX_LOG_BYTES, MAX_STEPS
-    from rehabgp.control import COMPENSATIONS
-    from rehabgp.sim.plants import METHODS
+    from rehabgp import __version__
 
     parser = _Parser(
         prog="rehabgp",
@@ -257,6 +253,16 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"rehabgp {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    common = _common_options()
+    for add in (_add_simulate, _add_reproduce, _add_run, _add_identify, _add_sweep):
+        add(sub, common)
+    _add_cache(sub)
+    return parser
+
+
+def _common_options() -> argparse.ArgumentParser:
+    """The options every command that writes outputs shares (a parent parser)."""
+    from rehabgp.core.preflight import LOG_COLUMNS, MAX_LOG_BYTES, MAX_STEPS
 
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("--out", required=True, metavar="DIR",
@@ -276,6 +282,13 @@ def build_parser() -> argparse.ArgumentParser:
                         help=f"cap on the memory of the simulation logs, ticks / log_every x "
                         f"{LOG_COLUMNS} x 8 B (default {MAX_LOG_BYTES // 2**30} GiB, or [limits] "
                         f"max_log_bytes)")
+    return common
+
+
+def _add_simulate(sub, common) -> None:
+    from rehabgp import SCENARIOS
+    from rehabgp.control import COMPENSATIONS
+    from rehabgp.sim.plants import METHODS
 
     sim = sub.add_parser(
         "simulate", parents=[common],
@@ -315,6 +328,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help=f"seed of the sensor noise (default {_default('seed')})")
     sim.set_defaults(plan=_plan_simulate)
 
+
+def _add_reproduce(sub, common) -> None:
     rep = sub.add_parser(
         "reproduce", parents=[common],
         help="reproduce the paper's examples and the shipped experiments (figures, data and "
@@ -339,6 +354,8 @@ def build_parser() -> argparse.ArgumentParser:
                      "the other in this process; the outputs do not depend on it)")
     rep.set_defaults(plan=_plan_reproduce)
 
+
+def _add_run(sub, common) -> None:
     run = sub.add_parser(
         "run", parents=[common],
         help="run an identification and/or control experiment described in a TOML file",
@@ -355,6 +372,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="allow [dynamics] code imported by module name from the Python path")
     run.set_defaults(plan=_plan_run)
 
+
+def _add_identify(sub, common) -> None:
     idf = sub.add_parser(
         "identify", parents=[common],
         help="identify the unknown dynamics offline from a robot's recording (CSV, Parquet, "
@@ -372,6 +391,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="experiment configuration with a [recording] table")
     idf.set_defaults(plan=_plan_identify)
 
+
+def _add_sweep(sub, common) -> None:
     swp = sub.add_parser(
         "sweep", parents=[common],
         help="run a grid or random design of experiments and write one table of results",
@@ -389,6 +410,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="run a design of more than rehabgp.sweep.MAX_RUNS runs")
     swp.set_defaults(plan=_plan_sweep)
 
+
+def _add_cache(sub) -> None:
     cch = sub.add_parser(
         "cache", help="show or clear the cache of compiled loops",
         description="info: where the compiled loops are cached, how many, their size and the "
@@ -397,7 +420,6 @@ def build_parser() -> argparse.ArgumentParser:
     cch.add_argument("action", choices=("info", "clear"))
     cch.add_argument("--debug", action="store_true", help="print the traceback of an error")
     cch.set_defaults(plan=_plan_cache)
-    return parser
 
 
 def _report(exc: BaseException, debug: bool, validating: bool) -> int:

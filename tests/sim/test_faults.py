@@ -14,7 +14,8 @@ import numpy as np
 import pytest
 
 import rehabgp as rg
-from rehabgp.sim.faults import ALARMS, FAULT_KINDS, Fault, FaultMonitor, Faults, NoFaults
+from rehabgp.core.monitor import ALARMS, FaultMonitor
+from rehabgp.faults import FAULT_KINDS, Fault, Faults, NoFaults
 
 DTC = 1e-3
 KW = dict(T=0.5, dt=DTC, control_dt=DTC, dynamics="eq35", q0=(0.05, -0.05))
@@ -282,7 +283,7 @@ def test_faults_and_monitor_arguments_are_checked():
         FaultMonitor(frozen_ticks=0)
     with pytest.raises(TypeError, match=r"faults must be a FaultInjector"):
         rg.simulate(0.01, 1e-3, faults=[Fault("hold", 0.0)])
-    with pytest.raises(TypeError, match=r"monitor must be a FaultMonitor"):
+    with pytest.raises(TypeError, match=r"monitor must be a Monitor \(for example FaultMonitor\)"):
         rg.simulate(0.01, 1e-3, monitor={"frozen_ticks": 3})
     assert len(FAULT_KINDS) * 4 <= 53 and len(ALARMS) * 4 <= 53  # exact in a float64 column
 

@@ -16,9 +16,9 @@ from numba import njit
 import rehabgp as rg
 from rehabgp.cli import main
 from rehabgp.control.compensation import OracleCompensation
-from rehabgp.sim import compose, loop_cache
-from rehabgp.sim.components import Compensation
-from rehabgp.sim.compose import _kernel_identity
+from rehabgp.core import compose, loop_cache
+from rehabgp.core.components import Compensation
+from rehabgp.core.compose import _kernel_identity
 
 KEY = "0123456789abcdef0123"
 
@@ -265,17 +265,19 @@ def test_the_key_is_the_same_in_every_process():
     """No set order, address or other per-process detail may enter it (a new key recompiles)."""
     code = textwrap.dedent("""
         import rehabgp as rg
-        from rehabgp.sim import compose
-        from rehabgp.sim.loop import KERNEL_SLOTS
-        from rehabgp.sim.faults import NoFaults
-        from rehabgp.sim.integrators import make_integrator
-        from rehabgp.sim.supervisors import TorqueLimit
+        from rehabgp.core import compose
+        from rehabgp.core.loop import KERNEL_SLOTS
+        from rehabgp.faults import NoFaults
+        from rehabgp.core.integrators import make_integrator
+        from rehabgp.core.monitor import FaultMonitor
+        from rehabgp.safety.limits import TorqueLimit
         p = rg.RobotParams.default()
         comps = {"dynamics": rg.dynamics.SCENARIOS["friction"](p),
                  "estimator": rg.FiniteTimeEstimator(),
                  "compensation": rg.FeedbackLinearization().compensation,
                  "controller": rg.FeedbackLinearization(), "supervisor": TorqueLimit(None),
-                 "integrator": make_integrator("rk4"), "faults": NoFaults()}
+                 "integrator": make_integrator("rk4"), "faults": NoFaults(),
+                 "monitor": FaultMonitor()}
         print(compose._key(compose._bindings(comps, KERNEL_SLOTS), compose.loop_template))
         """)
     keys = {subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
@@ -330,3 +332,36 @@ def test_a_simulation_locks_its_loop_for_the_first_compiled_call_only():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True).stdout.split()
     assert out == ["1", "True"]
+
+
+def test_the_key_follows_a_helper_reached_through_a_submodule_attribute(tmp_path, monkeypatch):
+    """``P.sub.f``: the kernel reads the package ``P``, which holds the module ``sub``, whose
+    attribute ``f`` it calls; editing ``f`` (and only what is reached) changes the key."""
+    def load(body):
+        pkg = tmp_path / "fr_pkg"
+        pkg.mkdir(exist_ok=True)
+        (pkg / "__init__.py").write_text("from fr_pkg import sub\n")
+        (pkg / "sub.py").write_text(textwrap.dedent(f"""
+            from numba import njit
+
+            @njit
+            def f(x):
+                return {body}
+        """))
+        (tmp_path / "fr_pkernel.py").write_text(textwrap.dedent("""
+            from numba import njit
+            import fr_pkg as P
+
+            @njit
+            def h(t, x, p, s):
+                return P.sub.f(x[0]), 0.0
+        """))
+        monkeypatch.syspath_prepend(str(tmp_path))
+        for name in ("fr_pkg", "fr_pkg.sub", "fr_pkernel"):
+            sys.modules.pop(name, None)
+        importlib.invalidate_caches()
+        return _kernel_identity(importlib.import_module("fr_pkernel").h)
+
+    base = load("2.0 * x")
+    assert load("2.0 * x") == base
+    assert load("3.0 * x") != base

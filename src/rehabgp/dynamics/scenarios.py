@@ -1,7 +1,7 @@
 """Named unknown-dynamics scenarios h(t, q, qd) (SPEC section 2) and user dynamics.
 
 A scenario is the acceleration-level term ``h`` in ``qdd = M^-1 (tau - C qd - Q) + h`` that the
-nominal model does not contain. Every compiled h is a :class:`~rehabgp.sim.components.Dynamics`
+nominal model does not contain. Every compiled h is a :class:`~rehabgp.core.components.Dynamics`
 component: the built-in scenarios are :class:`Scenario` objects bound to the *true* plant's
 parameters, and a user's ``numba.njit`` function ``h(t, q, qd) -> (2,)`` becomes a
 :class:`UserDynamics`; both run in the compiled loop. A plain Python callable works too, through
@@ -23,11 +23,11 @@ from numba import njit
 
 from rehabgp._errors import UserCodeError, exit_description, exits_raise
 from rehabgp._validation import as_array, check_real, describe
+from rehabgp.core.components import Dynamics, check_arity, is_kernel, no_update_dynamics
 from rehabgp.dynamics import kernels as HK
 from rehabgp.dynamics.patient import patient
 from rehabgp.robot.params import RobotParams
 from rehabgp.signals import MultiSine
-from rehabgp.sim.components import Dynamics, is_kernel, no_update_dynamics
 
 __all__ = [
     "SCENARIOS",
@@ -115,16 +115,17 @@ def _adapter(fn, with_params: bool):
     loop's error model, so that it is optimised together with the loop like a built-in.
     """
     inner = njit(inline="always", error_model="numpy")(fn.py_func)
+    # unpacked, so that a result of another length fails to compile (named by the loop)
     if with_params:
         @njit(inline="always", error_model="numpy")
         def h(t, x, p, s):  # pragma: no cover - compiled
-            r = inner(t, x[0:2], x[2:4], p)
-            return float(r[0]), float(r[1])
+            r0, r1 = inner(t, x[0:2], x[2:4], p)
+            return float(r0), float(r1)
     else:
         @njit(inline="always", error_model="numpy")
         def h(t, x, p, s):  # pragma: no cover - compiled
-            r = inner(t, x[0:2], x[2:4])
-            return float(r[0]), float(r[1])
+            r0, r1 = inner(t, x[0:2], x[2:4])
+            return float(r0), float(r1)
     return h
 
 
@@ -158,8 +159,17 @@ class UserDynamics(Dynamics):
                             f"a plain Python callable runs through the Python loop instead")
         self.fn = fn
         self.p = None if params is None else as_array("params", params, ndim=1)
+        check_arity(fn, self._signature(), "fn")
         self.name = name or getattr(fn, "__name__", "user")
         self._kernel = _adapter(fn, self.p is not None)
+
+    def _signature(self) -> str:
+        return "h(t, q, qd, p) -> (h1, h2)" if self.p is not None else "h(t, q, qd) -> (h1, h2)"
+
+    def user_function(self, name: str):
+        if name == "h":
+            return self.fn, self._signature()
+        return super().user_function(name)
 
     def kernels(self):
         return {"h": self._kernel, "update": no_update_dynamics}
@@ -387,7 +397,7 @@ def make_scenario(spec, params: RobotParams, base_dir=None, **options):
     spec : str, Dynamics or callable
         A registry name (see ``SCENARIOS``), a ``"module:function"`` reference, a
         :class:`Scenario` (rebound to ``params``), any other
-        :class:`~rehabgp.sim.components.Dynamics` component, or a callable
+        :class:`~rehabgp.core.components.Dynamics` component, or a callable
         ``h(t, q, qd) -> (2,)``: a ``numba.njit`` one becomes a :class:`UserDynamics` (compiled
         loop), a plain Python one is returned as it is (Python loop, with a one-time warning).
     params : RobotParams

@@ -15,14 +15,14 @@ import time
 
 import numpy as np
 
-from rehabgp import __version__
+from rehabgp._version import __version__
+from rehabgp.core import layout as L
+from rehabgp.core.components import Estimator, LoopContext, fresh_state
+from rehabgp.core.compose import compose_loop
 from rehabgp.estimators.sampling import IntegrateAndDump, integrate_and_dump
 from rehabgp.recordings import replay_template
 from rehabgp.recordings.clean import Segment
 from rehabgp.robot.params import RobotParams
-from rehabgp.sim import layout as L
-from rehabgp.sim.components import Estimator, LoopContext
-from rehabgp.sim.compose import compose_loop
 from rehabgp.sim.result import SimulationResult
 
 __all__ = ["estimate", "segment_result"]
@@ -45,7 +45,7 @@ def estimate(estimator: Estimator, params: RobotParams, t, y, tau, period: float
     tau : ndarray, shape (n, 2)
         Torque of each tick, held over the period, N m.
     period : float
-        Estimator period, s (checked by ``estimator.check_rate``).
+        Estimator period, s (checked by ``estimator.check_discretisation``).
     """
     if not isinstance(estimator, Estimator):
         raise TypeError(f"estimator must be an Estimator, got {type(estimator).__name__}")
@@ -56,10 +56,10 @@ def estimate(estimator: Estimator, params: RobotParams, t, y, tau, period: float
     if t.ndim != 1 or y.shape != (n, 4) or tau.shape != (n, 2) or n < 1:
         raise ValueError(f"t, y and tau must have shapes (n,), (n, 4) and (n, 2) with n >= 1, "
                          f"got {t.shape}, {y.shape} and {tau.shape}")
-    estimator.check_rate(period)
+    estimator.check_discretisation(period)
     ctx = LoopContext(params, params, period, period, float(t[0]), y[0].copy())
     p = estimator.params(ctx)
-    s = np.array(estimator.initial_state(ctx), dtype=np.float64)
+    s = fresh_state(estimator.initial_state(ctx))
     mod = compose_loop({"estimator": estimator}, template=replay_template)
     out = np.empty((n, 4))
     mod.run_estimator(t, y, tau, params.packed(), p, s, float(period), out)
@@ -89,7 +89,7 @@ def segment_result(segment: Segment, estimator: Estimator, params: RobotParams,
     log[:, L.L_HTRUE:L.L_HTRUE + 2] = np.nan
     log[:, L.L_HHAT:L.L_HHAT + 4] = out[idx]
     every = sampler.window_ticks(period)
-    # the sample columns of the simulation loop (sim/layout.py): window means, except the
+    # the sample columns of the simulation loop (core/layout.py): window means, except the
     # estimator's auxiliary output (the FTE's psi) taken at each window's first tick
     ticks = np.column_stack([segment.t, segment.y, out[:, :2], np.full((n, 2), np.nan),
                              out[:, 2:], np.full((n, 2), np.nan)])

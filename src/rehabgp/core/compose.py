@@ -2,7 +2,7 @@
 
 numba caches a function by its source file and signature, not by the functions it calls, and a
 dispatcher passed as an argument is typed by its identity, which changes in every process. So
-for each combination the source of :mod:`rehabgp.sim.loop` is written once to a module file
+for each combination the source of :mod:`rehabgp.core.loop` is written once to a module file
 named by a hash of the kernels' identities, the kernels are bound there as globals, and numba
 compiles and caches that module like any other (``cache=True``): a second process with the same
 combination loads machine code instead of compiling.
@@ -16,8 +16,8 @@ module, a comment, a new release that left the kernels alone) does not. Library 
 standard library, numpy, numba) count by name; the versions of Python, numpy and numba are part
 of every key.
 
-The cache lives in :func:`rehabgp.sim.loop_cache.cache_dir` and prunes itself
-(:mod:`rehabgp.sim.loop_cache`).
+The cache lives in :func:`rehabgp.core.loop_cache.cache_dir` and prunes itself
+(:mod:`rehabgp.core.loop_cache`).
 """
 
 from __future__ import annotations
@@ -35,11 +35,11 @@ from types import CodeType, FunctionType, ModuleType
 import numba
 import numpy as np
 
-from rehabgp.sim import loop as loop_template
-from rehabgp.sim.components import Component, is_kernel
-from rehabgp.sim.loop_cache import cache_dir, prune, touch
+from rehabgp.core import loop as loop_template
+from rehabgp.core.components import Component, _parse_signature, is_kernel, kernel_name
+from rehabgp.core.loop_cache import cache_dir, prune, touch
 
-__all__ = ["cache_dir", "compose_loop"]
+__all__ = ["cache_dir", "compose_loop", "kernel_typing_error"]
 
 _MODULES: dict[str, ModuleType] = {}
 #: identities of the kernels met so far in this process (kept alive with them: numba freezes
@@ -180,7 +180,7 @@ def compose_loop(components: dict[str, Component],
 
     The module has ``run_chunk`` and the Python driver's entry points ``py_tick_time``,
     ``py_control_tick``, ``py_finish_tick``, ``py_advance_dynamics`` and ``py_check_state`` (see
-    :mod:`rehabgp.sim.loop`). Another ``template`` (a module whose ``KERNEL_SLOTS`` maps
+    :mod:`rehabgp.core.loop`). Another ``template`` (a module whose ``KERNEL_SLOTS`` maps
     ``(kind, kernel)`` to the module-level names it calls, such as the offline estimator
     driver :mod:`rehabgp.recordings.replay_template`) is specialised and cached the same way.
     """
@@ -204,6 +204,47 @@ def compose_loop(components: dict[str, Component],
     mod.key = key
     _MODULES[key] = mod
     return mod
+
+
+def _returns_fit(ret, n: int | None) -> bool:
+    """Whether numba's return type ``ret`` is what a signature with ``n`` returned values
+    needs (None: anything; 1: an integer code; n: an n-tuple of numbers, or a 1-d array,
+    which the loop unpacks)."""
+    if n is None:
+        return True
+    if n == 1:
+        return isinstance(ret, numba.types.Integer | numba.types.Boolean)
+    if isinstance(ret, numba.types.Array):
+        return ret.ndim == 1
+    return isinstance(ret, numba.types.BaseTuple) and len(ret) == n and all(
+        isinstance(e, numba.types.Number | numba.types.Boolean) for e in ret)
+
+
+def kernel_typing_error(components: dict[str, Component], arguments: dict,
+                        error: Exception) -> Exception:
+    """The error to raise for ``error``, a numba typing error of the loop composed of
+    ``components``: a TypeError naming the kernel that does not compile with the arguments the
+    loop passes (``arguments``: ``(kind, kernel) -> args``, the template's
+    ``kernel_arguments``) or returns the wrong shape, with the signature its slot expects;
+    ``error`` itself when every kernel types alone."""
+    for (kind, name), args in arguments.items():
+        comp = components.get(kind)
+        if comp is None:
+            continue
+        fn = comp.checked_kernels()[name]
+        shown, spec = comp.user_function(name)
+        what = f"the {kind} kernel {name!r} of {type(comp).__name__}, {kernel_name(shown)},"
+        types = tuple(numba.typeof(a) for a in args)
+        try:
+            fn.compile(types)
+        except numba.core.errors.TypingError as exc:
+            detail = " ".join(line.strip() for line in str(exc).splitlines()[1:3])
+            return TypeError(f"{what} does not compile with the arguments the loop passes "
+                             f"({', '.join(map(str, types))}); it must be {spec}: {detail}")
+        ret = fn.overloads[types].signature.return_type
+        if not _returns_fit(ret, _parse_signature(spec)[1]):
+            return TypeError(f"{what} returns {ret}; it must be {spec}")
+    return error
 
 
 def _load(path: Path, source: str, name: str) -> ModuleType:
