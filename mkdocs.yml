@@ -41,6 +41,10 @@ plugins:
           paths: [src]
           options:
             docstring_style: numpy
+            docstring_options:
+              # simulate/Simulation take their keywords from one spec (SimulationOptions)
+              # through __signature__, which static analysis does not see
+              warn_unknown_params: false
             show_source: false
             show_root_heading: true
             show_root_full_path: true
@@ -73,6 +77,7 @@ nav:
       - Python API:
           - rehabgp: reference/api/rehabgp.md
           - rehabgp.robot: reference/api/robot.md
+          - rehabgp.core: reference/api/core.md
           - rehabgp.dynamics: reference/api/dynamics.md
           - rehabgp.estimators: reference/api/estimators.md
           - rehabgp.gp: reference/api/gp.md
@@ -80,6 +85,7 @@ nav:
           - rehabgp.sim: reference/api/sim.md
           - rehabgp.signals: reference/api/signals.md
           - rehabgp.safety: reference/api/safety.md
+          - rehabgp.faults: reference/api/faults.md
           - rehabgp.emg: reference/api/emg.md
           - rehabgp.recordings: reference/api/recordings.md
           - rehabgp.experiments: reference/api/experiments.md

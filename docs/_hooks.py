@@ -38,43 +38,13 @@ PLACEHOLDERS = {"architecture.md": "# Architecture\n\nThis page is not written y
 
 
 def config_rows() -> list[dict]:
-    """The configuration layer as rows ``table, key, type, default``, in the documented order.
+    """The configuration layer as rows ``table, key, type, default, meaning``, in the
+    documented order: :func:`rehabgp.experiments.describe_plan`, the enumeration of the typed
+    plan whose declarations the code itself validates and defaults from."""
+    from rehabgp.experiments import describe_plan
 
-    The one function that knows where the defaults live (today ``DEFAULTS``, ``CHOICES`` and
-    ``KINDS`` of ``rehabgp.experiments.config``); swapping the configuration layer means
-    rewriting only this.
-    """
-    from rehabgp.experiments import config
-
-    rows = []
-
-    def add(table: str, key: str, default) -> None:
-        if isinstance(default, dict) and (table, key) not in config.KINDS:
-            for sub, value in default.items():  # a sub-table with keys of its own
-                add(f"{table}.{key}", sub, value)
-            return
-        choices = config.CHOICES.get((table, key))
-        kind = config.KINDS.get((table, key))
-        if kind is None:
-            kind = "optional" if default is None else _type_name(default)
-        if choices:
-            many = isinstance(default, list)
-            kind += (" of " if many else ", one of ") + ", ".join(f"`{c}`" for c in choices)
-        rows.append({"table": table, "key": key, "type": kind, "default": default})
-
-    for table, keys in config.DEFAULTS.items():
-        for key, default in keys.items():
-            add(table, key, default)
-    return rows
-
-
-def _type_name(value) -> str:
-    if isinstance(value, bool):
-        return "bool"
-    if isinstance(value, list):
-        inner = {_type_name(v) for v in value}
-        return f"list of {inner.pop()}" if len(inner) == 1 else "list"
-    return {int: "int", float: "float", str: "string", dict: "table"}.get(type(value), "value")
+    return [{"table": k.table, "key": k.key, "type": k.type, "default": k.default,
+             "meaning": k.meaning} for k in describe_plan()]
 
 
 def _toml_value(value) -> str:
@@ -145,7 +115,7 @@ def config_table(page_markdown: str) -> str:
             if about:
                 out += [_cell(about), ""]
             out += ["| key | type | default | meaning |", "| --- | --- | --- | --- |"]
-        meaning = meanings.get((row["table"], row["key"]))
+        meaning = meanings.get((row["table"], row["key"])) or row["meaning"]
         if not meaning and isinstance(row["default"], dict):
             meaning = meanings.get((f"{row['table']}.{row['key']}", ""))
         if not meaning:
@@ -213,8 +183,9 @@ def _target(obj) -> str | None:
     return None
 
 
-def api_reference(package: str, page: str) -> str:
+def api_reference(package: str, page: str, docs: Path) -> str:
     module = importlib.import_module(package)
+    pages = _api_pages(docs)
     names = getattr(module, "__all__", None)
     if not names:
         log.warning("API reference: %s has no __all__", package)
@@ -228,6 +199,10 @@ def api_reference(package: str, page: str) -> str:
             constants.append((name, obj))
             continue
         public = f"{package}.{name}"
+        home = _home(target, name, obj, package, pages)
+        if home is not None:  # a re-export of a package with its own page: documented there
+            out += [f"`{public}` is [`{home}.{name}`]({pages[home]}#{home}.{name}).", ""]
+            continue
         if target in _documented:
             if _documented[target] != page:
                 log.warning("API reference: %s is documented on %s and %s", target,
@@ -244,6 +219,19 @@ def api_reference(package: str, page: str) -> str:
             out.append(f"| <span id=\"{package}.{name}\"></span>`{package}.{name}` | "
                        f"`{_cell(text)}` |")
     return "\n".join(out)
+
+
+def _home(target: str, name: str, obj, package: str, pages: dict) -> str | None:
+    """The other public package with an API page that defines ``obj`` and exports it as
+    ``name``, if any."""
+    for other in pages:
+        if other != package and not package.startswith(other + ".") and \
+                not other.startswith(package + ".") and \
+                target.startswith(other + ".") and \
+                getattr(importlib.import_module(other), name, None) is obj and \
+                name in getattr(importlib.import_module(other), "__all__", ()):
+            return other
+    return None
 
 
 def _api_pages(docs: Path) -> dict[str, str]:
@@ -304,7 +292,7 @@ def on_page_markdown(markdown, page, config, files):
         if kind == "cli":
             return cli_reference()
         if kind == "api" and arg:
-            return api_reference(arg, _documented_on)
+            return api_reference(arg, _documented_on, Path(config["docs_dir"]))
         if kind == "api-index" and arg:
             return api_index(arg, Path(config["docs_dir"]))
         log.warning("%s: unknown marker %r", page.file.src_uri, m.group(0))

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 import rehabgp as rg
-from rehabgp._deprecation import REMOVAL, renamed_keywords
+from rehabgp._deprecation import REMOVAL, removal, renamed_keywords
 from rehabgp.experiments.config import ConfigError, validate_config
 
 
@@ -154,7 +154,8 @@ def test_moved_modules(old, name, new):
         warnings.simplefilter("always")
         exec(compile(f"import {old} as M\nfrom {old} import {name}", __file__, "exec"), namespace)
     assert [str(w.message) for w in caught] == [
-        f"{old}.{name} is deprecated since rehabgp 0.6.0 and will be removed in {REMOVAL}; "
+        f"{old}.{name} is deprecated since rehabgp 0.6.0 and will be removed in "
+        f"{removal('0.6.0')}; "
         f"use {new}.{name} instead"]
     assert caught[0].filename == __file__  # the warning points at the importing line
     assert namespace[name] is getattr(importlib.import_module(new), name)

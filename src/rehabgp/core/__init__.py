@@ -7,7 +7,7 @@ component packages that implement its contracts nor the composition root
 
 - :mod:`~rehabgp.core.components`: the component kinds (:class:`Estimator`,
   :class:`Compensation`, :class:`Controller`, :class:`Supervisor`, :class:`Integrator`,
-  :class:`Dynamics`, :class:`FaultInjector`) and :class:`LoopContext`;
+  :class:`Dynamics`, :class:`FaultInjector`, :class:`Monitor`) and :class:`LoopContext`;
 - :mod:`~rehabgp.core.loop` (the loop's template), :mod:`~rehabgp.core.compose` (its
   specialisation per combination of kernels) and :mod:`~rehabgp.core.loop_cache`;
 - :mod:`~rehabgp.core.layout` and :mod:`~rehabgp.core.workspace`: the log's columns and the
@@ -25,6 +25,7 @@ from rehabgp.core.components import (
     FaultInjector,
     Integrator,
     LoopContext,
+    Monitor,
     NoEstimator,
     Supervisor,
     is_kernel,
@@ -39,6 +40,7 @@ __all__ = [
     "FaultInjector",
     "Integrator",
     "LoopContext",
+    "Monitor",
     "NoEstimator",
     "Supervisor",
     "is_kernel",

@@ -215,14 +215,14 @@ class ExperimentPlan:
         return results
 
 
-def _simulated_steps(cfg: dict) -> float:
+def _simulated_steps(cfg: ExperimentConfig) -> float:
     """Integration steps an entry simulates (identification passes, control runs of every
     compensation and exercise): what its run time, compile apart, grows with."""
-    tasks, ident, ctl = cfg["experiment"]["tasks"], cfg["identification"], cfg["control"]
-    seconds = ident["T"] * ident["passes"] if "identification" in tasks else 0.0
-    if "control" in tasks:
-        seconds += ctl["T"] * len(ctl["compensations"]) * max(1, len(ctl["exercises"] or ()))
-    return seconds / cfg["simulation"]["dt"]
+    ident, ctl = cfg.identification, cfg.control
+    seconds = ident.T * ident.passes if cfg.has("identification") else 0.0
+    if cfg.has("control"):
+        seconds += ctl.T * len(ctl.compensations) * max(1, len(ctl.exercises or ()))
+    return seconds / cfg.simulation.dt
 
 
 def _run_entry(job: tuple) -> tuple[dict, dict]:

@@ -5,7 +5,7 @@ return a :class:`SimulationResult`.
 The loop core moved to :mod:`rehabgp.core` in 0.6.0 (the fault injectors to
 :mod:`rehabgp.faults`, :class:`TorqueLimit` to :mod:`rehabgp.safety`); the old module paths
 (``rehabgp.sim.components``, ``rehabgp.sim.loop``, ...) keep working, with a warning, until
-0.7.0.
+0.8.0.
 """
 
 import sys as _sys
