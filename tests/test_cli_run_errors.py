@@ -41,8 +41,10 @@ type = "ndob"
 [estimator.ndob]
 gain = 3000.0
 """
-DIVERGE = ("gain x control_dt = 3: the discretised error dynamics of DisturbanceObserver "
-           "diverge (spectral radius 2 >= 1); lower gain or control_dt")
+# the same check and message in both commands; each names the period as its input spells it
+# (run: "[simulation] control_dt", identify: the recording's "control_dt")
+DIVERGE = ("control_dt = 3: the discretised error dynamics of DisturbanceObserver "
+           "diverge (spectral radius 2 >= 1); lower gain or ")
 
 
 def test_an_unstable_observer_is_refused_by_run_and_identify_alike(tmp_path, capsys):

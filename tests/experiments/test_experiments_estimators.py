@@ -46,7 +46,7 @@ def test_sub_table_gains_are_used_and_merged_with_the_defaults():
     ({"estimator": {"type": "ndob", "ndob": {"gain": -2.0}}},
      r"\[estimator.ndob\] gain must be > 0"),
     ({"estimator": {"type": "eso", "eso": {"bandwidth": 3e4}}},
-     r"bandwidth x control_dt = 3: the discretised error dynamics .* diverge"),
+     r"bandwidth x \[simulation\] control_dt = 3: the discretised error dynamics .* diverge"),
 ])
 def test_bad_estimator_settings_are_refused_before_running(data, match):
     with pytest.raises(ConfigError, match=match):
