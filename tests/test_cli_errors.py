@@ -10,18 +10,9 @@ import os
 
 import pytest
 
+from cli_configs import TINY_RUN as BASE
 from rehabgp.cli import main
 
-BASE = """[experiment]
-name = "t"
-tasks = ["identification"]
-[simulation]
-dt = 1e-3
-[identification]
-T = 1.5
-[gp]
-n_restarts = 0
-"""
 SWEEP = """[sweep]
 name = "s"
 {sweep}

@@ -7,18 +7,8 @@ from __future__ import annotations
 
 import math
 
+from cli_configs import TINY_RUN as RUN
 from rehabgp.cli import main
-
-RUN = """[experiment]
-name = "t"
-tasks = ["identification"]
-[simulation]
-dt = 1e-3
-[identification]
-T = 1.5
-[gp]
-n_restarts = 0
-"""
 
 
 def test_a_user_h_raising_mid_run_is_the_users_error(tmp_path, capsys):
