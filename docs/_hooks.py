@@ -221,17 +221,21 @@ def api_reference(package: str, page: str, docs: Path) -> str:
     return "\n".join(out)
 
 
-def _home(target: str, name: str, obj, package: str, pages: dict) -> str | None:
-    """The other public package with an API page that defines ``obj`` and exports it as
-    ``name``, if any."""
+def _exporters(name: str, obj, package: str, pages: dict):
+    """The other packages with an API page that export ``obj`` as ``name``."""
     for other in pages:
-        if other != package and not package.startswith(other + ".") and \
-                not other.startswith(package + ".") and \
-                target.startswith(other + ".") and \
-                getattr(importlib.import_module(other), name, None) is obj and \
-                name in getattr(importlib.import_module(other), "__all__", ()):
-            return other
-    return None
+        if other != package and name in getattr(importlib.import_module(other), "__all__", ()) \
+                and getattr(importlib.import_module(other), name) is obj:
+            yield other
+
+
+def _home(target: str, name: str, obj, package: str, pages: dict) -> str | None:
+    """The unrelated public package (neither above nor below ``package``) with an API page
+    that defines ``obj`` and exports it as ``name``, if any."""
+    return next((other for other in _exporters(name, obj, package, pages)
+                 if not package.startswith(other + ".") and
+                 not other.startswith(package + ".") and target.startswith(other + ".")),
+                None)
 
 
 def _api_pages(docs: Path) -> dict[str, str]:
@@ -251,9 +255,7 @@ def api_index(package: str, docs: Path) -> str:
     out = ["| name | documented in | summary |", "| --- | --- | --- |"]
     for name in module.__all__:
         obj = getattr(module, name)
-        home = next((p for p in pages if p != package and name in getattr(
-            importlib.import_module(p), "__all__", ()) and getattr(
-            importlib.import_module(p), name) is obj), None)
+        home = next(_exporters(name, obj, package, pages), None)
         if home is None:
             out.append(f"| `{package}.{name}` | | `{_cell(repr(obj)[:80])}` |")
             continue
