@@ -137,6 +137,28 @@ def test_reflex_delay_shifts_the_response_by_the_delay():
     assert np.all(reflex_d[:n] == 0.0)  # before the delay has passed: the rested history
 
 
+def test_memory_is_declared_and_window_bias_is_not_measured_with_it():
+    """h(t, q, qd) of a patient with fatigue or a delayed reflex is that of a rested patient
+    with a still history, not the h the run saw: the window bias (which evaluates h at the
+    windows' mean states) says None for it rather than a number that measures the memory."""
+    from rehabgp.experiments.metrics import window_bias
+
+    prof = VoluntaryEffort.from_profile(np.linspace(0, 1, 11), np.zeros(11), np.zeros(11))
+    assert not PatientDynamics(passive=PassiveMoment()).has_memory
+    assert not PatientDynamics(spasticity=StretchReflex(delay=0.0)).has_memory
+    assert PatientDynamics(spasticity=StretchReflex(delay=0.04)).has_memory
+    assert not PatientDynamics(voluntary=prof).has_memory  # a profile of t alone has no memory
+    assert not make_scenario("friction", P).has_memory
+    memoryless = PatientDynamics(passive=PassiveMoment())
+    sampler = rg.IntegrateAndDump(10.0)
+    res = rg.simulate(1.0, dt=1e-4, control_dt=1e-3, dynamics=memoryless,
+                      estimator=rg.FiniteTimeEstimator(nu=200.0), sampler=sampler)
+    bias = window_bias(res, sampler, memoryless, discard_before=0.2)
+    assert len(bias) == 2 and np.all(np.isfinite(bias))
+    assert window_bias(res, sampler, PatientDynamics(spasticity=StretchReflex(delay=0.04)),
+                       discard_before=0.2) is None
+
+
 def test_voluntary_activation_formula_and_interpolation():
     t = np.linspace(0.0, 2.0, 21)
     af, ae = 0.5 * (1 + np.sin(3 * t)) / 1.0, np.linspace(0, 1, 21)

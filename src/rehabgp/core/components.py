@@ -252,6 +252,13 @@ class Dynamics(Component):
                                             "update": "update(t, x, p, s, dtc)"}
     KERNELS = tuple(SIGNATURES)
 
+    @property
+    def has_memory(self) -> bool:
+        """Whether h depends on the run's past (state that ``update`` carries, such as fatigue
+        or a reflex delay), so that h evaluated from Python at ``(t, q, qd)`` alone is not the
+        h a run saw there. False unless a subclass says otherwise."""
+        return False
+
 
 class Estimator(Component):
     """Estimator of h from the measured state and the applied torque.

@@ -316,6 +316,12 @@ class PatientDynamics(Dynamics):
 
     name = "patient"
 
+    @property
+    def has_memory(self) -> bool:
+        """Fatigue and a delayed reflex make h depend on the run's past."""
+        return self.fatigue is not None or (self.spasticity is not None
+                                            and self.spasticity.delay > 0)
+
     def kernels(self):
         return {"h": PK.patient_h, "update": PK.patient_update}
 

@@ -104,7 +104,7 @@ def tracking_metrics(t, q, q_ref, tau, start: float) -> dict:
     }
 
 
-def window_bias(result, sampler, h, discard_before: float | None = None) -> list[float]:
+def window_bias(result, sampler, h, discard_before: float | None = None) -> list[float] | None:
     """RMS over the windows of ``mean_window(h) - h(mean_window(t, q, qd))``, per output.
 
     The GP is trained on window averages of the estimator output (whose local mean is h) at
@@ -122,7 +122,16 @@ def window_bias(result, sampler, h, discard_before: float | None = None) -> list
         ``h(t, q, qd) -> (2,)``, the dynamics that ran (a scenario or a user function).
     discard_before : float, optional
         Drop windows that start before this time, s.
+
+    Returns
+    -------
+    list of float, or None
+        None for dynamics with memory (``h.has_memory``: fatigue, a delayed reflex), whose
+        h at the window's mean state depends on the run's past and cannot be evaluated from
+        ``(t, q, qd)``: the bias is then not measurable this way.
     """
+    if getattr(h, "has_memory", False):
+        return None
     data = sampler.samples(result, discard_before=discard_before,
                            features=("t", "q1", "q2", "qd1", "qd2"), truth="h")
     if len(data) == 0:
