@@ -72,6 +72,7 @@ def _plan_simulate(args: argparse.Namespace):
     import rehabgp as rg
     from rehabgp._outputs import check_output, output_transaction, sibling_path
     from rehabgp._validation import check_int, keyed_message
+    from rehabgp.control.compensation import compensation_name
     from rehabgp.core.preflight import (
         MAX_LOG_BYTES,
         MAX_STEPS,
@@ -88,14 +89,15 @@ def _plan_simulate(args: argparse.Namespace):
                  {"max_steps": "--max-steps", "max_log_bytes": "--max-log-bytes"},
                  args.max_steps or MAX_STEPS, args.max_log_bytes or MAX_LOG_BYTES)
     control_dt = args.dt if args.control_dt is None else args.control_dt
+    compensation = compensation_name(args.compensation, "--compensation")
     estimator = rg.FiniteTimeEstimator() if args.estimator else None
     if estimator is not None:
         estimator.check_discretisation(control_dt, qd_max=float(np.min(rg.JointLimits().qd_max)),
                                        names=names)
-    elif args.compensation == "fte":
-        raise CliError("--compensation fte needs the estimator (drop --no-estimator)")
+    elif compensation == "estimate":
+        raise CliError("--compensation estimate needs the estimator (drop --no-estimator)")
     controller = None if args.controller == "none" else rg.FeedbackLinearization(
-        compensation=args.compensation)
+        compensation=compensation)
     try:
         sensor = rg.Sensor(noise_q=args.noise_q, noise_qd=args.noise_qd)
     except (ValueError, TypeError) as exc:
@@ -288,6 +290,7 @@ def _common_options() -> argparse.ArgumentParser:
 def _add_simulate(sub, common) -> None:
     from rehabgp import SCENARIOS
     from rehabgp.control import COMPENSATIONS
+    from rehabgp.control.compensation import RENAMED_COMPENSATIONS
     from rehabgp.sim.plants import METHODS
 
     sim = sub.add_parser(
@@ -310,10 +313,11 @@ def _add_simulate(sub, common) -> None:
                      help=f"integration scheme (default {_default('method')})")
     sim.add_argument("--controller", choices=("fl", "none"), default="fl",
                      help="fl: feedback linearisation tracking eq. 37; none: zero torque")
-    sim.add_argument("--compensation", choices=tuple(c for c in COMPENSATIONS if c != "gp"),
-                     default=_default("compensation"),
+    sim.add_argument("--compensation", choices=tuple(c for c in COMPENSATIONS if c != "gp")
+                     + tuple(RENAMED_COMPENSATIONS), default=_default("compensation"),
                      help=f"compensation term of the controller (default "
-                     f"{_default('compensation')})")
+                     f"{_default('compensation')}; 'fte' is the deprecated spelling of "
+                     f"'estimate')")
     sim.add_argument("--no-estimator", dest="estimator", action="store_false",
                      help="do not run the finite-time estimator")
     sim.add_argument("--noise-q", type=float, default=_default("noise_q"),

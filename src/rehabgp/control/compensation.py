@@ -25,6 +25,7 @@ from typing import ClassVar, NamedTuple
 import numpy as np
 from numba import njit
 
+from rehabgp._deprecation import warn_deprecated
 from rehabgp._validation import as_array, check_choice, check_int, check_real, describe
 from rehabgp.core.components import Compensation
 from rehabgp.gp.point import PointModel, point_mean, point_mean_std, point_workspace
@@ -41,8 +42,10 @@ __all__ = [
     "NoCompensation",
     "OnlineGPCompensation",
     "OracleCompensation",
+    "RENAMED_COMPENSATIONS",
     "builtin_value",
     "check_features",
+    "compensation_name",
     "edge_extension",
     "envelope_distance",
     "feature_value",
@@ -326,9 +329,13 @@ class NoCompensation(_BuiltinCompensation):
 
 
 class EstimatorCompensation(_BuiltinCompensation):
-    """The estimator's raw output ``h_hat`` (needs an estimator in the loop)."""
+    """The estimator's raw output ``h_hat``, whichever estimator runs (needs one in the loop).
 
-    name = "fte"
+    Its name was ``"fte"`` before 0.7.0, which is also the finite-time estimator's ``[estimator]
+    type``; ``"fte"`` is still accepted as a compensation name, with a DeprecationWarning
+    (:data:`RENAMED_COMPENSATIONS`)."""
+
+    name = "estimate"
     source = SOURCE_ESTIMATOR
     needs_estimator = True
 
@@ -713,11 +720,25 @@ class OnlineGPCompensation(ConfidentGPCompensation):
 
 
 #: registry of the compensation names accepted by FeedbackLinearization and the config
-COMPENSATIONS = {"none": NoCompensation, "fte": EstimatorCompensation, "gp": GPCompensation,
-                 "gp_confident": ConfidentGPCompensation, "gp_online": OnlineGPCompensation,
-                 "oracle": OracleCompensation}
+COMPENSATIONS = {"none": NoCompensation, "estimate": EstimatorCompensation,
+                 "gp": GPCompensation, "gp_confident": ConfidentGPCompensation,
+                 "gp_online": OnlineGPCompensation, "oracle": OracleCompensation}
+#: old compensation name -> its name now (accepted with a DeprecationWarning until 0.8.0)
+RENAMED_COMPENSATIONS = {"fte": "estimate"}
 #: the names whose component needs a fitted GP
 GP_COMPENSATIONS = tuple(n for n, c in COMPENSATIONS.items() if issubclass(c, GPCompensation))
+
+
+def compensation_name(name, where: str = "compensation"):
+    """``name`` with an old spelling of :data:`RENAMED_COMPENSATIONS` replaced by the new one
+    (with a DeprecationWarning naming it, ``where`` saying where it was given); anything else
+    unchanged (a wrong name is refused by whoever checks it against :data:`COMPENSATIONS`)."""
+    if isinstance(name, str) and name in RENAMED_COMPENSATIONS:
+        new = RENAMED_COMPENSATIONS[name]
+        warn_deprecated(f"{where} {name!r}", f"{new!r} (the same compensation: the output of "
+                        f"whichever estimator runs)", "0.6.0", stacklevel=4)
+        return new
+    return name
 
 
 def make_compensation(spec, gp=None, features=("t", "q1", "q2"), **options) -> Compensation:
@@ -729,7 +750,7 @@ def make_compensation(spec, gp=None, features=("t", "q1", "q2"), **options) -> C
     """
     if isinstance(spec, Compensation):
         return spec
-    name = check_choice("compensation", spec, tuple(COMPENSATIONS))
+    name = check_choice("compensation", compensation_name(spec), tuple(COMPENSATIONS))
     if name in GP_COMPENSATIONS:
         return COMPENSATIONS[name](gp, features, **options)
     if options:

@@ -14,6 +14,7 @@ from rehabgp.control.compensation import (
     ConfidentGPCompensation,
     GPCompensation,
     NoCompensation,
+    compensation_name,
     make_compensation,
 )
 from rehabgp.core.components import Controller
@@ -103,9 +104,10 @@ class FeedbackLinearization(Controller):
         Desired trajectory q_d(t) in rad; the paper's eq. 37 by default. A
         :class:`SampledReference` (for example the EMG-derived one) runs its own kernel, which
         evaluates the reference's cubic pieces.
-    compensation : {"none", "fte", "gp", "gp_confident", "gp_online", "oracle"} or Compensation
-        Source of ``hhat``: none (0), the estimator's raw output (needs an estimator in the
-        simulation), the GP mean at the current time and measured state (needs ``gp``), that
+    compensation : {"none", "estimate", "gp", "gp_confident", "gp_online", "oracle"} or Compensation
+        Source of ``hhat``: none (0), the estimator's raw output (``"estimate"``, whichever
+        estimator runs; needs one in the simulation; ``"fte"``, its name before 0.7.0, is
+        deprecated), the GP mean at the current time and measured state (needs ``gp``), that
         mean weighted by the GP's confidence (``gp_confident``, and ``gp_online`` whose model
         learns between segments of a run; see :mod:`rehabgp.control.compensation`), the true
         h (an oracle, for reference only), or any :class:`Compensation` component.
@@ -127,6 +129,7 @@ class FeedbackLinearization(Controller):
             raise TypeError(f"reference must be a MultiSine or a SampledReference, got "
                             f"{describe(reference)}")
         self.reference = reference
+        compensation = compensation_name(compensation)
         guarded = isinstance(compensation, str) and compensation in ("gp_confident",
                                                                       "gp_online")
         self.compensation = make_compensation(compensation, gp, gp_features,
