@@ -37,6 +37,7 @@ from rehabgp.control import (
     FeedbackLinearization,
     OnlineGPCompensation,
 )
+from rehabgp.control.compensation import compensation_name
 from rehabgp.core.preflight import MAX_LOG_BYTES, MAX_STEPS
 from rehabgp.estimators import ESTIMATOR_TYPES
 from rehabgp.estimators.eso import MEASUREMENTS
@@ -48,7 +49,7 @@ from rehabgp.gp.sparse import GP_METHODS
 from rehabgp.gp.trend import TREND_CODES
 from rehabgp.recordings.motion import read_motion
 from rehabgp.robot import RobotParams
-from rehabgp.safety import STOP_MODES, SafetySupervisor
+from rehabgp.safety import SAFETY_TYPE, STOP_MODES, SUPERVISOR_TYPES, SafetySupervisor
 from rehabgp.signals import MultiSine, design_excitation
 from rehabgp.sim import Sensor, simulate
 from rehabgp.sim.myoleg import MyoLegPlant
@@ -286,9 +287,18 @@ class Table:
     SUBTABLES: ClassVar[dict] = {}
     #: (sub-table, key) -> Rule where the default's type does not say it
     SUBTABLE_RULES: ClassVar[dict] = {}
+    #: sub-table -> the class whose constructor's arguments are its keys (a registry)
+    SUBTABLE_OWNERS: ClassVar[dict] = {}
 
     def check(self, where: str) -> None:
         """Rules across this table's keys (none by default)."""
+
+    @classmethod
+    def subtable_rule(cls, sub: str, name: str) -> Rule:
+        """The rule of key ``name`` of the sub-table ``[table.sub]``: stated in
+        :attr:`SUBTABLE_RULES`, else inferred from its default."""
+        rule = cls.SUBTABLE_RULES.get((sub, name))
+        return rule if rule is not None else inferred_rule(cls.SUBTABLES[sub][name])
 
     @classmethod
     def defaults(cls) -> dict:
@@ -343,8 +353,7 @@ def _subtables(where: str, cls, values: dict) -> dict:
         check_keys(where, label, given, tuple(default))
         for k, v in given.items():
             if v is not None:
-                cls.SUBTABLE_RULES.get((name, k), inferred_rule(default[k])).check(
-                    where, label, k, v)
+                cls.subtable_rule(name, k).check(where, label, k, v)
         out[name] = {**default, **{k: v for k, v in given.items() if v is not None}}
     return out
 
@@ -511,15 +520,27 @@ class SensorTable(Table):
         return {f.name: _plain(getattr(self, f.name)) for f in fields(self)}
 
 
-#: ``[estimator.<type>]`` sub-tables: the gains of each comparison estimator (``[estimator]
-#: type``), whose defaults are the constructor's (``p0_h`` of the Kalman filter is API-only)
-ESTIMATOR_TABLES: dict[str, tuple[str, ...]] = {
-    kind: tuple(k for k in inspect.signature(cls).parameters if k != "p0_h")
-    for kind, cls in ESTIMATOR_TYPES.items() if kind != "fte"}
-
 #: sub-table keys whose experiment default departs from the constructor's: the Kalman filter's
 #: measurement noise is the configured sensor's (docs/reference/configuration.md)
 TABLE_OVERRIDES: dict[tuple[str, str], object] = {("estimator.kalman", "sigma_qd"): "sensor"}
+
+
+def registry_tables(table: str, registry: dict, inline: str, skip=()) -> dict:
+    """The ``[<table>.<type>]`` sub-tables of a registry (``type -> class``): for every type
+    but ``inline`` (whose arguments are the table's own keys), its constructor's arguments but
+    ``skip``, each with the constructor's default (or its :data:`TABLE_OVERRIDES` entry). A
+    new type of the registry is a new sub-table, a new argument a new key."""
+    return {kind: {k: _plain(TABLE_OVERRIDES.get((f"{table}.{kind}", k),
+                                                 argument_default(cls, k)))
+                   for k in inspect.signature(cls).parameters if k not in skip}
+            for kind, cls in registry.items() if kind != inline}
+
+
+_ESTIMATOR_SUBTABLES = registry_tables("estimator", ESTIMATOR_TYPES, "fte", skip=("p0_h",))
+#: ``[estimator.<type>]`` sub-tables: the gains of each comparison estimator (``[estimator]
+#: type``), whose defaults are the constructor's (``p0_h`` of the Kalman filter is API-only)
+ESTIMATOR_TABLES: dict[str, tuple[str, ...]] = {
+    kind: tuple(keys) for kind, keys in _ESTIMATOR_SUBTABLES.items()}
 
 
 def _fte(name: str, doc: str, rule: Rule | None = None):
@@ -532,13 +553,11 @@ class EstimatorTable(Table):
 
     TABLE: ClassVar[str] = "estimator"
     RENAMED: ClassVar[dict] = {"p0": ("power", 0), "q0": ("power", 1)}
-    SUBTABLES: ClassVar[dict] = {
-        kind: {k: _plain(TABLE_OVERRIDES.get((f"estimator.{kind}", k),
-                                             argument_default(ESTIMATOR_TYPES[kind], k)))
-               for k in keys} for kind, keys in ESTIMATOR_TABLES.items()}
+    SUBTABLES: ClassVar[dict] = _ESTIMATOR_SUBTABLES
     SUBTABLE_RULES: ClassVar[dict] = {
         ("eso", "measurement"): choice(MEASUREMENTS),
         ("kalman", "sigma_qd"): either("sensor", POSITIVE)}
+    SUBTABLE_OWNERS: ClassVar[dict] = ESTIMATOR_TYPES
     type: str = key("fte", choices=tuple(ESTIMATOR_TYPES),
                     doc="'fte' (the paper's, keys below) or a comparison estimator with its "
                         "gains in [estimator.<type>]")
@@ -789,6 +808,16 @@ class ControlTable(Table):
     online_refit_every: int = _online("refit_every", "refit hyperparameters every N segments "
                                       "(0: never)")
 
+    @classmethod
+    def parse(cls, where: str, values: Mapping | None) -> Table:
+        """As :meth:`Table.parse`; a compensation's old name (``"fte"``) is read as its new one
+        (``"estimate"``), with a DeprecationWarning."""
+        comps = values.get("compensations") if isinstance(values, dict) else None
+        if isinstance(comps, list | tuple):
+            values = {**values, "compensations": [
+                compensation_name(c, f"{where}: [control] compensations") for c in comps]}
+        return Table.parse.__func__(cls, where, values)
+
     def check(self, where: str) -> None:
         guard = self._arguments("guard_")
         built(where, "control", ConfidentGPCompensation.check_guard,
@@ -844,12 +873,26 @@ class ReferenceTable(Table):
                             "(trial_csv, calibration_csv, mvc), with EMGPipeline's keys")
 
 
+#: a key whose default is None (optional): the constructor is its rule, when it is built
+ANY = _simple("a value", lambda v: True)
+
+
+def _supervisor_rule(default) -> Rule:
+    """A supervisor argument's rule from its default: a pair may be one number for both
+    joints, an optional argument is checked by the constructor."""
+    if default is None:
+        return ANY
+    if isinstance(default, list | tuple):
+        return NUMBER_OR_PAIR
+    return inferred_rule(default)
+
+
 def _safety_rule(name: str, default) -> Rule:
     if name == "std_max":
         return POSITIVE
-    if isinstance(default, list | tuple) and not isinstance(default, str):
-        return NUMBER_OR_PAIR
-    return inferred_rule(default, STOP_MODES if name == "stop_mode" else None)
+    if name == "stop_mode":
+        return choice(STOP_MODES)
+    return _supervisor_rule(default)
 
 
 #: the meanings of the supervisor's arguments (its docstring documents them in full)
@@ -869,23 +912,41 @@ _SAFETY_DOCS = {
 
 def _safety_fields() -> list:
     out = [("enabled", bool, key(False, doc="run the safety supervisor (replaces "
-                                              "[simulation] torque_limit)"))]
+                                              "[simulation] torque_limit)")),
+           ("type", str, key(SAFETY_TYPE, choices=tuple(SUPERVISOR_TYPES),
+                             doc=f"the supervisor: {SAFETY_TYPE!r} (SafetySupervisor, keys "
+                                 f"below) or another of rehabgp.safety.SUPERVISOR_TYPES with "
+                                 f"its arguments in [safety.<type>]"))]
     for name in inspect.signature(SafetySupervisor).parameters:
         default = argument_default(SafetySupervisor, name)
         out.append((name, object, key(source=(SafetySupervisor, name),
                                       rule=_safety_rule(name, default),
                                       doc=_SAFETY_DOCS.get(name, ""))))
+    out.append(("subtables", dict, field(
+        default_factory=lambda: copy.deepcopy(_SafetyBase.SUBTABLES),
+        metadata={"rule": TABLE, "doc": "", "source": None, "override": False})))
     return out
 
 
 class _SafetyBase(Table):
     __slots__ = ()
     TABLE: ClassVar[str] = "safety"
+    #: ``[safety.<type>]``: the arguments of every other supervisor of SUPERVISOR_TYPES
+    SUBTABLES: ClassVar[dict] = registry_tables("safety", SUPERVISOR_TYPES, SAFETY_TYPE)
+    SUBTABLE_OWNERS: ClassVar[dict] = SUPERVISOR_TYPES
+
+    @classmethod
+    def subtable_rule(cls, sub: str, name: str) -> Rule:
+        rule = cls.SUBTABLE_RULES.get((sub, name))
+        return rule if rule is not None else _supervisor_rule(cls.SUBTABLES[sub][name])
 
     def supervisor_kwargs(self) -> dict:
-        """The :class:`~rehabgp.safety.SafetySupervisor` arguments."""
+        """The arguments of the supervisor of ``[safety] type``: SafetySupervisor's are the
+        table's own keys, another's its ``[safety.<type>]`` table (defaults in)."""
+        if self.type != SAFETY_TYPE:
+            return dict(self.subtables[self.type])
         return {f.name: _plain(getattr(self, f.name)) for f in fields(self)
-                if f.name != "enabled"}
+                if f.name not in ("enabled", "type", "subtables")}
 
 
 #: ``[safety]``: the safety supervisor (rehabgp.safety), off by default; its keys are the
@@ -894,7 +955,8 @@ SafetyTable = dataclasses.make_dataclass("SafetyTable", _safety_fields(), bases=
                                          frozen=True, slots=True,
                                          namespace={"__module__": __name__})
 SafetyTable.__doc__ = ("``[safety]``: the safety supervisor (rehabgp.safety), off by default; "
-                       "its keys are SafetySupervisor's arguments")
+                       "its keys are SafetySupervisor's arguments, another supervisor's "
+                       "(``type``) are in ``[safety.<type>]``")
 
 #: the tables of an experiment file, in the documented order
 TABLES: dict[str, type[Table]] = {cls.TABLE: cls for cls in (
@@ -1219,9 +1281,9 @@ def describe_plan(file: str = "experiment") -> tuple[KeyInfo, ...]:
                                None if src is None else _source_name(src),
                                meta["rule"].choices))
         for sub, keys in cls.SUBTABLES.items():
-            owner = ESTIMATOR_TYPES.get(sub)
+            owner = cls.SUBTABLE_OWNERS.get(sub)
             for k, default in keys.items():
-                rule = cls.SUBTABLE_RULES.get((sub, k), inferred_rule(default))
+                rule = cls.subtable_rule(sub, k)
                 out.append(KeyInfo(f"{name}.{sub}", k, rule.type, default,
                                    f"argument {k} of {owner.__name__}" if owner else "",
                                    _source_name((owner, k)) if owner else None, rule.choices))

@@ -37,7 +37,7 @@ from rehabgp.experiments.config import (
 from rehabgp.experiments.setup import Setup
 from rehabgp.recordings.motion import read_motion
 from rehabgp.robot import RobotParams
-from rehabgp.safety import SafetySupervisor
+from rehabgp.safety import SAFETY_TYPE, SUPERVISOR_TYPES
 from rehabgp.signals import MultiSine, design_excitation, paper_reference
 from rehabgp.sim import JointLimits, Sensor
 
@@ -380,16 +380,22 @@ def _check_control(cfg: ExperimentConfig) -> None:
 
 
 def _supervisor(cfg: ExperimentConfig):
-    """The safety supervisor of ``[safety]`` (None unless enabled); q0 inside its range."""
-    if not cfg.safety.enabled:
+    """The supervisor of ``[safety] type`` (None unless enabled): SafetySupervisor from
+    ``[safety]``'s own keys, another from its ``[safety.<type>]`` table; q0 inside its range
+    of motion (a supervisor with ``q_min`` and ``q_max``)."""
+    safety = cfg.safety
+    if not safety.enabled:
         return None
-    supervisor = built(cfg.source, "safety", SafetySupervisor,
-                       **cfg.safety.supervisor_kwargs())
+    section = "safety" if safety.type == SAFETY_TYPE else f"safety.{safety.type}"
+    supervisor = built(cfg.source, section, SUPERVISOR_TYPES[safety.type],
+                       **safety.supervisor_kwargs())
+    if not (hasattr(supervisor, "q_min") and hasattr(supervisor, "q_max")):
+        return supervisor
     q0 = cfg.simulation.q0
     for i in range(2):
         if not supervisor.q_min[i] <= q0[i] <= supervisor.q_max[i]:
             raise ConfigError(f"{cfg.source}: [simulation] q0 = {list(q0)} is outside the "
-                              f"range of motion [safety] q_min = "
+                              f"range of motion [{section}] q_min = "
                               f"{supervisor.q_min.tolist()}, q_max = "
                               f"{supervisor.q_max.tolist()}")
     return supervisor
