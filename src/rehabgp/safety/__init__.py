@@ -2,7 +2,9 @@
 
 :class:`TorqueLimit` (:mod:`rehabgp.safety.limits`, the loop's default) clips the command;
 :class:`SafetySupervisor` (:mod:`rehabgp.safety.supervisor`) guards a patient's range of
-motion, speed and torque and stops softly.
+motion, speed and torque and stops softly. :data:`SUPERVISOR_TYPES` names the supervisors a
+configuration selects (``[safety] type``, :data:`SAFETY_TYPE` by default; another type's
+arguments are its ``[safety.<type>]`` table, derived from its constructor).
 """
 
 from rehabgp.safety.limits import FLAG_SATURATED, TorqueLimit
@@ -21,6 +23,13 @@ from rehabgp.safety.supervisor import (
     safety_summary,
 )
 
+#: ``[safety] type`` -> supervisor class
+SUPERVISOR_TYPES = {
+    "safety": SafetySupervisor,
+}
+#: the default ``[safety] type``, whose arguments are ``[safety]``'s own keys
+SAFETY_TYPE = "safety"
+
 __all__ = [
     "FLAGS",
     "FLAG_ROM",
@@ -31,7 +40,9 @@ __all__ = [
     "FLAG_TORQUE",
     "FLAG_TORQUE_RATE",
     "FLAG_VELOCITY",
+    "SAFETY_TYPE",
     "STOP_MODES",
+    "SUPERVISOR_TYPES",
     "SafetySupervisor",
     "TorqueLimit",
     "safety_events",
