@@ -200,6 +200,40 @@ def test_configuration_keys_renamed_in_0_6():
     assert old == new and old.simulation.integrator == "euler" and old.gp.model == "sparse"
 
 
+def test_the_estimator_compensation_fte_is_now_estimate(tmp_path, capsys):
+    """The compensation "fte" shared its name with the estimator type "fte": it is "estimate"
+    (whichever estimator runs), and "fte" still works everywhere a compensation is named."""
+    from rehabgp.cli import main
+    from rehabgp.control import EstimatorCompensation, make_compensation
+
+    assert rg.FeedbackLinearization(compensation="estimate").compensation.name == "estimate"
+    with pytest.warns(DeprecationWarning, match=r"compensation 'fte' is deprecated since "
+                      r"rehabgp 0.6.0 and will be removed in 0.8.0; use 'estimate'"):
+        fl = rg.FeedbackLinearization(compensation="fte")
+    assert isinstance(fl.compensation, EstimatorCompensation)
+    assert fl.to_dict() == rg.FeedbackLinearization(compensation="estimate").to_dict()
+    with pytest.warns(DeprecationWarning, match="use 'estimate'"):
+        assert isinstance(make_compensation("fte"), EstimatorCompensation)
+    control = {"experiment": {"tasks": ["control"]}}
+    new = validate_config({**control, "control": {"compensations": ["none", "estimate"]}},
+                          where="old.toml")
+    with pytest.warns(DeprecationWarning, match=r"old.toml: \[control\] compensations 'fte' "
+                      r"is deprecated"):
+        old = validate_config({**control, "control": {"compensations": ["none", "fte"]}},
+                              where="old.toml")
+    assert old == new and old.control.compensations == ("none", "estimate")
+    # the command line: one warning line, then the new name checked (refused here: no
+    # estimator for the estimate)
+    assert main(["simulate", "--compensation", "fte", "--no-estimator", "--out",
+                 str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert err[0] == ("rehabgp: warning: --compensation 'fte' is deprecated since rehabgp "
+                      "0.6.0 and will be removed in 0.8.0; use 'estimate' (the same "
+                      "compensation: the output of whichever estimator runs) instead")
+    assert err[1] == ("rehabgp: error: --compensation estimate needs the estimator (drop "
+                      "--no-estimator)")
+
+
 def test_a_configuration_as_a_dict_still_works():
     """Before 0.6.0 the configuration was a dict of dicts: one passed to the experiment layer
     is validated again (warned), and indexing a plan by table still reads (warned)."""

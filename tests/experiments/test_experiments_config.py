@@ -34,7 +34,7 @@ INVALID = {
     "not_allowed_compensation": (
         "[experiment]\ntasks = ['identification', 'control']\n"
         "[control]\ncompensations = ['pid']\n",
-        ["[control] compensations", "pid", "'none'", "'fte'", "'gp'", "'oracle'"]),
+        ["[control] compensations", "pid", "'none'", "'estimate'", "'gp'", "'oracle'"]),
     "not_allowed_split": ("[identification]\nsplit = 'kfold'\n",
                           ["[identification] split", "'random'", "'forecast'"]),
     "malformed_toml": ("[gp\ntrend = 'constant'\n", ["not valid TOML"]),
@@ -91,7 +91,7 @@ def test_validate_config_uses_where():
 
 def test_control_only_without_gp_is_valid():
     cfg = validate_config({"experiment": {"tasks": ["control"]},
-                           "control": {"compensations": ["none", "fte", "oracle"]}})
+                           "control": {"compensations": ["none", "estimate", "oracle"]}})
     assert cfg.experiment.tasks == ("control",)
 
 

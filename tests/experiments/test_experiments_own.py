@@ -55,7 +55,7 @@ tasks = ["control"]
 [control]
 T = 3.0
 metric_start = 1.0
-compensations = ["none", "fte", "oracle"]
+compensations = ["none", "estimate", "oracle"]
 """
 
 IDENT_ONLY = """\
@@ -172,7 +172,7 @@ def test_control_only_without_gp(control_only_run):
     metrics = json.loads((out / "metrics.json").read_text())
     assert "identification" not in metrics
     c = metrics["control"]
-    assert set(c["rms_error"]) == {"none", "fte", "oracle"}
+    assert set(c["rms_error"]) == {"none", "estimate", "oracle"}
     # oracle compensation cancels the unknown dynamics, so it tracks better than none
     for j in range(2):
         assert c["rms_error"]["oracle"][j] < c["rms_error"]["none"][j]

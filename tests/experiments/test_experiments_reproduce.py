@@ -21,7 +21,7 @@ pytestmark = pytest.mark.slow
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 OUTPUT_KEYS = {"rmse", "nrmse", "r2", "coverage95", "msll"}
-COMPENSATIONS = ("none", "fte", "gp", "oracle")
+COMPENSATIONS = ("none", "estimate", "gp", "oracle")
 GENERALIZATION = ("generalization_friction", "generalization_human_force")
 
 
@@ -106,7 +106,7 @@ def test_example3_control_schema_and_targets(repro):
     err, rough = c["rms_error"], c["torque_roughness"]
     for j in range(2):
         assert err["gp"][j] <= 0.25 * err["none"][j]
-        assert rough["gp"][j] < 0.1 * rough["fte"][j]
+        assert rough["gp"][j] < 0.1 * rough["estimate"][j]
 
 
 def _ratio(ex: dict, key: str, comp: str) -> np.ndarray:

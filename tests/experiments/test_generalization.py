@@ -344,7 +344,7 @@ def test_online_needs_an_updatable_gp(small_gp):
 
 
 def test_compensation_names_are_registered():
-    assert {"none", "fte", "gp", "gp_confident", "gp_online", "oracle"} == set(COMPENSATIONS)
+    assert {"none", "estimate", "gp", "gp_confident", "gp_online", "oracle"} == set(COMPENSATIONS)
     assert CHOICES["control", "compensations"] == tuple(COMPENSATIONS)
 
 

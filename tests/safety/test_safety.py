@@ -46,7 +46,7 @@ def _run(comp, sup, ref=OUT_OF_RANGE, T=T):
                        q0=ref(0.0)[0], qd0=ref(0.0)[1], log_every=1)
 
 
-@pytest.mark.parametrize("comp", ["none", "fte", "oracle", "gp"])
+@pytest.mark.parametrize("comp", ["none", "estimate", "oracle", "gp"])
 def test_limits_hold_in_every_compensation_mode(comp):
     sup = SafetySupervisor()
     res = _run(comp, sup)

@@ -192,7 +192,7 @@ def test_user_estimator_runs_compiled_agrees_and_tracks_h():
     err = np.abs(fast.h_hat[late] - fast.h[late]).max()
     assert err < 0.1 * np.abs(fast.h[late]).max()  # a 30 rad/s lag on a slow h
     # the estimate can drive the compensation like the FTE's
-    comp = rg.simulate(dynamics=user_h, controller=FL(compensation="fte"),
+    comp = rg.simulate(dynamics=user_h, controller=FL(compensation="estimate"),
                        estimator=LagObserver(), **kw)
     none = rg.simulate(dynamics=user_h, controller=FL(), estimator=LagObserver(), **kw)
     e = lambda r: np.abs(r.q[late] - 0.1 * np.sin(2 * r.t[late])[:, None]).max()  # noqa: E731

@@ -134,5 +134,5 @@ def test_oracle_compensates_the_mass_mismatch_better_than_the_estimator():
 
     from rehabgp.control import OracleCompensation
 
-    oracle, fte, late = error("oracle"), error("fte"), error(OracleCompensation(lead=0.0))
+    oracle, fte, late = error("oracle"), error("estimate"), error(OracleCompensation(lead=0.0))
     assert oracle < fte and oracle < late, (oracle, fte, late)

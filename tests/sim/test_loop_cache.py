@@ -238,7 +238,7 @@ def test_one_compiled_loop_per_dynamics_serves_every_builtin_compensation():
         X, np.column_stack([np.sin(X[:, 0]), X[:, 1] * X[:, 2]]))
     keys, runs = {}, {}
     for dyn in ("eq35", "friction"):
-        for comp in ("none", "fte", "oracle", "gp", "gp_confident"):
+        for comp in ("none", "estimate", "oracle", "gp", "gp_confident"):
             r = rg.simulate(0.05, 1e-3, dynamics=dyn, estimator=rg.FiniteTimeEstimator(),
                             controller=rg.FeedbackLinearization(compensation=comp, gp=gp))
             keys.setdefault(dyn, set()).add(r.metadata["loop_key"])

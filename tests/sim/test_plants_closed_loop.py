@@ -64,7 +64,7 @@ def test_loops_run_as_expected():
     assert len(a) == len(m) == round(T / 1e-3)
 
 
-@pytest.mark.parametrize("compensation", ["none", "fte"])
+@pytest.mark.parametrize("compensation", ["none", "estimate"])
 def test_plant_gap_is_first_order_in_dt(compensation):
     _, _, g1 = _gap(1e-3, compensation)
     _, _, g2 = _gap(5e-4, compensation)
@@ -100,7 +100,7 @@ def test_plant_gap_is_the_filtered_zero_order_hold_bias(dt):
     assert gap < 2.0 * (dt / 2) * np.max(np.abs(hdot)) / K1
 
 
-@pytest.mark.parametrize("compensation", ["none", "fte"])
+@pytest.mark.parametrize("compensation", ["none", "estimate"])
 def test_plant_gap_is_far_below_the_tracking_error(compensation):
     a, m, gap = _gap(1e-3, compensation)
     err = _tracking_error(a)
@@ -110,9 +110,9 @@ def test_plant_gap_is_far_below_the_tracking_error(compensation):
 
 
 def test_estimator_compensation_absorbs_the_hold_bias():
-    """With compensation 'fte' the estimator sees the ZOH bias as part of h and cancels it."""
+    """With compensation "estimate" the estimator sees the ZOH bias as part of h and cancels it."""
     _, _, g_none = _gap(1e-3, "none")
-    _, _, g_fte = _gap(1e-3, "fte")
+    _, _, g_fte = _gap(1e-3, "estimate")
     assert g_fte < 0.2 * g_none
 
 

@@ -85,10 +85,10 @@ def test_oracle_compensation_gives_the_linear_error_dynamics():
     np.testing.assert_allclose(e, exact.real, atol=2e-4)
 
 
-def test_compensation_fte_reduces_tracking_error():
+def test_compensation_estimate_reduces_tracking_error():
     est = rg.FiniteTimeEstimator()
     none = _run(T=4.0, control_dt=1e-3, dt=1e-4)
-    fte = _run(T=4.0, control_dt=1e-3, dt=1e-4, controller=FL(compensation="fte"),
+    fte = _run(T=4.0, control_dt=1e-3, dt=1e-4, controller=FL(compensation="estimate"),
                estimator=est)
     ref = rg.paper_reference()(none.t)[0]
     late = none.t > 2.0
