@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
@@ -21,7 +22,7 @@ from rehabgp.core.components import Controller
 from rehabgp.robot import kernels as K
 from rehabgp.signals import MultiSine, SampledReference, paper_reference
 
-__all__ = ["GP_FEATURES", "FeedbackLinearization", "ZeroTorque"]
+__all__ = ["GP_FEATURES", "FLParams", "FLSampledParams", "FeedbackLinearization", "ZeroTorque"]
 
 
 @njit(cache=True, error_model="numpy")
@@ -47,10 +48,26 @@ def fl_law(mv, k1, k2, r1, rd1, rdd1, r2, rd2, rdd2, q1, q2, qd1, qd2, comp1,
     return m1 + b1, m2 + b2
 
 
+class FLParams(NamedTuple):
+    """Parameters of :class:`FeedbackLinearization`'s kernel on a :class:`MultiSine`."""
+
+    k1: float  #: position gain [1/s^2]
+    k2: float  #: rate gain [1/s]
+    reference: np.ndarray  #: the multi-sine's coefficients (:meth:`MultiSine.coeffs`)
+
+
+class FLSampledParams(NamedTuple):
+    """Parameters of :class:`FeedbackLinearization`'s kernel on a :class:`SampledReference`."""
+
+    k1: float  #: position gain [1/s^2]
+    k2: float  #: rate gain [1/s]
+    grid: np.ndarray  #: ``[t0, step, n_intervals]`` of the reference's pieces
+    pieces: np.ndarray  #: the cubic pieces (:meth:`SampledReference.coeffs`)
+
+
 @njit(cache=True, error_model="numpy")
 def _fl_kernel(t, y, c, mv, p, s):  # pragma: no cover - compiled
-    # p = [k1, k2, reference coefficients...]
-    return fl_torque(mv, p[2:], p[0], p[1], t, y[0], y[1], y[2], y[3], c[0], c[1])
+    return fl_torque(mv, p.reference, p.k1, p.k2, t, y[0], y[1], y[2], y[3], c[0], c[1])
 
 
 @njit(cache=True, error_model="numpy")
@@ -78,10 +95,8 @@ def sampled_reference(grid, c, t):  # pragma: no cover - compiled
 
 @njit(cache=True, error_model="numpy")
 def _fl_sampled_kernel(t, y, c, mv, p, s):  # pragma: no cover - compiled
-    # p = (gains [k1, k2], grid, cubic pieces) of a SampledReference
-    gains, grid, pieces = p
-    r1, rd1, rdd1, r2, rd2, rdd2 = sampled_reference(grid, pieces, t)
-    return fl_law(mv, gains[0], gains[1], r1, rd1, rdd1, r2, rd2, rdd2, y[0], y[1], y[2], y[3],
+    r1, rd1, rdd1, r2, rd2, rdd2 = sampled_reference(p.grid, p.pieces, t)
+    return fl_law(mv, p.k1, p.k2, r1, rd1, rdd1, r2, rd2, rdd2, y[0], y[1], y[2], y[3],
                   c[0], c[1])
 
 
@@ -155,10 +170,10 @@ class FeedbackLinearization(Controller):
             return {"torque": _fl_sampled_kernel}
         return {"torque": _fl_kernel}
 
-    def params(self, ctx=None):
+    def params(self, ctx=None) -> FLParams | FLSampledParams:
         if isinstance(self.reference, SampledReference):
-            return (np.array([self.k1, self.k2]), *self.reference.coeffs())
-        return np.concatenate([[self.k1, self.k2], self.reference.coeffs()])
+            return FLSampledParams(self.k1, self.k2, *self.reference.coeffs())
+        return FLParams(self.k1, self.k2, self.reference.coeffs())
 
     def to_dict(self) -> dict:
         """JSON-serialisable description for metadata."""

@@ -44,6 +44,7 @@ flags into a table of interventions.
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
@@ -51,7 +52,6 @@ from numba import njit
 from rehabgp._validation import as_array, check_choice, check_real, describe
 from rehabgp.core.components import Supervisor
 from rehabgp.robot import kernels as K
-from rehabgp.robot.params import PACKED_SIZE
 from rehabgp.safety.limits import FLAG_SATURATED
 
 __all__ = [
@@ -64,6 +64,7 @@ __all__ = [
     "FLAG_TORQUE_RATE",
     "FLAG_VELOCITY",
     "STOP_MODES",
+    "SafetyParams",
     "SafetySupervisor",
     "safety_events",
     "safety_summary",
@@ -84,10 +85,27 @@ FLAGS = {FLAG_TORQUE: ("torque", None), FLAG_TORQUE_RATE: ("torque_rate", None),
          FLAG_STOP_UNCERTAIN: ("stop_uncertain", None), FLAG_STOP_LIMIT: ("stop_limit", None)}
 STOP_MODES = ("hold", "zero")
 
-# parameter layout after the nominal model (PACKED_SIZE entries)
-_O = PACKED_SIZE
-(_QMIN, _QMAX, _MARGIN, _QDMAX, _TAUMAX, _RATE) = (_O, _O + 2, _O + 4, _O + 6, _O + 8, _O + 10)
-(_ABRAKE, _KBRAKE, _STD, _TSTOP, _HOLD, _DHOLD, _WATCH) = range(_O + 12, _O + 19)
+
+
+class SafetyParams(NamedTuple):
+    """Parameters of :func:`safety_filter` (:meth:`SafetySupervisor.params`)."""
+
+    mv: np.ndarray  #: the nominal model, packed (:meth:`RobotParams.packed`)
+    q_min: np.ndarray  #: (2,) range of motion, lower bounds [rad]
+    q_max: np.ndarray  #: (2,) upper bounds [rad]
+    margin: np.ndarray  #: (2,) the guard's distance inside the limits [rad]
+    qd_max: np.ndarray  #: (2,) speed limits [rad/s]
+    tau_max: np.ndarray  #: (2,) torque limits [N m]
+    rate_step: np.ndarray  #: (2,) torque change allowed per control tick [N m]
+    brake_accel: float  #: deceleration of the stopping distance [rad/s^2]
+    brake_gain: float  #: gain of the braking speed loop [1/s]
+    std_max: float  #: soft stop above this compensation std (inf: off)
+    stop_time: float  #: the soft stop's ramp [s]
+    hold: bool  #: ramp to the holding torque (else to zero)
+    hold_damping: float  #: damping of the holding torque [N m s/rad]
+    watch_estimator: bool  #: also stop on a non-finite estimator output
+
+
 # state layout
 _STOPPED, _TSTOPPED, _TAUS, _CAUSE, _PREV, _STARTED = 0, 1, 2, 4, 5, 7
 
@@ -100,15 +118,16 @@ def _finite(a, b):  # pragma: no cover - compiled
 @njit(cache=True, error_model="numpy")
 def _stop_cause(y, tc1, tc2, est, c, p):  # pragma: no cover - compiled
     cause = 0
-    if (p[_WATCH] != 0.0 and not _finite(est[0], est[1])) or not _finite(c[0], c[1]) \
+    if (p.watch_estimator and not _finite(est[0], est[1])) or not _finite(c[0], c[1]) \
             or not _finite(tc1, tc2):
         cause |= FLAG_STOP_NONFINITE
-    if (math.isfinite(c[2]) and c[2] > p[_STD]) or (math.isfinite(c[3]) and c[3] > p[_STD]):
+    if (math.isfinite(c[2]) and c[2] > p.std_max) or (math.isfinite(c[3])
+                                                     and c[3] > p.std_max):
         cause |= FLAG_STOP_UNCERTAIN
     for i in range(2):
         qd = y[2 + i]
-        stop_at = y[i] + qd * abs(qd) / (2.0 * p[_ABRAKE])
-        if stop_at > p[_QMAX + i] or stop_at < p[_QMIN + i]:
+        stop_at = y[i] + qd * abs(qd) / (2.0 * p.brake_accel)
+        if stop_at > p.q_max[i] or stop_at < p.q_min[i]:
             cause |= FLAG_STOP_LIMIT
     return cause
 
@@ -116,9 +135,9 @@ def _stop_cause(y, tc1, tc2, est, c, p):  # pragma: no cover - compiled
 @njit(cache=True, error_model="numpy")
 def _guard(i, q, qd, a, p):  # pragma: no cover - compiled
     """Acceleration of joint ``i`` after the range-of-motion and speed guard, and its flag."""
-    ab, kb, vmax = p[_ABRAKE], p[_KBRAKE], p[_QDMAX + i]
-    d_up = p[_QMAX + i] - p[_MARGIN + i] - q
-    d_lo = q - p[_QMIN + i] - p[_MARGIN + i]
+    ab, kb, vmax = p.brake_accel, p.brake_gain, p.qd_max[i]
+    d_up = p.q_max[i] - p.margin[i] - q
+    d_lo = q - p.q_min[i] - p.margin[i]
     v_up = math.copysign(math.sqrt(2.0 * ab * abs(d_up)), d_up)
     v_lo = -math.copysign(math.sqrt(2.0 * ab * abs(d_lo)), d_lo)
     flag = 0
@@ -138,7 +157,7 @@ def _guard(i, q, qd, a, p):  # pragma: no cover - compiled
 @njit(cache=True, error_model="numpy")
 def safety_filter(t, y, tc1, tc2, est, c, p, s):  # pragma: no cover - compiled
     """Supervisor kernel of :class:`SafetySupervisor` (see the module docstring)."""
-    mv = p
+    mv = p.mv
     q1, q2, qd1, qd2 = y[0], y[1], y[2], y[3]
     if s[_STOPPED] == 0.0:
         cause = _stop_cause(y, tc1, tc2, est, c, p)
@@ -150,11 +169,11 @@ def safety_filter(t, y, tc1, tc2, est, c, p, s):  # pragma: no cover - compiled
     flag = 0
     if s[_STOPPED] != 0.0:
         flag |= int(s[_CAUSE])
-        r = min(1.0, (t - s[_TSTOPPED]) / p[_TSTOP]) if p[_TSTOP] > 0.0 else 1.0
+        r = min(1.0, (t - s[_TSTOPPED]) / p.stop_time) if p.stop_time > 0.0 else 1.0
         h1, h2 = 0.0, 0.0
-        if p[_HOLD] != 0.0:
+        if p.hold:
             g1, g2 = K.gravity(mv, q1, q2)
-            h1, h2 = g1 - p[_DHOLD] * qd1, g2 - p[_DHOLD] * qd2
+            h1, h2 = g1 - p.hold_damping * qd1, g2 - p.hold_damping * qd2
         tau1 = (1.0 - r) * s[_TAUS] + r * h1
         tau2 = (1.0 - r) * s[_TAUS + 1] + r * h2
     else:
@@ -171,7 +190,7 @@ def safety_filter(t, y, tc1, tc2, est, c, p, s):  # pragma: no cover - compiled
     # torque rate, then torque
     if s[_STARTED] != 0.0:
         for i in range(2):
-            lo, hi = s[_PREV + i] - p[_RATE + i], s[_PREV + i] + p[_RATE + i]
+            lo, hi = s[_PREV + i] - p.rate_step[i], s[_PREV + i] + p.rate_step[i]
             v = tau1 if i == 0 else tau2
             w = min(max(v, lo), hi)
             if w != v:
@@ -180,8 +199,8 @@ def safety_filter(t, y, tc1, tc2, est, c, p, s):  # pragma: no cover - compiled
                     tau1 = w
                 else:
                     tau2 = w
-    c1 = min(max(tau1, -p[_TAUMAX]), p[_TAUMAX])
-    c2 = min(max(tau2, -p[_TAUMAX + 1]), p[_TAUMAX + 1])
+    c1 = min(max(tau1, -p.tau_max[0]), p.tau_max[0])
+    c2 = min(max(tau2, -p.tau_max[1]), p.tau_max[1])
     if c1 != tau1 or c2 != tau2:
         flag |= FLAG_TORQUE
     s[_PREV], s[_PREV + 1], s[_STARTED] = c1, c2, 1.0
@@ -263,13 +282,13 @@ class SafetySupervisor(Supervisor):
     def kernels(self):
         return {"filter": safety_filter}
 
-    def params(self, ctx) -> np.ndarray:
-        return np.concatenate([
-            ctx.params.packed(), self.q_min, self.q_max, self.margin, self.qd_max,
-            self.tau_max, self.tau_rate_max * ctx.control_dt,
-            [self.brake_accel, self.brake_gain,
-             np.inf if self.std_max is None else self.std_max, self.stop_time,
-             float(self.stop_mode == "hold"), self.hold_damping, float(self.watch_estimator)]])
+    def params(self, ctx) -> SafetyParams:
+        return SafetyParams(
+            ctx.params.packed(), self.q_min.copy(), self.q_max.copy(), self.margin.copy(),
+            self.qd_max.copy(), self.tau_max.copy(), self.tau_rate_max * ctx.control_dt,
+            self.brake_accel, self.brake_gain,
+            math.inf if self.std_max is None else self.std_max, self.stop_time,
+            self.stop_mode == "hold", self.hold_damping, self.watch_estimator)
 
     def state_size(self) -> int:
         return 8
