@@ -18,6 +18,7 @@ branch, taken once per control tick and always the same way, is inlined into the
 
 from __future__ import annotations
 
+import inspect
 import math
 import warnings
 from typing import ClassVar, NamedTuple
@@ -744,18 +745,18 @@ def compensation_name(name, where: str = "compensation"):
 def make_compensation(spec, gp=None, features=("t", "q1", "q2"), **options) -> Compensation:
     """A :class:`Compensation` from a component or a name of :data:`COMPENSATIONS`.
 
-    ``options`` go to the constructor of a GP compensation (``beta``, ``slope_margin`` and
-    ``gains`` of "gp_confident"; also ``segment``, ``max_samples``, ``admit_error``,
-    ``admit_std``, ``refit_every`` of "gp_online").
+    ``options`` go to the constructor (``beta``, ``slope_margin`` and ``gains`` of
+    "gp_confident"; also ``segment``, ``max_samples``, ``admit_error``, ``admit_std``,
+    ``refit_every`` of "gp_online"; ``lead`` of "oracle").
     """
     if isinstance(spec, Compensation):
         return spec
     name = check_choice("compensation", compensation_name(spec), tuple(COMPENSATIONS))
     if name in GP_COMPENSATIONS:
         return COMPENSATIONS[name](gp, features, **options)
-    if options:
+    if options and not inspect.signature(COMPENSATIONS[name]).parameters:
         raise TypeError(f"compensation {name!r} takes no options, got {sorted(options)}")
-    return COMPENSATIONS[name]()
+    return COMPENSATIONS[name](**options)
 
 
 def __getattr__(name):

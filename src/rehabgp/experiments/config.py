@@ -56,7 +56,7 @@ from rehabgp.sim.myoleg import MyoLegPlant
 from rehabgp.sim.plants import METHODS as INTEGRATION_SCHEMES
 
 __all__ = ["CHOICES", "CONSTRUCTOR_ARGS", "DEFAULTS", "ESTIMATOR_TABLES", "EXPERIMENT_OVERRIDES",
-           "SWEEP_TABLES", "TABLES", "ConfigError", "ControlTable", "ControllerTable",
+           "OPTION_COMPENSATIONS", "SWEEP_TABLES", "TABLES", "ConfigError", "ControlTable", "ControllerTable",
            "DynamicsTable", "EstimatorTable", "ExperimentConfig", "ExperimentTable", "GPTable",
            "IdentificationTable", "KeyInfo", "LimitsTable", "OnlineLearning", "PatientsTable",
            "PlantTable", "ReferenceTable", "RobotTable", "Rule", "SafetyTable", "SensorTable",
@@ -772,12 +772,23 @@ class OnlineLearning:
         return OnlineGPCompensation(gp, features, **guard, **self.options)
 
 
+#: the compensations configured by a ``[control.<name>]`` table of their constructor's
+#: arguments: those without a GP (a GP compensation takes the identified model, and its
+#: settings are the guard_* and online_* keys) whose constructor takes any
+OPTION_COMPENSATIONS: dict[str, type] = {
+    name: cls for name, cls in COMPENSATIONS.items()
+    if name not in GP_COMPENSATIONS and inspect.signature(cls).parameters}
+
+
 @dataclass(frozen=True, slots=True)
 class ControlTable(Table):
-    """``[control]``: the control comparison, the guard of the GP compensations and the
-    settings of ``gp_online`` (:attr:`online`)."""
+    """``[control]``: the control comparison, the guard of the GP compensations, the
+    settings of ``gp_online`` (:attr:`online`) and ``[control.<name>]``, the arguments of
+    another compensation (:data:`OPTION_COMPENSATIONS`, :meth:`options`)."""
 
     TABLE: ClassVar[str] = "control"
+    SUBTABLES: ClassVar[dict] = registry_tables("control", OPTION_COMPENSATIONS, None)
+    SUBTABLE_OWNERS: ClassVar[dict] = OPTION_COMPENSATIONS
     T: float = key(10.0, doc="length of each control run [s]")
     compensations: tuple = key(tuple(COMPENSATIONS), choices=tuple(COMPENSATIONS),
                                doc="the compensations compared, one run each")
@@ -807,6 +818,9 @@ class ControlTable(Table):
                                       "noise stds")
     online_refit_every: int = _online("refit_every", "refit hyperparameters every N segments "
                                       "(0: never)")
+    subtables: dict = field(default_factory=lambda: copy.deepcopy(ControlTable.SUBTABLES),
+                            metadata={"rule": TABLE, "doc": "", "source": None,
+                                      "override": False})
 
     @classmethod
     def parse(cls, where: str, values: Mapping | None) -> Table:
@@ -829,6 +843,11 @@ class ControlTable(Table):
         that constructor argument's (so a new guard or online key is one line here)."""
         return {f.metadata["source"][1]: getattr(self, f.name) for f in fields(self)
                 if f.name.startswith(prefix)}
+
+    def options(self, name: str) -> dict:
+        """The constructor arguments of compensation ``name`` from its ``[control.<name>]``
+        table (defaults in; none for a compensation without one)."""
+        return dict(self.subtables.get(name, {}))
 
     @property
     def online(self) -> OnlineLearning:

@@ -473,7 +473,7 @@ def run_control(cfg: ExperimentConfig, gp: UniversalKriging | None, setup: Setup
             else:
                 compensation = make_compensation(
                     comp, gp if comp in GP_COMPENSATIONS else None, features,
-                    **options.get(comp, {}))
+                    **options.get(comp, ctl.options(comp)))
             controller = FeedbackLinearization(c.k1, c.k2, reference=reference,
                                                compensation=compensation)
             phase = {"phase": "control", "exercise": ex_name, "compensation": comp}

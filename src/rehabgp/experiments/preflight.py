@@ -29,6 +29,7 @@ from rehabgp.dynamics import make_scenario, resolve_reference
 from rehabgp.estimators import ESTIMATOR_TYPES, FiniteTimeEstimator, IntegrateAndDump, KalmanFilter
 from rehabgp.experiments.config import (
     _PARAM_KEYS,
+    OPTION_COMPENSATIONS,
     ConfigError,
     ExperimentConfig,
     as_config,
@@ -369,7 +370,8 @@ def _check_sampler(cfg: ExperimentConfig, estimator, ident_ticks: int) -> None:
 
 
 def _check_control(cfg: ExperimentConfig) -> None:
-    """``[control]``: its metrics start inside the run, and gp_online's segments fit."""
+    """``[control]``: its metrics start inside the run, gp_online's segments fit, and each
+    compensation's ``[control.<name>]`` arguments are its constructor's."""
     ctl = cfg.control
     if not ctl.metric_start < ctl.T:
         raise ConfigError(f"{cfg.source}: [control] metric_start must be < [control] T = "
@@ -377,6 +379,10 @@ def _check_control(cfg: ExperimentConfig) -> None:
     if "gp_online" in ctl.compensations:
         ctl.online.check_segments(cfg.source, ctl.T, cfg.identification.sample_rate,
                                   cfg.control_dt)
+    for name in ctl.compensations:  # the arguments of [control.<name>], by its constructor
+        if name in OPTION_COMPENSATIONS:
+            built(cfg.source, f"control.{name}", OPTION_COMPENSATIONS[name],
+                  **ctl.options(name))
 
 
 def _supervisor(cfg: ExperimentConfig):
