@@ -1,4 +1,5 @@
-"""``[safety] type``: a supervisor of SUPERVISOR_TYPES from a configuration.
+"""Types selected from a configuration: a supervisor of SUPERVISOR_TYPES (``[safety] type``)
+and a compensation's arguments (``[control.<name>]``).
 
 The configuration derives its ``[safety.<type>]`` tables from the registry when
 :mod:`rehabgp.experiments.config` is imported, so a new supervisor is registered in a fresh
@@ -117,3 +118,27 @@ def test_the_default_type_is_the_safety_supervisor_from_its_own_keys():
         validate_config({"safety": {"enabled": True, "type": "nope"}})
     with pytest.raises(ConfigError, match=r"\[safety\] unknown key\(s\) \['toy'\]"):
         validate_config({"safety": {"toy": {"limit": 1.0}}})
+
+
+def test_a_compensation_takes_its_arguments_from_its_control_table():
+    """``[control.<name>]``: a compensation without a GP takes its constructor's arguments
+    (the oracle's ``lead``), checked by the constructor before anything runs."""
+    from rehabgp.control import OracleCompensation, make_compensation
+    from rehabgp.experiments.config import DEFAULTS, OPTION_COMPENSATIONS
+
+    assert OPTION_COMPENSATIONS == {"oracle": OracleCompensation}
+    assert DEFAULTS["control"]["oracle"] == {"lead": 1.5}
+    base = {"experiment": {"tasks": ["control"]}}
+    cfg = validate_config({**base, "control": {"compensations": ["none", "oracle"],
+                                               "oracle": {"lead": 0.0}}})
+    assert cfg.control.options("oracle") == {"lead": 0.0}
+    assert cfg.control.options("none") == {}
+    assert make_compensation("oracle", **cfg.control.options("oracle")).lead == 0.0
+    check_experiment(cfg)
+    with pytest.raises(ConfigError, match=r"\[control\.oracle\] lead must be >= 0"):
+        check_experiment(validate_config({**base, "control": {"compensations": ["oracle"],
+                                                              "oracle": {"lead": -1.0}}}))
+    with pytest.raises(ConfigError, match=r"\[control\.oracle\] unknown key\(s\) \['gain'\]"):
+        validate_config({"control": {"oracle": {"gain": 1.0}}})
+    with pytest.raises(TypeError, match="compensation 'none' takes no options"):
+        make_compensation("none", lead=1.0)
