@@ -234,6 +234,35 @@ def test_the_estimator_compensation_fte_is_now_estimate(tmp_path, capsys):
                       "--no-estimator)")
 
 
+def test_a_scenario_kernel_of_the_packed_layout_still_runs():
+    """Before 0.7.0 a scenario's kernel read ``p = [params.packed(), *coeffs]``: such a kernel
+    still gets that array, warned; one written for ScenarioParams gets those, silently."""
+    from numba import njit
+
+    from rehabgp.dynamics.kernels import MV_SIZE, ScenarioParams
+
+    @njit
+    def old_kernel(t, x, p, s):
+        return p[MV_SIZE] * x[2], p[MV_SIZE + 1]
+
+    @njit
+    def new_kernel(t, x, p, s):
+        return p.coeffs[0] * x[2], p.coeffs[1]
+
+    params = rg.RobotParams.default()
+    with pytest.warns(DeprecationWarning, match=r"a Scenario kernel \(old_kernel\) reading "
+                      r"p = \[params.packed\(\), \*coeffs\] is deprecated since rehabgp "
+                      r"0.6.0 and will be removed in 0.8.0; use p.mv and p.coeffs"):
+        old = rg.Scenario("old", old_kernel, [-0.5, 0.25], params, {})
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        new = rg.Scenario("new", new_kernel, [-0.5, 0.25], params, {})
+    assert isinstance(new.params(), ScenarioParams)
+    np.testing.assert_array_equal(old.params(), np.r_[params.packed(), -0.5, 0.25])
+    q, qd = np.array([0.1, -0.4]), np.array([0.3, -0.2])
+    assert old(0.5, q, qd).tolist() == new(0.5, q, qd).tolist() == [-0.5 * 0.3, 0.25]
+
+
 def test_a_configuration_as_a_dict_still_works():
     """Before 0.6.0 the configuration was a dict of dicts: one passed to the experiment layer
     is validated again (warned), and indexing a plan by table still reads (warned)."""

@@ -100,7 +100,7 @@ def test_bound_parameters_and_closures_select_their_own_compiled_loop():
 def test_a_scenario_with_a_user_kernel_runs_compiled():
     @njit
     def kernel(t, x, p, s):
-        return p[8] * x[2], p[9]
+        return p.coeffs[0] * x[2], p.coeffs[1]
 
     sc = rg.Scenario("mine", kernel, [-0.5, 0.25], P, {})
     r = rg.simulate(dynamics=sc, **KW)

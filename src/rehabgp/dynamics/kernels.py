@@ -1,22 +1,31 @@
 """Compiled kernels of the built-in unknown-dynamics scenarios (SPEC section 2).
 
 Each is a dynamics ``h`` kernel of :class:`rehabgp.core.components.Dynamics`,
-``h(t, x, p, s) -> (h1, h2)``, with ``p = [mv_true (MV_SIZE entries), coefficients...]``: the
-packed parameters of the *true* plant (:meth:`RobotParams.packed`) followed by the scenario's own
-coefficients, which start at :data:`MV_SIZE`.
+``h(t, x, p, s) -> (h1, h2)``, with ``p`` a :class:`ScenarioParams`: ``p.mv`` the packed
+parameters of the *true* plant (:meth:`RobotParams.packed`, :data:`MV_SIZE` entries) and
+``p.coeffs`` the scenario's own coefficients.
 """
 
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
+import numpy as np
 from numba import njit
 
 from rehabgp.robot import kernels as K
 from rehabgp.robot.params import PACKED_SIZE as MV_SIZE
 
-__all__ = ["MV_SIZE", "eq35_h", "eq36_h", "friction_h", "friction_torque", "human_force_h",
-           "zero_h"]
+__all__ = ["MV_SIZE", "ScenarioParams", "eq35_h", "eq36_h", "friction_h", "friction_torque",
+           "human_force_h", "zero_h"]
+
+
+class ScenarioParams(NamedTuple):
+    """Parameters of a scenario's kernel (:class:`rehabgp.dynamics.Scenario`)."""
+
+    mv: np.ndarray  #: the true plant, packed (:meth:`RobotParams.packed`)
+    coeffs: np.ndarray  #: the scenario's coefficients
 
 
 @njit(cache=True, error_model="numpy")
@@ -33,7 +42,7 @@ def zero_h(t, x, p, s):  # pragma: no cover - compiled
 @njit(cache=True, error_model="numpy")
 def eq35_h(t, x, p, s):  # pragma: no cover - compiled
     """Eq. 35: h = Jp(q) [sin t + 1, 2 cos t + 0.5]^T with the Jacobian as printed."""
-    j11, j12, j21, j22 = K.jacobian_as_printed(p, x[0], x[1])
+    j11, j12, j21, j22 = K.jacobian_as_printed(p.mv, x[0], x[1])
     f1, f2 = math.sin(t) + 1.0, 2.0 * math.cos(t) + 0.5
     return j11 * f1 + j12 * f2, j21 * f1 + j22 * f2
 
@@ -41,7 +50,7 @@ def eq35_h(t, x, p, s):  # pragma: no cover - compiled
 @njit(cache=True, error_model="numpy")
 def eq36_h(t, x, p, s):  # pragma: no cover - compiled
     """Eq. 36: h = Jp(q) [sign(sin t - cos 2t + 1), sign(2 cos t + 0.5)]^T."""
-    j11, j12, j21, j22 = K.jacobian_as_printed(p, x[0], x[1])
+    j11, j12, j21, j22 = K.jacobian_as_printed(p.mv, x[0], x[1])
     f1 = _sign(math.sin(t) - math.cos(2.0 * t) + 1.0)
     f2 = _sign(2.0 * math.cos(t) + 0.5)
     return j11 * f1 + j12 * f2, j21 * f1 + j22 * f2
@@ -49,12 +58,11 @@ def eq36_h(t, x, p, s):  # pragma: no cover - compiled
 
 @njit(cache=True, error_model="numpy")
 def human_force_h(t, x, p, s):  # pragma: no cover - compiled
-    """h = -M^-1 J^T f(t), f a two-channel multi-sine with coefficients ``p[MV_SIZE:]``."""
-    c = p[MV_SIZE:]
-    fx = K.multisine(c, 0, t)[0]
-    fy = K.multisine(c, 1, t)[0]
-    j11, j12, j21, j22 = K.jacobian(p, x[0], x[1])
-    return K.solve_mass(p, x[1], -(j11 * fx + j21 * fy), -(j12 * fx + j22 * fy))
+    """h = -M^-1 J^T f(t), f a two-channel multi-sine with coefficients ``p.coeffs``."""
+    fx = K.multisine(p.coeffs, 0, t)[0]
+    fy = K.multisine(p.coeffs, 1, t)[0]
+    j11, j12, j21, j22 = K.jacobian(p.mv, x[0], x[1])
+    return K.solve_mass(p.mv, x[1], -(j11 * fx + j21 * fy), -(j12 * fx + j22 * fy))
 
 
 @njit(cache=True, error_model="numpy")
@@ -71,6 +79,6 @@ def friction_torque(c, o, qd1, qd2):  # pragma: no cover - compiled
 
 @njit(cache=True, error_model="numpy")
 def friction_h(t, x, p, s):  # pragma: no cover - compiled
-    """h = -M^-1 (b qd + fc s(qd)) with ``p[MV_SIZE:] = [b1, b2, fc1, fc2, smoothing]``."""
-    f1, f2 = friction_torque(p, MV_SIZE, x[2], x[3])
-    return K.solve_mass(p, x[1], f1, f2)
+    """h = -M^-1 (b qd + fc s(qd)) with ``p.coeffs = [b1, b2, fc1, fc2, smoothing]``."""
+    f1, f2 = friction_torque(p.coeffs, 0, x[2], x[3])
+    return K.solve_mass(p.mv, x[1], f1, f2)

@@ -20,7 +20,9 @@ from pathlib import Path
 
 import numpy as np
 from numba import njit
+from numba.core.errors import TypingError
 
+from rehabgp._deprecation import warn_deprecated
 from rehabgp._errors import UserCodeError, exit_description, exits_raise
 from rehabgp._validation import as_array, check_real, describe
 from rehabgp.core.components import Dynamics, check_arity, is_kernel, no_update_dynamics
@@ -63,8 +65,11 @@ class Scenario(Dynamics):
     name : str
         Registry name.
     kernel : numba function
-        Its ``h(t, x, p, s) -> (h1, h2)`` kernel, with ``p = [params.packed(), *coeffs]``
-        (see :mod:`rehabgp.dynamics.kernels`).
+        Its ``h(t, x, p, s) -> (h1, h2)`` kernel, with ``p`` a
+        :class:`~rehabgp.dynamics.kernels.ScenarioParams`: ``p.mv = params.packed()`` and
+        ``p.coeffs`` (see :mod:`rehabgp.dynamics.kernels`). A kernel that reads the layout
+        before 0.7.0, ``p = [params.packed(), *coeffs]`` (``p[MV_SIZE:]`` its coefficients),
+        still gets it, with a DeprecationWarning, until 0.8.0.
     coeffs : array_like
         Scenario coefficients in the kernel's layout.
     params : RobotParams
@@ -82,13 +87,15 @@ class Scenario(Dynamics):
         self.coeffs = np.ascontiguousarray(coeffs, dtype=np.float64).reshape(-1)
         self.plant_params = RobotParams.coerce(params)
         self.options = options
-        self._p = np.concatenate([self.plant_params.packed(), self.coeffs])
+        self._p = _scenario_params(kernel, self.plant_params.packed(), self.coeffs)
 
     def kernels(self):
         return {"h": self.kernel, "update": no_update_dynamics}
 
-    def params(self, ctx=None) -> np.ndarray:
-        return self._p.copy()
+    def params(self, ctx=None) -> HK.ScenarioParams | np.ndarray:
+        if isinstance(self._p, np.ndarray):  # the layout before 0.7.0 (deprecated)
+            return self._p.copy()
+        return HK.ScenarioParams(self._p.mv.copy(), self._p.coeffs.copy())
 
     def __call__(self, t, q, qd) -> np.ndarray:
         """Evaluate h at time ``t`` (s), joint angles ``q`` (rad) and rates ``qd`` (rad/s)."""
@@ -104,6 +111,34 @@ class Scenario(Dynamics):
 
     def __repr__(self) -> str:
         return f"Scenario({self.name!r}, options={self.options})"
+
+
+def _scenario_params(kernel, mv: np.ndarray, coeffs: np.ndarray):
+    """The parameters of a scenario's ``kernel``: a :class:`ScenarioParams`, or the packed
+    array ``[mv, *coeffs]`` of the layout before 0.7.0 for a kernel that returns two numbers
+    with that layout only (warned: deprecated since 0.6.0, removed in 0.8.0). A kernel that
+    does with neither gets the typed parameters: the loop names it and the signature it must
+    have (``compose.kernel_typing_error``)."""
+    typed = HK.ScenarioParams(mv, coeffs)
+    packed = np.concatenate([mv, coeffs])
+    if _returns_two_numbers(kernel, typed) or not _returns_two_numbers(kernel, packed):
+        return typed
+    name = getattr(kernel, "__name__", "kernel")
+    warn_deprecated(f"a Scenario kernel ({name}) reading p = [params.packed(), *coeffs]",
+                    "p.mv and p.coeffs (rehabgp.dynamics.kernels.ScenarioParams)", "0.6.0",
+                    stacklevel=5)
+    return packed
+
+
+def _returns_two_numbers(kernel, p) -> bool:
+    """Whether ``kernel(0, x = 0, p, s)`` types and returns two numbers (it is compiled for
+    the type of ``p``, from the disk cache for the built-ins)."""
+    try:
+        value = kernel(0.0, np.zeros(4), p, np.zeros(1))
+    except TypingError:
+        return False
+    return isinstance(value, tuple) and len(value) == 2 and all(
+        isinstance(v, float | int) for v in value)
 
 
 @functools.cache

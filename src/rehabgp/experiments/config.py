@@ -56,12 +56,12 @@ from rehabgp.sim.myoleg import MyoLegPlant
 from rehabgp.sim.plants import METHODS as INTEGRATION_SCHEMES
 
 __all__ = ["CHOICES", "CONSTRUCTOR_ARGS", "DEFAULTS", "ESTIMATOR_TABLES", "EXPERIMENT_OVERRIDES",
-           "OPTION_COMPENSATIONS", "SWEEP_TABLES", "TABLES", "ConfigError", "ControlTable", "ControllerTable",
-           "DynamicsTable", "EstimatorTable", "ExperimentConfig", "ExperimentTable", "GPTable",
-           "IdentificationTable", "KeyInfo", "LimitsTable", "OnlineLearning", "PatientsTable",
-           "PlantTable", "ReferenceTable", "RobotTable", "Rule", "SafetyTable", "SensorTable",
-           "SimulationTable", "SweepTable", "Table", "as_config", "built", "describe_plan", "key",
-           "load_config", "read_toml", "validate_config"]
+           "OPTION_COMPENSATIONS", "SWEEP_TABLES", "TABLES", "ConfigError", "ControlTable",
+           "ControllerTable", "DynamicsTable", "EstimatorTable", "ExperimentConfig",
+           "ExperimentTable", "GPTable", "IdentificationTable", "KeyInfo", "LimitsTable",
+           "OnlineLearning", "PatientsTable", "PlantTable", "ReferenceTable", "RobotTable", "Rule",
+           "SafetyTable", "SensorTable", "SimulationTable", "SweepTable", "Table", "as_config",
+           "built", "describe_plan", "key", "load_config", "read_toml", "validate_config"]
 
 
 class ConfigError(ValueError):
