@@ -111,7 +111,7 @@ def test_slope_outside_the_box_within_the_margin_of_the_gains(seed):
     k1, k2 = comp.gains
 
     def kernel(x):
-        s, out = np.zeros(comp.state_size()), np.zeros(4)
+        s, out = comp.initial_state(), np.zeros(4)
         _guarded_value(0.0, x, np.zeros(2), np.zeros(2), p, s, out)
         return out[:2]
 

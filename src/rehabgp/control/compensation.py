@@ -38,6 +38,7 @@ __all__ = [
     "GP_FEATURES",
     "RENAMED_COMPENSATIONS",
     "BuiltinParams",
+    "BuiltinState",
     "ConfidentGPCompensation",
     "EstimatorCompensation",
     "GPCompensation",
@@ -72,13 +73,14 @@ def _estimator_value(t, y, est, h, p, s, out):  # pragma: no cover - compiled
 
 @njit(cache=True, error_model="numpy")
 def _oracle_value(t, y, est, h, p, s, out):  # pragma: no cover - compiled
-    # h: h_true of the previous tick; s = [h_true two ticks back (2), ticks seen]
-    lead = p.lead if s[2] >= 2.0 else 0.0  # extrapolate once two known values exist
+    # h: h_true of the previous tick; s.last = [h_true two ticks back (2), ticks seen]
+    last = s.last
+    lead = p.lead if last[2] >= 2.0 else 0.0  # extrapolate once two known values exist
     for j in range(2):
-        out[j] = h[j] + lead * (h[j] - s[j])
+        out[j] = h[j] + lead * (h[j] - last[j])
         out[2 + j] = 0.0
-        s[j] = h[j]
-    s[2] += 1.0
+        last[j] = h[j]
+    last[2] += 1.0
 
 
 @njit(cache=True, error_model="numpy")
@@ -95,29 +97,26 @@ def feature_value(code, t, q1, q2, qd1, qd2):  # pragma: no cover - compiled
 
 @njit(cache=True, error_model="numpy")
 def _gp_input(t, y, p, s):  # pragma: no cover - compiled
-    """The tick's GP input written into the scratch ``s``; returns (z, work, mean, std) views."""
-    feat = p.features
-    d, nw = feat.shape[0], p.n_work
-    z, work = s[:d], s[d:d + nw]
-    for j in range(d):
+    """The tick's GP input written into the scratch ``s.z``."""
+    feat, z = p.features, s.z
+    for j in range(feat.shape[0]):
         z[j] = feature_value(feat[j], t, y[0], y[1], y[2], y[3])
-    return z, work, s[d + nw:d + nw + 2], s[d + nw + 2:d + nw + 4]
 
 
 @njit(cache=True, error_model="numpy")
 def gp_point(t, y, p, s):  # pragma: no cover - compiled
-    """GP mean (and std when ``p.with_std``) at the tick's input; returns (mean, std) views.
+    """GP mean (and std when ``p.with_std``) at the tick's input; returns ``(s.mean, s.std)``.
 
-    ``s`` is the scratch laid out by :meth:`GPCompensation.state_size`: the input point, the
-    predictor's workspace, the two means and the two stds.
+    ``s`` is the scratch of :meth:`GPCompensation.initial_state` (a :class:`BuiltinState`):
+    the input point ``z``, the predictor's workspace ``work``, the two means and two stds.
     """
-    z, work, mean, std = _gp_input(t, y, p, s)
+    _gp_input(t, y, p, s)
     if p.with_std:
-        point_mean_std(p.model, z, work, mean, std)
+        point_mean_std(p.model, s.z, s.work, s.mean, s.std)
     else:
-        point_mean(p.model, z, work, mean)
-        std[0], std[1] = math.nan, math.nan
-    return mean, std
+        point_mean(p.model, s.z, s.work, s.mean)
+        s.std[0], s.std[1] = math.nan, math.nan
+    return s.mean, s.std
 
 
 @njit(cache=True, error_model="numpy")
@@ -192,14 +191,10 @@ def guarded_value(mean, std, dist, beta, c_max):  # pragma: no cover - compiled
 @njit(cache=True, error_model="numpy")
 def _guarded_value(t, y, est, h, p, s, out):  # pragma: no cover - compiled
     # the mean at every tick at the input clamped to the box, extended to first order; the
-    # std (O(n^2)) every p.std_every ticks, held in between: scratch after the GP's is
-    # [clamped input (d), dist (2), ticks until the next std, std1, std2, extension's (d + 4)]
+    # std (O(n^2)) every p.std_every ticks, held in between (s.held)
     g = p.gp
-    z, work, mean, std = _gp_input(t, y, g, s)
-    d = z.shape[0]
-    o = d + g.n_work + 4
-    zc, dist, held = s[o:o + d], s[o + d:o + d + 2], s[o + d + 2:o + d + 5]
-    o += d + 5
+    _gp_input(t, y, g, s)
+    z, work, mean, std, zc, dist, held = s.z, s.work, s.mean, s.std, s.zc, s.dist, s.held
     envelope_distance(z, p.lo, p.hi, p.slope, zc, dist)
     if held[0] <= 0.0:
         point_mean_std(g.model, zc, work, mean, std)
@@ -208,8 +203,7 @@ def _guarded_value(t, y, est, h, p, s, out):  # pragma: no cover - compiled
     else:
         point_mean(g.model, zc, work, mean)
     held[0] -= 1.0
-    edge_extension(g.model, z, zc, p.lo, p.hi, p.ext, work, mean, s[o:o + d],
-                   s[o + d:o + d + 2], s[o + d + 2:o + d + 4])
+    edge_extension(g.model, z, zc, p.lo, p.hi, p.ext, work, mean, s.tz, s.tm, s.acc)
     for j in range(2):
         out[j] = guarded_value(mean[j], held[1 + j], dist[j], p.beta, p.c_max[j])
         out[2 + j] = held[1 + j]
@@ -311,6 +305,28 @@ def _builtin_params(source: int, gp: GPParams = _NO_GP, **fields) -> BuiltinPara
     return BuiltinParams(source, gp, **{**empty, **fields})
 
 
+class BuiltinState(NamedTuple):
+    """Carried state and scratch of :func:`builtin_value`: one type for every source, so one
+    compiled loop (a source leaves the fields it does not use empty)."""
+
+    z: np.ndarray  #: GP: (d,) the tick's GP input
+    work: np.ndarray  #: GP: the predictor's workspace
+    mean: np.ndarray  #: GP: (2,) the mean at the input
+    std: np.ndarray  #: GP: (2,) the std at the input
+    zc: np.ndarray  #: confident: (d,) the input clamped to the identified box
+    dist: np.ndarray  #: confident: (2,) the weighted distance outside the box
+    held: np.ndarray  #: confident: [ticks until the next std, std1, std2], the held std
+    tz: np.ndarray  #: confident: (d,) the edge extension's scratch input
+    tm: np.ndarray  #: confident: (2,) the edge extension's scratch mean
+    acc: np.ndarray  #: confident: (2,) the edge extension's increments
+    last: np.ndarray  #: oracle: [h_true two ticks back (2), ticks seen]
+
+
+def _builtin_state(**sizes: int) -> BuiltinState:
+    """A zero :class:`BuiltinState` with the fields of ``sizes`` that long, the others empty."""
+    return BuiltinState(**{f: np.zeros(sizes.get(f, 0)) for f in BuiltinState._fields})
+
+
 class _BuiltinCompensation(Compensation):
     """A compensation computed by :func:`builtin_value` with the source :attr:`source`."""
 
@@ -321,6 +337,13 @@ class _BuiltinCompensation(Compensation):
 
     def params(self, ctx=None) -> BuiltinParams:
         return _builtin_params(self.source)
+
+    def initial_state(self, ctx=None) -> BuiltinState:
+        return _builtin_state(**self._state_sizes())
+
+    def _state_sizes(self) -> dict[str, int]:
+        """The sizes of the :class:`BuiltinState` fields this source uses (none by default)."""
+        return {}
 
 
 class NoCompensation(_BuiltinCompensation):
@@ -376,8 +399,8 @@ class OracleCompensation(_BuiltinCompensation):
     def params(self, ctx=None) -> BuiltinParams:
         return _builtin_params(self.source, lead=self.lead)
 
-    def state_size(self) -> int:
-        return 3
+    def _state_sizes(self) -> dict[str, int]:
+        return {"last": 3}
 
     def to_dict(self) -> dict:
         return {**super().to_dict(), "lead": self.lead}
@@ -428,9 +451,9 @@ class GPCompensation(_BuiltinCompensation):
     def params(self, ctx=None) -> BuiltinParams:
         return _builtin_params(self.source, self.gp_params())
 
-    def state_size(self) -> int:
+    def _state_sizes(self) -> dict[str, int]:
         # scratch: the input point, the predictor's workspace, two means, two stds
-        return len(self.features) + self._n_work + 4
+        return {"z": len(self.features), "work": self._n_work, "mean": 2, "std": 2}
 
     def to_dict(self) -> dict:
         return {"type": type(self).__name__, "name": self.name,
@@ -604,10 +627,12 @@ class ConfidentGPCompensation(GPCompensation):
                                slope=self.slope, ext=self.ext, beta=self.beta,
                                c_max=self.c_max, std_every=float(self.std_every))
 
-    def state_size(self) -> int:
-        # the GP scratch, then [clamped input (d), dist (2), countdown, std1, std2] and the
-        # edge extension's scratch (d + 4)
-        return super().state_size() + 2 * len(self.features) + 9
+    def _state_sizes(self) -> dict[str, int]:
+        # the GP scratch, the clamped input, dist, [countdown, std1, std2] and the edge
+        # extension's scratch
+        d = len(self.features)
+        return {**super()._state_sizes(), "zc": d, "dist": 2, "held": 3, "tz": d, "tm": 2,
+                "acc": 2}
 
     def evaluate(self, X) -> dict:
         """The law at inputs ``X`` (n, d) (columns :attr:`features`; for a run: its logged
