@@ -296,9 +296,14 @@ class Table:
     @classmethod
     def subtable_rule(cls, sub: str, name: str) -> Rule:
         """The rule of key ``name`` of the sub-table ``[table.sub]``: stated in
-        :attr:`SUBTABLE_RULES`, else inferred from its default."""
+        :attr:`SUBTABLE_RULES`, else :meth:`default_rule` of its default."""
         rule = cls.SUBTABLE_RULES.get((sub, name))
-        return rule if rule is not None else inferred_rule(cls.SUBTABLES[sub][name])
+        return rule if rule is not None else cls.default_rule(cls.SUBTABLES[sub][name])
+
+    @staticmethod
+    def default_rule(default) -> Rule:
+        """The rule a sub-table key follows from its default (:func:`inferred_rule`)."""
+        return inferred_rule(default)
 
     @classmethod
     def defaults(cls) -> dict:
@@ -953,11 +958,7 @@ class _SafetyBase(Table):
     #: ``[safety.<type>]``: the arguments of every other supervisor of SUPERVISOR_TYPES
     SUBTABLES: ClassVar[dict] = registry_tables("safety", SUPERVISOR_TYPES, SAFETY_TYPE)
     SUBTABLE_OWNERS: ClassVar[dict] = SUPERVISOR_TYPES
-
-    @classmethod
-    def subtable_rule(cls, sub: str, name: str) -> Rule:
-        rule = cls.SUBTABLE_RULES.get((sub, name))
-        return rule if rule is not None else _supervisor_rule(cls.SUBTABLES[sub][name])
+    default_rule = staticmethod(_supervisor_rule)
 
     def supervisor_kwargs(self) -> dict:
         """The arguments of the supervisor of ``[safety] type``: SafetySupervisor's are the
