@@ -1024,8 +1024,11 @@ class ExperimentConfig:
             raise ConfigError(f"{where}: [reference] source = 'emg' derives the one exercise "
                               f"from EMG; remove [[control.exercises]]")
         if self.safety.enabled and self.simulation.torque_limit is not None:
-            raise ConfigError(f"{where}: [safety] enabled = true sets the torque limits "
-                              f"([safety] tau_max); remove [simulation] torque_limit")
+            limits = ("sets the torque limits ([safety] tau_max)" if
+                      self.safety.type == SAFETY_TYPE else
+                      f"runs the supervisor {self.safety.type!r} in place of the torque limit")
+            raise ConfigError(f"{where}: [safety] enabled = true {limits}; remove [simulation] "
+                              f"torque_limit")
         comps = self.control.compensations
         gp_comps = [c for c in comps if c in GP_COMPENSATIONS]
         if gp_comps and "identification" not in self.experiment.tasks:
