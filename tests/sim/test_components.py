@@ -100,7 +100,7 @@ def test_bound_parameters_and_closures_select_their_own_compiled_loop():
 def test_a_scenario_with_a_user_kernel_runs_compiled():
     @njit
     def kernel(t, x, p, s):
-        return p[8] * x[2], p[9]
+        return p.coeffs[0] * x[2], p.coeffs[1]
 
     sc = rg.Scenario("mine", kernel, [-0.5, 0.25], P, {})
     r = rg.simulate(dynamics=sc, **KW)
@@ -192,7 +192,7 @@ def test_user_estimator_runs_compiled_agrees_and_tracks_h():
     err = np.abs(fast.h_hat[late] - fast.h[late]).max()
     assert err < 0.1 * np.abs(fast.h[late]).max()  # a 30 rad/s lag on a slow h
     # the estimate can drive the compensation like the FTE's
-    comp = rg.simulate(dynamics=user_h, controller=FL(compensation="fte"),
+    comp = rg.simulate(dynamics=user_h, controller=FL(compensation="estimate"),
                        estimator=LagObserver(), **kw)
     none = rg.simulate(dynamics=user_h, controller=FL(), estimator=LagObserver(), **kw)
     e = lambda r: np.abs(r.q[late] - 0.1 * np.sin(2 * r.t[late])[:, None]).max()  # noqa: E731

@@ -18,6 +18,7 @@ branch, taken once per control tick and always the same way, is inlined into the
 
 from __future__ import annotations
 
+import inspect
 import math
 import warnings
 from typing import ClassVar, NamedTuple
@@ -25,6 +26,7 @@ from typing import ClassVar, NamedTuple
 import numpy as np
 from numba import njit
 
+from rehabgp._deprecation import warn_deprecated
 from rehabgp._validation import as_array, check_choice, check_int, check_real, describe
 from rehabgp.core.components import Compensation
 from rehabgp.gp.point import PointModel, point_mean, point_mean_std, point_workspace
@@ -34,7 +36,9 @@ __all__ = [
     "COMPENSATIONS",
     "GP_COMPENSATIONS",
     "GP_FEATURES",
+    "RENAMED_COMPENSATIONS",
     "BuiltinParams",
+    "BuiltinState",
     "ConfidentGPCompensation",
     "EstimatorCompensation",
     "GPCompensation",
@@ -43,6 +47,7 @@ __all__ = [
     "OracleCompensation",
     "builtin_value",
     "check_features",
+    "compensation_name",
     "edge_extension",
     "envelope_distance",
     "feature_value",
@@ -68,13 +73,14 @@ def _estimator_value(t, y, est, h, p, s, out):  # pragma: no cover - compiled
 
 @njit(cache=True, error_model="numpy")
 def _oracle_value(t, y, est, h, p, s, out):  # pragma: no cover - compiled
-    # h: h_true of the previous tick; s = [h_true two ticks back (2), ticks seen]
-    lead = p.lead if s[2] >= 2.0 else 0.0  # extrapolate once two known values exist
+    # h: h_true of the previous tick; s.last = [h_true two ticks back (2), ticks seen]
+    last = s.last
+    lead = p.lead if last[2] >= 2.0 else 0.0  # extrapolate once two known values exist
     for j in range(2):
-        out[j] = h[j] + lead * (h[j] - s[j])
+        out[j] = h[j] + lead * (h[j] - last[j])
         out[2 + j] = 0.0
-        s[j] = h[j]
-    s[2] += 1.0
+        last[j] = h[j]
+    last[2] += 1.0
 
 
 @njit(cache=True, error_model="numpy")
@@ -91,29 +97,26 @@ def feature_value(code, t, q1, q2, qd1, qd2):  # pragma: no cover - compiled
 
 @njit(cache=True, error_model="numpy")
 def _gp_input(t, y, p, s):  # pragma: no cover - compiled
-    """The tick's GP input written into the scratch ``s``; returns (z, work, mean, std) views."""
-    feat = p.features
-    d, nw = feat.shape[0], p.n_work
-    z, work = s[:d], s[d:d + nw]
-    for j in range(d):
+    """The tick's GP input written into the scratch ``s.z``."""
+    feat, z = p.features, s.z
+    for j in range(feat.shape[0]):
         z[j] = feature_value(feat[j], t, y[0], y[1], y[2], y[3])
-    return z, work, s[d + nw:d + nw + 2], s[d + nw + 2:d + nw + 4]
 
 
 @njit(cache=True, error_model="numpy")
 def gp_point(t, y, p, s):  # pragma: no cover - compiled
-    """GP mean (and std when ``p.with_std``) at the tick's input; returns (mean, std) views.
+    """GP mean (and std when ``p.with_std``) at the tick's input; returns ``(s.mean, s.std)``.
 
-    ``s`` is the scratch laid out by :meth:`GPCompensation.state_size`: the input point, the
-    predictor's workspace, the two means and the two stds.
+    ``s`` is the scratch of :meth:`GPCompensation.initial_state` (a :class:`BuiltinState`):
+    the input point ``z``, the predictor's workspace ``work``, the two means and two stds.
     """
-    z, work, mean, std = _gp_input(t, y, p, s)
+    _gp_input(t, y, p, s)
     if p.with_std:
-        point_mean_std(p.model, z, work, mean, std)
+        point_mean_std(p.model, s.z, s.work, s.mean, s.std)
     else:
-        point_mean(p.model, z, work, mean)
-        std[0], std[1] = math.nan, math.nan
-    return mean, std
+        point_mean(p.model, s.z, s.work, s.mean)
+        s.std[0], s.std[1] = math.nan, math.nan
+    return s.mean, s.std
 
 
 @njit(cache=True, error_model="numpy")
@@ -188,14 +191,10 @@ def guarded_value(mean, std, dist, beta, c_max):  # pragma: no cover - compiled
 @njit(cache=True, error_model="numpy")
 def _guarded_value(t, y, est, h, p, s, out):  # pragma: no cover - compiled
     # the mean at every tick at the input clamped to the box, extended to first order; the
-    # std (O(n^2)) every p.std_every ticks, held in between: scratch after the GP's is
-    # [clamped input (d), dist (2), ticks until the next std, std1, std2, extension's (d + 4)]
+    # std (O(n^2)) every p.std_every ticks, held in between (s.held)
     g = p.gp
-    z, work, mean, std = _gp_input(t, y, g, s)
-    d = z.shape[0]
-    o = d + g.n_work + 4
-    zc, dist, held = s[o:o + d], s[o + d:o + d + 2], s[o + d + 2:o + d + 5]
-    o += d + 5
+    _gp_input(t, y, g, s)
+    z, work, mean, std, zc, dist, held = s.z, s.work, s.mean, s.std, s.zc, s.dist, s.held
     envelope_distance(z, p.lo, p.hi, p.slope, zc, dist)
     if held[0] <= 0.0:
         point_mean_std(g.model, zc, work, mean, std)
@@ -204,8 +203,7 @@ def _guarded_value(t, y, est, h, p, s, out):  # pragma: no cover - compiled
     else:
         point_mean(g.model, zc, work, mean)
     held[0] -= 1.0
-    edge_extension(g.model, z, zc, p.lo, p.hi, p.ext, work, mean, s[o:o + d],
-                   s[o + d:o + d + 2], s[o + d + 2:o + d + 4])
+    edge_extension(g.model, z, zc, p.lo, p.hi, p.ext, work, mean, s.tz, s.tm, s.acc)
     for j in range(2):
         out[j] = guarded_value(mean[j], held[1 + j], dist[j], p.beta, p.c_max[j])
         out[2 + j] = held[1 + j]
@@ -307,6 +305,28 @@ def _builtin_params(source: int, gp: GPParams = _NO_GP, **fields) -> BuiltinPara
     return BuiltinParams(source, gp, **{**empty, **fields})
 
 
+class BuiltinState(NamedTuple):
+    """Carried state and scratch of :func:`builtin_value`: one type for every source, so one
+    compiled loop (a source leaves the fields it does not use empty)."""
+
+    z: np.ndarray  #: GP: (d,) the tick's GP input
+    work: np.ndarray  #: GP: the predictor's workspace
+    mean: np.ndarray  #: GP: (2,) the mean at the input
+    std: np.ndarray  #: GP: (2,) the std at the input
+    zc: np.ndarray  #: confident: (d,) the input clamped to the identified box
+    dist: np.ndarray  #: confident: (2,) the weighted distance outside the box
+    held: np.ndarray  #: confident: [ticks until the next std, std1, std2], the held std
+    tz: np.ndarray  #: confident: (d,) the edge extension's scratch input
+    tm: np.ndarray  #: confident: (2,) the edge extension's scratch mean
+    acc: np.ndarray  #: confident: (2,) the edge extension's increments
+    last: np.ndarray  #: oracle: [h_true two ticks back (2), ticks seen]
+
+
+def _builtin_state(**sizes: int) -> BuiltinState:
+    """A zero :class:`BuiltinState` with the fields of ``sizes`` that long, the others empty."""
+    return BuiltinState(**{f: np.zeros(sizes.get(f, 0)) for f in BuiltinState._fields})
+
+
 class _BuiltinCompensation(Compensation):
     """A compensation computed by :func:`builtin_value` with the source :attr:`source`."""
 
@@ -318,6 +338,13 @@ class _BuiltinCompensation(Compensation):
     def params(self, ctx=None) -> BuiltinParams:
         return _builtin_params(self.source)
 
+    def initial_state(self, ctx=None) -> BuiltinState:
+        return _builtin_state(**self._state_sizes())
+
+    def _state_sizes(self) -> dict[str, int]:
+        """The sizes of the :class:`BuiltinState` fields this source uses (none by default)."""
+        return {}
+
 
 class NoCompensation(_BuiltinCompensation):
     """No compensation: ``c = 0``."""
@@ -326,9 +353,13 @@ class NoCompensation(_BuiltinCompensation):
 
 
 class EstimatorCompensation(_BuiltinCompensation):
-    """The estimator's raw output ``h_hat`` (needs an estimator in the loop)."""
+    """The estimator's raw output ``h_hat``, whichever estimator runs (needs one in the loop).
 
-    name = "fte"
+    Its name was ``"fte"`` before 0.7.0, which is also the finite-time estimator's ``[estimator]
+    type``; ``"fte"`` is still accepted as a compensation name, with a DeprecationWarning
+    (:data:`RENAMED_COMPENSATIONS`)."""
+
+    name = "estimate"
     source = SOURCE_ESTIMATOR
     needs_estimator = True
 
@@ -368,8 +399,8 @@ class OracleCompensation(_BuiltinCompensation):
     def params(self, ctx=None) -> BuiltinParams:
         return _builtin_params(self.source, lead=self.lead)
 
-    def state_size(self) -> int:
-        return 3
+    def _state_sizes(self) -> dict[str, int]:
+        return {"last": 3}
 
     def to_dict(self) -> dict:
         return {**super().to_dict(), "lead": self.lead}
@@ -420,9 +451,9 @@ class GPCompensation(_BuiltinCompensation):
     def params(self, ctx=None) -> BuiltinParams:
         return _builtin_params(self.source, self.gp_params())
 
-    def state_size(self) -> int:
+    def _state_sizes(self) -> dict[str, int]:
         # scratch: the input point, the predictor's workspace, two means, two stds
-        return len(self.features) + self._n_work + 4
+        return {"z": len(self.features), "work": self._n_work, "mean": 2, "std": 2}
 
     def to_dict(self) -> dict:
         return {"type": type(self).__name__, "name": self.name,
@@ -596,10 +627,12 @@ class ConfidentGPCompensation(GPCompensation):
                                slope=self.slope, ext=self.ext, beta=self.beta,
                                c_max=self.c_max, std_every=float(self.std_every))
 
-    def state_size(self) -> int:
-        # the GP scratch, then [clamped input (d), dist (2), countdown, std1, std2] and the
-        # edge extension's scratch (d + 4)
-        return super().state_size() + 2 * len(self.features) + 9
+    def _state_sizes(self) -> dict[str, int]:
+        # the GP scratch, the clamped input, dist, [countdown, std1, std2] and the edge
+        # extension's scratch
+        d = len(self.features)
+        return {**super()._state_sizes(), "zc": d, "dist": 2, "held": 3, "tz": d, "tm": 2,
+                "acc": 2}
 
     def evaluate(self, X) -> dict:
         """The law at inputs ``X`` (n, d) (columns :attr:`features`; for a run: its logged
@@ -713,28 +746,42 @@ class OnlineGPCompensation(ConfidentGPCompensation):
 
 
 #: registry of the compensation names accepted by FeedbackLinearization and the config
-COMPENSATIONS = {"none": NoCompensation, "fte": EstimatorCompensation, "gp": GPCompensation,
-                 "gp_confident": ConfidentGPCompensation, "gp_online": OnlineGPCompensation,
-                 "oracle": OracleCompensation}
+COMPENSATIONS = {"none": NoCompensation, "estimate": EstimatorCompensation,
+                 "gp": GPCompensation, "gp_confident": ConfidentGPCompensation,
+                 "gp_online": OnlineGPCompensation, "oracle": OracleCompensation}
+#: old compensation name -> its name now (accepted with a DeprecationWarning until 0.8.0)
+RENAMED_COMPENSATIONS = {"fte": "estimate"}
 #: the names whose component needs a fitted GP
 GP_COMPENSATIONS = tuple(n for n, c in COMPENSATIONS.items() if issubclass(c, GPCompensation))
+
+
+def compensation_name(name, where: str = "compensation"):
+    """``name`` with an old spelling of :data:`RENAMED_COMPENSATIONS` replaced by the new one
+    (with a DeprecationWarning naming it, ``where`` saying where it was given); anything else
+    unchanged (a wrong name is refused by whoever checks it against :data:`COMPENSATIONS`)."""
+    if isinstance(name, str) and name in RENAMED_COMPENSATIONS:
+        new = RENAMED_COMPENSATIONS[name]
+        warn_deprecated(f"{where} {name!r}", f"{new!r} (the same compensation: the output of "
+                        f"whichever estimator runs)", "0.6.0", stacklevel=4)
+        return new
+    return name
 
 
 def make_compensation(spec, gp=None, features=("t", "q1", "q2"), **options) -> Compensation:
     """A :class:`Compensation` from a component or a name of :data:`COMPENSATIONS`.
 
-    ``options`` go to the constructor of a GP compensation (``beta``, ``slope_margin`` and
-    ``gains`` of "gp_confident"; also ``segment``, ``max_samples``, ``admit_error``,
-    ``admit_std``, ``refit_every`` of "gp_online").
+    ``options`` go to the constructor (``beta``, ``slope_margin`` and ``gains`` of
+    "gp_confident"; also ``segment``, ``max_samples``, ``admit_error``, ``admit_std``,
+    ``refit_every`` of "gp_online"; ``lead`` of "oracle").
     """
     if isinstance(spec, Compensation):
         return spec
-    name = check_choice("compensation", spec, tuple(COMPENSATIONS))
+    name = check_choice("compensation", compensation_name(spec), tuple(COMPENSATIONS))
     if name in GP_COMPENSATIONS:
         return COMPENSATIONS[name](gp, features, **options)
-    if options:
+    if options and not inspect.signature(COMPENSATIONS[name]).parameters:
         raise TypeError(f"compensation {name!r} takes no options, got {sorted(options)}")
-    return COMPENSATIONS[name]()
+    return COMPENSATIONS[name](**options)
 
 
 def __getattr__(name):
