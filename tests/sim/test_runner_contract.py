@@ -7,15 +7,16 @@ from __future__ import annotations
 import copy
 import dataclasses
 import inspect
+import warnings
 
 import numpy as np
 import pytest
+from numba import njit
 
 import rehabgp as rg
 from rehabgp._errors import UserCodeError
 from rehabgp.control import OnlineGPCompensation
 from rehabgp.core.components import Integrator
-from rehabgp.core.integrators import euler_step
 from rehabgp.estimators import DisturbanceObserver
 from rehabgp.sim.runner import OnlineLearningWarning, SimulationOptions
 
@@ -107,27 +108,49 @@ def test_replace_keeps_the_callers_controller_and_updates_the_metadata():
     assert result.metadata["controller"] == sim.component("controller").to_dict()
 
 
-class _MyEuler(Integrator):
-    order = 1
-    name = "my_euler"
+@njit(inline="always", error_model="numpy")
+def _heun_step(f, t, dt, q1, q2, qd1, qd2, tau1, tau2, a):  # pragma: no cover - compiled
+    k1a, k1b, k1c, k1d = f(t, q1, q2, qd1, qd2, tau1, tau2, a)
+    k2a, k2b, k2c, k2d = f(t + dt, q1 + dt * k1a, q2 + dt * k1b, qd1 + dt * k1c,
+                           qd2 + dt * k1d, tau1, tau2, a)
+    w = 0.5 * dt
+    return (q1 + w * (k1a + k2a), q2 + w * (k1b + k2b), qd1 + w * (k1c + k2c),
+            qd2 + w * (k1d + k2d))
+
+
+class _Heun(Integrator):
+    """A user's scheme (explicit trapezoidal rule), not one of the built-ins."""
+
+    order = 2
+    name = "heun"
 
     def kernels(self):
-        return {"step": euler_step}
+        return {"step": _heun_step}
 
 
-def test_a_custom_integrator_with_a_python_h_names_the_problem():
-    def h(t, q, qd):
-        return np.zeros(2)
-
-    with pytest.warns(UserWarning, match="plain Python function"), \
-            pytest.raises(ValueError, match=r"the integrator _MyEuler \(name 'my_euler'\) runs "
-                          r"only in the compiled loop, but dynamics .*h' is a plain Python "
-                          r"function.*'rk4' or 'euler' only"):
-        rg.simulate(0.01, 1e-3, dynamics=h, method=_MyEuler())
-    # with compiled dynamics the same integrator runs, as Euler does
-    mine = rg.simulate(0.01, 1e-3, dynamics="eq35", method=_MyEuler())
-    euler = rg.simulate(0.01, 1e-3, dynamics="eq35", method="euler")
-    np.testing.assert_array_equal(mine.q, euler.q)  # same kernels, same process
+def test_a_custom_integrator_runs_with_a_python_h_as_with_compiled_dynamics():
+    scen = rg.make_scenario("eq35", rg.RobotParams.default())
+    kw = dict(dt=1e-3, control_dt=2e-3, estimator=rg.FiniteTimeEstimator(),
+              sensor=rg.Sensor(noise_q=1e-4), seed=1)
+    compiled = rg.simulate(0.3, dynamics="eq35", method=_Heun(), **kw)
+    with pytest.warns(UserWarning, match="plain Python function"):
+        python = rg.simulate(0.3, dynamics=lambda t, q, qd: scen(t, q, qd), method=_Heun(),
+                             **kw)
+    assert (compiled.metadata["loop"], python.metadata["loop"]) == ("compiled", "python")
+    assert python.metadata["integrator"] == {"type": "_Heun", "name": "heun", "order": 2}
+    # the same kernel on the same equations, compiled and as Python: they differ by the
+    # rounding of the transcendental functions (numba's libm calls against numpy's) and of
+    # the scenario's evaluation order, carried through 150 closed-loop ticks; the built-ins'
+    # compiled-versus-Python test (test_simulate.py) holds to the same tolerance
+    np.testing.assert_allclose(python.log, compiled.log, rtol=1e-9, atol=1e-10)
+    with warnings.catch_warnings():  # the plain-Python warning, said once already
+        warnings.simplefilter("ignore", UserWarning)
+        builtin = {m: rg.simulate(0.3, dynamics=lambda t, q, qd: scen(t, q, qd), method=m,
+                                  **kw).q for m in ("euler", "rk4")}
+    # and it is Heun's scheme that ran, not a built-in: at dt = 1 ms it is 6e-3 rad from
+    # Euler's and 7e-6 rad from RK4's (global errors O(dt), O(dt^2) and O(dt^4))
+    assert np.max(np.abs(builtin["euler"] - python.q)) > 1e-3
+    assert np.max(np.abs(builtin["rk4"] - python.q)) > 1e-6
 
 
 def test_run_online_learns_on_one_simulation_without_touching_the_callers_objects():

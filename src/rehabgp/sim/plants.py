@@ -68,8 +68,11 @@ class Plant:
             Number of integration steps.
         dt : float
             Integration step in s.
-        method : {"rk4", "euler"}
-            Integration scheme.
+        method : str or Integrator
+            Integration scheme: :class:`AnalyticPlant` is given the run's
+            :class:`~rehabgp.core.components.Integrator` component itself (a user's scheme
+            too) and steps with its ``step`` kernel; a plant with its own integrator (MuJoCo,
+            MyoLeg) is given the component's ``name`` (``"rk4"``, ``"euler"``).
         h : callable
             Unknown dynamics ``h(t, q, qd) -> (2,)`` in rad/s^2.
 
@@ -88,7 +91,7 @@ class Plant:
 
 
 class AnalyticPlant(Plant):
-    """The rigid-body equations of SPEC section 1, integrated by explicit RK4 or Euler.
+    """The rigid-body equations of SPEC section 1, integrated by the run's integrator component.
 
     With compiled dynamics the simulator integrates this plant inside its compiled loop; with a
     custom Python ``h`` it calls :meth:`advance`, which runs the same integrator kernel on the
@@ -104,10 +107,10 @@ class AnalyticPlant(Plant):
         return type(self).advance is AnalyticPlant.advance
 
     def advance(self, t, x, tau, n_steps, dt, method, h):
-        """:meth:`Plant.advance` through the integrator component ``method`` (a name of
-        :data:`~rehabgp.core.integrators.INTEGRATORS` or an
-        :class:`~rehabgp.core.components.Integrator`): its ``step`` kernel, the one the compiled
-        loop inlines, runs here as Python with a Python state derivative."""
+        """:meth:`Plant.advance` through the integrator component ``method`` (an
+        :class:`~rehabgp.core.components.Integrator`, built-in or a user's, or a name of
+        :data:`~rehabgp.core.integrators.INTEGRATORS`): its ``step`` kernel, the one the
+        compiled loop inlines, runs here as Python with a Python state derivative."""
         integrator = make_integrator(method)
         step = integrator.checked_kernels()["step"].py_func
         mv = self._mv

@@ -45,7 +45,6 @@ from rehabgp.estimators.sampling import IntegrateAndDump
 from rehabgp.faults import NoFaults
 from rehabgp.robot.params import RobotParams
 from rehabgp.safety.limits import TorqueLimit
-from rehabgp.sim.plants import METHODS as PYTHON_METHODS
 from rehabgp.sim.plants import AnalyticPlant, Plant
 from rehabgp.sim.result import SimulationDiverged, SimulationResult
 
@@ -333,7 +332,11 @@ class Simulation:
         self._rng = np.random.default_rng(run.seed)
         self._components, self._ctx, self._h_fn, self._plant = components, ctx, h_fn, parts.plant
         self._sensor, self._estimator, self._sampler = parts.sensor, o.estimator, o.sampler
-        self._joint_limits, self._integrator = parts.joint_limits, run.integrator
+        self._joint_limits = parts.joint_limits
+        # the analytic plant steps with the integrator component itself (its step kernel as
+        # Python, a user's scheme too); a plant with its own integrator is told the name
+        self._method = run.integrator if isinstance(parts.plant, AnalyticPlant) else \
+            run.integrator.name
         self.n_ticks, self.control_dt, self.compiled = run.n_ticks, run.control_dt, compiled
         self.metadata = _metadata(o, run, parts, components, compiled, mod.key)
         self._status, self._wall, self._qdd_warned = L.STATUS_OK, 0.0, False
@@ -462,8 +465,7 @@ class Simulation:
             *tau, fault, alarm = mod.py_control_tick(t, m, d, noise[k] if noisy else noise[0],
                                                      h1, h2, p)
             mod.py_advance_dynamics(t, m, d, p.dynamics)
-            d.x[:] = self._plant.advance(t, x, np.array(tau), nsub, dt, self._integrator.name,
-                                         h_fn)
+            d.x[:] = self._plant.advance(t, x, np.array(tau), nsub, dt, self._method, h_fn)
             qdd = self._plant.last_qdd
             if not self._qdd_warned and not np.isfinite(qdd).all():
                 self._qdd_warned = True
@@ -632,24 +634,8 @@ def _check_parts(o: SimulationOptions, run: _Run) -> _Parts:
                              f"outside the joint limits {joint_limits.to_dict()}")
     if o.estimator is not None:
         o.estimator.check_discretisation(run.control_dt)
-    _check_python_integration(plant, h, run.integrator)
     return _Parts(params, plant, h, ctrl, sensor, joint_limits, o.estimator, o.sampler,
                   supervisor, faults, monitor)
-
-
-def _check_python_integration(plant: Plant, h, integrator: Integrator) -> None:
-    """A Python ``h`` makes the analytic plant step in Python, where only the built-in
-    schemes exist: refuse another integrator here, naming the actual problem."""
-    if isinstance(h, Dynamics) or not plant.compiled_integration() or \
-            integrator.name in PYTHON_METHODS:
-        return
-    name = getattr(h, "__qualname__", repr(h))
-    raise ValueError(
-        f"the integrator {type(integrator).__name__} (name {integrator.name!r}) runs only in "
-        f"the compiled loop, but dynamics {name!r} is a plain Python function, so the plant "
-        f"is stepped from Python, by {' or '.join(map(repr, PYTHON_METHODS))} only: compile "
-        f"h with numba.njit (signature h(t, q, qd) -> array of 2) or give method="
-        f"{PYTHON_METHODS[0]!r}")
 
 
 def _assemble(parts: _Parts, run: _Run) -> dict:
