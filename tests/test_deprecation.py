@@ -8,14 +8,16 @@ inputs in this process.
 
 from __future__ import annotations
 
+import copy
 import importlib
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 import rehabgp as rg
-from rehabgp._deprecation import REMOVAL, removal, renamed_keywords
+from rehabgp._deprecation import REMOVAL, UNRELEASED, removal, renamed_keywords
 from rehabgp.experiments.config import ConfigError, validate_config
 
 
@@ -252,3 +254,77 @@ def test_point_predictors_of_0_5_warn_and_equal_point_mean():
     assert len(record) == 1 and fp(X[3]) == ref[0]
     with pytest.warns(DeprecationWarning, match=rf"FastPredictor is {later}"):
         FastPredictor(pm, pm, True)
+
+
+# --- names that meant two things (deprecated in the release after 0.6.0) ---------------------
+NEXT = rf"deprecated since rehabgp {UNRELEASED} and will be removed in {removal(UNRELEASED)}"
+#: a result saved by rehabgp 0.6.0 (main at 559c6d0): ``rg.simulate(0.1, 1e-3,
+#: dynamics="eq35", estimator=KalmanFilter(), sampler=rg.IntegrateAndDump(100.0),
+#: seed=0).save(...)``; its log and sample columns 17-18 / 9-10 were named psi1, psi2
+SAVED_0_6_0 = Path(__file__).parent / "sim" / "data" / "result-0.6.0-kalman.npz"
+
+
+def test_super_twisting_lipschitz_keyword_and_diagnose_key():
+    from rehabgp.estimators import SuperTwistingObserver
+
+    new = SuperTwistingObserver.from_lipschitz(lipschitz=40.0)
+    assert new.to_dict() == SuperTwistingObserver.from_lipschitz(40.0).to_dict()
+    with pytest.warns(DeprecationWarning, match=rf"SuperTwistingObserver.from_lipschitz\(L=...\) "
+                                                rf"is {NEXT}; use lipschitz=... instead"):
+        old = SuperTwistingObserver.from_lipschitz(L=40.0)
+    assert old.to_dict() == new.to_dict()
+    with pytest.raises(TypeError, match=r"got both L= \(deprecated\) and lipschitz="):
+        SuperTwistingObserver.from_lipschitz(L=40.0, lipschitz=40.0)
+    res = rg.simulate(0.5, 1e-3, dynamics="eq35", estimator=new)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", DeprecationWarning)
+        d = new.diagnose(res, warn=False)
+        assert "lipschitz" in d and "L" not in list(d)  # iteration, json: only the new key
+    assert 0.0 < d["lipschitz"] < 40.0  # eq. 35's slow h (finite: the run has 0.1 s windows)
+    with pytest.warns(DeprecationWarning, match=rf"diagnose\(\)\['L'\] is {NEXT}; use "
+                                                r"SuperTwistingObserver.diagnose\(\)\['lipschitz'\]"):
+        assert d["L"] == d["lipschitz"]
+    with pytest.warns(DeprecationWarning, match=r"\['L'\]"):
+        assert d.get("L") == d["lipschitz"]
+    with pytest.warns(DeprecationWarning, match=r"\['L'\]"):
+        assert copy.deepcopy(d)["L"] == d["lipschitz"]  # a copy keeps the old key working
+
+
+def test_the_log_columns_psi_are_aux():
+    """The estimator's diagnostic output was logged as psi1, psi2 whatever the estimator."""
+    from rehabgp.core import layout
+
+    assert layout.LOG_COLUMNS[17:19] == ("aux1", "aux2") and "psi1" not in list(
+        layout.LOG_COLUMNS)
+    with pytest.warns(DeprecationWarning, match=rf"the column name 'psi1' is {NEXT}; use "
+                                                r"'aux1' instead"):
+        assert layout.LOG_COLUMNS.index("psi1") == 17
+    with pytest.warns(DeprecationWarning, match=r"'psi2'.*use 'aux2'"):
+        assert "psi2" in layout.SAMPLE_COLUMNS
+    with pytest.warns(DeprecationWarning, match=rf"rehabgp.core.layout.SAMPLE_PSI is {NEXT}; "
+                                                r"use rehabgp.core.layout.SAMPLE_AUX instead"):
+        assert layout.SAMPLE_PSI == layout.SAMPLE_AUX == slice(9, 11)
+    with pytest.raises(AttributeError, match="no attribute 'SAMPLE_PHI'"):
+        layout.SAMPLE_PHI
+
+
+def test_a_result_saved_by_0_6_0_loads_with_the_new_names(tmp_path):
+    res = rg.SimulationResult.load(SAVED_0_6_0)
+    assert res.log.shape == (100, 24) and res.samples.shape == (10, 13)
+    np.testing.assert_array_equal(res.aux, res.log[:, 17:19])
+    assert res.aux[0, 0] > 0.0  # the Kalman filter's posterior std of h
+    with pytest.warns(DeprecationWarning, match=rf"SimulationResult.psi of a KalmanFilter run "
+                                                rf"is {NEXT}; use SimulationResult.aux"):
+        assert res.psi is not None and np.array_equal(res.psi, res.aux)
+    with pytest.warns(DeprecationWarning, match=r"'psi1'.*use 'aux1'"):
+        path = res.to_csv(tmp_path / "r.csv", columns=("t", "psi1"))
+    rows = path.read_text().splitlines()
+    assert rows[0] == "t,aux1" and float(rows[1].split(",")[1]) == res.aux[0, 0]
+
+
+def test_psi_of_the_finite_time_estimator_does_not_warn():
+    res = rg.simulate(0.05, 1e-3, dynamics="eq35", estimator=rg.FiniteTimeEstimator())
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", DeprecationWarning)
+        np.testing.assert_array_equal(res.psi, res.aux)
+    assert rg.simulate(0.05, 1e-3).psi is None  # no estimator: nothing to warn about

@@ -7,7 +7,10 @@ names the new spelling and the release that may remove the old one.
 - :func:`renamed_keywords` maps old keyword arguments of a function or constructor to new ones;
 - :func:`deprecated_alias` is a class attribute (property or method) under an old name;
 - :func:`moved_names` serves names that moved to another module (a module ``__getattr__``);
-- :func:`moved_module` keeps a module path importable after the module itself moved.
+- :func:`moved_module` keeps a module path importable after the module itself moved;
+- :func:`renamed_names` serves module attributes under their old names (a module
+  ``__getattr__``);
+- :class:`RenamedKeys` is a returned dict whose old keys still read the new ones.
 """
 
 from __future__ import annotations
@@ -19,8 +22,13 @@ import sys
 import types
 import warnings
 
-__all__ = ["deprecated_alias", "moved_module", "moved_names", "renamed_keywords",
-           "warn_deprecated"]
+__all__ = ["UNRELEASED", "RenamedKeys", "deprecated_alias", "moved_module", "moved_names",
+           "renamed_keywords", "renamed_names", "warn_deprecated"]
+
+#: the release that first ships what the changelog's "Unreleased" section deprecates: the
+#: ``since`` of those deprecations, in one place
+UNRELEASED = "0.7.0"
+
 
 def removal(since: str) -> str:
     """The release that may remove what ``since`` deprecates: it works through every release
@@ -126,6 +134,53 @@ def moved_names(module: str, since: str, **moves):
         raise AttributeError(f"module {module!r} has no attribute {attr!r}")
 
     return __getattr__
+
+
+def renamed_names(module: str, since: str, **renames):
+    """A module ``__getattr__`` serving attributes under their old names: ``renames`` maps an
+    old name to the new one in the same module
+    (``__getattr__ = renamed_names(__name__, "0.7.0", OLD="NEW")``)."""
+
+    def __getattr__(attr):
+        if attr in renames:
+            warn_deprecated(f"{module}.{attr}", f"{module}.{renames[attr]}", since)
+            return getattr(sys.modules[module], renames[attr])
+        raise AttributeError(f"module {module!r} has no attribute {attr!r}")
+
+    return __getattr__
+
+
+class RenamedKeys(dict):
+    """A dict (what a function returns) whose renamed keys still read under their old names,
+    with a warning naming the new key; iteration, ``len`` and serialisation see only the new.
+
+    ``RenamedKeys(values, {"old": "new"}, since, owner)``: ``owner`` names the dict in the
+    warning (``"SuperTwistingObserver.diagnose()"``).
+    """
+
+    def __init__(self, values, renames: dict[str, str], since: str, owner: str) -> None:
+        super().__init__(values)
+        self._renames, self._since, self._owner = dict(renames), since, owner
+
+    def _key(self, key):
+        if key in self._renames and not dict.__contains__(self, key):
+            new = self._renames[key]
+            warn_deprecated(f"{self._owner}[{key!r}]", f"{self._owner}[{new!r}]", self._since,
+                            stacklevel=4)
+            return new
+        return key
+
+    def __getitem__(self, key):
+        return dict.__getitem__(self, self._key(key))
+
+    def get(self, key, default=None):
+        return dict.get(self, self._key(key), default)
+
+    def __contains__(self, key):
+        return dict.__contains__(self, self._key(key))
+
+    def __reduce__(self):  # copies and pickles keep the old keys working
+        return type(self), (dict(self), self._renames, self._since, self._owner)
 
 
 def moved_module(old: str, since: str, *new: str) -> types.ModuleType:

@@ -253,7 +253,7 @@ def test_super_twisting_warns_when_alpha_does_not_exceed_the_rate_of_h():
     res = run(est, UserDynamics(ramp_h), T=2.0)
     with pytest.warns(SuperTwistingGainWarning, match=r"alpha = 0.2"):
         d = est.diagnose(res)
-    assert d["L"] == pytest.approx(0.5, rel=0.1) and not d["satisfied"]
+    assert d["lipschitz"] == pytest.approx(0.5, rel=0.1) and not d["satisfied"]
     with warnings.catch_warnings():
         warnings.simplefilter("error", SuperTwistingGainWarning)
         ok = SuperTwistingObserver().diagnose(run(SuperTwistingObserver(), UserDynamics(ramp_h)))

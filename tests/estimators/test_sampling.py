@@ -36,7 +36,7 @@ def test_compiled_sampler_equals_integrate_and_dump_of_the_log(dynamics):
     mean = ~np.array(L.SAMPLE_FIRST)
     np.testing.assert_allclose(res.samples[:, mean], ref[:, mean], rtol=1e-12, atol=1e-12)
     # psi at each window's first tick
-    np.testing.assert_allclose(res.samples[:, L.SAMPLE_PSI], res.psi[::ticks], rtol=1e-12,
+    np.testing.assert_allclose(res.samples[:, L.SAMPLE_AUX], res.psi[::ticks], rtol=1e-12,
                                atol=1e-12)
 
 

@@ -9,21 +9,50 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["COUNTERS", "LOG_COLUMNS", "SAMPLE_COLUMNS", "SAMPLE_FIRST", "SAMPLE_SOURCE"]
+from rehabgp._deprecation import UNRELEASED, renamed_names, warn_deprecated
+
+__all__ = ["COUNTERS", "LOG_COLUMNS", "SAMPLE_COLUMNS", "SAMPLE_FIRST", "SAMPLE_SOURCE",
+           "ColumnNames"]
+
+#: column names of 0.6 and before: the estimator's diagnostic output was named after the
+#: finite-time estimator's psi whatever the estimator
+RENAMED_COLUMNS = {"psi1": "aux1", "psi2": "aux2"}
+
+
+class ColumnNames(tuple):
+    """The names of the log's or the samples' columns; :meth:`index` and ``in`` still take
+    the names of 0.6 (:data:`RENAMED_COLUMNS`), with a warning naming the new one."""
+
+    def canonical(self, name):
+        """``name``, or the new spelling of a renamed column (with a DeprecationWarning)."""
+        if isinstance(name, str) and name in RENAMED_COLUMNS:
+            warn_deprecated(f"the column name {name!r}", repr(RENAMED_COLUMNS[name]), UNRELEASED,
+                            stacklevel=4)
+            return RENAMED_COLUMNS[name]
+        return name
+
+    def index(self, name, *args):
+        return super().index(self.canonical(name), *args)
+
+    def __contains__(self, name):
+        return super().__contains__(self.canonical(name))
 
 #: one row per logged control tick, at the tick's time before the plant advances; ``h`` is the
 #: scenario's unknown dynamics at the tick, ``h_true`` everything the controller's nominal model
-#: lacks, ``qdd - p(x) - M(q)^-1 tau`` from the plant's own acceleration at the tick's start
-LOG_COLUMNS = (
+#: lacks, ``qdd - p(x) - M(q)^-1 tau`` from the plant's own acceleration at the tick's start;
+#: ``aux`` is the estimator's diagnostic output (the finite-time estimator's psi, a Kalman
+#: filter's posterior std of h, ...)
+LOG_COLUMNS = ColumnNames((
     "t", "q1", "q2", "qd1", "qd2", "y_q1", "y_q2", "y_qd1", "y_qd2", "tau1", "tau2",
-    "tau_cmd1", "tau_cmd2", "h1", "h2", "h_hat1", "h_hat2", "psi1", "psi2", "flag",
+    "tau_cmd1", "tau_cmd2", "h1", "h2", "h_hat1", "h_hat2", "aux1", "aux2", "flag",
     "fault", "alarm", "h_true1", "h_true2",
-)
-#: integrate-and-dump window averages; the last two hold the estimator's diagnostic output (the
-#: FTE's psi) at the window's FIRST tick, not its mean (``SAMPLE_FIRST``): consecutive windows'
-#: values give the change of psi across a window (``IntegrateAndDump(target="corrected")``)
-SAMPLE_COLUMNS = ("t", "y_q1", "y_q2", "y_qd1", "y_qd2", "h_hat1", "h_hat2", "h1", "h2",
-                  "psi1", "psi2", "h_true1", "h_true2")
+))
+#: integrate-and-dump window averages; ``aux1``, ``aux2`` hold the estimator's diagnostic
+#: output at the window's FIRST tick, not its mean (``SAMPLE_FIRST``): consecutive windows'
+#: values of the FTE's psi give its change across a window
+#: (``IntegrateAndDump(target="corrected")``)
+SAMPLE_COLUMNS = ColumnNames(("t", "y_q1", "y_q2", "y_qd1", "y_qd2", "h_hat1", "h_hat2", "h1",
+                              "h2", "aux1", "aux2", "h_true1", "h_true2"))
 
 
 def _at(columns, first: str, n: int = 1):
@@ -39,7 +68,7 @@ L_TAU = _at(LOG_COLUMNS, "tau1")
 L_TAU_CMD = _at(LOG_COLUMNS, "tau_cmd1")
 L_H = _at(LOG_COLUMNS, "h1")
 L_HHAT = _at(LOG_COLUMNS, "h_hat1")
-L_AUX = _at(LOG_COLUMNS, "psi1")
+L_AUX = _at(LOG_COLUMNS, "aux1")
 L_FLAG = _at(LOG_COLUMNS, "flag")  # supervisor intervention code, 0 = none
 # bit masks (rehabgp.faults) of the faults injected and the alarms raised, OR-ed over the
 # ticks since the previous logged row
@@ -52,12 +81,12 @@ LOG_SIZE = len(LOG_COLUMNS)
 SAMPLE_SOURCE = tuple(LOG_COLUMNS.index(c) for c in SAMPLE_COLUMNS)
 SAMPLE_SIZE = len(SAMPLE_COLUMNS)
 #: per sample column: True where the window's first value is kept instead of the mean
-SAMPLE_FIRST = tuple(c in ("psi1", "psi2") for c in SAMPLE_COLUMNS)
+SAMPLE_FIRST = tuple(c in ("aux1", "aux2") for c in SAMPLE_COLUMNS)
 SAMPLE_T = _at(SAMPLE_COLUMNS, "t")
 SAMPLE_Y = _at(SAMPLE_COLUMNS, "y_q1", 4)
 SAMPLE_HHAT = _at(SAMPLE_COLUMNS, "h_hat1", 2)
 SAMPLE_H = _at(SAMPLE_COLUMNS, "h1", 2)
-SAMPLE_PSI = _at(SAMPLE_COLUMNS, "psi1", 2)
+SAMPLE_AUX = _at(SAMPLE_COLUMNS, "aux1", 2)
 SAMPLE_HTRUE = _at(SAMPLE_COLUMNS, "h_true1", 2)
 
 #: counters of the loop workspace (a numpy record, fields by name in compiled code)
@@ -70,3 +99,5 @@ COUNTERS = np.dtype([
     ("fault", np.int64),  # OR of the fault masks since the last logged row
     ("alarm", np.int64),  # OR of the alarm masks since the last logged row
 ], align=True)
+
+__getattr__ = renamed_names(__name__, UNRELEASED, SAMPLE_PSI="SAMPLE_AUX")

@@ -14,14 +14,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rehabgp._deprecation import deprecated_alias, warn_deprecated
+from rehabgp._deprecation import deprecated_alias, renamed_names
 from rehabgp._validation import as_array, check_choice, check_real
 from rehabgp.core.layout import (
+    SAMPLE_AUX,
     SAMPLE_COLUMNS,
     SAMPLE_H,
     SAMPLE_HHAT,
     SAMPLE_HTRUE,
-    SAMPLE_PSI,
     SAMPLE_T,
 )
 
@@ -196,11 +196,11 @@ class IntegrateAndDump:
         starts = self._starts(s[:, SAMPLE_T], dtc)
         # the next window's first tick ends this one, when it is the next window
         nxt = np.abs(starts[1:] - starts[:-1] - window) <= 1e-6 * dtc
-        psi_end[:-1][nxt] = s[1:, SAMPLE_PSI][nxt]
+        psi_end[:-1][nxt] = s[1:, SAMPLE_AUX][nxt]
         if s.shape[0] and abs(result.t[-1] - starts[-1] - window) <= 1e-6 * dtc:
             psi_end[-1] = result.psi[-1]  # a run that logged the tick after its last window
         ok = np.isfinite(psi_end[:, 0])
-        hhat = s[ok][:, SAMPLE_HHAT] - (psi_end[ok] - s[ok][:, SAMPLE_PSI]) / window
+        hhat = s[ok][:, SAMPLE_HHAT] - (psi_end[ok] - s[ok][:, SAMPLE_AUX]) / window
         return s[ok], hhat
 
     def to_dict(self) -> dict:
@@ -259,8 +259,4 @@ def moving_average(signal, window: int) -> np.ndarray:
     return (c[window:] - c[:-window]) / window
 
 
-def __getattr__(name):
-    if name == "TARGETS":  # the name before 0.6.0
-        warn_deprecated(f"{__name__}.TARGETS", f"{__name__}.SAMPLE_TARGETS", "0.6.0")
-        return SAMPLE_TARGETS
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+__getattr__ = renamed_names(__name__, "0.6.0", TARGETS="SAMPLE_TARGETS")  # the 0.5 name

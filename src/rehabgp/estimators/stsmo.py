@@ -15,6 +15,7 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
+from rehabgp._deprecation import UNRELEASED, RenamedKeys, renamed_keywords
 from rehabgp._validation import check_real
 from rehabgp.estimators._common import (
     WINDOW,
@@ -105,15 +106,15 @@ class SuperTwistingObserver(ObserverBase):
     The error ``(e, sigma = h - z)`` obeys the super-twisting algorithm
     ``e' = -lam |e|^(1/2) sign(e) + sigma``, ``sigma' = h' - alpha sign(e)``, which reaches
     ``e = sigma = 0`` in finite time when ``|h'| <= L`` with ``alpha > L`` (Levant 1998; Davila,
-    Fridman, Levant 2005; the common choice ``alpha = 1.1 L``, ``lam = 1.5 sqrt(L)``, see
-    :meth:`from_lipschitz`). Explicit Euler at the control period: after convergence ``z``
-    chatters by about ``alpha dt`` per tick.
+    Fridman, Levant 2005), ``L`` being a Lipschitz bound of h in time (rad/s^3; the common
+    choice ``alpha = 1.1 L``, ``lam = 1.5 sqrt(L)`` is :meth:`from_lipschitz`). Explicit Euler
+    at the control period: after convergence ``z`` chatters by about ``alpha dt`` per tick.
 
-    Default gains ``alpha = 44``, ``lam = 9.49``: :meth:`from_lipschitz` with ``L = 40``
-    rad/s^3. Along 20 s of tracking eq. 37, sup |h'| is 0.9 rad/s^3 for eq. 35 and 31 for
-    ``human_force`` (both covered); ``friction`` (92, a steep Coulomb term) and the
-    discontinuous eq. 36 have no such bound: there the observer follows each jump at the rate
-    alpha, and :meth:`diagnose` warns.
+    Default gains ``alpha = 44``, ``lam = 9.49``: :meth:`from_lipschitz` with
+    ``lipschitz = 40`` rad/s^3. Along 20 s of tracking eq. 37, sup |h'| is 0.9 rad/s^3 for
+    eq. 35 and 31 for ``human_force`` (both covered); ``friction`` (92, a steep Coulomb term)
+    and the discontinuous eq. 36 have no such bound: there the observer follows each jump at
+    the rate alpha, and :meth:`diagnose` warns.
 
     Parameters
     ----------
@@ -128,10 +129,12 @@ class SuperTwistingObserver(ObserverBase):
         self.lam = check_real("lam", lam, low=0.0, low_inclusive=False)
 
     @classmethod
-    def from_lipschitz(cls, L: float) -> SuperTwistingObserver:
-        """The common gains for ``|h'| <= L``: ``alpha = 1.1 L``, ``lam = 1.5 sqrt(L)``."""
-        L = check_real("L", L, low=0.0, low_inclusive=False)
-        return cls(alpha=1.1 * L, lam=1.5 * math.sqrt(L))
+    @renamed_keywords(UNRELEASED, L="lipschitz")
+    def from_lipschitz(cls, lipschitz: float) -> SuperTwistingObserver:
+        """The common gains for ``|h'| <= lipschitz`` (rad/s^3): ``alpha = 1.1 lipschitz``,
+        ``lam = 1.5 sqrt(lipschitz)``. (``L=`` is the deprecated spelling of ``lipschitz=``.)"""
+        lipschitz = check_real("lipschitz", lipschitz, low=0.0, low_inclusive=False)
+        return cls(alpha=1.1 * lipschitz, lam=1.5 * math.sqrt(lipschitz))
 
     # --- component interface -----------------------------------------------------------------
     def kernels(self):
@@ -218,30 +221,32 @@ class SuperTwistingObserver(ObserverBase):
         return float(np.max(np.abs(hbar))) if hbar.shape[0] else 0.0
 
     def diagnose(self, result, warn: bool = True, stacklevel: int = 2) -> dict:
-        """The gain condition ``alpha > L`` with L estimated from the run.
+        """The gain condition ``alpha > L`` with the Lipschitz bound L estimated from the run.
 
-        ``L`` is :func:`~rehabgp.estimators._common.estimated_rate_bound` over the whole run:
-        the largest slope of the window means of h computed from the measured rates, the torque
-        and the nominal model (independent of the observer, whose h_hat cannot change faster
-        than alpha). Returns ``checked``, ``satisfied``, ``alpha``, ``lam``, ``L`` (rad/s^3),
-        ``lam_rule`` (``1.5 sqrt(L)``, the rule-of-thumb value of lam), ``bound``,
+        ``lipschitz`` is :func:`~rehabgp.estimators._common.estimated_rate_bound` over the whole
+        run: the largest slope of the window means of h computed from the measured rates, the
+        torque and the nominal model (independent of the observer, whose h_hat cannot change
+        faster than alpha). Returns ``checked``, ``satisfied``, ``alpha``, ``lam``,
+        ``lipschitz`` (rad/s^3; ``"L"`` is its deprecated key), ``lam_rule``
+        (``1.5 sqrt(lipschitz)``, the rule-of-thumb value of lam), ``bound``,
         ``lyapunov_bound`` (Moreno-Osorio, from the same initial error) and ``observed_time``
-        (s). Warns with :class:`SuperTwistingGainWarning` when
-        ``alpha <= L``.
+        (s). Warns with :class:`SuperTwistingGainWarning` when ``alpha <= lipschitz``.
         """
         bound = self.convergence_bound(result)
-        L = estimated_rate_bound(result, 0.0)
-        checked = not math.isnan(L)
-        out = {"checked": checked, "alpha": self.alpha, "lam": self.lam, "L": L,
-               "lam_rule": 1.5 * math.sqrt(L) if checked else math.nan,
-               "satisfied": (not checked) or self.alpha > L, "bound": bound,
+        lipschitz = estimated_rate_bound(result, 0.0)
+        checked = not math.isnan(lipschitz)
+        out = {"checked": checked, "alpha": self.alpha, "lam": self.lam, "lipschitz": lipschitz,
+               "lam_rule": 1.5 * math.sqrt(lipschitz) if checked else math.nan,
+               "satisfied": (not checked) or self.alpha > lipschitz, "bound": bound,
                "lyapunov_bound": max(self.lyapunov_time_bound(float(result.aux[0, i]),
                                                               self._h_bound(result))
                                      for i in range(2)),
                "observed_time": observed_convergence_time(result)}
         if warn and not out["satisfied"]:
             warnings.warn(f"super-twisting condition alpha > L fails: alpha = {self.alpha:g} "
-                          f"rad/s^3 against an estimated sup |h'| = {L:.3g} rad/s^3 (slope of "
-                          f"the local mean of h_hat); finite-time convergence is not guaranteed",
+                          f"rad/s^3 against an estimated sup |h'| = {lipschitz:.3g} rad/s^3 "
+                          f"(slope of the local mean of h_hat); finite-time convergence is not "
+                          f"guaranteed",
                           SuperTwistingGainWarning, stacklevel=stacklevel)
-        return out
+        return RenamedKeys(out, {"L": "lipschitz"}, UNRELEASED,
+                           "SuperTwistingObserver.diagnose()")

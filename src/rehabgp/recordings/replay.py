@@ -90,11 +90,11 @@ def segment_result(segment: Segment, estimator: Estimator, params: RobotParams,
     log[:, L.L_HHAT:L.L_HHAT + 4] = out[idx]
     every = sampler.window_ticks(period)
     # the sample columns of the simulation loop (core/layout.py): window means, except the
-    # estimator's auxiliary output (the FTE's psi) taken at each window's first tick
+    # estimator's diagnostic output (aux) taken at each window's first tick
     ticks = np.column_stack([segment.t, segment.y, out[:, :2], np.full((n, 2), np.nan),
                              out[:, 2:], np.full((n, 2), np.nan)])
     samples = integrate_and_dump(ticks, every)
-    samples[:, L.SAMPLE_PSI] = out[:samples.shape[0] * every:every, 2:]
+    samples[:, L.SAMPLE_AUX] = out[:samples.shape[0] * every:every, 2:]
     metadata = {
         "rehabgp_version": __version__, "T": segment.duration + period, "dt": period,
         "control_dt": period, "t0": float(segment.t[0]), "n_ticks": n,

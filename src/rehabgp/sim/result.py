@@ -9,11 +9,13 @@ from typing import NamedTuple
 import numpy as np
 
 import rehabgp.estimators  # noqa: F401  (the built-in estimators register themselves)
+from rehabgp._deprecation import UNRELEASED, warn_deprecated
 from rehabgp._io import atomic_write, load_container, save_container
 from rehabgp._validation import describe
 from rehabgp.core import layout as L
 from rehabgp.core.components import Estimator
 from rehabgp.core.monitor import ALARMS, CHANNELS
+from rehabgp.estimators.fte import FiniteTimeEstimator
 from rehabgp.faults import FAULT_KINDS
 
 __all__ = ["Event", "SimulationDiverged", "SimulationResult", "estimator_from_dict"]
@@ -118,13 +120,27 @@ class SimulationResult:
 
     @property
     def aux(self) -> np.ndarray | None:
-        """The estimator's diagnostic output (the FTE's psi), shape (n, 2); None without one."""
+        """The estimator's diagnostic output (log columns ``aux1``, ``aux2``), shape (n, 2):
+        the finite-time estimator's psi, a Kalman filter's posterior std of h, ... (each
+        estimator's documentation says); None when no estimator ran."""
         return self.log[:, L.L_AUX:L.L_AUX + 2] if self.metadata.get("estimator") else None
 
     @property
     def psi(self) -> np.ndarray | None:
-        """FTE error xi - qd_measured, shape (n, 2), rad/s (:attr:`aux`); None without one."""
-        return self.aux
+        """The finite-time estimator's error ``xi - qd_measured``, shape (n, 2), rad/s: its
+        :attr:`aux`; None when no estimator ran.
+
+        Of a run of another estimator it is deprecated (its diagnostic output is no psi): use
+        :attr:`aux`.
+        """
+        aux = self.aux
+        if aux is not None:
+            name = self.metadata["estimator"].get("type", "FiniteTimeEstimator")
+            if not issubclass(Estimator.registry.get(name, Estimator), FiniteTimeEstimator):
+                warn_deprecated(f"SimulationResult.psi of a {name} run",
+                                "SimulationResult.aux (psi is the FiniteTimeEstimator's error)",
+                                UNRELEASED)
+        return aux
 
     @property
     def flag(self) -> np.ndarray:
@@ -297,7 +313,8 @@ class SimulationResult:
         controller logs: the measured angles and the torque. Values are written in full
         precision (``repr``), so reading the file back gives the same floats.
         """
-        names = tuple(self.columns) if columns is None else tuple(columns)
+        names = tuple(self.columns) if columns is None else \
+            tuple(self.columns.canonical(c) for c in columns)
         unknown = [c for c in names if c not in self.columns]
         if unknown or not names:
             raise ValueError(f"columns must be a non-empty selection of {list(self.columns)}, "

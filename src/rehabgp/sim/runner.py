@@ -20,7 +20,6 @@ from rehabgp._validation import as_array, check_int, check_real, describe
 from rehabgp._version import __version__
 from rehabgp.control import ZeroTorque
 from rehabgp.control.compensation import OnlineGPCompensation
-from rehabgp.core import loop as L
 from rehabgp.core.components import (
     Controller,
     Dynamics,
@@ -35,6 +34,7 @@ from rehabgp.core.components import (
 )
 from rehabgp.core.compose import compose_loop, kernel_typing_error
 from rehabgp.core.integrators import make_integrator
+from rehabgp.core.loop import STATUS_NONFINITE, STATUS_OK
 from rehabgp.core.loop_cache import compile_lock
 from rehabgp.core.monitor import FaultMonitor
 from rehabgp.core.preflight import MAX_LOG_BYTES, MAX_STEPS, check_budget, ticks
@@ -339,7 +339,7 @@ class Simulation:
             run.integrator.name
         self.n_ticks, self.control_dt, self.compiled = run.n_ticks, run.control_dt, compiled
         self.metadata = _metadata(o, run, parts, components, compiled, mod.key)
-        self._status, self._wall, self._qdd_warned = L.STATUS_OK, 0.0, False
+        self._status, self._wall, self._qdd_warned = STATUS_OK, 0.0, False
 
     # --- progress ------------------------------------------------------------------------
     @property
@@ -356,7 +356,7 @@ class Simulation:
     @property
     def done(self) -> bool:
         """Whether the run reached its end or stopped."""
-        return self.ticks_done >= self.n_ticks or self._status != L.STATUS_OK
+        return self.ticks_done >= self.n_ticks or self._status != STATUS_OK
 
     @property
     def state(self) -> np.ndarray:
@@ -420,7 +420,7 @@ class Simulation:
         start, target = self.ticks_done, self.ticks_done + remaining
         chunk = CHUNK_MIN_TICKS
         try:
-            while self.ticks_done < target and self._status == L.STATUS_OK:
+            while self.ticks_done < target and self._status == STATUS_OK:
                 n = min(chunk, target - self.ticks_done)
                 began = time.perf_counter()
                 self._run_ticks(n)
@@ -474,7 +474,7 @@ class Simulation:
                               stacklevel=4)
             mod.py_finish_tick(m, d, float(qdd[0]), float(qdd[1]), fault, alarm)
             self._status = mod.py_check_state(m, d)
-            if self._status != L.STATUS_OK:
+            if self._status != STATUS_OK:
                 return
 
     def _partial(self) -> SimulationResult:
@@ -490,11 +490,11 @@ class Simulation:
         "running"); a diverged run also has ``metadata["stop"]``: its ``time`` (s), ``cause``
         ("state_nonfinite" or "joint_limits"), ``message`` and offending ``state``."""
         res = self._partial()
-        res.metadata["status"] = ("diverged" if self._status != L.STATUS_OK
+        res.metadata["status"] = ("diverged" if self._status != STATUS_OK
                                   else "ok" if self.ticks_done >= self.n_ticks else "running")
-        if self._status != L.STATUS_OK:
+        if self._status != STATUS_OK:
             state = self._d.x.copy()
-            nonfinite = self._status == L.STATUS_NONFINITE
+            nonfinite = self._status == STATUS_NONFINITE
             why = ("the state became non-finite" if nonfinite
                    else f"the state left the joint limits {self._joint_limits.to_dict()}")
             res.metadata["stop"] = {
