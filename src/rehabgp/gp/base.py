@@ -6,8 +6,9 @@ points) with per-output arrays ``alpha, beta, L1, L2, c2, Ft, G, sigma2`` (see
 data, prediction and the compiled point model live here once. What differs is in the models:
 the objective on all data and the factorisation at the optimum (``_full_objective``,
 ``_sigma2_at``, ``_finalize``), and their own arrays in a file (the hooks of
-:class:`~rehabgp.gp.persistence.Persistence`). The search of the hyperparameters is
-:class:`~rehabgp.gp.search.LikelihoodSearch`.
+:class:`~rehabgp.gp.persistence.Persistence`). The search of the hyperparameters, from
+their starts and bounds (:func:`~rehabgp.gp.search.search_space`) to the optimum
+(:class:`~rehabgp.gp.search.LikelihoodSearch`), is :mod:`rehabgp.gp.search`.
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ from .persistence import (
     _digest,  # noqa: F401 - the digest of a file, read from here by tests
 )
 from .point import PointModel
-from .search import LikelihoodSearch
+from .search import LikelihoodSearch, check_pair, search_space
 from .trend import TREND_CODES, mu_original, polynomial_basis
 
 __all__ = ["MEMORY_LIMIT", "FastPredictor", "KrigingBase", "check_pair"]
@@ -33,10 +34,6 @@ __all__ = ["MEMORY_LIMIT", "FastPredictor", "KrigingBase", "check_pair"]
 #: default limit on the memory a fit or a ``return_cov`` prediction may need (bytes); override
 #: per model with ``memory_limit=``
 MEMORY_LIMIT = 2 * 1024**3
-#: default bounds and start of omega, in standardised input units (per-dimension std = 1)
-DEFAULT_OMEGA_BOUNDS = (1e-5, 1e3)
-DEFAULT_OMEGA0 = 0.5
-DEFAULT_NUGGET0 = 1e-2
 #: default lower nugget bound: 100 machine epsilons (SMT's fixed nugget); noise-free data have
 #: their likelihood maximum at lambda -> 0, so a larger bound would cap the likelihood
 DEFAULT_NUGGET_BOUNDS = (100.0 * np.finfo(float).eps, 10.0)
@@ -46,22 +43,6 @@ _COMMON = ("trend", "omega0", "omega_bounds", "nugget", "nugget_bounds", "optimi
 
 def _is_bool(x) -> bool:
     return isinstance(x, bool | np.bool_)
-
-
-def check_pair(name: str, value, default):
-    """A (low, high) pair of positive finite floats with low <= high, or the default."""
-    if value is None:
-        return default
-    try:
-        lo, hi = value
-    except (TypeError, ValueError):
-        msg = f"{name} must be a pair (low, high) of floats, got {describe(value)}"
-        raise TypeError(msg) from None
-    lo = check_real(f"{name}[0]", lo, low=0.0, low_inclusive=False)
-    hi = check_real(f"{name}[1]", hi, low=0.0, low_inclusive=False)
-    if lo > hi:
-        raise ValueError(f"{name} must satisfy low <= high, got ({lo}, {hi})")
-    return lo, hi
 
 
 def _gib(nbytes: float) -> str:
@@ -211,54 +192,13 @@ class KrigingBase(Persistence):
         else:
             y_shift, y_scale = np.zeros(m), np.ones(m)
 
-        starts, bounds, estimate, rng = self._search_space(d, x_scale, x_std)
+        starts, bounds, estimate, rng = search_space(
+            d, x_scale, x_std, omega0=self.omega0, omega_bounds=self.omega_bounds,
+            nugget=self.nugget, nugget_bounds=self.nugget_bounds, optimize=self.optimize,
+            n_restarts=self.n_restarts, random_state=self.random_state)
         self._rng = rng
         self._set_data(X, Y2, x_shift, x_scale, y_shift, y_scale)
         return starts, bounds, estimate
-
-    def _search_space(self, d, x_scale, x_std):
-        """Starts and log bounds of ``[omega, lambda]`` in scaled units
-        (``omega_s = omega_orig * x_scale^2``), whether lambda is estimated, and the seeded
-        generator that drew the restarts."""
-        to_s = x_scale**2
-        std_to_s = to_s / x_std**2  # standardised -> scaled
-        if self.omega_bounds is None:
-            lo = DEFAULT_OMEGA_BOUNDS[0] * std_to_s
-            hi = DEFAULT_OMEGA_BOUNDS[1] * std_to_s
-        else:
-            lo_o, hi_o = check_pair("omega_bounds", self.omega_bounds, None)
-            lo, hi = lo_o * to_s, hi_o * to_s
-        if self.omega0 is None:
-            omega0 = np.clip(DEFAULT_OMEGA0 * std_to_s, lo, hi)
-        else:
-            t0 = self.omega0
-            if np.ndim(t0) == 0:
-                t0 = np.full(d, check_real("omega0", t0, low=0.0, low_inclusive=False))
-            t0 = as_array("omega0", t0, shape=(d,))
-            if np.any(t0 <= 0):
-                raise ValueError(f"omega0 must be > 0, got {t0}")
-            omega0 = t0 * to_s
-            if self.optimize and np.any((omega0 < lo * (1 - 1e-12)) | (omega0 > hi * (1 + 1e-12))):
-                raise ValueError(
-                    f"omega0 must lie within omega_bounds, got omega0={t0} and bounds "
-                    f"{(lo / to_s).tolist()} .. {(hi / to_s).tolist()}"
-                )
-            omega0 = np.clip(omega0, lo, hi) if self.optimize else omega0
-        estimate = isinstance(self.nugget, str)
-        if estimate:
-            nlo, nhi = check_pair("nugget_bounds", self.nugget_bounds, None)
-            lam0 = float(np.clip(DEFAULT_NUGGET0, nlo, nhi))
-        else:
-            nlo = nhi = lam0 = float(self.nugget)
-
-        rng = np.random.default_rng(self.random_state)
-        log_lo = np.log(np.append(lo, max(nlo, 1e-300)))
-        log_hi = np.log(np.append(hi, max(nhi, 1e-300)))
-        starts = [np.log(np.append(omega0, max(lam0, 1e-300)))]
-        if self.optimize:
-            for _ in range(int(self.n_restarts)):
-                starts.append(rng.uniform(log_lo, log_hi))
-        return starts, list(zip(log_lo, log_hi)), estimate, rng
 
     def _set_data(self, X, Y2, x_shift, x_scale, y_shift, y_scale) -> None:
         self._x_shift, self._x_scale = x_shift, x_scale

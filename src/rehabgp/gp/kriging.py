@@ -39,6 +39,7 @@ from .factor import (
     nonfinite,
 )
 from .persistence import read_format_1
+from .search import check_omega
 
 __all__ = ["UniversalKriging"]
 
@@ -48,6 +49,48 @@ def _float_array(name: str, value) -> np.ndarray:
     if type(value) is np.ndarray and value.dtype == np.float64:
         return value
     return as_array(name, value, allow_nonfinite=True)
+
+def _new_samples(X_new, Y_new, d: int, m: int, y1d: bool) -> tuple[np.ndarray, np.ndarray]:
+    """The samples of an update, checked against the fitted model's ``d`` inputs and ``m``
+    outputs (1-D ``Y_new`` for a model fitted with 1-D ``Y``): ``(X_new, Y_new as (k, m))``."""
+    X_new = _float_array("X_new", X_new)
+    if X_new.ndim != 2 or X_new.shape[1] != d:
+        raise ValueError(f"X_new must have shape (k, {d}), got {X_new.shape}")
+    k = X_new.shape[0]
+    shape = (k,) if y1d else (k, m)
+    Y_new = _float_array("Y_new", Y_new)
+    if Y_new.shape != shape:
+        raise ValueError(f"Y_new must have shape {shape}, got {Y_new.shape}")
+    Y_new = Y_new.reshape(k, m)
+    bad = nonfinite(X_new, Y_new)
+    if bad:
+        raise ValueError(f"{('X_new', 'Y_new')[bad - 1]} must contain only finite values "
+                         "(found NaN or inf)")
+    return X_new, Y_new
+
+
+def _factorize_output(Xs, B, ys, omega_s, lam: float, j: int) -> Factor:
+    """The factor of output ``j`` at its final hyperparameters: a failure names what to change,
+    added jitter is warned about (``stacklevel`` as from the model's ``fit``)."""
+    try:
+        fac = factorize(Xs, B, ys, omega_s, lam)
+    except np.linalg.LinAlgError as exc:
+        raise ValueError(
+            f"output {j}: {exc}. The inputs may contain duplicates or the correlation "
+            "is too long-ranged; use nugget='estimate', a larger nugget or smaller "
+            "omega_bounds"
+        ) from None
+    if fac.jitter > 0.0:
+        warnings.warn(
+            f"output {j}: Cholesky factorisation of R + lambda I failed at "
+            f"lambda={lam:g}; added jitter {fac.jitter:g} to the diagonal. The inputs "
+            "may contain (near-)duplicates or the correlation is too long-ranged; "
+            "consider nugget='estimate', a larger nugget or smaller omega_bounds.",
+            RuntimeWarning,
+            stacklevel=4,
+        )
+    return fac
+
 
 FORMAT_NAME = "rehabgp.gp.UniversalKriging"
 #: 3: every fitted array stored and copied back on load (bit for bit); 2: the shared rehabgp
@@ -227,25 +270,9 @@ class UniversalKriging(KrigingBase):
     def _finalize(self, omega_s, lam) -> None:
         """Factorise every output at its final hyperparameters and set the fitted state."""
         facs = []
-        for j in range(self._Ys.shape[1]):
-            try:
-                fac = factorize(self._Xs, self._B, self._Ys[:, j], omega_s[j], float(lam[j]))
-            except np.linalg.LinAlgError as exc:
-                raise ValueError(
-                    f"output {j}: {exc}. The inputs may contain duplicates or the correlation "
-                    "is too long-ranged; use nugget='estimate', a larger nugget or smaller "
-                    "omega_bounds"
-                ) from None
-            if fac.jitter > 0.0:
-                warnings.warn(
-                    f"output {j}: Cholesky factorisation of R + lambda I failed at "
-                    f"lambda={lam[j]:g}; added jitter {fac.jitter:g} to the diagonal. The inputs "
-                    "may contain (near-)duplicates or the correlation is too long-ranged; "
-                    "consider nugget='estimate', a larger nugget or smaller omega_bounds.",
-                    RuntimeWarning,
-                    stacklevel=3,
-                )
-            facs.append(fac)
+        for j in range(self._Ys.shape[1]):  # a loop: the jitter warning counts frames to fit
+            facs.append(_factorize_output(self._Xs, self._B, self._Ys[:, j], omega_s[j],
+                                          float(lam[j]), j))
         self._store(omega_s, facs)
 
     def _max_cap(self, m: int) -> int:
@@ -346,20 +373,9 @@ class UniversalKriging(KrigingBase):
             stays done).
         """
         self._check_fitted()
-        d, m = self.n_features_in_, self.n_outputs_
-        X_new = _float_array("X_new", X_new)
-        if X_new.ndim != 2 or X_new.shape[1] != d:
-            raise ValueError(f"X_new must have shape (k, {d}), got {X_new.shape}")
+        m = self.n_outputs_
+        X_new, Y_new = _new_samples(X_new, Y_new, self.n_features_in_, m, self._y1d)
         k = X_new.shape[0]
-        shape = (k,) if self._y1d else (k, m)
-        Y_new = _float_array("Y_new", Y_new)
-        if Y_new.shape != shape:
-            raise ValueError(f"Y_new must have shape {shape}, got {Y_new.shape}")
-        Y_new = Y_new.reshape(k, m)
-        bad = nonfinite(X_new, Y_new)
-        if bad:
-            raise ValueError(f"{('X_new', 'Y_new')[bad - 1]} must contain only finite values "
-                             "(found NaN or inf)")
         budget = self.max_samples if max_samples is None else check_int(
             "max_samples", max_samples, low=2)
         n_old = self._stream.n
@@ -427,11 +443,7 @@ class UniversalKriging(KrigingBase):
         """
         self._check_fitted()
         d, m = self.n_features_in_, self.n_outputs_
-        if np.ndim(omega) == 0:
-            omega = np.full(d, check_real("omega", omega, low=0.0, low_inclusive=False))
-        omega = as_array("omega", omega, shape=(d,))
-        if np.any(omega <= 0):
-            raise ValueError(f"omega must be > 0, got {omega}")
+        omega = check_omega("omega", omega, d)
         lam = check_real("nugget", nugget, low=0.0)
         j = check_int("output", output, low=0)
         if j >= m:

@@ -1,6 +1,8 @@
 """Maximum-likelihood search of the hyperparameters ``log [omega, lambda]`` (SPEC section 5).
 
-One :class:`LikelihoodSearch` per fit: multi-start L-BFGS-B per output, the restarts optionally
+:func:`search_space` turns the constructor's ``omega0``, ``omega_bounds``, ``nugget`` and
+``nugget_bounds`` into the starts and log bounds in scaled units. One :class:`LikelihoodSearch`
+per fit: multi-start L-BFGS-B per output, the restarts optionally
 on a seeded subsample and the best optimum refined on all data. The models differ only in the
 objective on all data (the exact concentrated likelihood, or the sparse model's bound) and in
 how ``sigma2_hat`` at the start is found; both are given to the search.
@@ -14,13 +16,86 @@ from collections.abc import Callable
 import numpy as np
 from scipy import optimize
 
+from .._validation import as_array, check_real, describe
 from .factor import concentrated
 
-__all__ = ["OMEGA_FLOOR", "LikelihoodSearch"]
+__all__ = ["OMEGA_FLOOR", "LikelihoodSearch", "check_omega", "check_pair", "search_space"]
+
+#: default bounds and start of omega, in standardised input units (per-dimension std = 1)
+DEFAULT_OMEGA_BOUNDS = (1e-5, 1e3)
+DEFAULT_OMEGA0 = 0.5
+DEFAULT_NUGGET0 = 1e-2
 
 #: before the full-data refinement of a subsample optimum, every omega is raised to at least this
 #: fraction of its start (see :meth:`LikelihoodSearch.refine`)
 OMEGA_FLOOR = 0.1
+
+
+def check_pair(name: str, value, default):
+    """A (low, high) pair of positive finite floats with low <= high, or the default."""
+    if value is None:
+        return default
+    try:
+        lo, hi = value
+    except (TypeError, ValueError):
+        msg = f"{name} must be a pair (low, high) of floats, got {describe(value)}"
+        raise TypeError(msg) from None
+    lo = check_real(f"{name}[0]", lo, low=0.0, low_inclusive=False)
+    hi = check_real(f"{name}[1]", hi, low=0.0, low_inclusive=False)
+    if lo > hi:
+        raise ValueError(f"{name} must satisfy low <= high, got ({lo}, {hi})")
+    return lo, hi
+
+
+def check_omega(name: str, value, d: int) -> np.ndarray:
+    """A diagonal of Omega: a positive float (the same on every dimension) or ``d`` of them."""
+    if np.ndim(value) == 0:
+        value = np.full(d, check_real(name, value, low=0.0, low_inclusive=False))
+    value = as_array(name, value, shape=(d,))
+    if np.any(value <= 0):
+        raise ValueError(f"{name} must be > 0, got {value}")
+    return value
+
+
+def search_space(d, x_scale, x_std, *, omega0, omega_bounds, nugget, nugget_bounds, optimize,
+                 n_restarts, random_state):
+    """Starts and log bounds of ``[omega, lambda]`` in scaled units
+    (``omega_s = omega_orig * x_scale^2``) from the model's hyperparameter arguments, whether
+    lambda is estimated, and the seeded generator that drew the restarts."""
+    to_s = x_scale**2
+    std_to_s = to_s / x_std**2  # standardised -> scaled
+    if omega_bounds is None:
+        lo = DEFAULT_OMEGA_BOUNDS[0] * std_to_s
+        hi = DEFAULT_OMEGA_BOUNDS[1] * std_to_s
+    else:
+        lo_o, hi_o = check_pair("omega_bounds", omega_bounds, None)
+        lo, hi = lo_o * to_s, hi_o * to_s
+    if omega0 is None:
+        start = np.clip(DEFAULT_OMEGA0 * std_to_s, lo, hi)
+    else:
+        t0 = check_omega("omega0", omega0, d)
+        start = t0 * to_s
+        if optimize and np.any((start < lo * (1 - 1e-12)) | (start > hi * (1 + 1e-12))):
+            raise ValueError(
+                f"omega0 must lie within omega_bounds, got omega0={t0} and bounds "
+                f"{(lo / to_s).tolist()} .. {(hi / to_s).tolist()}"
+            )
+        start = np.clip(start, lo, hi) if optimize else start
+    estimate = isinstance(nugget, str)
+    if estimate:
+        nlo, nhi = check_pair("nugget_bounds", nugget_bounds, None)
+        lam0 = float(np.clip(DEFAULT_NUGGET0, nlo, nhi))
+    else:
+        nlo = nhi = lam0 = float(nugget)
+
+    rng = np.random.default_rng(random_state)
+    log_lo = np.log(np.append(lo, max(nlo, 1e-300)))
+    log_hi = np.log(np.append(hi, max(nhi, 1e-300)))
+    starts = [np.log(np.append(start, max(lam0, 1e-300)))]
+    if optimize:
+        for _ in range(int(n_restarts)):
+            starts.append(rng.uniform(log_lo, log_hi))
+    return starts, list(zip(log_lo, log_hi)), estimate, rng
 
 
 class LikelihoodSearch:

@@ -246,80 +246,16 @@ def build_myoleg_model(params: RobotParams | None = None, *, posture: str = "sea
     integrator = check_choice("integrator", integrator, tuple(INTEGRATORS))
     timestep = check_real("timestep", timestep, low=0.0, low_inclusive=False)
     muscle_scale = check_real("muscle_scale", muscle_scale, low=0.0, low_inclusive=False)
-    angles = dict(HELD_JOINTS)
-    for key, value in dict(held or {}).items():
-        if key not in HELD_JOINTS:
-            raise ValueError(f"held: unknown joint {key!r}; allowed: {', '.join(HELD_JOINTS)}")
-        angles[key] = check_real(f"held.{key}", value)
-    angles_r = {f"{k}_r": v for k, v in angles.items()}
+    angles_r = _held_angles(held)
 
-    with warnings.catch_warnings():  # myo-sim's own notice about attaching with no prefix
-        warnings.simplefilter("ignore", UserWarning)
-        spec = myo_sim.FRAGMENT_SPEC_BUILDERS["myolegs"]()
-    for sensor in list(spec.sensors):
-        spec.delete(sensor)
-    pelvis = spec.body("pelvis")
-    q_up = np.zeros(4)
-    mj.mju_mat2Quat(q_up, _UPRIGHT.ravel())
-    pelvis.alt.type = mj.mjtOrientation.mjORIENTATION_QUAT
-    pelvis.quat = _qmul(mj, q_up, _quat(mj, (0, 0, 1), POSTURES[posture]))
-
+    spec = _leg_spec(mj, myo_sim, posture)
     if reduced:
-        spec.delete(spec.body("femur_l"))
-        _hold(mj, spec, spec.body("femur_r"), angles_r, "hip_flexion_r")
-        for body in ("talus_r", "calcn_r", "toes_r"):  # ankle, subtalar, mtp: one joint each
-            _hold(mj, spec, spec.body(body), angles_r, None)
-        spec.option.disableflags |= mj.mjtDisableBit.mjDSBL_CONTACT
+        _reduce(mj, spec, angles_r)
     else:
-        # pinned as stiffly as the model's own knee couplings (their solref and solimp)
-        coupling = spec.equality("knee_angle_translation2_constraint_r")
-        for joint, angle in {**angles_r, **{k[:-2] + "_l": v for k, v in angles_r.items()},
-                             "hip_flexion_l": 0.0, "knee_angle_l": 0.0}.items():
-            spec.add_equality(type=mj.mjtEq.mjEQ_JOINT, name1=joint, name=f"pin_{joint}",
-                              data=np.r_[angle, np.zeros(11)], solref=coupling.solref,
-                              solimp=coupling.solimp)
-
-    femur, tibia = spec.body("femur_r"), spec.body("tibia_r")
-    knee_pos = np.asarray(tibia.pos, float)
-    ankle_pos = np.asarray(spec.body("talus_r").pos, float)
-    hip_axis = np.asarray(spec.joint("hip_flexion_r").axis, float)
-    knee_axis = np.asarray(spec.joint("knee_angle_r").axis, float)
-    own = segments == "myoleg"
-    _add_link(mj, femur, params.m1, params.lc1, params.I1, knee_pos, hip_axis, own)
-    _add_link(mj, tibia, params.m2, params.lc2, params.I2, ankle_pos, knee_axis, own)
-    if not own:
-        if muscles:
-            raise ValueError("segments = 'robot' is the analytic plant's rigid-body system, "
-                             "without muscles; give muscles = 'none'")
-        # a pure hinge knee: the coupled tibial and patellar joints and their constraints go
-        # (the patella with them), the foot is massless; no damping, armature or limits
-        for eq in list(spec.equalities):
-            spec.delete(eq)
-        for name in ("knee_angle_translation2_r", "knee_angle_translation1_r",
-                     "knee_angle_rotation2_r", "knee_angle_rotation3_r"):
-            spec.delete(spec.joint(name))
-        spec.delete(spec.body("patella_r"))
-        for name in ("talus_r", "calcn_r", "toes_r"):
-            _set_inertial(spec.body(name), 0.0, (0, 0, 0), np.zeros((3, 3)))
-        for j in spec.joints:
-            j.damping = np.zeros_like(np.atleast_1d(j.damping))
-            j.armature = 0.0
-            j.limited = mj.mjtLimited.mjLIMITED_FALSE
-    if not muscles:
-        for act in list(spec.actuators):
-            spec.delete(act)
-        for ten in list(spec.tendons):
-            spec.delete(ten)
-    elif muscle_scale != 1.0:
-        for act in spec.actuators:
-            act.gainprm[2] *= muscle_scale
-            act.biasprm[2] *= muscle_scale
-    for name, joint, gear in (("robot_hip", "hip_flexion_r", 1.0),
-                              ("robot_knee", "knee_angle_r", -1.0)):
-        act = spec.add_actuator(name=name, target=joint, trntype=mj.mjtTrn.mjTRN_JOINT)
-        act.gear = np.array([gear, 0, 0, 0, 0, 0])
-        act.ctrllimited = mj.mjtLimited.mjLIMITED_FALSE
-        act.forcelimited = mj.mjtLimited.mjLIMITED_FALSE
+        _pin_held(mj, spec, angles_r)
+    _attach_links(mj, spec, params, own=segments == "myoleg", muscles=muscles)
+    _set_muscles(spec, muscles, muscle_scale)
+    _add_motors(mj, spec)
     spec.option.timestep = timestep
     spec.option.integrator = getattr(mj.mjtIntegrator, f"mjINT_{INTEGRATORS[integrator].upper()}")
     spec.option.gravity = np.array([0.0, 0.0, -params.g])
@@ -333,6 +269,109 @@ def build_myoleg_model(params: RobotParams | None = None, *, posture: str = "sea
                 spec.delete(spec.tendon(tendon))
             model = spec.compile()
     return model, _layout(mj, model)
+
+
+def _held_angles(held: Mapping | None) -> dict[str, float]:
+    """The held joints' angles by their right-leg names (``<joint>_r``), checked."""
+    angles = dict(HELD_JOINTS)
+    for key, value in dict(held or {}).items():
+        if key not in HELD_JOINTS:
+            raise ValueError(f"held: unknown joint {key!r}; allowed: {', '.join(HELD_JOINTS)}")
+        angles[key] = check_real(f"held.{key}", value)
+    return {f"{k}_r": v for k, v in angles.items()}
+
+
+def _leg_spec(mj, myo_sim, posture: str):
+    """myo-sim's MyoLegs without its sensors, the pelvis pitched to ``posture``."""
+    with warnings.catch_warnings():  # myo-sim's own notice about attaching with no prefix
+        warnings.simplefilter("ignore", UserWarning)
+        spec = myo_sim.FRAGMENT_SPEC_BUILDERS["myolegs"]()
+    for sensor in list(spec.sensors):
+        spec.delete(sensor)
+    pelvis = spec.body("pelvis")
+    q_up = np.zeros(4)
+    mj.mju_mat2Quat(q_up, _UPRIGHT.ravel())
+    pelvis.alt.type = mj.mjtOrientation.mjORIENTATION_QUAT
+    pelvis.quat = _qmul(mj, q_up, _quat(mj, (0, 0, 1), POSTURES[posture]))
+    return spec
+
+
+def _reduce(mj, spec, angles_r: dict) -> None:
+    """The reduced model: no left leg, the held joints of the right leg removed exactly (their
+    bodies welded at the held angles), no contacts."""
+    spec.delete(spec.body("femur_l"))
+    _hold(mj, spec, spec.body("femur_r"), angles_r, "hip_flexion_r")
+    for body in ("talus_r", "calcn_r", "toes_r"):  # ankle, subtalar, mtp: one joint each
+        _hold(mj, spec, spec.body(body), angles_r, None)
+    spec.option.disableflags |= mj.mjtDisableBit.mjDSBL_CONTACT
+
+
+def _pin_held(mj, spec, angles_r: dict) -> None:
+    """The full model: every held joint (both legs; the left hip and knee at 0) pinned by an
+    equality constraint as stiff as the model's own knee couplings (their solref and solimp)."""
+    coupling = spec.equality("knee_angle_translation2_constraint_r")
+    for joint, angle in {**angles_r, **{k[:-2] + "_l": v for k, v in angles_r.items()},
+                         "hip_flexion_l": 0.0, "knee_angle_l": 0.0}.items():
+        spec.add_equality(type=mj.mjtEq.mjEQ_JOINT, name1=joint, name=f"pin_{joint}",
+                          data=np.r_[angle, np.zeros(11)], solref=coupling.solref,
+                          solimp=coupling.solimp)
+
+
+def _attach_links(mj, spec, params: RobotParams, *, own: bool, muscles: bool) -> None:
+    """The robot's links on the femur and the tibia; without the bones' own masses
+    (``own=False``) the leg becomes the analytic plant's rigid-body system."""
+    femur, tibia = spec.body("femur_r"), spec.body("tibia_r")
+    knee_pos = np.asarray(tibia.pos, float)
+    ankle_pos = np.asarray(spec.body("talus_r").pos, float)
+    hip_axis = np.asarray(spec.joint("hip_flexion_r").axis, float)
+    knee_axis = np.asarray(spec.joint("knee_angle_r").axis, float)
+    _add_link(mj, femur, params.m1, params.lc1, params.I1, knee_pos, hip_axis, own)
+    _add_link(mj, tibia, params.m2, params.lc2, params.I2, ankle_pos, knee_axis, own)
+    if not own:
+        if muscles:
+            raise ValueError("segments = 'robot' is the analytic plant's rigid-body system, "
+                             "without muscles; give muscles = 'none'")
+        _hinge_knee(mj, spec)
+
+
+def _hinge_knee(mj, spec) -> None:
+    """A pure hinge knee: the coupled tibial and patellar joints and their constraints go (the
+    patella with them), the foot is massless; no damping, armature or limits."""
+    for eq in list(spec.equalities):
+        spec.delete(eq)
+    for name in ("knee_angle_translation2_r", "knee_angle_translation1_r",
+                 "knee_angle_rotation2_r", "knee_angle_rotation3_r"):
+        spec.delete(spec.joint(name))
+    spec.delete(spec.body("patella_r"))
+    for name in ("talus_r", "calcn_r", "toes_r"):
+        _set_inertial(spec.body(name), 0.0, (0, 0, 0), np.zeros((3, 3)))
+    for j in spec.joints:
+        j.damping = np.zeros_like(np.atleast_1d(j.damping))
+        j.armature = 0.0
+        j.limited = mj.mjtLimited.mjLIMITED_FALSE
+
+
+def _set_muscles(spec, muscles: bool, muscle_scale: float) -> None:
+    """Remove the muscles and their tendons, or scale every muscle's maximum force."""
+    if not muscles:
+        for act in list(spec.actuators):
+            spec.delete(act)
+        for ten in list(spec.tendons):
+            spec.delete(ten)
+    elif muscle_scale != 1.0:
+        for act in spec.actuators:
+            act.gainprm[2] *= muscle_scale
+            act.biasprm[2] *= muscle_scale
+
+
+def _add_motors(mj, spec) -> None:
+    """The robot's two joint motors, gear +1 and -1: SPEC's torques (``q2 = c2 - knee_angle_r``)."""
+    for name, joint, gear in (("robot_hip", "hip_flexion_r", 1.0),
+                              ("robot_knee", "knee_angle_r", -1.0)):
+        act = spec.add_actuator(name=name, target=joint, trntype=mj.mjtTrn.mjTRN_JOINT)
+        act.gear = np.array([gear, 0, 0, 0, 0, 0])
+        act.ctrllimited = mj.mjtLimited.mjLIMITED_FALSE
+        act.forcelimited = mj.mjtLimited.mjLIMITED_FALSE
 
 
 def _spanless_muscles(mj, model) -> list[str]:
