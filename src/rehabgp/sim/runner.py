@@ -20,7 +20,6 @@ from rehabgp._validation import as_array, check_int, check_real, describe
 from rehabgp._version import __version__
 from rehabgp.control import ZeroTorque
 from rehabgp.control.compensation import OnlineGPCompensation
-from rehabgp.core import loop as L
 from rehabgp.core.components import (
     Controller,
     Dynamics,
@@ -35,6 +34,7 @@ from rehabgp.core.components import (
 )
 from rehabgp.core.compose import compose_loop, kernel_typing_error
 from rehabgp.core.integrators import make_integrator
+from rehabgp.core.loop import STATUS_NONFINITE, STATUS_OK
 from rehabgp.core.loop_cache import compile_lock
 from rehabgp.core.monitor import FaultMonitor
 from rehabgp.core.preflight import MAX_LOG_BYTES, MAX_STEPS, check_budget, ticks
@@ -45,7 +45,6 @@ from rehabgp.estimators.sampling import IntegrateAndDump
 from rehabgp.faults import NoFaults
 from rehabgp.robot.params import RobotParams
 from rehabgp.safety.limits import TorqueLimit
-from rehabgp.sim.plants import METHODS as PYTHON_METHODS
 from rehabgp.sim.plants import AnalyticPlant, Plant
 from rehabgp.sim.result import SimulationDiverged, SimulationResult
 
@@ -333,10 +332,14 @@ class Simulation:
         self._rng = np.random.default_rng(run.seed)
         self._components, self._ctx, self._h_fn, self._plant = components, ctx, h_fn, parts.plant
         self._sensor, self._estimator, self._sampler = parts.sensor, o.estimator, o.sampler
-        self._joint_limits, self._integrator = parts.joint_limits, run.integrator
+        self._joint_limits = parts.joint_limits
+        # the analytic plant steps with the integrator component itself (its step kernel as
+        # Python, a user's scheme too); a plant with its own integrator is told the name
+        self._method = run.integrator if isinstance(parts.plant, AnalyticPlant) else \
+            run.integrator.name
         self.n_ticks, self.control_dt, self.compiled = run.n_ticks, run.control_dt, compiled
         self.metadata = _metadata(o, run, parts, components, compiled, mod.key)
-        self._status, self._wall, self._qdd_warned = L.STATUS_OK, 0.0, False
+        self._status, self._wall, self._qdd_warned = STATUS_OK, 0.0, False
 
     # --- progress ------------------------------------------------------------------------
     @property
@@ -353,7 +356,7 @@ class Simulation:
     @property
     def done(self) -> bool:
         """Whether the run reached its end or stopped."""
-        return self.ticks_done >= self.n_ticks or self._status != L.STATUS_OK
+        return self.ticks_done >= self.n_ticks or self._status != STATUS_OK
 
     @property
     def state(self) -> np.ndarray:
@@ -417,7 +420,7 @@ class Simulation:
         start, target = self.ticks_done, self.ticks_done + remaining
         chunk = CHUNK_MIN_TICKS
         try:
-            while self.ticks_done < target and self._status == L.STATUS_OK:
+            while self.ticks_done < target and self._status == STATUS_OK:
                 n = min(chunk, target - self.ticks_done)
                 began = time.perf_counter()
                 self._run_ticks(n)
@@ -462,8 +465,7 @@ class Simulation:
             *tau, fault, alarm = mod.py_control_tick(t, m, d, noise[k] if noisy else noise[0],
                                                      h1, h2, p)
             mod.py_advance_dynamics(t, m, d, p.dynamics)
-            d.x[:] = self._plant.advance(t, x, np.array(tau), nsub, dt, self._integrator.name,
-                                         h_fn)
+            d.x[:] = self._plant.advance(t, x, np.array(tau), nsub, dt, self._method, h_fn)
             qdd = self._plant.last_qdd
             if not self._qdd_warned and not np.isfinite(qdd).all():
                 self._qdd_warned = True
@@ -472,7 +474,7 @@ class Simulation:
                               stacklevel=4)
             mod.py_finish_tick(m, d, float(qdd[0]), float(qdd[1]), fault, alarm)
             self._status = mod.py_check_state(m, d)
-            if self._status != L.STATUS_OK:
+            if self._status != STATUS_OK:
                 return
 
     def _partial(self) -> SimulationResult:
@@ -488,11 +490,11 @@ class Simulation:
         "running"); a diverged run also has ``metadata["stop"]``: its ``time`` (s), ``cause``
         ("state_nonfinite" or "joint_limits"), ``message`` and offending ``state``."""
         res = self._partial()
-        res.metadata["status"] = ("diverged" if self._status != L.STATUS_OK
+        res.metadata["status"] = ("diverged" if self._status != STATUS_OK
                                   else "ok" if self.ticks_done >= self.n_ticks else "running")
-        if self._status != L.STATUS_OK:
+        if self._status != STATUS_OK:
             state = self._d.x.copy()
-            nonfinite = self._status == L.STATUS_NONFINITE
+            nonfinite = self._status == STATUS_NONFINITE
             why = ("the state became non-finite" if nonfinite
                    else f"the state left the joint limits {self._joint_limits.to_dict()}")
             res.metadata["stop"] = {
@@ -632,24 +634,8 @@ def _check_parts(o: SimulationOptions, run: _Run) -> _Parts:
                              f"outside the joint limits {joint_limits.to_dict()}")
     if o.estimator is not None:
         o.estimator.check_discretisation(run.control_dt)
-    _check_python_integration(plant, h, run.integrator)
     return _Parts(params, plant, h, ctrl, sensor, joint_limits, o.estimator, o.sampler,
                   supervisor, faults, monitor)
-
-
-def _check_python_integration(plant: Plant, h, integrator: Integrator) -> None:
-    """A Python ``h`` makes the analytic plant step in Python, where only the built-in
-    schemes exist: refuse another integrator here, naming the actual problem."""
-    if isinstance(h, Dynamics) or not plant.compiled_integration() or \
-            integrator.name in PYTHON_METHODS:
-        return
-    name = getattr(h, "__qualname__", repr(h))
-    raise ValueError(
-        f"the integrator {type(integrator).__name__} (name {integrator.name!r}) runs only in "
-        f"the compiled loop, but dynamics {name!r} is a plain Python function, so the plant "
-        f"is stepped from Python, by {' or '.join(map(repr, PYTHON_METHODS))} only: compile "
-        f"h with numba.njit (signature h(t, q, qd) -> array of 2) or give method="
-        f"{PYTHON_METHODS[0]!r}")
 
 
 def _assemble(parts: _Parts, run: _Run) -> dict:
