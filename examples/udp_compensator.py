@@ -33,7 +33,7 @@ import rehabgp as rg
 from rehabgp.control.compensator import MODES
 from rehabgp.control.feedback_linearization import fl_torque
 from rehabgp.core.integrators import rk4_step
-from rehabgp.dynamics.kernels import eq35_h
+from rehabgp.dynamics.kernels import ScenarioParams, eq35_h
 from rehabgp.gp import SparseUniversalKriging
 from rehabgp.robot import kernels as K
 
@@ -44,28 +44,29 @@ SUBSTEPS_PER_S = 10_000
 
 @njit(cache=True)
 def _qdd(t, q1, q2, qd1, qd2, tau1, tau2, a):
-    mv, y = a
+    p, y = a
+    mv = p.mv
     y[0], y[1], y[2], y[3] = q1, q2, qd1, qd2
-    h1, h2 = eq35_h(t, y, mv, y[:0])
+    h1, h2 = eq35_h(t, y, p, y[:0])
     a1, a2 = K.acceleration(mv, q1, q2, qd1, qd2, tau1, tau2, h1, h2)
     return qd1, qd2, a1, a2
 
 
 @njit(cache=True)
-def _advance(mv, y, x, t, dt, n, tau1, tau2):
+def _advance(p, y, x, t, dt, n, tau1, tau2):
     """``n`` RK4 steps of ``dt`` from the state ``x`` (4,) at ``t``, torque held; in place."""
     q1, q2, qd1, qd2 = x[0], x[1], x[2], x[3]
     for k in range(n):
-        q1, q2, qd1, qd2 = rk4_step(_qdd, t + k * dt, dt, q1, q2, qd1, qd2, tau1, tau2, (mv, y))
+        q1, q2, qd1, qd2 = rk4_step(_qdd, t + k * dt, dt, q1, q2, qd1, qd2, tau1, tau2, (p, y))
     x[0], x[1], x[2], x[3] = q1, q2, qd1, qd2
 
 
 def robot(conn, period: float, timeout: float) -> None:
     """The stand-in robot: answer each torque packet with the state one period later."""
-    mv = rg.RobotParams.default().packed()
+    p = ScenarioParams(rg.RobotParams.default().packed(), np.zeros(0))
     x, y = np.zeros(4), np.zeros(4)
     n = max(1, round(period * SUBSTEPS_PER_S))
-    _advance(mv, y, x, 0.0, period / n, 1, 0.0, 0.0)  # compile before reporting ready
+    _advance(p, y, x, 0.0, period / n, 1, 0.0, 0.0)  # compile before reporting ready
     x[:] = 0.0
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
         sock.bind(("127.0.0.1", 0))
@@ -80,7 +81,7 @@ def robot(conn, period: float, timeout: float) -> None:
             tick, tau1, tau2 = TORQUE.unpack(data)
             if tick < 0:
                 return
-            _advance(mv, y, x, t, period / n, n, tau1, tau2)
+            _advance(p, y, x, t, period / n, n, tau1, tau2)
             t = (tick + 1) * period
             sock.sendto(STATE.pack(tick, t, *x), peer)
 

@@ -37,7 +37,8 @@ def _one_line(err: str) -> str:
      ["the estimator's kd x --control-dt = 20.0 x 0.15 = 3", "< 1"]),
     (["--dt", "1e-4", "--control-dt", "1.5e-4"], ["--control-dt must be a whole multiple of "
                                                   "--dt = 0.0001", "0.00015"]),
-    (["--no-estimator", "--compensation", "fte"], ["--compensation fte needs the estimator"]),
+    (["--no-estimator", "--compensation", "estimate"],
+     ["--compensation estimate needs the estimator"]),
     (["--seed", "-3"], ["--seed must be >= 0, got -3"]),
 ])
 def test_simulate_refuses_at_once(tmp_path, capsys, args, fragments):

@@ -15,6 +15,7 @@ from rehabgp import SCENARIOS
 from rehabgp._defaults import argument_default
 from rehabgp.cli import CLI_OVERRIDES, SIMULATE_DEFAULTS, build_parser
 from rehabgp.control import COMPENSATIONS, FeedbackLinearization
+from rehabgp.control.compensation import RENAMED_COMPENSATIONS
 from rehabgp.estimators.fte import VARIANTS
 from rehabgp.estimators.sampling import FEATURES
 from rehabgp.experiments import load_config, validate_config
@@ -110,8 +111,9 @@ def test_cli_defaults_come_from_the_constructors():
     for dest, value in CLI_OVERRIDES.items():
         assert actions[dest].default == value
     assert tuple(actions["method"].choices) == METHODS
-    assert tuple(actions["compensation"].choices) == tuple(c for c in COMPENSATIONS
-                                                           if c != "gp")
+    # every compensation without a GP, and the old spellings still accepted (deprecated)
+    assert tuple(actions["compensation"].choices) == tuple(
+        c for c in COMPENSATIONS if c != "gp") + tuple(RENAMED_COMPENSATIONS)
     assert sorted(actions["dynamics"].choices) == sorted(SCENARIOS)
     # the config's [simulation] defaults and the CLI's agree where both exist
     for key, (section, name) in {"dt": ("simulation", "dt"),

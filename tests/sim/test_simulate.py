@@ -197,7 +197,8 @@ def test_module_function_reference(tmp_path):
         (dict(sampler=rg.IntegrateAndDump()), "a sampler needs an estimator"),
         (dict(torque_limit=-1.0), r"torque_limit must be > 0"),
         (dict(q0=(7.0, 0.0)), "outside the joint limits"),
-        (dict(controller=FL(compensation="fte")), "compensation 'fte' needs an estimator"),
+        (dict(controller=FL(compensation="estimate")),
+         "compensation 'estimate' needs an estimator"),
     ],
 )
 def test_bad_input_names_the_argument(kwargs, match):
