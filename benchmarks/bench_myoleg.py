@@ -14,8 +14,10 @@ Two measurements, each side by side in the same run:
   before timing: the first run compiles the loops (numba caches them on disk).
 
 With ``--accuracy`` it first measures what the choices cost (:func:`accuracy`), with
-``--variants`` the identification on legs, postures and patients not shipped (:func:`variants`).
-Usage: ``python benchmarks/bench_myoleg.py [--skip-pipeline] [--accuracy] [--variants]``.
+``--variants`` the identification on legs, postures and patients not shipped (:func:`variants`;
+with ``--control`` also their exercises under the guarded compensations).
+Usage: ``python benchmarks/bench_myoleg.py [--skip-pipeline] [--accuracy]
+[--variants [--control]]``.
 The last line is ``myoleg_steps_per_second=<...> myoleg_pipeline_wall_seconds=<...>
 analytic_pipeline_wall_seconds=<...>``. Needs the ``myoleg`` extra.
 """
@@ -136,27 +138,62 @@ VARIANTS = (
 )
 
 
-def variants() -> None:
+GUARDED = ("gp_confident", "gp_online")
+
+
+def variants(control: bool = False) -> None:
     """Identification NRMSE against h_true on each of :data:`VARIANTS` (the shipped
-    identification otherwise)."""
+    identification otherwise); with ``control`` also the shipped exercises (shifted with the
+    envelope's centre) under none, gp and the guarded compensations, as multiples of
+    ``none`` (RMS error after ``metric_start``, joints 1 / 2), and the worst guarded one."""
+    from rehabgp import SimulationDiverged
+
     base = read_toml(example_config_path("myoleg"))
+    centre0 = base["identification"]["envelope"]["centre"]
     print(f"\n{'identification on':56s}{'NRMSE h1 [%]':>14s}{'h2 [%]':>8s}{'cov95':>12s}")
+    worst = 0.0
     for name, change in VARIANTS:
         raw = copy.deepcopy(base)
-        raw["experiment"]["tasks"] = ["identification"]
+        raw["experiment"]["tasks"] = ["identification", "control"] if control \
+            else ["identification"]
+        raw["control"]["compensations"] = ["none", "gp", *GUARDED]
         for key, value in change.items():
             if key == "centre":
                 raw["identification"]["envelope"]["centre"] = value
                 raw["simulation"]["q0"] = value
+                for ex in raw["control"]["exercises"]:
+                    ex["offset"] = [o + c - c0 for o, c, c0 in zip(ex["offset"], value, centre0)]
             else:
                 section, sub = key.split(".")
                 raw[section][sub] = {**raw[section][sub], **value}
         cfg = validate_config(raw, base_dir=example_config_path("myoleg").parent)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            out = run_identification(cfg).metrics["identification"]["outputs"]
+            ident = run_identification(cfg)
+            try:
+                runs = run_control(cfg, ident.gp).metrics["control"]["exercises"] if control \
+                    else {}
+            except SimulationDiverged as exc:
+                runs, failure = {}, str(exc)
+            else:
+                failure = ""
+        out = ident.metrics["identification"]["outputs"]
         print(f"{name:56s}{100 * out[0]['nrmse']:10.2f}{100 * out[1]['nrmse']:10.2f}"
               f"{out[0]['coverage95']:8.2f}{out[1]['coverage95']:6.2f}")
+        if failure:
+            print(f"    DIVERGED: {failure}")
+            worst = float("inf")
+        for exercise, m in runs.items():
+            none = m["rms_error"]["none"]
+            cells = []
+            for comp in ("gp", *GUARDED):
+                ratio = [e / n for e, n in zip(m["rms_error"][comp], none)]
+                if comp in GUARDED:
+                    worst = max(worst, *ratio)
+                cells.append(f"{comp} {ratio[0]:.3f} / {ratio[1]:.3f}")
+            print(f"    {exercise:8s} none {none[0]:.3f} / {none[1]:.3f} rad; " + "; ".join(cells))
+    if control:
+        print(f"worst guarded / none over variants, exercises and joints: {worst:.3f}")
 
 
 def main() -> None:
@@ -166,11 +203,13 @@ def main() -> None:
                     help="also measure what the step, the integrator and the reduction cost")
     ap.add_argument("--variants", action="store_true",
                     help="also identify on legs, postures and patients not shipped")
+    ap.add_argument("--control", action="store_true",
+                    help="with --variants: also run the exercises under the guarded compensations")
     args = ap.parse_args()
     if args.accuracy:
         accuracy()
     if args.variants:
-        variants()
+        variants(control=args.control)
     print(f"load average before: {os.getloadavg()[0]:.2f} (1 min)")
     shipped = MyoLegPlant()
     rows = [("MyoLeg as shipped, dt = 1e-3", shipped.model, 1e-3),
