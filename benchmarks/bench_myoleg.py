@@ -145,7 +145,9 @@ def variants(control: bool = False) -> None:
     """Identification NRMSE against h_true on each of :data:`VARIANTS` (the shipped
     identification otherwise); with ``control`` also the shipped exercises (shifted with the
     envelope's centre) under none, gp and the guarded compensations, as multiples of
-    ``none`` (RMS error after ``metric_start``, joints 1 / 2), and the worst guarded one."""
+    ``none`` (RMS error after ``metric_start``, joints 1 / 2; ``gp_online`` also in the last
+    half of the exercise), the calibrated coverage95 of the GP's std, and the worst guarded
+    ratio."""
     from rehabgp import SimulationDiverged
 
     base = read_toml(example_config_path("myoleg"))
@@ -191,7 +193,12 @@ def variants(control: bool = False) -> None:
                 if comp in GUARDED:
                     worst = max(worst, *ratio)
                 cells.append(f"{comp} {ratio[0]:.3f} / {ratio[1]:.3f}")
-            print(f"    {exercise:8s} none {none[0]:.3f} / {none[1]:.3f} rad; " + "; ".join(cells))
+            half = [e / n for e, n in zip(m["rms_error_last_half"]["gp_online"],
+                                          m["rms_error_last_half"]["none"])]
+            cal = m["coverage95_calibrated"]["gp"]
+            print(f"    {exercise:8s} none {none[0]:.3f} / {none[1]:.3f} rad; " + "; ".join(cells)
+                  + f"; gp_online last half {half[0]:.3f} / {half[1]:.3f}"
+                  f"; calibrated cov95 {cal[0]:.2f} / {cal[1]:.2f}")
     if control:
         print(f"worst guarded / none over variants, exercises and joints: {worst:.3f}")
 
