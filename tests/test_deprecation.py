@@ -209,8 +209,7 @@ def test_the_estimator_compensation_fte_is_now_estimate(tmp_path, capsys):
     from rehabgp.control import EstimatorCompensation, make_compensation
 
     assert rg.FeedbackLinearization(compensation="estimate").compensation.name == "estimate"
-    with pytest.warns(DeprecationWarning, match=r"compensation 'fte' is deprecated since "
-                      r"rehabgp 0.6.0 and will be removed in 0.8.0; use 'estimate'"):
+    with pytest.warns(DeprecationWarning, match=rf"compensation 'fte' is {NEXT}; use 'estimate'"):
         fl = rg.FeedbackLinearization(compensation="fte")
     assert isinstance(fl.compensation, EstimatorCompensation)
     assert fl.to_dict() == rg.FeedbackLinearization(compensation="estimate").to_dict()
@@ -229,9 +228,10 @@ def test_the_estimator_compensation_fte_is_now_estimate(tmp_path, capsys):
     assert main(["simulate", "--compensation", "fte", "--no-estimator", "--out",
                  str(tmp_path / "out")]) == 2
     err = capsys.readouterr().err.splitlines()
-    assert err[0] == ("rehabgp: warning: --compensation 'fte' is deprecated since rehabgp "
-                      "0.6.0 and will be removed in 0.8.0; use 'estimate' (the same "
-                      "compensation: the output of whichever estimator runs) instead")
+    assert err[0] == (f"rehabgp: warning: --compensation 'fte' is deprecated since rehabgp "
+                      f"{UNRELEASED} and will be removed in {removal(UNRELEASED)}; use "
+                      f"'estimate' (the same compensation: the output of whichever estimator "
+                      f"runs) instead")
     assert err[1] == ("rehabgp: error: --compensation estimate needs the estimator (drop "
                       "--no-estimator)")
 
@@ -253,8 +253,8 @@ def test_a_scenario_kernel_of_the_packed_layout_still_runs():
 
     params = rg.RobotParams.default()
     with pytest.warns(DeprecationWarning, match=r"a Scenario kernel \(old_kernel\) reading "
-                      r"p = \[params.packed\(\), \*coeffs\] is deprecated since rehabgp "
-                      r"0.6.0 and will be removed in 0.8.0; use p.mv and p.coeffs"):
+                      rf"p = \[params.packed\(\), \*coeffs\] is {NEXT}; use p.mv and "
+                      r"p.coeffs"):
         old = rg.Scenario("old", old_kernel, [-0.5, 0.25], params, {})
     with warnings.catch_warnings():
         warnings.simplefilter("error")

@@ -26,7 +26,7 @@ from typing import ClassVar, NamedTuple
 import numpy as np
 from numba import njit
 
-from rehabgp._deprecation import warn_deprecated
+from rehabgp._deprecation import UNRELEASED, warn_deprecated
 from rehabgp._validation import as_array, check_choice, check_int, check_real, describe
 from rehabgp.core.components import Compensation
 from rehabgp.gp.point import PointModel, point_mean, point_mean_std, point_workspace
@@ -749,7 +749,7 @@ class OnlineGPCompensation(ConfidentGPCompensation):
 COMPENSATIONS = {"none": NoCompensation, "estimate": EstimatorCompensation,
                  "gp": GPCompensation, "gp_confident": ConfidentGPCompensation,
                  "gp_online": OnlineGPCompensation, "oracle": OracleCompensation}
-#: old compensation name -> its name now (accepted with a DeprecationWarning until 0.8.0)
+#: old compensation name -> its name now (accepted with a DeprecationWarning until 0.9.0)
 RENAMED_COMPENSATIONS = {"fte": "estimate"}
 #: the names whose component needs a fitted GP
 GP_COMPENSATIONS = tuple(n for n, c in COMPENSATIONS.items() if issubclass(c, GPCompensation))
@@ -762,7 +762,7 @@ def compensation_name(name, where: str = "compensation"):
     if isinstance(name, str) and name in RENAMED_COMPENSATIONS:
         new = RENAMED_COMPENSATIONS[name]
         warn_deprecated(f"{where} {name!r}", f"{new!r} (the same compensation: the output of "
-                        f"whichever estimator runs)", "0.6.0", stacklevel=4)
+                        f"whichever estimator runs)", UNRELEASED, stacklevel=4)
         return new
     return name
 

@@ -22,7 +22,7 @@ import numpy as np
 from numba import njit
 from numba.core.errors import TypingError
 
-from rehabgp._deprecation import warn_deprecated
+from rehabgp._deprecation import UNRELEASED, warn_deprecated
 from rehabgp._errors import UserCodeError, exit_description, exits_raise
 from rehabgp._validation import as_array, check_real, describe
 from rehabgp.core.components import Dynamics, check_arity, is_kernel, no_update_dynamics
@@ -69,7 +69,7 @@ class Scenario(Dynamics):
         :class:`~rehabgp.dynamics.kernels.ScenarioParams`: ``p.mv = params.packed()`` and
         ``p.coeffs`` (see :mod:`rehabgp.dynamics.kernels`). A kernel that reads the layout
         before 0.7.0, ``p = [params.packed(), *coeffs]`` (``p[MV_SIZE:]`` its coefficients),
-        still gets it, with a DeprecationWarning, until 0.8.0.
+        still gets it, with a DeprecationWarning, until 0.9.0.
     coeffs : array_like
         Scenario coefficients in the kernel's layout.
     params : RobotParams
@@ -116,7 +116,7 @@ class Scenario(Dynamics):
 def _scenario_params(kernel, mv: np.ndarray, coeffs: np.ndarray):
     """The parameters of a scenario's ``kernel``: a :class:`ScenarioParams`, or the packed
     array ``[mv, *coeffs]`` of the layout before 0.7.0 for a kernel that returns two numbers
-    with that layout only (warned: deprecated since 0.6.0, removed in 0.8.0). A kernel that
+    with that layout only (warned: deprecated since 0.7.0, removed in 0.9.0). A kernel that
     does with neither gets the typed parameters: the loop names it and the signature it must
     have (``compose.kernel_typing_error``)."""
     typed = HK.ScenarioParams(mv, coeffs)
@@ -125,7 +125,7 @@ def _scenario_params(kernel, mv: np.ndarray, coeffs: np.ndarray):
         return typed
     name = getattr(kernel, "__name__", "kernel")
     warn_deprecated(f"a Scenario kernel ({name}) reading p = [params.packed(), *coeffs]",
-                    "p.mv and p.coeffs (rehabgp.dynamics.kernels.ScenarioParams)", "0.6.0",
+                    "p.mv and p.coeffs (rehabgp.dynamics.kernels.ScenarioParams)", UNRELEASED,
                     stacklevel=5)
     return packed
 
