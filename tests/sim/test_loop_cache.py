@@ -19,7 +19,6 @@ from rehabgp.control.compensation import OracleCompensation
 from rehabgp.core import compose, loop_cache
 from rehabgp.core.components import Compensation
 from rehabgp.core.compose import _kernel_identity
-from rehabgp.dynamics import kernels as HK
 
 KEY = "0123456789abcdef0123"
 
@@ -232,7 +231,7 @@ class _OwnOracle(Compensation):
         return {"value": _own_oracle_value}
 
 
-def test_one_compiled_loop_serves_every_builtin_scenario_and_compensation():
+def test_one_compiled_loop_per_dynamics_serves_every_builtin_compensation():
     rng = np.random.default_rng(0)
     X = rng.uniform(-1, 1, (30, 3))
     gp = rg.UniversalKriging(n_restarts=0, random_state=0).fit(
@@ -244,9 +243,9 @@ def test_one_compiled_loop_serves_every_builtin_scenario_and_compensation():
                             controller=rg.FeedbackLinearization(compensation=comp, gp=gp))
             keys.setdefault(dyn, set()).add(r.metadata["loop_key"])
             runs[dyn, comp] = r
-    assert keys["eq35"] == keys["friction"] and len(keys["eq35"]) == 1
-    # one compile serves every built-in scenario and compensation
-    assert len(compose._MODULES[next(iter(keys["eq35"]))].run_chunk.signatures) == 1
+    assert [len(k) for k in keys.values()] == [1, 1] and keys["eq35"] != keys["friction"]
+    for k in keys.values():  # one compile serves every compensation
+        assert len(compose._MODULES[next(iter(k))].run_chunk.signatures) == 1
     # the run-time choice is the one asked for: the same as a kernel of its own in a loop of
     # its own (the same operations on the same inputs in one process, no fast-math: exact)
     # (the plain one-tick-late oracle, lead = 0: h + 0 (h - h_prev) is h exactly)
@@ -366,42 +365,3 @@ def test_the_key_follows_a_helper_reached_through_a_submodule_attribute(tmp_path
     base = load("2.0 * x")
     assert load("2.0 * x") == base
     assert load("3.0 * x") != base
-
-
-@njit
-def _own_friction(t, x, p, s):
-    return HK.friction_h(t, x, p, s)
-
-
-# the default nu is not the point here: the scenario runs as it comes
-@pytest.mark.filterwarnings("ignore::rehabgp.estimators.diagnostics.SlidingConditionWarning")
-def test_the_shared_builtin_scenario_kernel_gives_each_scenarios_own_numbers():
-    """The built-in scenarios run through one kernel (``builtin_h``, the scenario chosen by
-    ``p.code``) in one loop. It returns each scenario's own kernel's h, and a loop of the
-    shared kernel logs what a loop of the scenario's own kernel logs: the same operations on
-    the same inputs in one process, no fast-math, so exactly equal."""
-    params = rg.RobotParams.default()
-    names = [k.__name__.removesuffix("_h") for k in HK.BUILTIN_KERNELS]
-    assert names == ["zero", "eq35", "eq36", "human_force", "friction"]
-    rng = np.random.default_rng(5)
-    points = [(rng.uniform(0, 20), rng.uniform(-2, 2, 4)) for _ in range(200)]
-    points += [(0.0, np.zeros(4)), (1.0, np.array([0.3, -0.5, 0.0, 0.0]))]  # sign(0), tanh(0)
-    for name, kernel in zip(names, HK.BUILTIN_KERNELS):
-        scen = rg.SCENARIOS[name](params)
-        assert scen.kernels()["h"] is HK.builtin_h and scen.kernel is kernel
-        shared, own = scen.params(), HK.ScenarioParams(*scen.params()[:2])
-        assert HK.BUILTIN_KERNELS[shared.code] is kernel
-        for t, x in points:
-            assert HK.builtin_h(t, x, shared, x[:0]) == kernel(t, x, own, x[:0]), (name, t, x)
-            assert tuple(scen(t, x[:2], x[2:])) == kernel(t, x, own, x[:0])
-    friction = rg.SCENARIOS["friction"](params)
-    mine = rg.Scenario("own_friction", _own_friction, friction.coeffs, params, {})
-    assert mine.kernels()["h"] is _own_friction
-    runs = [rg.simulate(0.25, 1e-3, dynamics=dyn, q0=(0.2, -0.4), qd0=(0.5, -0.3),
-                        sampler=rg.IntegrateAndDump(), estimator=rg.FiniteTimeEstimator(),
-                        controller=rg.FeedbackLinearization(compensation="estimate"))
-            for dyn in (friction, mine)]
-    assert runs[0].metadata["loop_key"] != runs[1].metadata["loop_key"]
-    np.testing.assert_array_equal(runs[0].log, runs[1].log)
-    np.testing.assert_array_equal(runs[0].samples, runs[1].samples)
-    assert np.abs(runs[0].h).max() > 0.0

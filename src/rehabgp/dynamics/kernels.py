@@ -4,11 +4,6 @@ Each is a dynamics ``h`` kernel of :class:`rehabgp.core.components.Dynamics`,
 ``h(t, x, p, s) -> (h1, h2)``, with ``p`` a :class:`ScenarioParams`: ``p.mv`` the packed
 parameters of the *true* plant (:meth:`RobotParams.packed`, :data:`MV_SIZE` entries) and
 ``p.coeffs`` the scenario's own coefficients.
-
-The built-in scenarios run in the loop through one kernel, :func:`builtin_h`, which selects
-the scenario by run-time data (``p.code``, its index in :data:`BUILTIN_KERNELS`): every
-built-in scenario then shares one compiled loop per combination of the other components,
-instead of compiling a loop each (a new user's first run compiles one loop, not four).
 """
 
 from __future__ import annotations
@@ -22,9 +17,8 @@ from numba import njit
 from rehabgp.robot import kernels as K
 from rehabgp.robot.params import PACKED_SIZE as MV_SIZE
 
-__all__ = ["BUILTIN_KERNELS", "MV_SIZE", "BuiltinScenarioParams", "ScenarioParams",
-           "builtin_h", "eq35_h", "eq36_h", "friction_h", "friction_torque", "human_force_h",
-           "zero_h"]
+__all__ = ["MV_SIZE", "ScenarioParams", "eq35_h", "eq36_h", "friction_h", "friction_torque",
+           "human_force_h", "zero_h"]
 
 
 class ScenarioParams(NamedTuple):
@@ -88,31 +82,3 @@ def friction_h(t, x, p, s):  # pragma: no cover - compiled
     """h = -M^-1 (b qd + fc s(qd)) with ``p.coeffs = [b1, b2, fc1, fc2, smoothing]``."""
     f1, f2 = friction_torque(p.coeffs, 0, x[2], x[3])
     return K.solve_mass(p.mv, x[1], f1, f2)
-
-
-class BuiltinScenarioParams(NamedTuple):
-    """Parameters of :func:`builtin_h`: those of :class:`ScenarioParams` and ``code``, the
-    index of the scenario's own kernel in :data:`BUILTIN_KERNELS`."""
-
-    mv: np.ndarray  #: the true plant, packed (:meth:`RobotParams.packed`)
-    coeffs: np.ndarray  #: the scenario's coefficients
-    code: int  #: which built-in scenario: an index of :data:`BUILTIN_KERNELS`
-
-
-@njit(cache=True, error_model="numpy")
-def builtin_h(t, x, p, s):  # pragma: no cover - compiled
-    """h of the built-in scenario ``p.code`` (a :class:`BuiltinScenarioParams`): the same
-    operations as that scenario's own kernel, so the same numbers."""
-    if p.code == 1:
-        return eq35_h(t, x, p, s)
-    if p.code == 2:
-        return eq36_h(t, x, p, s)
-    if p.code == 3:
-        return human_force_h(t, x, p, s)
-    if p.code == 4:
-        return friction_h(t, x, p, s)
-    return zero_h(t, x, p, s)
-
-
-#: the built-in scenarios' kernels that :func:`builtin_h` serves, by ``code``
-BUILTIN_KERNELS = (zero_h, eq35_h, eq36_h, human_force_h, friction_h)

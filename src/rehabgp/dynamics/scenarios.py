@@ -88,22 +88,14 @@ class Scenario(Dynamics):
         self.plant_params = RobotParams.coerce(params)
         self.options = options
         self._p = _scenario_params(kernel, self.plant_params.packed(), self.coeffs)
-        # a built-in kernel runs in the loop as HK.builtin_h, selected by code (run-time data)
-        self._code = _BUILTIN_CODES.get(kernel)
 
     def kernels(self):
-        h = self.kernel if self._code is None else HK.builtin_h
-        return {"h": h, "update": no_update_dynamics}
+        return {"h": self.kernel, "update": no_update_dynamics}
 
-    def params(self, ctx=None) -> HK.ScenarioParams | HK.BuiltinScenarioParams | np.ndarray:
-        """The parameters of :meth:`kernels`' ``h``: a :class:`ScenarioParams`, with the
-        ``code`` of :func:`~rehabgp.dynamics.kernels.builtin_h` for a built-in kernel."""
+    def params(self, ctx=None) -> HK.ScenarioParams | np.ndarray:
         if isinstance(self._p, np.ndarray):  # the layout before 0.7.0 (deprecated)
             return self._p.copy()
-        mv, coeffs = self._p.mv.copy(), self._p.coeffs.copy()
-        if self._code is None:
-            return HK.ScenarioParams(mv, coeffs)
-        return HK.BuiltinScenarioParams(mv, coeffs, self._code)
+        return HK.ScenarioParams(self._p.mv.copy(), self._p.coeffs.copy())
 
     def __call__(self, t, q, qd) -> np.ndarray:
         """Evaluate h at time ``t`` (s), joint angles ``q`` (rad) and rates ``qd`` (rad/s)."""
@@ -119,9 +111,6 @@ class Scenario(Dynamics):
 
     def __repr__(self) -> str:
         return f"Scenario({self.name!r}, options={self.options})"
-
-
-_BUILTIN_CODES = {kernel: code for code, kernel in enumerate(HK.BUILTIN_KERNELS)}
 
 
 def _scenario_params(kernel, mv: np.ndarray, coeffs: np.ndarray):
