@@ -21,6 +21,7 @@ import rehabgp as rg
 from rehabgp.core.components import Controller, Estimator
 from rehabgp.core.compose import _kernel_identity, compose_loop
 from rehabgp.dynamics import PythonDynamicsWarning, UserDynamics
+from rehabgp.dynamics.kernels import ScenarioParams
 from rehabgp.robot import kernels as K
 
 P = rg.RobotParams.default()
@@ -108,6 +109,22 @@ def test_a_scenario_with_a_user_kernel_runs_compiled():
     np.testing.assert_allclose(r.h[4], [-0.5 * r.qd[4, 0], 0.25], rtol=1e-12)
     with pytest.raises(TypeError, match=r"kernel must be a numba\.njit function"):
         rg.Scenario("mine", 99, [], P, {})
+
+
+def test_a_scenario_kernel_is_judged_by_its_types_not_run_at_construction():
+    # the layout probe compiles the kernel for each layout without running it: a kernel that
+    # divides by q2 (zero at the probe's state, a ZeroDivisionError under numba's default
+    # error model) still gets the typed parameters and runs where q2 != 0
+    @njit
+    def kernel(t, x, p, s):
+        return p.coeffs[0] / x[1], 0.0
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", DeprecationWarning)
+        sc = rg.Scenario("divides", kernel, [0.1], P, {})
+    assert isinstance(sc.params(), ScenarioParams)
+    r = rg.simulate(dynamics=sc, **{**KW, "q0": (0.2, -0.5)})
+    np.testing.assert_allclose(r.h[4, 0], 0.1 / r.q[4, 1], rtol=1e-12)
 
 
 # --- a user controller ---------------------------------------------------------------------

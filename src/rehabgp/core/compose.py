@@ -39,7 +39,7 @@ from rehabgp.core import loop as loop_template
 from rehabgp.core.components import Component, _parse_signature, is_kernel, kernel_name
 from rehabgp.core.loop_cache import cache_dir, prune, touch
 
-__all__ = ["cache_dir", "compose_loop", "kernel_typing_error"]
+__all__ = ["cache_dir", "compose_loop", "kernel_fits", "kernel_typing_error", "return_type"]
 
 _MODULES: dict[str, ModuleType] = {}
 #: identities of the kernels met so far in this process (kept alive with them: numba freezes
@@ -220,6 +220,24 @@ def _returns_fit(ret, n: int | None) -> bool:
         isinstance(e, numba.types.Number | numba.types.Boolean) for e in ret)
 
 
+def return_type(fn, args: tuple):
+    """numba's return type of the kernel ``fn`` compiled (not run) for the types of ``args``;
+    numba's ``TypingError`` when it does not type with them."""
+    types = tuple(numba.typeof(a) for a in args)
+    fn.compile(types)
+    return fn.overloads[types].signature.return_type
+
+
+def kernel_fits(fn, args: tuple, n: int | None) -> bool:
+    """Whether the kernel ``fn`` types with ``args`` and returns what a signature with ``n``
+    returned values needs (:func:`_returns_fit`), without running it."""
+    try:
+        ret = return_type(fn, args)
+    except numba.core.errors.TypingError:
+        return False
+    return _returns_fit(ret, n)
+
+
 def kernel_typing_error(components: dict[str, Component], arguments: dict,
                         error: Exception) -> Exception:
     """The error to raise for ``error``, a numba typing error of the loop composed of
@@ -234,14 +252,13 @@ def kernel_typing_error(components: dict[str, Component], arguments: dict,
         fn = comp.checked_kernels()[name]
         shown, spec = comp.user_function(name)
         what = f"the {kind} kernel {name!r} of {type(comp).__name__}, {kernel_name(shown)},"
-        types = tuple(numba.typeof(a) for a in args)
         try:
-            fn.compile(types)
+            ret = return_type(fn, args)
         except numba.core.errors.TypingError as exc:
             detail = " ".join(line.strip() for line in str(exc).splitlines()[1:3])
+            types = ", ".join(str(numba.typeof(a)) for a in args)
             return TypeError(f"{what} does not compile with the arguments the loop passes "
-                             f"({', '.join(map(str, types))}); it must be {spec}: {detail}")
-        ret = fn.overloads[types].signature.return_type
+                             f"({types}); it must be {spec}: {detail}")
         if not _returns_fit(ret, _parse_signature(spec)[1]):
             return TypeError(f"{what} returns {ret}; it must be {spec}")
     return error

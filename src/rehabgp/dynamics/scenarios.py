@@ -20,12 +20,12 @@ from pathlib import Path
 
 import numpy as np
 from numba import njit
-from numba.core.errors import TypingError
 
 from rehabgp._deprecation import UNRELEASED, warn_deprecated
 from rehabgp._errors import UserCodeError, exit_description, exits_raise
 from rehabgp._validation import as_array, check_real, describe
 from rehabgp.core.components import Dynamics, check_arity, is_kernel, no_update_dynamics
+from rehabgp.core.compose import kernel_fits
 from rehabgp.dynamics import kernels as HK
 from rehabgp.dynamics.patient import patient
 from rehabgp.robot.params import RobotParams
@@ -131,14 +131,10 @@ def _scenario_params(kernel, mv: np.ndarray, coeffs: np.ndarray):
 
 
 def _returns_two_numbers(kernel, p) -> bool:
-    """Whether ``kernel(0, x = 0, p, s)`` types and returns two numbers (it is compiled for
-    the type of ``p``, from the disk cache for the built-ins)."""
-    try:
-        value = kernel(0.0, np.zeros(4), p, np.zeros(1))
-    except TypingError:
-        return False
-    return isinstance(value, tuple) and len(value) == 2 and all(
-        isinstance(v, float | int) for v in value)
+    """Whether ``kernel(t, x, p, s)`` types with this ``p`` and returns two numbers: compiled
+    for the types (from the disk cache for the built-ins), not run, so a kernel that would
+    fail at the probe's state is still judged by its types."""
+    return kernel_fits(kernel, (0.0, np.zeros(4), p, np.zeros(1)), 2)
 
 
 @functools.cache

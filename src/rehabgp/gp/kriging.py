@@ -50,6 +50,7 @@ def _float_array(name: str, value) -> np.ndarray:
         return value
     return as_array(name, value, allow_nonfinite=True)
 
+
 def _new_samples(X_new, Y_new, d: int, m: int, y1d: bool) -> tuple[np.ndarray, np.ndarray]:
     """The samples of an update, checked against the fitted model's ``d`` inputs and ``m``
     outputs (1-D ``Y_new`` for a model fitted with 1-D ``Y``): ``(X_new, Y_new as (k, m))``."""

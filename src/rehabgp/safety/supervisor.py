@@ -86,7 +86,6 @@ FLAGS = {FLAG_TORQUE: ("torque", None), FLAG_TORQUE_RATE: ("torque_rate", None),
 STOP_MODES = ("hold", "zero")
 
 
-
 class SafetyParams(NamedTuple):
     """Parameters of :func:`safety_filter` (:meth:`SafetySupervisor.params`)."""
 
